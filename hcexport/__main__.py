@@ -1,0 +1,3 @@
+from hcexport.cli import main
+
+raise SystemExit(main())

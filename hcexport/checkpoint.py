@@ -1,0 +1,366 @@
+"""Versioned, code-free checkpoints of HC actors.
+
+Format ``hcexport-checkpoint/1``: a torch.save (zip) file holding one dict of tensors, numbers,
+strings, lists and dicts only:
+
+    format          "hcexport-checkpoint/1"
+    hcexport_version
+    architecture    Architecture.to_dict(): obs_dim, act_dim, num_subpolicies, gate_hidden, ...
+    actor           state dict of HCActor: gate.*, coef_map.*, bias, logstd_net.* (float32)
+    task            env, observation_keys, feature_names, action_names, action_low, action_high
+    training        config (dict), seed (int), steps (int)
+    evaluation      returns (list of float), seeds (list of int)
+
+Loading never runs code. Before torch sees the file, its pickle is scanned statically and any
+global outside a short allow-list is refused; then torch.load(..., weights_only=True) is called
+with weights_only passed explicitly, which TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import pickle
+import pickletools
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hcexport import __version__
+from hcexport.errors import BadCheckpoint
+from hcexport.fsutil import atomic_write_bytes, sha256_file
+from hcexport.model import Architecture
+
+FORMAT = "hcexport-checkpoint/1"
+FORMAT_PREFIX = "hcexport-checkpoint/"
+MAX_FILE_BYTES = 256 * 1024 * 1024
+MAX_SUBPOLICIES = 4096
+MAX_DIM = 100_000
+MAX_WIDTH = 16_384
+TOP_KEYS = ("format", "hcexport_version", "architecture", "actor", "task", "training", "evaluation")
+TASK_KEYS = ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high")
+
+# The only globals a tensor-and-dict checkpoint needs in its pickle.
+_ALLOWED_GLOBALS = {
+    ("collections", "OrderedDict"),
+    ("torch._utils", "_rebuild_tensor_v2"),
+    ("torch._utils", "_rebuild_parameter"),
+    ("torch", "FloatStorage"),
+    ("torch", "DoubleStorage"),
+    ("torch", "HalfStorage"),
+    ("torch", "BFloat16Storage"),
+    ("torch", "LongStorage"),
+    ("torch", "IntStorage"),
+    ("torch", "ShortStorage"),
+    ("torch", "CharStorage"),
+    ("torch", "ByteStorage"),
+    ("torch", "BoolStorage"),
+}
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    env: str
+    observation_keys: tuple[str, ...]
+    feature_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    path: Path
+    sha256: str
+    arch: Architecture
+    actor: dict[str, torch.Tensor]
+    task: TaskInfo
+    training: dict[str, Any]
+    evaluation: dict[str, Any]
+    hcexport_version: str
+
+
+def expected_actor_shapes(arch: Architecture) -> dict[str, tuple[int, ...]]:
+    """The state-dict keys and shapes of HCActor(arch), computed without building it."""
+    shapes: dict[str, tuple[int, ...]] = {}
+
+    def add_mlp(prefix: str, sizes: list[int]) -> None:
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            shapes[f"{prefix}.{2 * i}.weight"] = (b, a)
+            shapes[f"{prefix}.{2 * i}.bias"] = (b,)
+
+    n, a, d = arch.obs_dim, arch.act_dim, arch.num_subpolicies
+    add_mlp("gate", [n, *arch.gate_hidden, d])
+    shapes["coef_map.weight"] = (a * n, d)
+    shapes["coef_map.bias"] = (a * n,)
+    shapes["bias"] = (a,)
+    add_mlp("logstd_net", [n, *arch.logstd_hidden, a])
+    return shapes
+
+
+def save(
+    path: Path,
+    actor_state: dict[str, torch.Tensor],
+    arch: Architecture,
+    task: TaskInfo,
+    training: dict[str, Any],
+    evaluation: dict[str, Any],
+) -> None:
+    """Write a checkpoint atomically (temporary file, then rename)."""
+    payload = {
+        "format": FORMAT,
+        "hcexport_version": __version__,
+        "architecture": arch.to_dict(),
+        "actor": {k: v.detach().to(torch.float32).cpu().clone() for k, v in actor_state.items()},
+        "task": {
+            "env": task.env,
+            "observation_keys": list(task.observation_keys),
+            "feature_names": list(task.feature_names),
+            "action_names": list(task.action_names),
+            "action_low": [float(v) for v in task.action_low],
+            "action_high": [float(v) for v in task.action_high],
+        },
+        "training": training,
+        "evaluation": evaluation,
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+# -- loading -----------------------------------------------------------------------------
+
+
+def _fail(path: Path, what: str) -> BadCheckpoint:
+    return BadCheckpoint(f"checkpoint {str(path)!r}: {what}")
+
+
+def _check_container(path: Path) -> str:
+    """File-level checks; returns the name of the pickle inside the zip."""
+    if not path.exists():
+        raise _fail(path, "no such file")
+    if not path.is_file():
+        raise _fail(path, "is not a regular file")
+    size = path.stat().st_size
+    if size == 0:
+        raise _fail(path, "is empty (0 bytes)")
+    if size > MAX_FILE_BYTES:
+        raise _fail(path, f"is {size} bytes, over the {MAX_FILE_BYTES}-byte limit")
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            head = f.read(2)
+        if head[:1] == b"\x80":
+            raise _fail(path, "is a legacy (non-zip) torch file or a raw pickle; re-save it with torch.save")
+        raise _fail(path, "is not a torch.save zip file (truncated or not a checkpoint)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, OSError) as e:
+        raise _fail(path, f"is a corrupt zip file ({e})") from None
+    names = [i.filename for i in infos]
+    if any(n.endswith("constants.pkl") or "/code/" in n for n in names):
+        raise _fail(path, "is a TorchScript archive, not an hcexport checkpoint")
+    total = sum(i.file_size for i in infos)
+    if total > MAX_FILE_BYTES:
+        raise _fail(path, f"unpacks to {total} bytes, over the {MAX_FILE_BYTES}-byte limit")
+    if any(i.compress_type != zipfile.ZIP_STORED for i in infos):
+        raise _fail(path, "has compressed entries (torch.save never compresses; possible zip bomb)")
+    pickles = [n for n in names if n.endswith("/data.pkl") or n == "data.pkl"]
+    if len(pickles) != 1:
+        raise _fail(path, f"holds {len(pickles)} data.pkl entries, expected 1")
+    return pickles[0]
+
+
+def _scan_pickle(path: Path, member: str) -> None:
+    """Refuse any global outside the allow-list, without executing the pickle."""
+    with zipfile.ZipFile(path) as z:
+        data = z.read(member)
+    strings: list[str] = []
+    try:
+        for op, arg, _ in pickletools.genops(data):
+            if op.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "BINUNICODE8"):
+                strings.append(str(arg))
+            elif op.name == "GLOBAL":
+                module, _, name = str(arg).partition(" ")
+                _check_global(path, module, name)
+            elif op.name == "STACK_GLOBAL":
+                if len(strings) < 2:
+                    raise _fail(path, "has a malformed pickle (STACK_GLOBAL without names)")
+                _check_global(path, strings[-2], strings[-1])
+            elif op.name in ("INST", "OBJ"):
+                raise _fail(path, f"pickle uses the {op.name} opcode, which can run code; refused")
+    except BadCheckpoint:
+        raise
+    except Exception as e:  # pickletools raises ValueError and others on garbage
+        raise _fail(path, f"has a corrupt pickle ({type(e).__name__}: {e})") from None
+
+
+def _check_global(path: Path, module: str, name: str) -> None:
+    if (module, name) not in _ALLOWED_GLOBALS:
+        raise _fail(path, f"pickle references {module}.{name}, which could run code; refused without loading")
+
+
+def _torch_load(path: Path) -> Any:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise _fail(path, f"refused by the weights-only unpickler ({first})") from None
+    except Exception as e:  # truncated zips, bad storages, env-variable conflicts
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise _fail(path, f"could not be read ({type(e).__name__}: {first[:200]})") from None
+
+
+def _require_keys(path: Path, d: Any, keys: tuple[str, ...], where: str) -> None:
+    if not isinstance(d, dict):
+        raise _fail(path, f"{where} is a {type(d).__name__}, expected a dict")
+    for k in keys:
+        if k not in d:
+            raise _fail(path, f"missing key {where}.{k}" if where != "top level" else f"missing key {k!r}")
+    extra = sorted(str(k) for k in d if k not in keys)
+    if extra:
+        raise _fail(path, f"unexpected key {extra[0]!r} in {where}")
+
+
+def _positive_int(path: Path, value: Any, name: str, upper: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, f"architecture.{name} is {value!r}, expected an integer")
+    if value < 1:
+        raise _fail(path, f"architecture.{name} is {value}, expected >= 1")
+    if value > upper:
+        raise _fail(path, f"architecture.{name} is {value}, over the limit of {upper}")
+    return value
+
+
+def _check_architecture(path: Path, d: Any) -> Architecture:
+    keys = ("obs_dim", "act_dim", "num_subpolicies", "gate_hidden", "logstd_hidden",
+            "log_std_min", "log_std_max", "temperature")
+    _require_keys(path, d, keys, "architecture")
+    _positive_int(path, d["obs_dim"], "obs_dim", MAX_DIM)
+    _positive_int(path, d["act_dim"], "act_dim", MAX_DIM)
+    if isinstance(d["num_subpolicies"], int) and not isinstance(d["num_subpolicies"], bool) and d["num_subpolicies"] < 1:
+        raise _fail(path, f"d_G (architecture.num_subpolicies) is {d['num_subpolicies']}, expected >= 1")
+    _positive_int(path, d["num_subpolicies"], "num_subpolicies", MAX_SUBPOLICIES)
+    for name in ("gate_hidden", "logstd_hidden"):
+        if not isinstance(d[name], list):
+            raise _fail(path, f"architecture.{name} is {type(d[name]).__name__}, expected a list of widths")
+        for w in d[name]:
+            _positive_int(path, w, name, MAX_WIDTH)
+    for name in ("log_std_min", "log_std_max", "temperature"):
+        v = d[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise _fail(path, f"architecture.{name} is {v!r}, expected a finite number")
+    if d["temperature"] <= 0:
+        raise _fail(path, f"architecture.temperature is {d['temperature']}, expected > 0")
+    if d["log_std_min"] >= d["log_std_max"]:
+        raise _fail(path, "architecture.log_std_min must be below log_std_max")
+    return Architecture.from_dict(d)
+
+
+def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, torch.Tensor]:
+    expected = expected_actor_shapes(arch)
+    if not isinstance(actor, dict):
+        raise _fail(path, f"actor is a {type(actor).__name__}, expected a dict of tensors")
+    for key in expected:
+        if key not in actor:
+            raise _fail(path, f"missing key actor.{key}")
+    extra = sorted(str(k) for k in actor if k not in expected)
+    if extra:
+        raise _fail(path, f"unexpected key actor.{extra[0]}")
+    out: dict[str, torch.Tensor] = {}
+    for key, shape in expected.items():
+        t = actor[key]
+        if not isinstance(t, torch.Tensor):
+            raise _fail(path, f"actor.{key} is a {type(t).__name__}, expected a tensor")
+        if t.dtype != torch.float32:
+            raise _fail(path, f"actor.{key} has dtype {str(t.dtype).replace('torch.', '')}, expected float32")
+        if tuple(t.shape) != shape:
+            raise _fail(path, f"actor.{key} has shape {list(t.shape)}, expected {list(shape)} from the architecture")
+        if not torch.isfinite(t).all():
+            bad = int((~torch.isfinite(t)).sum())
+            raise _fail(path, f"actor.{key} holds {bad} non-finite value(s) (NaN or Inf)")
+        out[key] = t.contiguous()
+    return out
+
+
+def _str_list(path: Path, v: Any, name: str, length: int | None) -> tuple[str, ...]:
+    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+        raise _fail(path, f"task.{name} must be a list of strings")
+    if length is not None and len(v) != length:
+        raise _fail(path, f"task.{name} has {len(v)} entries, expected {length}")
+    return tuple(v)
+
+
+def _float_list(path: Path, v: Any, name: str, length: int) -> tuple[float, ...]:
+    if not isinstance(v, list) or len(v) != length:
+        raise _fail(path, f"task.{name} must be a list of {length} numbers")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise _fail(path, f"task.{name} holds {x!r}, expected finite numbers")
+        out.append(float(x))
+    return tuple(out)
+
+
+def _check_task(path: Path, d: Any, arch: Architecture) -> TaskInfo:
+    _require_keys(path, d, TASK_KEYS, "task")
+    if not isinstance(d["env"], str) or not d["env"]:
+        raise _fail(path, "task.env must be a non-empty string")
+    low = _float_list(path, d["action_low"], "action_low", arch.act_dim)
+    high = _float_list(path, d["action_high"], "action_high", arch.act_dim)
+    if any(lo >= hi for lo, hi in zip(low, high)):
+        raise _fail(path, "task.action_low must be below task.action_high for every action")
+    return TaskInfo(
+        env=d["env"],
+        observation_keys=_str_list(path, d["observation_keys"], "observation_keys", None),
+        feature_names=_str_list(path, d["feature_names"], "feature_names", arch.obs_dim),
+        action_names=_str_list(path, d["action_names"], "action_names", arch.act_dim),
+        action_low=low,
+        action_high=high,
+    )
+
+
+def load(path: str | Path) -> Checkpoint:
+    """Read and validate a checkpoint; every problem is one BadCheckpoint line."""
+    path = Path(path)
+    member = _check_container(path)
+    _scan_pickle(path, member)
+    data = _torch_load(path)
+    if not isinstance(data, dict):
+        raise _fail(path, f"holds a {type(data).__name__}, expected an hcexport checkpoint dict")
+    fmt = data.get("format")
+    if fmt is None:
+        raise _fail(path, "missing key 'format' (not an hcexport checkpoint)")
+    if not isinstance(fmt, str) or not fmt.startswith(FORMAT_PREFIX):
+        raise _fail(path, f"format is {fmt!r}, expected {FORMAT!r}")
+    if fmt != FORMAT:
+        raise _fail(path, f"unknown format version {fmt!r}; this hcexport reads {FORMAT!r}")
+    _require_keys(path, data, TOP_KEYS, "top level")
+    arch = _check_architecture(path, data["architecture"])
+    actor = _check_actor(path, data["actor"], arch)
+    task = _check_task(path, data["task"], arch)
+    for name in ("training", "evaluation"):
+        if not isinstance(data[name], dict):
+            raise _fail(path, f"{name} must be a dict")
+    return Checkpoint(
+        path=path,
+        sha256=sha256_file(path),
+        arch=arch,
+        actor=actor,
+        task=task,
+        training=data["training"],
+        evaluation=data["evaluation"],
+        hcexport_version=str(data["hcexport_version"]),
+    )
+
+
+def build_actor(ckpt: Checkpoint):  # -> HCActor (imported lazily to keep this module light)
+    from hcexport.model import HCActor
+
+    actor = HCActor(ckpt.arch)
+    actor.load_state_dict(ckpt.actor)
+    actor.eval()
+    return actor

@@ -1,0 +1,320 @@
+"""SAC with a HyperCombinator actor (paper Algorithms 1 and 2), sized for 2 CPU cores.
+
+Double Q with target networks and a learned alpha, as in SAC. The HC-specific parts:
+  - the actor update draws a hard straight-through Gumbel-softmax assignment (temperature tau);
+  - interaction with the environment never adds Gumbel noise: the first maximal logit is used,
+    and the action is sampled from the squashed normal around tanh(theta_k x + b);
+  - three guards against collapse onto one sub-policy (App. D.1): the temperature, a bonus
+    lambda_assig * H(batch-mean assignment), and weight decay on the gate's last layer.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hcexport import checkpoint, envs
+from hcexport.errors import BadInput
+from hcexport.model import Architecture, HCActor, assignment_entropy, mlp, orthogonal_init
+
+
+@dataclass
+class TrainConfig:
+    env: str = "cartpole_swingup"
+    """dm_control task, domain_task."""
+    subpolicies: int = 8
+    """d_G, the number of linear sub-policies."""
+    steps: int = 100_000
+    """Environment steps (one gradient update per step after the seed steps)."""
+    seed: int = 0
+    """Seeds torch, numpy and the training task."""
+    gate_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    """Gumbel MLP widths. [64, 64] is ~20 KiB of float32: it fits a microcontroller."""
+    logstd_hidden: list[int] = field(default_factory=lambda: [256, 256])
+    critic_hidden: list[int] = field(default_factory=lambda: [256, 256])
+    batch_size: int = 256
+    lr: float = 3e-4
+    """Adam learning rate of actor and critics."""
+    alpha_lr: float = 1e-4
+    init_alpha: float = 0.1
+    discount: float = 0.99
+    critic_tau: float = 0.005
+    """Exponential moving average ratio of the target critics."""
+    target_update_every: int = 2
+    seed_steps: int = 5000
+    """Uniform random actions before learning starts."""
+    temperature: float = 1.0
+    """Gumbel-softmax temperature (guard 1)."""
+    lambda_assig: float = 0.001
+    """Bonus on the entropy of the batch-averaged assignment (guard 2)."""
+    gate_weight_decay: float = 1e-3
+    """L2 weight decay on the gate's last layer (guard 3)."""
+    eval_every: int = 10_000
+    eval_episodes: int = 5
+    """Deterministic episodes per evaluation (task seeds 0..N-1)."""
+    final_eval_episodes: int = 10
+    """Deterministic episodes of the final evaluation, on task seeds 0..N-1."""
+    threads: int = 1
+    """torch intra-op threads."""
+
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.q1 = mlp([obs_dim + act_dim, *hidden, 1])
+        self.q2 = mlp([obs_dim + act_dim, *hidden, 1])
+        self.apply(orthogonal_init)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, act], dim=-1)
+        return self.q1(x), self.q2(x)
+
+
+class Replay:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.float32)
+        self.rew = np.zeros((capacity, 1), np.float32)
+        self.not_done = np.zeros((capacity, 1), np.float32)
+        self.size = 0
+
+    def add(self, o: np.ndarray, a: np.ndarray, r: float, o2: np.ndarray, done: bool) -> None:
+        i = self.size
+        self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = o, a, r, o2
+        self.not_done[i] = 0.0 if done else 1.0
+        self.size += 1
+
+    def sample(self, rng: np.random.Generator, n: int) -> list[torch.Tensor]:
+        idx = rng.integers(0, self.size, size=n)
+        return [torch.from_numpy(x[idx]) for x in (self.obs, self.act, self.rew, self.next_obs, self.not_done)]
+
+
+def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...]) -> tuple[list[float], np.ndarray]:
+    """Deterministic returns on the given task seeds, and the sub-policy usage counts."""
+    counts = np.zeros(actor.arch.num_subpolicies, np.int64)
+    returns = []
+    for s in seeds:
+        env = envs.load(task, seed=s)
+        ts = env.reset()
+        total = 0.0
+        while not ts.last():
+            x = torch.as_tensor(envs.flatten(ts.observation, keys), dtype=torch.float32)[None]
+            with torch.no_grad():
+                a, k = actor.act_deterministic(x)
+            counts[int(k)] += 1
+            ts = env.step(a[0].numpy().astype(np.float64))
+            total += float(ts.reward or 0.0)
+        returns.append(total)
+    return returns, counts
+
+
+class SAC:
+    def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
+        self.cfg = cfg
+        self.actor = HCActor(arch)
+        self.critic = Critic(arch.obs_dim, arch.act_dim, cfg.critic_hidden)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
+        self.target_entropy = -float(arch.act_dim)
+        last = self.actor.gate_last_layer()
+        decayed = {id(last.weight)}
+        others = [p for p in self.actor.parameters() if id(p) not in decayed]
+        self.actor_opt = torch.optim.Adam(
+            [{"params": others}, {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}], lr=cfg.lr
+        )
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp()
+
+    def update(self, batch: list[torch.Tensor], step: int) -> dict[str, float]:
+        obs, act, rew, next_obs, not_done = batch
+        with torch.no_grad():
+            # Target actions come from the policy as it interacts: no Gumbel noise.
+            next_a, next_logp, _ = self.actor.sample(next_obs, gumbel=False)
+            tq1, tq2 = self.critic_target(next_obs, next_a)
+            target = rew + not_done * self.cfg.discount * (torch.min(tq1, tq2) - self.alpha * next_logp[:, None])
+        q1, q2 = self.critic(obs, act)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment.
+        a, logp, onehot = self.actor.sample(obs, gumbel=True)
+        q1_pi, q2_pi = self.critic(obs, a)
+        h_assig = assignment_entropy(onehot)
+        actor_loss = (self.alpha.detach() * logp - torch.min(q1_pi, q2_pi)[:, 0]).mean() - self.cfg.lambda_assig * h_assig
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        if step % self.cfg.target_update_every == 0:
+            with torch.no_grad():
+                for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
+                    tp.mul_(1 - self.cfg.critic_tau).add_(self.cfg.critic_tau * p)
+        return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss),
+                "alpha": float(self.alpha), "assignment_entropy": float(h_assig)}
+
+
+def _validate(cfg: TrainConfig) -> None:
+    envs.resolve(cfg.env)
+    if cfg.subpolicies < 1:
+        raise BadInput(f"--subpolicies is {cfg.subpolicies}, expected >= 1")
+    if cfg.subpolicies > checkpoint.MAX_SUBPOLICIES:
+        raise BadInput(f"--subpolicies is {cfg.subpolicies}, over the limit of {checkpoint.MAX_SUBPOLICIES}")
+    if cfg.steps < 1:
+        raise BadInput(f"--steps is {cfg.steps}, expected >= 1")
+    if any(w < 1 for w in cfg.gate_hidden + cfg.logstd_hidden + cfg.critic_hidden):
+        raise BadInput("every hidden width must be >= 1")
+    if cfg.temperature <= 0:
+        raise BadInput(f"--temperature is {cfg.temperature}, expected > 0")
+
+
+def train(cfg: TrainConfig, out: Path, command: str = "", show_progress: bool = True) -> dict[str, Any]:
+    """Train, evaluate every ``eval_every`` steps, and write ``out`` plus its logs beside it.
+
+    Beside ``out`` (say model.pt): model.train.jsonl (one line per evaluation, with the
+    sub-policy usage histogram), model.curve.png, and model.command.txt.
+    """
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    _validate(cfg)
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise BadInput(f"output folder {str(out.parent)!r} does not exist")
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    spec = envs.spec(cfg.env)
+    arch = Architecture(
+        obs_dim=spec.obs_dim, act_dim=spec.act_dim, num_subpolicies=cfg.subpolicies,
+        gate_hidden=tuple(cfg.gate_hidden), logstd_hidden=tuple(cfg.logstd_hidden),
+        temperature=cfg.temperature,
+    )
+    task = checkpoint.TaskInfo(
+        env=cfg.env, observation_keys=spec.observation_keys, feature_names=spec.feature_names,
+        action_names=spec.action_names, action_low=spec.action_low, action_high=spec.action_high,
+    )
+    agent = SAC(cfg, arch)
+    replay = Replay(cfg.steps, arch.obs_dim, arch.act_dim)
+    env = envs.load(cfg.env, seed=cfg.seed)
+    keys = spec.observation_keys
+    log_path = out.with_suffix(".train.jsonl")
+    log_path.write_text("")
+    if command:
+        out.with_suffix(".command.txt").write_text(command + "\n")
+    history: list[dict[str, Any]] = []
+    latest = float("nan")
+    t0 = time.time()
+    updates, t_updates = 0, 0.0
+
+    def save(returns: list[float], seeds: list[int], step: int) -> None:
+        training = {"config": asdict(cfg), "seed": cfg.seed, "steps": step, "command": command}
+        evaluation = {"returns": [float(r) for r in returns], "seeds": seeds}
+        checkpoint.save(out, agent.actor.state_dict(), arch, task, training, evaluation)
+
+    def run_eval(step: int, episodes: int, info: dict[str, float]) -> list[float]:
+        seeds = list(range(episodes))
+        agent.actor.eval()
+        returns, counts = evaluate(agent.actor, cfg.env, seeds, keys)
+        agent.actor.train()
+        row = {"step": step, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+               "returns": returns, "seeds": seeds, "subpolicy_usage": counts.tolist(),
+               "distinct_subpolicies": int((counts > 0).sum()), "elapsed_s": round(time.time() - t0, 1),
+               "updates_per_s": round(updates / t_updates, 1) if t_updates else None, **info}
+        history.append(row)
+        with open(log_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        save(returns, seeds, step)
+        return returns
+
+    ts = env.reset()
+    obs = envs.flatten(ts.observation, keys).astype(np.float32)
+    info: dict[str, float] = {}
+    columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+               TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, disable=not show_progress, transient=False) as progress:
+        bar = progress.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
+        for step in range(1, cfg.steps + 1):
+            if step <= cfg.seed_steps:
+                action = rng.uniform(-1.0, 1.0, arch.act_dim).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    a, _, _ = agent.actor.sample(torch.from_numpy(obs)[None], gumbel=False)
+                action = a[0].numpy()
+            low, high = np.array(spec.action_low), np.array(spec.action_high)
+            ts = env.step(low + (action.astype(np.float64) + 1.0) / 2.0 * (high - low))
+            next_obs = envs.flatten(ts.observation, keys).astype(np.float32)
+            # dm_control episodes end by a time limit only: bootstrap through it (not done).
+            replay.add(obs, action, float(ts.reward or 0.0), next_obs, done=False)
+            obs = next_obs
+            if ts.last():
+                ts = env.reset()
+                obs = envs.flatten(ts.observation, keys).astype(np.float32)
+            if step > cfg.seed_steps:
+                t = time.time()
+                info = agent.update(replay.sample(rng, cfg.batch_size), step)
+                t_updates += time.time() - t
+                updates += 1
+            if step % cfg.eval_every == 0 and step < cfg.steps:
+                latest = float(np.mean(run_eval(step, cfg.eval_episodes, info)))
+                progress.update(bar, ret=f"{latest:.1f}")
+                progress.console.log(f"step {step}: eval return {latest:.1f}, usage {history[-1]['subpolicy_usage']}")
+            progress.update(bar, advance=1)
+        final = run_eval(cfg.steps, cfg.final_eval_episodes, info)
+        progress.update(bar, ret=f"{np.mean(final):.1f}")
+    plot_curve(history, out.with_suffix(".curve.png"), cfg.env, cfg.subpolicies)
+    return history[-1]
+
+
+def plot_curve(history: list[dict[str, Any]], path: Path, env: str, d_g: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [h["step"] for h in history]
+    mean = np.array([h["mean_return"] for h in history])
+    std = np.array([h["std_return"] for h in history])
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax.plot(steps, mean, marker="o")
+    ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("deterministic return")
+    ax.set_title(f"{env}, HC{d_g}: evaluation return")
+    ax.grid(alpha=0.3)
+    usage = np.array([h["subpolicy_usage"] for h in history], dtype=float)
+    share = usage / usage.sum(1, keepdims=True)
+    ax2.stackplot(steps, share.T, labels=[f"B{k}" for k in range(share.shape[1])])
+    ax2.set_xlabel("environment steps")
+    ax2.set_ylabel("share of evaluation steps")
+    ax2.set_title("sub-policy usage")
+    ax2.set_ylim(0, 1)
+    if share.shape[1] <= 16:
+        ax2.legend(fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main_command(argv: list[str]) -> str:
+    return "hcexport " + " ".join(argv) if argv else "hcexport " + " ".join(sys.argv[1:])

@@ -1,0 +1,57 @@
+"""Seeded test data: randomly initialised checkpoints of any shape, and observations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hcexport import checkpoint
+from hcexport.model import Architecture, HCActor
+
+
+def random_checkpoint(
+    path: Path,
+    obs_dim: int = 5,
+    act_dim: int = 1,
+    num_subpolicies: int = 8,
+    gate_hidden: tuple[int, ...] = (64, 64),
+    seed: int = 0,
+    env: str = "cartpole_swingup",
+    feature_names: list[str] | None = None,
+    action_names: list[str] | None = None,
+    scale: float = 1.0,
+) -> Path:
+    """Write a checkpoint of a randomly initialised HC actor (orthogonal init, random biases).
+
+    Biases are drawn non-zero and coefficients scaled by ``scale`` so that every part of the
+    policy (gate biases, the folded map bias, the shared bias) matters to the output.
+    """
+    torch.manual_seed(seed)
+    arch = Architecture(obs_dim=obs_dim, act_dim=act_dim, num_subpolicies=num_subpolicies,
+                        gate_hidden=tuple(gate_hidden), logstd_hidden=(16,))
+    actor = HCActor(arch)
+    with torch.no_grad():
+        for m in actor.modules():
+            if isinstance(m, torch.nn.Linear):
+                m.bias.normal_(0.0, 0.3)
+        actor.coef_map.weight.mul_(scale)
+        actor.bias.normal_(0.0, 0.3)
+    task = checkpoint.TaskInfo(
+        env=env,
+        observation_keys=("observations",),
+        feature_names=tuple(feature_names or [f"observations[{i}]" for i in range(obs_dim)]),
+        action_names=tuple(action_names or [f"action[{i}]" for i in range(act_dim)]),
+        action_low=tuple([-1.0] * act_dim),
+        action_high=tuple([1.0] * act_dim),
+    )
+    checkpoint.save(Path(path), actor.state_dict(), arch, task, {"config": {}, "seed": seed, "steps": 0},
+                    {"returns": [], "seeds": []})
+    return Path(path)
+
+
+def random_observations(obs_dim: int, n: int, seed: int = 0, scale: float = 2.0) -> np.ndarray:
+    """float32 observations, normal with the given scale."""
+    rng = np.random.default_rng(seed)
+    return (rng.standard_normal((n, obs_dim)) * scale).astype(np.float32)
