@@ -60,6 +60,30 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compile(args: argparse.Namespace) -> int:
+    from hcexport.compile import compile_file
+
+    result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force)
+    stats = result.manifest["stats"]
+    p = result.policy
+    print(f"compiled {args.model} -> {result.out_dir}/ ({', '.join(result.files)})")
+    print(f"  {p.env}: obs_dim {p.obs_dim}, act_dim {p.act_dim}, {p.num_subpolicies} sub-policies, "
+          f"gate {list(p.gate_hidden)}")
+    print(f"  MACs per step {stats['macs_per_step']}, weight bytes {stats['weight_bytes']}, "
+          f"scratch bytes {stats['scratch_bytes']}")
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from hcexport.verify import VerifyOptions
+    from hcexport.verify_cli import run_verify
+
+    opts = VerifyOptions(env=args.env, model=args.model, artifact=args.artifact, episodes=args.episodes,
+                         seed=args.seed, backends=tuple(b.strip() for b in args.backends.split(",") if b.strip()),
+                         action_tol=args.action_tol, max_steps=args.max_steps)
+    return run_verify(opts, json_path=args.json, plots_dir=args.plots, show_progress=not args.quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hcexport", description="Train, compile, verify and explain HyperCombinator controllers.")
     p.add_argument("--version", action="version", version=f"hcexport {__version__}")
@@ -85,6 +109,28 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int)
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
+
+    c = sub.add_parser("compile", help="freeze a checkpoint into an artifact (ONNX gate, coefficients) and C")
+    c.add_argument("model", help="checkpoint .pt, or an artifact folder")
+    c.add_argument("--target", choices=["onnx", "c"], default="c", help="onnx: the artifact only; c: also NAME.h")
+    c.add_argument("-o", "--output", required=True, help="output folder (written atomically)")
+    c.add_argument("--name", default="hc_policy", help="C prefix and header name, ^[a-z_][a-z0-9_]{0,30}$")
+    c.add_argument("--force", action="store_true", help="replace an existing output folder")
+    c.set_defaults(func=_cmd_compile)
+
+    v = sub.add_parser("verify", help="run MuJoCo episodes: torch vs onnxruntime vs compiled C, open and closed loop")
+    v.add_argument("--env", required=True, help="dm_control task, domain_task")
+    v.add_argument("--model", type=Path, help="checkpoint (default: the controller bundled for ENV)")
+    v.add_argument("--artifact", type=Path, help="compiled artifact folder to check (default: compile MODEL)")
+    v.add_argument("--episodes", type=int, default=10)
+    v.add_argument("--seed", type=int, default=0, help="first task seed")
+    v.add_argument("--backends", default="torch,onnx,c", help="comma-separated: torch,numpy,onnx,c")
+    v.add_argument("--action-tol", type=float, default=1e-5, help="max |delta action| where k agrees")
+    v.add_argument("--max-steps", type=int, help="truncate episodes (for quick checks)")
+    v.add_argument("--json", type=Path, help="write the machine-readable report here")
+    v.add_argument("--plots", type=Path, help="write sub-policy sequence and action plots here")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_cmd_verify)
 
     e = sub.add_parser("evaluate", help="deterministic returns of a checkpoint in its task")
     e.add_argument("model")

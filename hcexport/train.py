@@ -172,7 +172,7 @@ class SAC:
                 for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
                     tp.mul_(1 - self.cfg.critic_tau).add_(self.cfg.critic_tau * p)
         return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss),
-                "alpha": float(self.alpha), "assignment_entropy": float(h_assig)}
+                "alpha": float(self.alpha.detach()), "assignment_entropy": float(h_assig)}
 
 
 def _validate(cfg: TrainConfig) -> None:

@@ -1,0 +1,367 @@
+"""The frozen artifact of ``hcexport compile``: write it, and read it back without trusting it.
+
+    DIR/gate.onnx           the gate (hcexport.onnx_export), self-contained
+    DIR/coefficients.npy    float32 [d_G, act_dim, obs_dim], the folded sub-policy maps
+    DIR/bias.npy            float32 [act_dim], shared by every sub-policy
+    DIR/...                 any other file the caller adds (the generated C)
+    DIR/manifest.json       written last: dimensions, names, bounds, stats, and the sha256 of
+                            every other file in DIR
+
+Arrays go through ``np.save(allow_pickle=False)`` and ONNX raw data, and the bounds through
+JSON doubles that hold float32 values exactly, so a loaded policy is bit-for-bit the one that
+was written (``policies_identical``).
+
+``load`` reads each file's bytes once, checks their hash and parses those same bytes, so a
+file cannot change between its check and its use. It refuses symlinks, files missing from the
+manifest or not listed in it, names that are not plain file names, external ONNX data, pickled
+or non-float32 arrays and any inconsistency between the files and the manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+from google.protobuf.message import DecodeError
+
+from hcexport import __version__
+from hcexport.errors import BadArtifact, BadInput
+from hcexport.fsutil import atomic_write_bytes, sha256_file
+from hcexport.onnx_export import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
+from hcexport.policy import PiecewiseLinearPolicy
+
+FORMAT = "hcexport-artifact/1"
+MANIFEST = "manifest.json"
+GATE, COEFFICIENTS, BIAS = "gate.onnx", "coefficients.npy", "bias.npy"
+ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
+MAX_FILE_BYTES = 256 * 1024 * 1024
+REQUIRED_KEYS = ("format", "hcexport_version", "source_sha256", "env", "obs_dim", "act_dim",
+                 "num_subpolicies", "observation_keys", "feature_names", "action_names",
+                 "action_low", "action_high", "gate", "onnx_opset", "stats", "action_formula",
+                 "files")
+OPTIONAL_KEYS = ("c", "provenance")
+
+
+@dataclass(frozen=True)
+class Artifact:
+    path: Path
+    manifest: dict
+    policy: PiecewiseLinearPolicy
+
+
+# ----------------------------------------------------------------------------- writing
+
+def _npy_bytes(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    # Little-endian float32 on every host, so the file (and its hash) is the same everywhere.
+    np.save(buf, np.ascontiguousarray(a, dtype="<f4"), allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_arrays(policy: PiecewiseLinearPolicy, out_dir: Path, opset: int = ONNX_OPSET) -> None:
+    """Write gate.onnx, coefficients.npy and bias.npy into the existing folder ``out_dir``."""
+    out_dir = Path(out_dir)
+    atomic_write_bytes(out_dir / GATE, model_bytes(policy, opset))
+    atomic_write_bytes(out_dir / COEFFICIENTS, _npy_bytes(policy.coefficients))
+    atomic_write_bytes(out_dir / BIAS, _npy_bytes(policy.bias))
+
+
+def _stats(policy: PiecewiseLinearPolicy) -> dict:
+    return {"macs_per_step": policy.macs_per_step, "weight_bytes": policy.weight_bytes,
+            "scratch_bytes": policy.scratch_bytes, "gate_parameters": policy.gate_parameter_count}
+
+
+def _gate_entry(hidden: tuple[int, ...] | list[int]) -> dict:
+    return {"hidden": list(hidden), "activation": "relu", "tie_rule": TIE_RULE}
+
+
+def _jsonable(x: Any) -> Any:
+    """Provenance is informational: keep what JSON can hold, write the rest as text."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return str(x)
+    if x is None or isinstance(x, (str, bool, int, float)):
+        return x
+    return str(x)
+
+
+def manifest_dict(policy: PiecewiseLinearPolicy, files: dict[str, str], opset: int = ONNX_OPSET,
+                  c: dict | None = None) -> dict:
+    """The manifest for ``policy`` with the given {file name: sha256}."""
+    m = {
+        "format": FORMAT,
+        "hcexport_version": __version__,
+        "source_sha256": policy.source_sha256,
+        "env": policy.env,
+        "obs_dim": policy.obs_dim,
+        "act_dim": policy.act_dim,
+        "num_subpolicies": policy.num_subpolicies,
+        "observation_keys": list(policy.observation_keys),
+        "feature_names": list(policy.feature_names),
+        "action_names": list(policy.action_names),
+        # float32 -> double is exact, and JSON writes doubles with round-trip precision.
+        "action_low": [float(v) for v in policy.action_low],
+        "action_high": [float(v) for v in policy.action_high],
+        "gate": _gate_entry(policy.gate_hidden),
+        "onnx_opset": opset,
+        "stats": _stats(policy),
+        "action_formula": ACTION_FORMULA,
+        "files": dict(sorted(files.items())),
+    }
+    if c is not None:
+        m["c"] = c
+    if policy.provenance:
+        m["provenance"] = _jsonable(policy.provenance)
+    return m
+
+
+def write_manifest(policy: PiecewiseLinearPolicy, out_dir: Path, opset: int = ONNX_OPSET,
+                   c: dict | None = None) -> dict:
+    """Hash every file now in ``out_dir`` and write manifest.json last; return the manifest."""
+    out_dir = Path(out_dir)
+    files = {}
+    for p in sorted(out_dir.iterdir()):
+        if p.name == MANIFEST:
+            continue
+        if p.is_symlink() or not p.is_file():
+            raise BadArtifact(f"{p}: only regular files can go into an artifact")
+        _check_name(p.name, out_dir / MANIFEST)
+        files[p.name] = sha256_file(p)
+    for name in (GATE, COEFFICIENTS, BIAS):
+        if name not in files:
+            raise BadArtifact(f"{out_dir / name}: missing; call write_arrays before write_manifest")
+    m = manifest_dict(policy, files, opset, c)
+    data = json.dumps(m, indent=2, allow_nan=False, ensure_ascii=True) + "\n"
+    atomic_write_bytes(out_dir / MANIFEST, data.encode("ascii"))
+    return m
+
+
+# ----------------------------------------------------------------------------- reading
+
+def _check_name(name: object, where: Path) -> None:
+    """A file name in ``files`` must name a file directly inside the artifact folder."""
+    if not isinstance(name, str) or not name or name in (".", "..", MANIFEST) or \
+            any(c in name for c in "/\\\0") or not name.isprintable():
+        raise BadArtifact(f"{where}: file name {name!r} is not a plain file name inside the artifact")
+
+
+def _read_regular(path: Path, limit: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of a regular, non-symlinked file (O_NOFOLLOW closes the lstat/open race)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        raise BadArtifact(f"{path}: missing") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise BadArtifact(f"{path}: is a symlink; artifact files must be regular files")
+    if not stat.S_ISREG(st.st_mode):
+        raise BadArtifact(f"{path}: is not a regular file")
+    if st.st_size > limit:
+        raise BadArtifact(f"{path}: is {st.st_size} bytes; at most {limit} expected")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError as e:
+        raise BadArtifact(f"{path}: cannot be read ({e.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        return f.read(limit + 1)
+
+
+def _read_manifest(d: Path) -> dict:
+    path = d / MANIFEST
+    raw = _read_regular(path, 16 * 1024 * 1024)
+
+    def no_constants(c: str) -> None:
+        raise ValueError(f"{c} is not JSON")
+
+    try:
+        m = json.loads(raw.decode("utf-8"), parse_constant=no_constants)
+    except (UnicodeDecodeError, ValueError) as e:
+        raise BadArtifact(f"{path}: is not valid JSON ({e})") from None
+    if not isinstance(m, dict):
+        raise BadArtifact(f"{path}: holds a JSON {type(m).__name__}; expected an object")
+    if "format" not in m:
+        raise BadArtifact(f"{path}: has no 'format' key; expected format {FORMAT!r}")
+    if m["format"] != FORMAT:
+        raise BadArtifact(f"{path}: format is {m['format']!r}; hcexport {__version__} reads "
+                          f"{FORMAT!r} only")
+    missing = [k for k in REQUIRED_KEYS if k not in m]
+    unknown = sorted(set(m) - set(REQUIRED_KEYS) - set(OPTIONAL_KEYS))
+    if missing or unknown:
+        raise BadArtifact(f"{path}: missing keys {missing}, unknown keys {unknown}")
+    return m
+
+
+def _read_files(d: Path, m: dict) -> dict[str, bytes]:
+    """Check the folder holds exactly the listed files, with their hashes; return their bytes."""
+    mpath = d / MANIFEST
+    files = m["files"]
+    if not isinstance(files, dict):
+        raise BadArtifact(f"{mpath}: 'files' is not an object of file name to sha256")
+    for name, digest in files.items():
+        _check_name(name, mpath)
+        if not (isinstance(digest, str) and len(digest) == 64 and
+                all(ch in "0123456789abcdef" for ch in digest)):
+            raise BadArtifact(f"{mpath}: sha256 of {name!r} is {digest!r}; expected 64 hex digits")
+    for name in (GATE, COEFFICIENTS, BIAS):
+        if name not in files:
+            raise BadArtifact(f"{mpath}: 'files' does not list {name}")
+    present = {p.name for p in d.iterdir()} - {MANIFEST}
+    extra = sorted(present - set(files))
+    if extra:
+        raise BadArtifact(f"{d / extra[0]}: is not listed in manifest.json; refusing an artifact "
+                          "with unlisted files")
+    out = {}
+    for name, digest in files.items():
+        data = _read_regular(d / name)
+        got = hashlib.sha256(data).hexdigest()
+        if got != digest:
+            raise BadArtifact(f"{d / name}: sha256 is {got[:16]}... but manifest.json lists "
+                              f"{digest[:16]}...; the file was changed")
+        out[name] = data
+    return out
+
+
+def _load_npy(path: Path, data: bytes, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise BadArtifact(f"{path}: is not a plain .npy array ({e})") from None
+    if not isinstance(a, np.ndarray) or a.dtype != np.dtype("<f4"):
+        raise BadArtifact(f"{path}: dtype is {getattr(a, 'dtype', type(a).__name__)}; "
+                          "expected little-endian float32")
+    if a.shape != shape:
+        raise BadArtifact(f"{path}: shape is {a.shape}; manifest.json says {shape}")
+    return a
+
+
+def _load_gate(path: Path, data: bytes, opset: int):
+    try:
+        model = onnx.load_model_from_string(data)
+    except (DecodeError, ValueError) as e:
+        raise BadArtifact(f"{path}: is not an ONNX model ({e})") from None
+    # Before the checker, which must never be pointed at a path taken from the file.
+    refuse_external_data(model, str(path))
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except (onnx.checker.ValidationError, onnx.shape_inference.InferenceError) as e:
+        raise BadArtifact(f"{path}: fails the ONNX checker ({str(e).splitlines()[0]})") from None
+    opsets = {(o.domain or "ai.onnx"): o.version for o in model.opset_import}
+    if opsets != {"ai.onnx": opset}:
+        raise BadArtifact(f"{path}: imports opsets {opsets}; manifest.json says {opset}")
+    return model, read_gate(model, str(path))
+
+
+def _expect(cond: bool, path: Path, what: str) -> None:
+    if not cond:
+        raise BadArtifact(f"{path}: {what}")
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+
+def _strings(m: dict, key: str, n: int | None, path: Path) -> tuple[str, ...]:
+    v = m[key]
+    ok = isinstance(v, list) and all(isinstance(s, str) for s in v) and (n is None or len(v) == n)
+    _expect(ok, path, f"{key!r} must be a list of {n if n is not None else 'any number of'} strings")
+    return tuple(v)
+
+
+def _bounds(m: dict, key: str, n: int, path: Path) -> np.ndarray:
+    v = m[key]
+    _expect(isinstance(v, list) and len(v) == n and
+            all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v),
+            path, f"{key!r} must be a list of {n} numbers")
+    a = np.array(v, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        f32 = a.astype(np.float32)
+    for x, y in zip(v, f32):
+        # The writer stores float32 values exactly; anything else was edited by hand.
+        _expect(float(y) == x, path, f"{key!r} holds {x!r}, which is not a float32 value")
+    return f32
+
+
+def load(dir: Path) -> Artifact:
+    """Read and check an artifact folder; its policy is bit-for-bit the one that was written."""
+    d = Path(dir)
+    if not d.exists():
+        raise BadArtifact(f"{d}: artifact folder does not exist")
+    if not d.is_dir():
+        raise BadArtifact(f"{d}: is not a folder; expected an artifact folder")
+    m = _read_manifest(d)
+    mp = d / MANIFEST
+    files = _read_files(d, m)
+    for key in ("obs_dim", "act_dim", "num_subpolicies", "onnx_opset"):
+        _expect(_is_int(m[key]), mp, f"{key!r} is {m[key]!r}; expected a positive integer")
+    n, a, k = m["obs_dim"], m["act_dim"], m["num_subpolicies"]
+    for key in ("env", "source_sha256", "hcexport_version", "action_formula"):
+        _expect(isinstance(m[key], str), mp, f"{key!r} is not a string")
+    _expect(m["action_formula"] == ACTION_FORMULA, mp,
+            f"action formula is {m['action_formula']!r}; expected {ACTION_FORMULA!r}")
+    _expect(isinstance(m.get("c", {}), dict), mp, f"'c' is {m.get('c')!r}; expected an object")
+    _expect(isinstance(m.get("provenance", {}), dict), mp, "'provenance' is not an object")
+    model, gate = _load_gate(d / GATE, files[GATE], m["onnx_opset"])
+    props = {p.key: p.value for p in model.metadata_props}
+    for key in ("source_sha256", "env"):
+        _expect(props.get(key) == m[key], d / GATE,
+                f"metadata {key} is {props.get(key)!r}; manifest.json says {m[key]!r}")
+    hidden = [layer.out_dim for layer in gate[:-1]]
+    _expect(m["gate"] == _gate_entry(hidden), mp,
+            f"'gate' is {m['gate']!r}; gate.onnx holds {_gate_entry(hidden)!r}")
+    _expect(gate[0].in_dim == n and gate[-1].out_dim == k, d / GATE,
+            f"maps {gate[0].in_dim} inputs to {gate[-1].out_dim} logits; manifest.json says "
+            f"obs_dim {n} and num_subpolicies {k}")
+    try:
+        policy = PiecewiseLinearPolicy(
+            env=m["env"],
+            observation_keys=_strings(m, "observation_keys", None, mp),
+            feature_names=_strings(m, "feature_names", n, mp),
+            action_names=_strings(m, "action_names", a, mp),
+            action_low=_bounds(m, "action_low", a, mp),
+            action_high=_bounds(m, "action_high", a, mp),
+            gate=gate,
+            coefficients=_load_npy(d / COEFFICIENTS, files[COEFFICIENTS], (k, a, n)),
+            bias=_load_npy(d / BIAS, files[BIAS], (a,)),
+            source_sha256=m["source_sha256"],
+            provenance=m.get("provenance") or {},
+        )
+    except BadArtifact:
+        raise
+    except BadInput as e:  # e.g. a NaN weight: the artifact is wrong, not the user's flags
+        raise BadArtifact(f"{d}: {e}") from None
+    _expect(m["stats"] == _stats(policy), mp,
+            f"'stats' is {m['stats']!r}; the arrays give {_stats(policy)!r}")
+    return Artifact(path=d, manifest=m, policy=policy)
+
+
+# ----------------------------------------------------------------------------- comparing
+
+def _same_bits(x: np.ndarray, y: np.ndarray) -> bool:
+    return (x.dtype == y.dtype == np.float32 and x.shape == y.shape
+            and np.array_equal(x.view(np.uint32), y.view(np.uint32)))
+
+
+def policies_identical(a: PiecewiseLinearPolicy, b: PiecewiseLinearPolicy) -> bool:
+    """Every field equal and every array equal bit for bit (-0.0 differs from 0.0);
+    provenance is informational and not compared, as in the dataclass's own eq."""
+    texts = ("env", "source_sha256")
+    if any(getattr(a, f) != getattr(b, f) for f in texts):
+        return False
+    names = ("observation_keys", "feature_names", "action_names")
+    if any(tuple(getattr(a, f)) != tuple(getattr(b, f)) for f in names):
+        return False
+    arrays = ("action_low", "action_high", "coefficients", "bias")
+    if not all(_same_bits(getattr(a, f), getattr(b, f)) for f in arrays):
+        return False
+    return len(a.gate) == len(b.gate) and all(
+        _same_bits(x.weight, y.weight) and _same_bits(x.bias, y.bias) for x, y in zip(a.gate, b.gate))

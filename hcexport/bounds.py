@@ -1,0 +1,107 @@
+"""The float64 reference forward and a certified rounding-error bound for every gate logit.
+
+Every backend (torch, onnxruntime, the compiled C) evaluates the gate in float32 with the same
+float32 weights, but each sums in its own order (blocked BLAS, SIMD lanes, FMA or not). We
+compute the exact-ish logits z in float64 and, for each logit, a bound E such that *any*
+float32 evaluation, in any summation order, lies within E of z:
+
+  For one layer y = W h + b with m inputs, evaluated in float32 on an input h' that is itself
+  within e of the exact h (|h' - h| <= e, elementwise), the standard forward error bound of a
+  dot product of length m + 1 (the bias is one more term) gives
+
+      |fl(W h' + b) - (W h + b)| <= |W| e + gamma_{m+1} (|W| (|h| + e) + |b|),
+      gamma_k = k u / (1 - k u),  u = 2^-24 (float32 unit roundoff).
+
+  This holds for every order of summation and with or without fused multiply-add (an FMA only
+  removes roundings). ReLU is 1-Lipschitz, so the bound passes through it unchanged. A term
+  (m + 1) * 2^-126 per layer covers flush-to-zero of subnormal partial results, and a relative
+  1e-12 covers the float64 reference's own rounding.
+
+A backend may pick sub-policy k instead of the reference's k* only if z[k*] - z[k] <= E[k*] +
+E[k]: the two float32 values can then cross. Such a choice is "admissible"; two backends that
+disagree are explained by rounding when both choices are admissible. A choice outside that
+margin is a real difference (a wrong weight, a wrong tie rule, a swapped sub-policy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hcexport.policy import PiecewiseLinearPolicy
+
+U32 = 2.0**-24
+TINY32 = 2.0**-126
+
+
+def gamma(k: int) -> float:
+    return k * U32 / (1.0 - k * U32)
+
+
+@dataclass(frozen=True)
+class GateForward:
+    logits: np.ndarray
+    """float64 [N, d_G], from float32 inputs and float32 weights."""
+    error_bound: np.ndarray
+    """float64 [N, d_G]: any float32 evaluation lies within this of ``logits``."""
+
+    @property
+    def reference_k(self) -> np.ndarray:
+        """First maximal float64 logit: the rounding-free choice."""
+        return np.argmax(self.logits, axis=1)
+
+    def margin(self) -> np.ndarray:
+        """Top-2 float64 logit margin (inf with one sub-policy)."""
+        if self.logits.shape[1] < 2:
+            return np.full(self.logits.shape[0], np.inf)
+        top2 = np.sort(self.logits, axis=1)[:, -2:]
+        return top2[:, 1] - top2[:, 0]
+
+    def flip_bound(self) -> np.ndarray:
+        """E[k*] + max over the others of E: the margin below which any two backends may differ."""
+        if self.logits.shape[1] < 2:
+            return np.zeros(self.logits.shape[0])
+        k = self.reference_k
+        rows = np.arange(len(k))
+        e_top = self.error_bound[rows, k]
+        others = self.error_bound.copy()
+        others[rows, k] = -np.inf
+        return e_top + others.max(axis=1)
+
+    def admissible(self, k: np.ndarray) -> np.ndarray:
+        """Whether choosing sub-policy k[i] can be explained by float32 rounding alone."""
+        k = np.asarray(k, dtype=np.int64)
+        rows = np.arange(len(k))
+        valid = (k >= 0) & (k < self.logits.shape[1])
+        kc = np.where(valid, k, 0)
+        ref = self.reference_k
+        gap = self.logits[rows, ref] - self.logits[rows, kc]
+        allowed = self.error_bound[rows, ref] + self.error_bound[rows, kc]
+        return valid & (gap <= allowed)
+
+
+def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
+    """Float64 logits of float32 observations, with the per-logit rounding bound."""
+    h = np.asarray(obs, dtype=np.float32).astype(np.float64)
+    if h.ndim == 1:
+        h = h[None]
+    err = np.zeros_like(h)
+    last = len(policy.gate) - 1
+    for i, layer in enumerate(policy.gate):
+        w = layer.weight.astype(np.float64)
+        b = layer.bias.astype(np.float64)
+        aw = np.abs(w)
+        m = layer.in_dim
+        y = h @ w.T + b
+        magnitude = (np.abs(h) + err) @ aw.T + np.abs(b)
+        err = err @ aw.T + gamma(m + 1) * magnitude + (m + 1) * TINY32 + 1e-12 * magnitude
+        if i < last:
+            y = np.maximum(y, 0.0)
+        h = y
+    return GateForward(logits=h, error_bound=err)
+
+
+def action_from_pre(pre: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The action formula every backend applies: low + (tanh(pre) + 1) / 2 * (high - low)."""
+    return low + (np.tanh(pre) + 1.0) / 2.0 * (high - low)

@@ -1,0 +1,63 @@
+"""Presentation of a verify run: progress bar, rich table, JSON report, plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from hcexport.fsutil import atomic_write_bytes
+from hcexport.verify import VerifyOptions, failure_summary, run
+
+
+def _table(report: dict[str, Any]):
+    from rich.table import Table
+
+    t = Table(title=f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
+                    f"(torch return {_mean_std(report['reference_returns'])})")
+    for col in ("backend", "steps", "sub-policy agreement", "flips in bound", "flips unexplained",
+                "max |delta action|", "closed-loop return", "first divergence"):
+        t.add_column(col, justify="right" if col != "backend" else "left")
+    for name, b in report["backends"].items():
+        div = [d for d in b["first_divergence"] if d]
+        first = (f"ep {b['first_divergence'].index(div[0])} step {div[0]['step']} (margin {div[0]['margin']:.2g})"
+                 if div else "none")
+        ok = b["flips_unexplained"] == 0 and b["max_abs_action_diff"] <= report["action_tol"] and not b["nonfinite_actions"]
+        t.add_row(f"[{'green' if ok else 'red'}]{name}[/]", str(b["steps"]), f"{100 * b['subpolicy_agreement']:.3f}%",
+                  str(b["flips_within_bound"]), str(b["flips_unexplained"]), f"{b['max_abs_action_diff']:.2e}",
+                  _mean_std(b["returns"]), first)
+    return t
+
+
+def _mean_std(xs: list[float]) -> str:
+    import numpy as np
+
+    return f"{np.mean(xs):.1f} ± {np.std(xs):.1f}" if xs else "-"
+
+
+def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | None, show_progress: bool) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    console = Console(stderr=False)
+    with Progress(console=console, disable=not show_progress, transient=True) as progress:
+        task = progress.add_task(f"verify {opts.env}", total=opts.episodes)
+        report = run(opts, progress=lambda done, total: progress.update(task, completed=done))
+    episodes = report.pop("_episodes")
+    if plots_dir:
+        from hcexport.checkpoint import load
+        from hcexport.verify_plots import write_plots
+
+        names = load(report["model"]).task.action_names
+        for p in write_plots({**report, "_episodes": episodes}, plots_dir, names):
+            console.print(f"wrote {p}")
+    console.print(_table(report))
+    summary = failure_summary(report)
+    if json_path:
+        report["summary"] = summary
+        atomic_write_bytes(Path(json_path), (json.dumps(report, indent=2) + "\n").encode())
+    if report["passed"]:
+        console.print(f"[bold green]PASS[/]: every backend acts like torch on {opts.env}")
+        return 0
+    console.print(f"[bold red]FAIL[/]: {summary}")
+    return 1

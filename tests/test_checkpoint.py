@@ -1,0 +1,185 @@
+"""Checkpoints: round trip, and one precise one-line error (exit 2) per bad checkpoint."""
+
+import io
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+import torch
+
+from factories import random_checkpoint
+from hcexport import checkpoint
+from hcexport.cli import main
+from hcexport.errors import BadCheckpoint
+
+
+def raw(path):
+    return torch.load(path, weights_only=True)
+
+
+def resave(tmp_path, data, name="bad.pt"):
+    p = tmp_path / name
+    torch.save(data, p)
+    return p
+
+
+@pytest.fixture
+def good(tmp_path):
+    return random_checkpoint(tmp_path / "good.pt", obs_dim=5, act_dim=1, num_subpolicies=8)
+
+
+def test_round_trip(good):
+    ckpt = checkpoint.load(good)
+    assert ckpt.arch.num_subpolicies == 8 and ckpt.task.env == "cartpole_swingup"
+    assert all(t.dtype == torch.float32 for t in ckpt.actor.values())
+    actor = checkpoint.build_actor(ckpt)
+    assert actor.piecewise_linear()[0].shape == (8, 1, 5)
+    assert len(ckpt.sha256) == 64
+
+
+class Evil:
+    """A pickle whose __reduce__ would create a file."""
+
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.target}",))
+
+
+def test_code_carrying_pickle_is_refused_without_running(tmp_path, good):
+    marker = tmp_path / "pwned"
+    data = raw(good)
+    data["training"]["config"] = Evil(marker)
+    bad = resave(tmp_path, data)
+    with pytest.raises(BadCheckpoint, match="system.*could run code"):
+        checkpoint.load(bad)
+    assert not marker.exists()
+
+
+def test_code_carrying_pickle_is_refused_with_force_no_weights_only(tmp_path, good):
+    marker = tmp_path / "pwned"
+    data = raw(good)
+    data["evaluation"] = Evil(marker)
+    bad = resave(tmp_path, data)
+    env = {**os.environ, "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD": "1"}
+    r = subprocess.run([sys.executable, "-m", "hcexport", "evaluate", str(bad)], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "refused" in r.stderr
+    assert not marker.exists()
+
+
+def test_weights_only_is_the_second_line_of_defence(tmp_path, good, monkeypatch):
+    """Even if the static scan let a global through, torch's weights-only unpickler refuses it."""
+    marker = tmp_path / "pwned"
+    data = raw(good)
+    data["evaluation"] = Evil(marker)
+    bad = resave(tmp_path, data)
+    monkeypatch.setattr(checkpoint, "_check_global", lambda *a: None)
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    with pytest.raises(BadCheckpoint, match="weights-only"):
+        checkpoint.load(bad)
+    assert not marker.exists()
+
+
+def mutate(key_path, value=None, delete=False):
+    def apply(data):
+        d = data
+        for k in key_path[:-1]:
+            d = d[k]
+        if delete:
+            del d[key_path[-1]]
+        else:
+            d[key_path[-1]] = value(d[key_path[-1]]) if callable(value) else value
+        return data
+    return apply
+
+
+BAD_SCHEMAS = [
+    ("missing_key", mutate(["task"], delete=True), "missing key 'task'"),
+    ("missing_nested_key", mutate(["task", "feature_names"], delete=True), "missing key task.feature_names"),
+    ("extra_key", lambda d: {**d, "surprise": 1}, "unexpected key 'surprise'"),
+    ("unknown_version", mutate(["format"], "hcexport-checkpoint/99"), "unknown format version"),
+    ("not_hcexport", mutate(["format"], "something-else"), "expected 'hcexport-checkpoint/1'"),
+    ("dg_zero", mutate(["architecture", "num_subpolicies"], 0), r"d_G .* is 0, expected >= 1"),
+    ("dg_huge", mutate(["architecture", "num_subpolicies"], 10**7), "over the limit"),
+    ("shape_mismatch", mutate(["actor", "gate.0.weight"], lambda t: torch.zeros(3, 3)), r"shape \[3, 3\], expected \[64, 5\]"),
+    ("float16", mutate(["actor", "bias"], lambda t: t.half()), "dtype float16, expected float32"),
+    ("float64", mutate(["actor", "coef_map.weight"], lambda t: t.double()), "dtype float64, expected float32"),
+    ("int", mutate(["actor", "gate.0.bias"], lambda t: t.long()), "dtype int64, expected float32"),
+    ("nan", mutate(["actor", "gate.2.weight"], lambda t: t.index_fill(0, torch.tensor([0]), float("nan"))), "non-finite"),
+    ("inf", mutate(["actor", "bias"], lambda t: torch.full_like(t, float("inf"))), "non-finite"),
+    ("names_length", mutate(["task", "feature_names"], ["a", "b"]), "feature_names has 2 entries, expected 5"),
+    ("bounds", mutate(["task", "action_low"], [2.0]), "action_low must be below"),
+    ("not_a_dict", lambda d: [1, 2, 3], "holds a list"),
+    ("missing_actor_key", mutate(["actor", "coef_map.bias"], delete=True), "missing key actor.coef_map.bias"),
+]
+
+
+@pytest.mark.parametrize("name,fn,message", BAD_SCHEMAS, ids=[b[0] for b in BAD_SCHEMAS])
+def test_schema_errors(tmp_path, good, name, fn, message, capsys):
+    bad = resave(tmp_path, fn(raw(good)))
+    with pytest.raises(BadCheckpoint, match=message):
+        checkpoint.load(bad)
+    assert main(["evaluate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "bad.pt" in err
+
+
+def file_cases(tmp_path, good):
+    data = good.read_bytes()
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    (tmp_path / "text.pt").write_text("hello")
+    legacy = tmp_path / "legacy.pt"
+    torch.save(raw(good), legacy, _use_new_zipfile_serialization=False)
+    script = tmp_path / "script.pt"
+    torch.jit.script(torch.nn.Linear(2, 2)).save(str(script))
+    bomb = tmp_path / "bomb.pt"
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("archive/data.pkl", b"\0" * (300 * 1024 * 1024))
+    huge = tmp_path / "huge.pt"
+    with open(huge, "wb") as f:  # sparse: costs no disk
+        f.truncate(checkpoint.MAX_FILE_BYTES + 1)
+    return {
+        "empty.pt": "empty",
+        "truncated.pt": "not a torch.save zip file",
+        "text.pt": "not a torch.save zip file",
+        "legacy.pt": "legacy",
+        "script.pt": "TorchScript",
+        "bomb.pt": "unpacks to",
+        "huge.pt": "over the",
+        "missing.pt": "no such file",
+    }
+
+
+def test_bad_files(tmp_path, good, capsys):
+    for name, message in file_cases(tmp_path, good).items():
+        with pytest.raises(BadCheckpoint, match=message):
+            checkpoint.load(tmp_path / name)
+        assert main(["evaluate", str(tmp_path / name)]) == 2, name
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1, name
+
+
+def test_a_folder_is_not_a_checkpoint(tmp_path):
+    with pytest.raises(BadCheckpoint, match="not a regular file"):
+        checkpoint.load(tmp_path)
+
+
+def test_save_is_atomic(tmp_path, good, monkeypatch):
+    """A failing write leaves the previous file intact and no temporary file behind."""
+    before = good.read_bytes()
+    ckpt = checkpoint.load(good)
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "fsync", boom)
+    with pytest.raises(OSError):
+        checkpoint.save(good, ckpt.actor, ckpt.arch, ckpt.task, ckpt.training, ckpt.evaluation)
+    assert good.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["good.pt"]

@@ -1,0 +1,33 @@
+"""A short real training run writes a checkpoint that loads, with its logs beside it."""
+
+import json
+
+from hcexport import checkpoint
+from hcexport.cli import main
+
+
+def test_short_training_run_writes_a_loadable_checkpoint(tmp_path):
+    out = tmp_path / "m.pt"
+    rc = main(["train", "--env", "cartpole_swingup", "--subpolicies", "4", "--steps", "400", "--seed", "1",
+               "--seed-steps", "200", "--eval-every", "200", "--eval-episodes", "1", "--batch-size", "32",
+               "--gate-hidden", "16,16", "--critic-hidden", "32,32", "--logstd-hidden", "32", "--quiet",
+               "-o", str(out)])
+    assert rc == 0
+    ckpt = checkpoint.load(out)
+    assert ckpt.arch.num_subpolicies == 4 and ckpt.arch.gate_hidden == (16, 16)
+    assert ckpt.training["seed"] == 1 and ckpt.training["steps"] == 400
+    assert len(ckpt.evaluation["returns"]) == 10  # the final evaluation: task seeds 0-9
+    assert ckpt.task.feature_names[0] == "cart_position"
+    rows = [json.loads(line) for line in (tmp_path / "m.train.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [200, 400]
+    assert all(sum(r["subpolicy_usage"]) == 1000 * len(r["returns"]) for r in rows)
+    assert (tmp_path / "m.curve.png").stat().st_size > 1000
+    assert "hcexport train" in (tmp_path / "m.command.txt").read_text()
+
+
+def test_bad_training_arguments_exit_2(tmp_path, capsys):
+    assert main(["train", "--env", "cartpole_swingupp", "-o", str(tmp_path / "m.pt")]) == 2
+    assert "did you mean cartpole_swingup" in capsys.readouterr().err
+    assert main(["train", "--subpolicies", "0", "-o", str(tmp_path / "m.pt")]) == 2
+    assert main(["train", "-o", str(tmp_path / "nowhere" / "m.pt")]) == 2
+    assert not list(tmp_path.iterdir())
