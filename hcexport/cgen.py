@@ -136,12 +136,10 @@ def comment_text(text: str, limit: int = TEXT_LIMIT) -> str:
 
 
 def c_string(text: str, limit: int = TEXT_LIMIT) -> str:
-    """The contents of a C string literal (without the quotes), printable ASCII only.
-
-    The text is the same as ``comment_text`` shows (no backslash survives ``_printable``),
-    with '"' escaped and every '?' written as the escape \\? so no trigraph can form.
-    """
-    return _printable(text, limit).replace('"', '\\"').replace("?", "\\?")
+    """The contents of a C string literal (without the quotes): ``comment_text`` with '"'
+    escaped. No other backslash survives ``_printable`` and no "??" survives, so the literal
+    holds no escape but \\" and no trigraph; the name reads the same in strings and comments."""
+    return comment_text(text, limit).replace('"', '\\"')
 
 
 def c_identifiers(names: tuple[str, ...] | list[str], limit: int = 24) -> list[str]:
@@ -222,7 +220,7 @@ def safe_action(policy: PiecewiseLinearPolicy) -> np.ndarray:
     return mid.astype(np.float32)
 
 
-def _coefficient_table(policy: PiecewiseLinearPolicy, per_block: int = 8) -> list[str]:
+def _coefficient_table(policy: PiecewiseLinearPolicy, per_block: int = 6) -> list[str]:
     """Comment lines: one row per (sub-policy, action), features as columns, %.6g values.
 
     Wide observations are split into blocks of ``per_block`` columns, each with its header.

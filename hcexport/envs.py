@@ -9,6 +9,7 @@ between training and deployment: it is recorded in every checkpoint, manifest an
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -107,6 +108,7 @@ def _readable_names(domain: str, physics: Any, key: str, size: int) -> list[str]
     return None
 
 
+@functools.lru_cache(maxsize=None)
 def spec(name: str) -> TaskSpec:
     """Sizes and names for task ``name``, read from dm_control itself."""
     env = load(name, seed=0)

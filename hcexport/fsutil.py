@@ -21,6 +21,12 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to a temporary file beside ``path``, fsync it, then rename it into place."""
     path = Path(path)
@@ -29,6 +35,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise BadInput(f"output folder {str(parent)!r} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file ordinary permissions
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -60,6 +67,7 @@ def atomic_dir(target: Path, force: bool) -> Iterator[Path]:
     if not os.access(parent, os.W_OK):
         raise BadInput(f"output folder {str(parent)!r} is not writable")
     stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=parent))
+    os.chmod(stage, 0o777 & ~_umask())
     try:
         yield stage
         if target.exists():

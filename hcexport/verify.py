@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,8 @@ import numpy as np
 
 from hcexport import artifact, checkpoint, envs
 from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
-from hcexport.bounds import GateForward, gate_forward
+from hcexport.bounds import gate_forward
+from hcexport.compare import BackendStats, fold
 from hcexport.compile import compile_policy
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
@@ -58,34 +59,6 @@ class Episode:
     @property
     def ret(self) -> float:
         return float(self.rewards.sum())
-
-
-@dataclass
-class BackendStats:
-    steps: int = 0
-    agree: int = 0
-    flips_within_bound: int = 0
-    flips_unexplained: int = 0
-    max_abs_action_diff: float = 0.0
-    nonfinite_actions: int = 0
-    returns: list[float] = field(default_factory=list)
-    first_divergence: list[dict[str, Any] | None] = field(default_factory=list)
-    first_failure: dict[str, Any] | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "steps": self.steps,
-            "subpolicy_agreement": self.agree / self.steps if self.steps else 1.0,
-            "max_abs_action_diff": self.max_abs_action_diff,
-            "flips_within_bound": self.flips_within_bound,
-            "flips_unexplained": self.flips_unexplained,
-            "nonfinite_actions": self.nonfinite_actions,
-            "returns": self.returns,
-            "return_mean": float(np.mean(self.returns)) if self.returns else None,
-            "return_std": float(np.std(self.returns)) if self.returns else None,
-            "first_divergence": self.first_divergence,
-            "first_failure": self.first_failure,
-        }
 
 
 def default_model(env: str) -> Path:
@@ -166,41 +139,6 @@ def _single(policy: Policy) -> Callable[[np.ndarray], tuple[np.ndarray, int]]:
     return act
 
 
-def _first_diff(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
-    i = int(np.argmax(np.abs(a - b)))
-    return {"index": i, "torch": float(a[i]), "backend": float(b[i])}
-
-
-def compare_open_loop(stats: BackendStats, episode_index: int, ref: Episode, gf: GateForward,
-                      k: np.ndarray, actions: np.ndarray, tol: float) -> None:
-    """Fold one episode's per-step comparison into ``stats``."""
-    actions = np.asarray(actions, np.float64)
-    n = len(ref.k)
-    stats.steps += n
-    same = k == ref.k
-    stats.agree += int(same.sum())
-    explained = gf.admissible(k) & gf.admissible(ref.k)
-    stats.flips_within_bound += int((~same & explained).sum())
-    stats.flips_unexplained += int((~same & ~explained).sum())
-    finite = np.isfinite(actions).all(axis=1)
-    stats.nonfinite_actions += int((~finite).sum())
-    diff = np.abs(actions - ref.actions).max(axis=1)
-    if same.any():
-        stats.max_abs_action_diff = max(stats.max_abs_action_diff, float(np.nanmax(np.where(same, diff, 0.0))))
-    bad = (~same & ~explained) | (same & ~(diff <= tol)) | ~finite
-    if stats.first_failure is None and bad.any():
-        t = int(np.argmax(bad))
-        reason = ("non-finite action" if not finite[t] else
-                  "unexplained sub-policy flip" if not same[t] else f"|delta action| {diff[t]:.3g} > {tol:g}")
-        stats.first_failure = {
-            "episode": episode_index, "step": t, "reason": reason,
-            "observation": [float(v) for v in ref.obs[t]],
-            "torch_subpolicy": int(ref.k[t]), "backend_subpolicy": int(k[t]),
-            "margin": float(gf.margin()[t]), "bound": float(gf.flip_bound()[t]),
-            "first_differing_action": _first_diff(ref.actions[t], actions[t]),
-        }
-
-
 def first_divergence(ref: Episode, other: Episode, reference: PiecewiseLinearPolicy) -> dict[str, Any] | None:
     n = min(len(ref.k), len(other.k))
     diverged = np.nonzero(ref.k[:n] != other.k[:n])[0]
@@ -240,7 +178,8 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             gf = gate_forward(reference, ref.obs)
             for name, backend in others.items():
                 actions, k = backend.act(ref.obs)  # one batched call per episode
-                compare_open_loop(stats[name], e, ref, gf, k, actions, opts.action_tol)
+                fold(stats[name], gf, ref.obs, ref.k, ref.actions, k, actions, opts.action_tol, {"episode": e},
+                     own_logits=backend.logits(ref.obs))
                 own = rollout(opts.env, seed, _single(backend), keys, opts.max_steps)
                 episodes.setdefault(name, []).append(own)
                 stats[name].returns.append(own.ret)
@@ -248,8 +187,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
                 stats[name].first_divergence.append(first_divergence(ref, own, reference))
             if progress:
                 progress(e + 1, opts.episodes)
-    passed = all(s.flips_unexplained == 0 and s.max_abs_action_diff <= opts.action_tol and s.nonfinite_actions == 0
-                 for s in stats.values())
+    passed = all(s.passed(opts.action_tol) for s in stats.values())
     report = {
         "passed": passed,
         "env": opts.env,
@@ -257,11 +195,13 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         "model_sha256": ckpt.sha256,
         "artifact": str(opts.artifact) if opts.artifact else None,
         "episodes": opts.episodes,
+        "num_subpolicies": reference.num_subpolicies,
         "seeds": list(range(opts.seed, opts.seed + opts.episodes)),
         "steps": int(sum(len(ep.k) for ep in episodes["torch"])),
         "action_tol": opts.action_tol,
         "reference_returns": ref_returns,
-        "backends": {name: s.to_json() for name, s in stats.items()},
+        "subpolicies_visited": sorted({int(k) for ep in episodes["torch"] for k in ep.k}),
+        "backends": {name: {"passed": s.passed(opts.action_tol), **s.to_json()} for name, s in stats.items()},
     }
     report["_episodes"] = episodes  # for plots; removed before JSON
     return report
@@ -274,8 +214,8 @@ def failure_summary(report: dict[str, Any]) -> str:
         if f:
             d = f["first_differing_action"]
             return (f"{name} failed at episode {f['episode']} step {f['step']}: {f['reason']}; sub-policy "
-                    f"torch {f['torch_subpolicy']} vs {name} {f['backend_subpolicy']} (margin {f['margin']:.3g}, "
-                    f"bound {f['bound']:.3g}); action[{d['index']}] torch {d['torch']:.9g} vs {name} {d['backend']:.9g};"
+                    f"torch {f['reference_subpolicy']} vs {name} {f['backend_subpolicy']} (margin {f['margin']:.3g}, "
+                    f"bound {f['bound']:.3g}); action[{d['index']}] torch {d['reference']:.9g} vs {name} {d['backend']:.9g};"
                     f" observation {np.array2string(np.array(f['observation']), precision=6, max_line_width=10**6)}")
         if b["nonfinite_actions"]:
             return f"{name} produced {b['nonfinite_actions']} non-finite action(s) in closed loop"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -14,15 +15,16 @@ def _table(report: dict[str, Any]):
     from rich.table import Table
 
     t = Table(title=f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
-                    f"(torch return {_mean_std(report['reference_returns'])})")
-    for col in ("backend", "steps", "sub-policy agreement", "flips in bound", "flips unexplained",
+                    f"(torch return {_mean_std(report['reference_returns'])}; sub-policies visited: "
+                    f"{len(report['subpolicies_visited'])} of {report['num_subpolicies']})")
+    for col in ("backend", "steps", "same sub-policy", "flips in bound", "flips unexplained",
                 "max |delta action|", "closed-loop return", "first divergence"):
         t.add_column(col, justify="right" if col != "backend" else "left")
     for name, b in report["backends"].items():
         div = [d for d in b["first_divergence"] if d]
         first = (f"ep {b['first_divergence'].index(div[0])} step {div[0]['step']} (margin {div[0]['margin']:.2g})"
                  if div else "none")
-        ok = b["flips_unexplained"] == 0 and b["max_abs_action_diff"] <= report["action_tol"] and not b["nonfinite_actions"]
+        ok = b["passed"]
         t.add_row(f"[{'green' if ok else 'red'}]{name}[/]", str(b["steps"]), f"{100 * b['subpolicy_agreement']:.3f}%",
                   str(b["flips_within_bound"]), str(b["flips_unexplained"]), f"{b['max_abs_action_diff']:.2e}",
                   _mean_std(b["returns"]), first)
@@ -39,7 +41,7 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
     from rich.console import Console
     from rich.progress import Progress
 
-    console = Console(stderr=False)
+    console = Console(width=None if sys.stdout.isatty() else 132)
     with Progress(console=console, disable=not show_progress, transient=True) as progress:
         task = progress.add_task(f"verify {opts.env}", total=opts.episodes)
         report = run(opts, progress=lambda done, total: progress.update(task, completed=done))

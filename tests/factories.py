@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hcexport import checkpoint
+from hcexport import checkpoint, envs
 from hcexport.model import Architecture, HCActor
 
 
@@ -38,11 +38,16 @@ def random_checkpoint(
                 m.bias.normal_(0.0, 0.3)
         actor.coef_map.weight.mul_(scale)
         actor.bias.normal_(0.0, 0.3)
+    spec = envs.spec(env)
+    matches = (spec.obs_dim, spec.act_dim) == (obs_dim, act_dim)
     task = checkpoint.TaskInfo(
         env=env,
-        observation_keys=("observations",),
-        feature_names=tuple(feature_names or [f"observations[{i}]" for i in range(obs_dim)]),
-        action_names=tuple(action_names or [f"action[{i}]" for i in range(act_dim)]),
+        # the task's own contract when the dimensions fit it, so verify can run it
+        observation_keys=spec.observation_keys if matches else ("observations",),
+        feature_names=tuple(feature_names or (spec.feature_names if matches else
+                                              [f"observations[{i}]" for i in range(obs_dim)])),
+        action_names=tuple(action_names or (spec.action_names if matches else
+                                            [f"action[{i}]" for i in range(act_dim)])),
         action_low=tuple([-1.0] * act_dim),
         action_high=tuple([1.0] * act_dim),
     )

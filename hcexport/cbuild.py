@@ -1,0 +1,199 @@
+"""Build the generated C into a shared library and call it in batches through ctypes.
+
+    DIR/NAME.h + hc_runtime.h + batch shim --cc -O2 -shared--> libNAME-<hash>.so --ctypes--> CPolicy
+
+The library is built with ``-std=c99 -O2 -fPIC -shared -ffp-contract=off``:
+
+* ``-ffp-contract=off`` pins the rounding: no multiply-add is fused behind our back (GNU mode
+  fuses by default on targets with FMA, and results then differ with -march).
+* Never ``-ffast-math``/``-Ofast`` here: a shared object built with them switches denormals off
+  (flush-to-zero) for the whole Python process, numpy and torch included, when it is loaded.
+  Such builds are tested in separate executables instead.
+
+The library's file name carries a hash of its sources, compiler and flags: glibc's dlopen returns
+an already loaded library for a path it has seen, so a rebuilt policy must get a new path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shlex
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from hcexport import cgen
+from hcexport.errors import BadInput, CompileError
+
+BASE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fvisibility=hidden")
+# Flags that make the loaded library change the floating-point state of the whole process.
+_IN_PROCESS_FORBIDDEN = ("-ffast-math", "-Ofast", "-funsafe-math-optimizations")
+COMPILE_TIMEOUT_S = 300
+
+
+def compiler_command(compiler: str | None = None) -> list[str]:
+    """``compiler``, else $CC, else ``cc``; split like a shell would ("ccache gcc" works)."""
+    words = shlex.split(compiler or os.environ.get("CC") or "cc")
+    if not words:
+        raise BadInput("the C compiler command is empty")
+    return words
+
+
+def _first_error_line(stderr: str) -> str:
+    lines = [line.strip() for line in stderr.splitlines() if line.strip()]
+    for line in lines:
+        if "error" in line.lower():
+            return line
+    return lines[0] if lines else "(no message)"
+
+
+def run_compiler(args: list[str], cwd: Path | None = None) -> None:
+    """Run one compiler command; any failure is a CompileError naming the first error line."""
+    try:
+        proc = subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+    except FileNotFoundError:
+        raise CompileError(f"C compiler {args[0]!r} not found; set CC or install gcc or clang") from None
+    except subprocess.TimeoutExpired:
+        raise CompileError(f"C compiler {args[0]!r} ran over {COMPILE_TIMEOUT_S} s") from None
+    if proc.returncode != 0:
+        raise CompileError(f"{args[0]} failed (exit {proc.returncode}): {_first_error_line(proc.stderr)}")
+
+
+def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str | None = None,
+                         extra_flags: tuple[str, ...] = ()) -> Path:
+    """Compile c_dir/NAME.h (with the batch shim) into build_dir; returns the library's path.
+
+    A library with the same sources, compiler and flags is reused, not rebuilt.
+    """
+    cgen.check_name(name)
+    c_dir, build_dir = Path(c_dir).resolve(), Path(build_dir)
+    for flag in extra_flags:
+        if flag in _IN_PROCESS_FORBIDDEN:
+            raise BadInput(f"refusing {flag} for a library loaded into Python: it turns denormals "
+                           "off for the whole process; test such builds in a separate executable")
+    header = c_dir / f"{name}.h"
+    if not header.is_file():
+        raise BadInput(f"no generated header {header}; run `hcexport compile --target c` first")
+    cmd = compiler_command(compiler)
+    shim = cgen.render_batch_shim(name)
+    digest = hashlib.sha256()
+    for part in [shim, header.read_text(encoding="ascii", errors="replace"),
+                 *((c_dir / h).read_text(encoding="ascii", errors="replace")
+                   for h in cgen.runtime_header_names() if (c_dir / h).is_file()),
+                 *cmd, *BASE_FLAGS, *extra_flags]:
+        digest.update(part.encode() + b"\0")
+    tag = digest.hexdigest()[:16]
+    build_dir.mkdir(parents=True, exist_ok=True)
+    so_path = build_dir / f"lib{name}-{tag}.so"
+    if so_path.is_file():
+        return so_path
+    shim_path = build_dir / f"{name}_batch_shim-{tag}.c"
+    shim_path.write_text(shim, encoding="ascii")
+    tmp = build_dir / f".lib{name}-{tag}.{os.getpid()}.so"
+    run_compiler([*cmd, *BASE_FLAGS, *extra_flags, "-I", str(c_dir), str(shim_path), "-o", str(tmp), "-lm"])
+    os.replace(tmp, so_path)  # appears complete or not at all
+    return so_path
+
+
+_F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
+_I32 = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
+
+
+class CPolicy:
+    """The compiled controller, batched: one ctypes call per batch of observations.
+
+    Every method takes float32 observations [N, obs_dim] (a 1-D observation is a batch of
+    one) and returns k as int64 [N]: the chosen (or given) sub-policy, or the negative error
+    code of NAME.h (-1 non-finite input, -2 non-finite logits, -4 bad sub-policy, -5
+    non-finite action); on error the action is the safe action (low + high) / 2.
+    """
+
+    def __init__(self, so_path: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int) -> None:
+        self.so_path, self.name = Path(so_path), name
+        self.obs_dim, self.act_dim, self.num_subpolicies = int(obs_dim), int(act_dim), int(num_subpolicies)
+        try:
+            lib = ctypes.CDLL(str(self.so_path))
+        except OSError as e:
+            raise CompileError(f"cannot load {self.so_path}: {e}") from None
+        dims = (ctypes.c_long * 4)()
+        lib.hcx_dims.argtypes = [ctypes.c_long * 4]
+        lib.hcx_dims.restype = None
+        lib.hcx_dims(dims)
+        expected = (self.obs_dim, self.act_dim, self.num_subpolicies)
+        if tuple(dims[:3]) != expected:
+            raise BadInput(f"{self.so_path.name} was built for (obs_dim, act_dim, d_G) = "
+                           f"{tuple(dims[:3])}, expected {expected}")
+        self.scratch_bytes = int(dims[3])
+        n = ctypes.c_long
+        for fn, args in (("hcx_act_batch", [_F32, n, _F32, _I32]),
+                         ("hcx_logits_batch", [_F32, n, _F32, _I32]),
+                         ("hcx_act_subpolicy_batch", [_I32, _F32, n, _F32, _I32]),
+                         ("hcx_contributions_batch", [_F32, n, _F32, _I32])):
+            getattr(lib, fn).argtypes = args
+            getattr(lib, fn).restype = None
+        self._lib = lib
+
+    @classmethod
+    def build(cls, c_dir: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int,
+              build_dir: Path, compiler: str | None = None, extra_flags: tuple[str, ...] = ()) -> "CPolicy":
+        so = build_shared_library(c_dir, name, build_dir, compiler=compiler, extra_flags=extra_flags)
+        return cls(so, name, obs_dim, act_dim, num_subpolicies)
+
+    @classmethod
+    def for_policy(cls, policy, build_dir: Path, name: str = "hc_policy", compiler: str | None = None,
+                   extra_flags: tuple[str, ...] = ()) -> "CPolicy":
+        """Generate the C of a PiecewiseLinearPolicy into build_dir/c and build it."""
+        c_dir = Path(build_dir) / "c"
+        c_dir.mkdir(parents=True, exist_ok=True)
+        cgen.write_c(policy, c_dir, name)
+        return cls.build(c_dir, name, policy.obs_dim, policy.act_dim, policy.num_subpolicies,
+                         Path(build_dir), compiler=compiler, extra_flags=extra_flags)
+
+    def _batch(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32)
+        if x.ndim == 1:
+            x = x[None]
+        if x.ndim != 2 or x.shape[1] != self.obs_dim:
+            raise BadInput(f"observations have shape {list(np.shape(obs))}, expected [N, {self.obs_dim}]")
+        return np.ascontiguousarray(x)
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions float32 [N, act_dim], k int64 [N])."""
+        x = self._batch(obs)
+        actions = np.empty((len(x), self.act_dim), np.float32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_act_batch(x, len(x), actions, ks)
+        return actions, ks.astype(np.int64)
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        """float32 [N, d_G] (zeros for an observation holding NaN or Inf)."""
+        return self.logits_and_k(obs)[0]
+
+    def logits_and_k(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = self._batch(obs)
+        logits = np.empty((len(x), self.num_subpolicies), np.float32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_logits_batch(x, len(x), logits, ks)
+        return logits, ks.astype(np.int64)
+
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The action of sub-policy k (one k, or one per row); returns (actions, codes)."""
+        x = self._batch(obs)
+        kk = np.ascontiguousarray(np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)))
+        if np.any((kk < np.iinfo(np.int32).min) | (kk > np.iinfo(np.int32).max)):
+            raise BadInput(f"sub-policy index out of range, expected 0..{self.num_subpolicies - 1}")
+        actions = np.empty((len(x), self.act_dim), np.float32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_act_subpolicy_batch(kk.astype(np.int32), x, len(x), actions, ks)
+        return actions, ks.astype(np.int64)
+
+    def contributions(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(contrib float32 [N, act_dim, obs_dim] = coefficients[k] * obs, k int64 [N])."""
+        x = self._batch(obs)
+        contrib = np.empty((len(x), self.act_dim, self.obs_dim), np.float32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_contributions_batch(x, len(x), contrib, ks)
+        return contrib, ks.astype(np.int64)

@@ -1,0 +1,103 @@
+"""Compare a backend with the reference on the same observations, step by step.
+
+A chosen-sub-policy disagreement is counted apart from action error. It is "within bound" when
+both choices are admissible under the certified rounding bound (hcexport.bounds), and
+"unexplained" otherwise. The action error is only meaningful where the sub-policies agree.
+The first failing step is kept with everything needed to reproduce it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hcexport.bounds import GateForward
+
+
+@dataclass
+class BackendStats:
+    steps: int = 0
+    agree: int = 0
+    flips_within_bound: int = 0
+    flips_unexplained: int = 0
+    max_abs_action_diff: float = 0.0
+    nonfinite_actions: int = 0
+    argmax_mismatches: int = 0
+    """Steps where k is not the first maximum of the backend's own logits (a wrong tie rule)."""
+    returns: list[float] = field(default_factory=list)
+    first_divergence: list[dict[str, Any] | None] = field(default_factory=list)
+    first_failure: dict[str, Any] | None = None
+
+    def passed(self, action_tol: float) -> bool:
+        return (self.flips_unexplained == 0 and self.max_abs_action_diff <= action_tol
+                and self.nonfinite_actions == 0 and self.argmax_mismatches == 0)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "subpolicy_agreement": self.agree / self.steps if self.steps else 1.0,
+            "max_abs_action_diff": self.max_abs_action_diff,
+            "flips_within_bound": self.flips_within_bound,
+            "flips_unexplained": self.flips_unexplained,
+            "nonfinite_actions": self.nonfinite_actions,
+            "argmax_mismatches": self.argmax_mismatches,
+            "returns": self.returns,
+            "return_mean": float(np.mean(self.returns)) if self.returns else None,
+            "return_std": float(np.std(self.returns)) if self.returns else None,
+            "first_divergence": self.first_divergence,
+            "first_failure": self.first_failure,
+        }
+
+
+def _first_diff(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
+    with np.errstate(invalid="ignore"):
+        d = np.abs(a - b)
+    i = int(np.nanargmax(np.where(np.isnan(d), np.inf, d)))
+    return {"index": i, "reference": float(a[i]), "backend": float(b[i])}
+
+
+def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray,
+         k: np.ndarray, actions: np.ndarray, tol: float, where: dict[str, Any] | None = None,
+         own_logits: np.ndarray | None = None) -> None:
+    """Add one batch of observations (one episode, or a data set) to ``stats``.
+
+    ``own_logits`` are the backend's own logits for the same observations. Its k must be their
+    first maximum: on an exact float32 tie the rounding bound admits either choice, so only
+    this self-consistency check can see a reversed tie rule.
+    """
+    actions = np.asarray(actions, np.float64)
+    ref_actions = np.asarray(ref_actions, np.float64)
+    k = np.asarray(k, np.int64)
+    ref_k = np.asarray(ref_k, np.int64)
+    stats.steps += len(ref_k)
+    same = k == ref_k
+    stats.agree += int(same.sum())
+    explained = gf.admissible(k) & gf.admissible(ref_k)
+    stats.flips_within_bound += int((~same & explained).sum())
+    stats.flips_unexplained += int((~same & ~explained).sum())
+    finite = np.isfinite(actions).all(axis=1)
+    stats.nonfinite_actions += int((~finite).sum())
+    with np.errstate(invalid="ignore"):
+        diff = np.abs(actions - ref_actions).max(axis=1)
+    agreeing = same & finite
+    if agreeing.any():
+        stats.max_abs_action_diff = max(stats.max_abs_action_diff, float(diff[agreeing].max()))
+    tie_ok = np.ones(len(k), bool)
+    if own_logits is not None:
+        tie_ok = k == np.argmax(np.asarray(own_logits), axis=1)
+        stats.argmax_mismatches += int((~tie_ok).sum())
+    bad = (~same & ~explained) | (same & ~(diff <= tol)) | ~finite | ~tie_ok
+    if stats.first_failure is None and bad.any():
+        t = int(np.argmax(bad))
+        reason = ("non-finite action" if not finite[t] else
+                  "k is not the first maximum of its own logits (tie rule)" if not tie_ok[t] else
+                  "unexplained sub-policy flip" if not same[t] else f"|delta action| {diff[t]:.3g} > {tol:g}")
+        stats.first_failure = {
+            **(where or {}), "step": t, "reason": reason,
+            "observation": [float(v) for v in obs[t]],
+            "reference_subpolicy": int(ref_k[t]), "backend_subpolicy": int(k[t]),
+            "margin": float(gf.margin()[t]), "bound": float(gf.flip_bound()[t]),
+            "first_differing_action": _first_diff(ref_actions[t], actions[t]),
+        }
