@@ -53,7 +53,8 @@ def _first_error_line(stderr: str) -> str:
 def run_compiler(args: list[str], cwd: Path | None = None) -> None:
     """Run one compiler command; any failure is a CompileError naming the first error line."""
     try:
-        proc = subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+        proc = subprocess.run(args, cwd=cwd, capture_output=True, text=True,
+                              timeout=COMPILE_TIMEOUT_S, check=False)
     except FileNotFoundError:
         raise CompileError(f"C compiler {args[0]!r} not found; set CC or install gcc or clang") from None
     except subprocess.TimeoutExpired:
@@ -138,13 +139,13 @@ class CPolicy:
 
     @classmethod
     def build(cls, c_dir: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int,
-              build_dir: Path, compiler: str | None = None, extra_flags: tuple[str, ...] = ()) -> "CPolicy":
+              build_dir: Path, compiler: str | None = None, extra_flags: tuple[str, ...] = ()) -> CPolicy:
         so = build_shared_library(c_dir, name, build_dir, compiler=compiler, extra_flags=extra_flags)
         return cls(so, name, obs_dim, act_dim, num_subpolicies)
 
     @classmethod
     def for_policy(cls, policy, build_dir: Path, name: str = "hc_policy", compiler: str | None = None,
-                   extra_flags: tuple[str, ...] = ()) -> "CPolicy":
+                   extra_flags: tuple[str, ...] = ()) -> CPolicy:
         """Generate the C of a PiecewiseLinearPolicy into build_dir/c and build it."""
         c_dir = Path(build_dir) / "c"
         c_dir.mkdir(parents=True, exist_ok=True)

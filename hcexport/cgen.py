@@ -29,21 +29,24 @@ TEXT_LIMIT = 64
 """Longest name text written into a comment or string (longer text is cut, with a marker)."""
 
 # C99 and C11 keywords (C23's bool/true/false/nullptr etc. are reserved too, to be safe).
-C_KEYWORDS = frozenset("""
-    auto break case char const continue default do double else enum extern float for goto if
-    inline int long register restrict return short signed sizeof static struct switch typedef
-    union unsigned void volatile while _Alignas _Alignof _Atomic _Bool _Complex _Generic
-    _Imaginary _Noreturn _Static_assert _Thread_local alignas alignof bool constexpr false
-    nullptr static_assert thread_local true typeof typeof_unqual _BitInt _Decimal32 _Decimal64
-    _Decimal128
-""".split())
+C_KEYWORDS = frozenset([
+    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else",
+    "enum", "extern", "float", "for", "goto", "if", "inline", "int", "long", "register",
+    "restrict", "return", "short", "signed", "sizeof", "static", "struct", "switch", "typedef",
+    "union", "unsigned", "void", "volatile", "while", "_Alignas", "_Alignof", "_Atomic",
+    "_Bool", "_Complex", "_Generic", "_Imaginary", "_Noreturn", "_Static_assert",
+    "_Thread_local", "alignas", "alignof", "bool", "constexpr", "false", "nullptr",
+    "static_assert", "thread_local", "true", "typeof", "typeof_unqual", "_BitInt", "_Decimal32",
+    "_Decimal64", "_Decimal128",
+])
 
 # A NAME.h beside these would shadow them for a build with -I on the output folder.
-_STD_HEADERS = frozenset("""
-    assert complex ctype errno fenv float inttypes iso646 limits locale math setjmp signal
-    stdalign stdarg stdatomic stdbool stddef stdint stdio stdlib stdnoreturn string tgmath
-    threads time uchar wchar wctype
-""".split())
+_STD_HEADERS = frozenset([
+    "assert", "complex", "ctype", "errno", "fenv", "float", "inttypes", "iso646", "limits",
+    "locale", "math", "setjmp", "signal", "stdalign", "stdarg", "stdatomic", "stdbool",
+    "stddef", "stdint", "stdio", "stdlib", "stdnoreturn", "string", "tgmath", "threads", "time",
+    "uchar", "wchar", "wctype",
+])
 
 _NAME_RE = re.compile(r"[a-z_][a-z0-9_]{0,30}")
 

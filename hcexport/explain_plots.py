@@ -158,6 +158,7 @@ def sequence(path: Path, ks: list[np.ndarray], d: int, steps: int = SEQUENCE_STE
     top.set_xlabel("step", fontsize=8)
     top.set_title(f"Chosen sub-policy, episode 0, first {len(k0)} steps", fontsize=9, loc="left")
     top.grid(axis="x", color="0.9")
+    top.set_axisbelow(True)
     for e, k in enumerate(ks):
         seen = np.zeros(d, bool)
         distinct = np.empty(len(k), int)
@@ -190,8 +191,7 @@ def transitions(path: Path, counts: np.ndarray) -> dict:
     size = min(13.0, max(4.2, 0.48 * d + 1.6))
     fig = Figure(figsize=(2 * size + 1.0, size + 0.6), layout="constrained")
     axes = fig.subplots(1, 2)
-    cmap = matplotlib.colormaps["Blues"].copy()
-    cmap.set_bad("0.88")
+    cmap = matplotlib.colormaps["Blues"].with_extremes(bad="0.88")
     annotate = d <= 16
     for ax, m, title in ((axes[0], counts, "all steps (self-transitions boxed)"),
                          (axes[1], switches, "switches only (diagonal excluded)")):

@@ -60,3 +60,29 @@ def random_observations(obs_dim: int, n: int, seed: int = 0, scale: float = 2.0)
     """float32 observations, normal with the given scale."""
     rng = np.random.default_rng(seed)
     return (rng.standard_normal((n, obs_dim)) * scale).astype(np.float32)
+
+
+def boundary_observations(policy, n: int, seed: int = 0, scale: float = 2.0, iterations: int = 40) -> np.ndarray:
+    """Observations on the boundaries between sub-policies, found by bisection.
+
+    Pairs of random observations with different float64 choices are bisected along the segment
+    between them, 40 times, keeping the end that still chooses the first one's sub-policy. The
+    points end up within ~1e-12 of a boundary: near-exact ties, where float32 backends may
+    legitimately choose differently. These stress the flip-within-bound accounting.
+    """
+    from hcexport.bounds import gate_forward
+
+    if policy.num_subpolicies < 2:
+        return np.zeros((0, policy.obs_dim), np.float32)
+    x = random_observations(policy.obs_dim, 8 * n, seed=seed, scale=scale).astype(np.float64)
+    k = gate_forward(policy, x).reference_k
+    a, b = x[: 4 * n], x[4 * n:]
+    ka = k[: 4 * n]
+    keep = ka != k[4 * n:]
+    a, b, ka = a[keep][:n], b[keep][:n], ka[keep][:n]
+    lo, hi = np.zeros(len(a)), np.ones(len(a))
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        same = gate_forward(policy, a + mid[:, None] * (b - a)).reference_k == ka
+        lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+    return (a + lo[:, None] * (b - a)).astype(np.float32)

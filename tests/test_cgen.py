@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import itertools
 import os
 import re
 import shutil
@@ -25,8 +26,8 @@ from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
 
 GOLDEN = Path(__file__).parent / "golden" / "hc_policy_small.h"
 COMPILERS = [cc for cc in ("gcc", "clang") if shutil.which(cc)]
-WARNINGS = ("-Wall -Wextra -Wpedantic -Werror -Wconversion -Wdouble-promotion -Wshadow -Wvla "
-            "-Wstrict-prototypes -Wmissing-prototypes -Wcast-qual").split()
+WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow",
+            "-Wvla", "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
 F32_MAX = float(np.finfo(np.float32).max)
 PLANTED = [1e-45, -1e-45, 1e-40, -0.0, 0.0, F32_MAX, -F32_MAX, 1.2e-7, float(np.finfo(np.float32).tiny),
            1.0, -1.0, np.pi, 1 / 3, 65504.0, 2.0 ** -126 * 1.5, 2.0 ** -149 * 3]
@@ -41,14 +42,14 @@ def make_policy(obs_dim: int = 5, act_dim: int = 1, num_subpolicies: int = 8, hi
     rng = np.random.default_rng(seed)
     sizes = [obs_dim, *hidden, num_subpolicies]
     gate = [DenseLayer(rng.standard_normal((o, i)) / np.sqrt(i), rng.standard_normal(o) * 0.3)
-            for i, o in zip(sizes[:-1], sizes[1:])]
-    fields = dict(
-        env="cartpole_swingup", observation_keys=("observations",),
-        feature_names=tuple(f"observations[{i}]" for i in range(obs_dim)),
-        action_names=tuple(f"action[{i}]" for i in range(act_dim)),
-        action_low=-np.ones(act_dim), action_high=np.ones(act_dim), gate=gate,
-        coefficients=rng.standard_normal((num_subpolicies, act_dim, obs_dim)) * 0.5,
-        bias=rng.standard_normal(act_dim) * 0.3, source_sha256=f"{seed:02x}" * 32)
+            for i, o in itertools.pairwise(sizes)]
+    fields = {
+        "env": "cartpole_swingup", "observation_keys": ("observations",),
+        "feature_names": tuple(f"observations[{i}]" for i in range(obs_dim)),
+        "action_names": tuple(f"action[{i}]" for i in range(act_dim)),
+        "action_low": -np.ones(act_dim), "action_high": np.ones(act_dim), "gate": gate,
+        "coefficients": rng.standard_normal((num_subpolicies, act_dim, obs_dim)) * 0.5,
+        "bias": rng.standard_normal(act_dim) * 0.3, "source_sha256": f"{seed:02x}" * 32}
     fields.update(overrides)
     return PiecewiseLinearPolicy(**fields)
 
@@ -65,9 +66,9 @@ def literal_value(text: str) -> float:
 
 def array_literals(header: str, symbol: str) -> list[str]:
     """Every float literal in the initializer of ``symbol`` (comments removed)."""
-    m = re.search(rf"^const float {re.escape(symbol)}\[[^\n]*\] = \{{\n(.*?)^\}};", header, re.S | re.M)
+    m = re.search(rf"^const float {re.escape(symbol)}\[[^\n]*\] = \{{\n(.*?)^\}};", header, re.DOTALL | re.MULTILINE)
     assert m, f"no definition of {symbol} in the header"
-    body = re.sub(r"/\*.*?\*/", "", m.group(1), flags=re.S)
+    body = re.sub(r"/\*.*?\*/", "", m.group(1), flags=re.DOTALL)
     return LITERAL_RE.findall(body)
 
 
@@ -97,13 +98,15 @@ def planted_policy() -> PiecewiseLinearPolicy:
 
 
 def compile_c(compiler: str, source: Path, out: Path, flags: list[str], cwd: Path | None = None) -> None:
-    proc = subprocess.run([compiler, *flags, str(source), "-o", str(out)], capture_output=True, text=True,
-                          cwd=cwd, timeout=120)
+    """Compile (with -c in flags) or compile and link with -lm, the only library allowed."""
+    libs = [] if "-c" in flags else ["-lm"]
+    proc = subprocess.run([compiler, *flags, str(source), "-o", str(out), *libs], capture_output=True, text=True,
+                          cwd=cwd, timeout=120, check=False)
     assert proc.returncode == 0, f"{compiler} {' '.join(flags)} failed:\n{proc.stderr[:3000]}"
 
 
 def run_exe(exe: Path) -> str:
-    proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == 0, f"{exe.name} exited {proc.returncode}:\n{proc.stdout[-2000:]}{proc.stderr[-2000:]}"
     return proc.stdout
 
@@ -267,18 +270,18 @@ def test_hostile_names_stay_data():
     assert "{{ 7*7 }}" in header and '"{{ 7*7 }}' in header  # names are data, not template code
     # every comment closes where the generator closed it: code lines never start inside a name
     assert len(re.findall(r"/\*", header)) == len(re.findall(r"\*/", header))
-    assert re.findall(r"^#include.*$", header, re.M) == [
+    assert re.findall(r"^#include.*$", header, re.MULTILINE) == [
         "#include <stdint.h>", "#include <stddef.h>", "#include <math.h>", '#include "hc_runtime.h"']
 
 
 def test_header_includes_and_calls_nothing_else():
     header = cgen.render(make_policy())["hc_policy.h"]
-    includes = re.findall(r"^\s*#\s*include\s*(.*)$", header, re.M)
+    includes = re.findall(r"^\s*#\s*include\s*(.*)$", header, re.MULTILINE)
     assert includes == ["<stdint.h>", "<stddef.h>", "<math.h>", '"hc_runtime.h"']
     runtime = cgen.render(make_policy())["hc_runtime.h"]
-    assert re.findall(r"^\s*#\s*include\s*(.*)$", runtime, re.M) == ["<stdint.h>", "<stddef.h>", "<math.h>"]
+    assert re.findall(r"^\s*#\s*include\s*(.*)$", runtime, re.MULTILINE) == ["<stdint.h>", "<stddef.h>", "<math.h>"]
     for text in (header, runtime):
-        code = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+        code = re.sub(r"/\*.*?\*/", "", text, flags=re.DOTALL)
         for word in ("malloc", "calloc", "free", "printf", "stdio", "isnan", "while", "goto", "volatile"):
             assert word not in code, f"{word!r} in the generated C"
 

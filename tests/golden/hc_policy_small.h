@@ -12,9 +12,9 @@
  *     #include "hc_policy.h"
  *
  * It includes only <stdint.h>, <stddef.h>, <math.h> and "hc_runtime.h" (the kernels, shipped
- * beside it). No allocation, no I/O, no mutable global state: every call works in its own
- * 32 bytes of stack (HC_POLICY_SCRATCH_BYTES), so calls from several threads or
- * an interrupt are safe. Every loop bound is a compile-time constant.
+ * beside it). No allocation, no I/O, no mutable global state: each call keeps its scratch
+ * (HC_POLICY_SCRATCH_BYTES = 32 bytes) on its own stack, so calls from several
+ * threads or an interrupt are safe. Every loop bound is a compile-time constant.
  *
  * Task: cartpole_swingup
  * Observation keys, concatenated in this order: observations

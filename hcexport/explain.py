@@ -1,0 +1,357 @@
+"""`hcexport explain`: the two levels of interpretability of an HC policy (paper Sec. 3.2).
+
+    MODEL.pt | ARTIFACT/ --> PiecewiseLinearPolicy --> low level:  coefficients.csv / .md / .png,
+                         |                                         subpolicies.png
+                         +-> backend --> N deterministic episodes --> high level: sequence.png,
+                                         (torch | onnx | c)           transitions.png, states.png
+                                                                      usage.json, episodes.npz
+                                                                      card.html (all of it, one page)
+
+Low level: the exact float32 coefficients of every sub-policy (pre = coefficients[k] @ obs + bias).
+High level: which sub-policy the gate chose at each step of N episodes, and how often, for how
+long and after which other one. A checkpoint is explained through torch, an artifact through
+what it deploys (its C when it holds C, else its ONNX gate). Everything is written into a
+staging folder renamed into place at the end, so an error leaves no output folder behind.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import io
+import json
+import tempfile
+import unicodedata
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from jinja2 import Environment, FileSystemLoader, StrictUndefined
+from matplotlib import colormaps
+from matplotlib.colors import to_hex
+
+from hcexport import __version__, artifact, checkpoint, envs
+from hcexport import explain_plots as plots
+from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
+from hcexport.errors import BadInput
+from hcexport.fsutil import atomic_dir
+from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
+from hcexport import resources
+from hcexport.verify import Episode, rollout
+
+BACKENDS = ("torch", "numpy", "onnx", "c")
+SATURATION = 3.0
+"""|pre-activation| above which tanh is saturated (tanh(3) = 0.995: the action is at a bound)."""
+PICTURES = {  # file: (title, how to read it)
+    "coefficients.png": ("Coefficients of every sub-policy (low level; paper Fig. 2, right)",
+                         "Rows are features, columns sub-policies, with each one's share of steps under its label. "
+                         "Red pushes the action up when the feature is positive, blue pushes it down; one colour "
+                         "scale, centred on 0, for all panels."),
+    "subpolicies.png": ("Coefficient profile of each sub-policy (paper Fig. 14, left)",
+                        "One line per sub-policy across the features: sub-policies with similar lines act alike; "
+                        "dashed faint lines were never chosen in these episodes."),
+    "sequence.png": ("Chosen sub-policy over time (paper Fig. 2, left) and distinct sub-policies used (Fig. 5)",
+                     "Top: which sub-policy the gate chose at each step of the first episode. Bottom: how many "
+                     "different sub-policies each episode had used so far; it can never exceed d_G."),
+    "transitions.png": ("Which sub-policy follows which",
+                        "Row = sub-policy at step t, column = at step t+1; numbers are counts, colour the share of "
+                        "the row. Left: all steps (a dark diagonal means sub-policies are held for long runs). "
+                        "Right: switches only, which shows the cycles."),
+    "states.png": ("Visited states coloured by the chosen sub-policy",
+                   "Where in the state space each sub-policy is used (for cartpole the pole and cart phase "
+                   "portraits; otherwise the first two principal components of the standardised states)."),
+}
+
+
+@dataclass(frozen=True)
+class Source:
+    path: Path
+    kind: str  # "checkpoint" or "artifact"
+    policy: PiecewiseLinearPolicy
+    ckpt: checkpoint.Checkpoint | None = None
+    art: artifact.Artifact | None = None
+
+
+def load_source(path: Path) -> Source:
+    """An artifact folder (hash-checked) or a checkpoint file (safely loaded)."""
+    path = Path(path)
+    if path.is_dir():
+        art = artifact.load(path)
+        return Source(path, "artifact", art.policy, art=art)
+    ckpt = checkpoint.load(path)
+    return Source(path, "checkpoint", from_checkpoint(ckpt), ckpt=ckpt)
+
+
+def check_env(policy: PiecewiseLinearPolicy, env: str) -> None:
+    """The task must give the observations the policy reads and take the actions it gives."""
+    spec = envs.spec(env)
+    if (policy.obs_dim, policy.act_dim) != (spec.obs_dim, spec.act_dim) or \
+            tuple(policy.observation_keys) != spec.observation_keys:
+        raise BadInput(f"policy reads {policy.obs_dim} features from keys {list(policy.observation_keys)} and gives "
+                       f"{policy.act_dim} actions; task {env} has {spec.obs_dim} features from keys "
+                       f"{list(spec.observation_keys)} and {spec.act_dim} actions")
+
+
+def _check_paths(source: Path, out_dir: Path, force: bool) -> None:
+    if out_dir.exists() and not force:
+        raise BadInput(f"output {str(out_dir)!r} already exists; pass --force to replace it")
+    s, o = source.resolve(), out_dir.resolve()
+    if s == o or s in o.parents or o in s.parents:
+        raise BadInput(f"output {str(out_dir)!r} and source {str(source)!r} overlap; write the explanation elsewhere")
+
+
+def make_backend(src: Source, name: str | None, workdir: Path) -> tuple[str, Policy]:
+    """The policy that drives the episodes: torch for a checkpoint; for an artifact, its C if it
+    holds C, else onnxruntime on gate.onnx. A checkpoint explained through onnx or c is
+    compiled into ``workdir`` first."""
+    if name is None:
+        name = "torch" if src.kind == "checkpoint" else ("c" if (src.art and src.art.manifest.get("c")) else "onnx")
+    if name not in BACKENDS:
+        raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
+    if name == "torch":
+        if src.ckpt is None:
+            raise BadInput(f"{src.path} is an artifact: it holds no torch actor; use --backend onnx or c")
+        return name, TorchPolicy(src.ckpt)
+    if name == "numpy":
+        return name, NumpyPolicy(src.policy)
+    art = src.art
+    if art is None:
+        from hcexport.compile import compile_policy
+
+        compile_policy(src.policy, workdir / "artifact", target=name)
+        art = artifact.load(workdir / "artifact")
+    if name == "onnx":
+        return name, OnnxPolicy(art.path / artifact.GATE, art.policy)
+    if not art.manifest.get("c"):
+        raise BadInput(f"artifact {art.path} holds no C; compile it with --target c or use --backend onnx")
+    return name, CBackend(art.path, art.manifest["c"]["name"], art.policy, workdir / "cbuild")
+
+
+def _single(policy: Policy):
+    def act(x: np.ndarray) -> tuple[np.ndarray, int]:
+        a, k = policy.act(x[None])
+        return a[0], int(k[0])
+    return act
+
+
+# ----------------------------------------------------------------------------- usage figures
+
+def run_lengths(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(value, length) of each maximal run of one sub-policy held on consecutive steps."""
+    k = np.asarray(k)
+    if len(k) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    return k[starts], np.diff(np.r_[starts, len(k)])
+
+
+def saturated(policy: PiecewiseLinearPolicy, obs: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Per step: is |coefficients[k] @ obs + bias| > SATURATION for any action (float64)?"""
+    pre = np.einsum("tan,tn->ta", policy.coefficients.astype(np.float64)[k], obs.astype(np.float64))
+    return np.abs(pre + policy.bias.astype(np.float64)).max(axis=1) > SATURATION
+
+
+def usage(policy: PiecewiseLinearPolicy, episodes: list[Episode]) -> dict[str, Any]:
+    """Share of steps, runs, transitions and saturation of every sub-policy over the episodes.
+    Runs and transitions never cross an episode boundary."""
+    d = policy.num_subpolicies
+    steps, runs, run_steps, sat = np.zeros(d, int), np.zeros(d, int), np.zeros(d, int), np.zeros(d, int)
+    trans = np.zeros((d, d), int)
+    for ep in episodes:
+        k = ep.k.astype(int)
+        steps += np.bincount(k, minlength=d)
+        vals, lens = run_lengths(k)
+        runs += np.bincount(vals, minlength=d)
+        run_steps += np.bincount(vals, weights=lens, minlength=d).astype(int)
+        sat += np.bincount(k[saturated(policy, ep.obs, k)], minlength=d)
+        np.add.at(trans, (k[:-1], k[1:]), 1)
+    total = int(steps.sum())
+    share = steps / max(total, 1)
+    returns = [ep.ret for ep in episodes]
+    subs = [{"index": i, "label": f"B{i}", "steps": int(steps[i]), "share": float(share[i]), "runs": int(runs[i]),
+             "mean_run_length": float(run_steps[i] / runs[i]) if runs[i] else None,
+             "saturated_share": float(sat[i] / steps[i]) if steps[i] else None} for i in range(d)]
+    return {
+        "num_subpolicies": d, "steps": total, "episode_steps": [int(len(ep.k)) for ep in episodes],
+        "returns": returns, "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+        "steps_per_subpolicy": [int(v) for v in steps], "share_per_subpolicy": [float(v) for v in share],
+        "dead_subpolicies": [i for i in range(d) if steps[i] == 0],
+        "distinct_subpolicies": int((steps > 0).sum()),
+        "runs": int(runs.sum()), "mean_run_length": float(total / max(int(runs.sum()), 1)),
+        "saturation_threshold": SATURATION, "saturated_share": float(sat.sum() / max(total, 1)),
+        "subpolicies": subs, "transitions": trans.tolist(),
+    }
+
+
+# ----------------------------------------------------------------------------- tables
+
+def _exact(x: float) -> str:
+    """A float32 as the shortest decimal of its exact double value: parsed as float64 or as
+    float32 it gives back the same bits (-0.0 included)."""
+    return repr(float(np.float32(x)))
+
+
+def table_rows(policy: PiecewiseLinearPolicy) -> list[tuple[int, int]]:
+    """(sub-policy, action) of every table row, sub-policy major."""
+    return [(i, j) for i in range(policy.num_subpolicies) for j in range(policy.act_dim)]
+
+
+def coefficients_csv(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes:
+    """Columns by position: subpolicy, action, one per feature (in observation order), bias,
+    step_share. One row per (sub-policy, action)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n", quoting=csv.QUOTE_MINIMAL)
+    w.writerow(["subpolicy", "action", *policy.feature_names, "bias", "step_share"])
+    for i, j in table_rows(policy):
+        w.writerow([f"B{i}", policy.action_names[j], *(_exact(v) for v in policy.coefficients[i, j]),
+                    _exact(policy.bias[j]), repr(float(share[i]))])
+    return buf.getvalue().encode("utf-8")
+
+
+def visible(name: str) -> str:
+    """Control and format characters (newlines, NUL, bidi overrides) shown as [U+XXXX]."""
+    return "".join(f"[U+{ord(c):04X}]" if unicodedata.category(c)[0] == "C" or unicodedata.category(c) in ("Zl", "Zp")
+                   else c for c in str(name))
+
+
+def _md(name: str) -> str:
+    return "".join("\\" + c if c in "\\`*_[]<>|&~$#!" else c for c in visible(name))
+
+
+def coefficients_md(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes:
+    head = ["sub-policy", "action", *(_md(f) for f in policy.feature_names), "bias", "share of steps"]
+    lines = ["# Sub-policy coefficients", "",
+             "pre = coefficients[k] @ obs + bias; action = low + (tanh(pre) + 1) / 2 * (high - low). "
+             "float32 values, 9 significant digits (exact); coefficients.csv holds the same values.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i, j in table_rows(policy):
+        cells = [f"B{i}", _md(policy.action_names[j]), *(f"{float(v):.9g}" for v in policy.coefficients[i, j]),
+                 f"{float(policy.bias[j]):.9g}", f"{100 * share[i]:.2f}%"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return ("\n".join(lines) + "\n").encode("utf-8")
+
+
+# ----------------------------------------------------------------------------- card
+
+def _short(text: str, limit: int = 48) -> str:
+    return text if len(text) <= limit else text[: limit - 1] + "\u2026"
+
+
+def _cell_color(v: float, lim: float) -> str:
+    rgb = np.array(colormaps["RdBu_r"](0.5 + 0.5 * v / lim)[:3])
+    return to_hex(0.45 * rgb + 0.55)  # pale, so the number stays readable
+
+
+def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_steps: int | None) -> list[tuple[str, str]]:
+    p, prov = src.policy, src.policy.provenance or {}
+    train, ev = prov.get("training") or {}, prov.get("evaluation") or {}
+    made_by = (f"checkpoint written by {prov.get('checkpoint_hcexport_version', '?')}" if src.ckpt else
+               f"artifact compiled by {src.art.manifest['hcexport_version']}" if src.art else "")
+    backend_text = {"torch": "torch (the checkpoint's actor)", "numpy": "numpy float64 reference",
+                    "onnx": "onnxruntime on gate.onnx", "c": "the generated C, compiled and called through ctypes"}
+    rows = [("Source", f"{src.kind} {src.path.name}"), ("Source sha256", p.source_sha256),
+            ("Task trained on", p.env), ("Task explained", env),
+            ("Observation", f"{p.obs_dim} features from {', '.join(p.observation_keys)}"),
+            ("Actions", f"{p.act_dim}: " + ", ".join(_short(visible(a), 32) for a in p.action_names)),
+            ("Sub-policies (d_G)", str(p.num_subpolicies)),
+            ("Gate", " \u2192 ".join(map(str, (p.obs_dim, *p.gate_hidden, p.num_subpolicies))) +
+             f" (ReLU, first argmax); {p.macs_per_step} multiply-adds per step"),
+            ("hcexport", f"{__version__} (this card); {made_by}"), ("Backend explained", backend_text[backend])]
+    if train:
+        rows.append(("Training", f"{train.get('steps', '?')} steps, seed {train.get('seed', '?')}"))
+        if train.get("command"):
+            rows.append(("Training command", str(train["command"])))
+    if ev.get("returns"):
+        r = np.asarray(ev["returns"], float)
+        rows.append(("Training evaluation returns", f"{r.mean():.1f} \u00b1 {r.std():.1f} over {len(r)} episodes: "
+                     + ", ".join(f"{v:.1f}" for v in r)))
+    rows.append(("Episodes explained", f"{len(use['returns'])} deterministic episodes, task seeds {seed}.."
+                 f"{seed + len(use['returns']) - 1}" + (f", at most {max_steps} steps each" if max_steps else "")))
+    return rows
+
+
+def _templates_dir() -> Path:
+    try:
+        return resources.templates_dir()
+    except ModuleNotFoundError:  # an editable install cannot map the data-only folder as a package
+        return Path(__file__).resolve().parent.parent / "templates"
+
+
+def render_card(src: Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None) -> bytes:
+    p = src.policy
+    lim = float(np.max(np.abs(p.coefficients))) or 1.0
+    colors = plots.subpolicy_colors(p.num_subpolicies)
+    rows = [{"label": f"B{i}", "color": colors[i], "action": _short(visible(p.action_names[j]), 32),
+             "dead": use["steps_per_subpolicy"][i] == 0,
+             "cells": [(f"{float(v):.3g}", _exact(v), _cell_color(float(v), lim)) for v in p.coefficients[i, j]],
+             "bias": f"{float(p.bias[j]):.3g}", "share": f"{100 * use['share_per_subpolicy'][i]:.1f}%"}
+            for i, j in table_rows(p)]
+    images = [{"file": f, "title": t, "caption": c,
+               "uri": "data:image/png;base64," + base64.b64encode((stage / f).read_bytes()).decode("ascii")}
+              for f, (t, c) in PICTURES.items()]
+    jenv = Environment(loader=FileSystemLoader(str(_templates_dir())), autoescape=True, undefined=StrictUndefined)
+    html = jenv.get_template("card.html.j2").render(
+        title=f"HC policy card: {_short(visible(p.env), 60)}", provenance=_provenance(src, env, backend, use, seed, max_steps),
+        features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],
+        rows=rows, subs=[dict(s, color=colors[s["index"]]) for s in use["subpolicies"]], use=use, images=images,
+        threshold=SATURATION, d=p.num_subpolicies)
+    return html.encode("utf-8")
+
+
+# ----------------------------------------------------------------------------- entry point
+
+def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, seed: int = 0, force: bool = False,
+        backend: str | None = None, max_steps: int | None = None) -> dict[str, Any]:
+    """Explain ``source`` (a checkpoint or an artifact folder) into the new folder ``out_dir``.
+
+    Returns {"out_dir", "files", "env", "backend", "source", "source_sha256", "usage"}, where
+    usage is what usage.json holds (share of steps per sub-policy, dead ones, mean run length,
+    saturated share, returns, transitions). ``max_steps`` truncates each episode (tests).
+    """
+    source, out_dir = Path(source), Path(out_dir)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise BadInput(f"--episodes is {episodes!r}, expected an integer >= 1")
+    if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 2):
+        raise BadInput(f"max_steps is {max_steps!r}, expected an integer >= 2 or None")
+    if backend is not None and backend not in BACKENDS:
+        raise BadInput(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    _check_paths(source, out_dir, force)
+    src = load_source(source)
+    env = env or src.policy.env
+    check_env(src.policy, env)
+    p = src.policy
+    with tempfile.TemporaryDirectory(prefix="hcexport-explain-") as tmp, atomic_dir(out_dir, force) as stage:
+        backend, actor = make_backend(src, backend, Path(tmp))
+        eps = [rollout(env, seed + e, _single(actor), p.observation_keys, max_steps) for e in range(episodes)]
+        use = usage(p, eps)
+        share = use["share_per_subpolicy"]
+        (stage / "coefficients.csv").write_bytes(coefficients_csv(p, share))
+        (stage / "coefficients.md").write_bytes(coefficients_md(p, share))
+        share_a = np.asarray(share)
+        figures = {
+            "coefficients.png": plots.coefficients_heatmap(stage / "coefficients.png", p.coefficients, p.bias,
+                                                           p.feature_names, p.action_names, share_a),
+            "subpolicies.png": plots.subpolicy_profiles(stage / "subpolicies.png", p.coefficients, p.feature_names,
+                                                        p.action_names, share_a),
+            "sequence.png": plots.sequence(stage / "sequence.png", [ep.k for ep in eps], p.num_subpolicies),
+            "transitions.png": plots.transitions(stage / "transitions.png", np.asarray(use["transitions"])),
+            "states.png": plots.states(stage / "states.png", np.concatenate([ep.obs for ep in eps]),
+                                       np.concatenate([ep.k for ep in eps]).astype(int), p.feature_names,
+                                       p.num_subpolicies),
+        }
+        arrays = {"seeds": np.arange(seed, seed + episodes)}
+        for e, ep in enumerate(eps):
+            arrays.update({f"obs_{e}": ep.obs, f"k_{e}": ep.k.astype(np.int64), f"actions_{e}": ep.actions,
+                           f"rewards_{e}": ep.rewards})
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        (stage / "episodes.npz").write_bytes(buf.getvalue())
+        meta = {"env": env, "backend": backend, "source": str(source), "source_kind": src.kind,
+                "source_sha256": p.source_sha256, "hcexport_version": __version__, "seeds": arrays["seeds"].tolist(),
+                "max_steps": max_steps, "figures": figures}
+        (stage / "usage.json").write_text(json.dumps({**meta, **use}, indent=2, allow_nan=False) + "\n", "utf-8")
+        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps))
+        files = sorted(f.name for f in stage.iterdir())
+    return {"out_dir": str(out_dir), "files": files, "env": env, "backend": backend, "source": str(source),
+            "source_sha256": p.source_sha256, "figures": figures, "usage": use}

@@ -1,0 +1,313 @@
+"""hcexport compile: the artifact and C, agreement of torch / onnxruntime / C against the
+certified float64 bound on >= 10^4 observations per model, and planted faults caught."""
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, record_agreement
+from factories import boundary_observations, random_checkpoint, random_observations
+from hcexport import artifact, cgen, checkpoint
+from hcexport.backends import NumpyPolicy, OnnxPolicy, TorchPolicy
+from hcexport.bounds import gate_forward
+from hcexport.cbuild import CPolicy
+from hcexport.cli import main
+from hcexport.compare import BackendStats, fold
+from hcexport.compile import compile_file, compile_policy
+from hcexport.policy import from_checkpoint
+
+BUNDLED = REPO / "examples" / "cartpole_swingup_hc8.pt"
+MANIFEST_KEYS = {"format", "hcexport_version", "source_sha256", "env", "obs_dim", "act_dim", "num_subpolicies",
+                 "observation_keys", "feature_names", "action_names", "action_low", "action_high", "files"}
+
+
+def test_compile_writes_the_artifact_and_the_c(tmp_path, capsys):
+    model = random_checkpoint(tmp_path / "m.pt")
+    out = tmp_path / "out"
+    assert main(["compile", str(model), "--target", "c", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert re.search(r"MACs per step \d+, weight bytes \d+, scratch bytes \d+", printed)
+    names = {p.name for p in out.iterdir()}
+    assert {"manifest.json", "gate.onnx", "coefficients.npy", "bias.npy", "hc_policy.h", "hc_runtime.h"} <= names
+    m = json.loads((out / "manifest.json").read_text())
+    assert MANIFEST_KEYS <= set(m) and m["format"] == "hcexport-artifact/1"
+    assert set(m["files"]) == names - {"manifest.json"}
+    assert m["source_sha256"] == checkpoint.load(model).sha256
+    assert {"macs_per_step", "weight_bytes", "scratch_bytes"} <= set(m["stats"])
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+
+def test_target_onnx_writes_only_the_artifact(tmp_path):
+    out = tmp_path / "out"
+    assert main(["compile", str(random_checkpoint(tmp_path / "m.pt")), "--target", "onnx", "-o", str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == {"manifest.json", "gate.onnx", "coefficients.npy", "bias.npy"}
+
+
+def test_existing_output_is_refused_unless_forced(tmp_path, capsys):
+    model = random_checkpoint(tmp_path / "m.pt")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["compile", str(model), "-o", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err and (out / "keep.txt").exists()
+    assert main(["compile", str(model), "-o", str(out), "--force"]) == 0
+    assert not (out / "keep.txt").exists() and (out / "hc_policy.h").exists()
+
+
+@pytest.mark.parametrize("name", ["Hc", "1abc", "int", "a-b", "x" * 32, ""])
+def test_bad_names_exit_2_and_leave_nothing(tmp_path, name, capsys):
+    model = random_checkpoint(tmp_path / "m.pt")
+    assert main(["compile", str(model), "-o", str(tmp_path / "out"), "--name", name]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]
+
+
+def test_a_custom_name_prefixes_everything(tmp_path):
+    out = tmp_path / "out"
+    compile_file(random_checkpoint(tmp_path / "m.pt"), out, name="pendulum_ctl")
+    text = (out / "pendulum_ctl.h").read_text()
+    assert "int pendulum_ctl_act(const float *obs, float *action)" in text
+    assert "PENDULUM_CTL_IMPLEMENTATION" in text and "PENDULUM_CTL_OBS_DIM" in text
+
+
+def test_hostile_checkpoint_is_refused_and_nothing_runs(tmp_path, capsys):
+    import os
+
+    import torch
+
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    model = random_checkpoint(tmp_path / "m.pt")
+    data = torch.load(model, weights_only=True)
+    data["training"] = Evil()
+    torch.save(data, tmp_path / "evil.pt")
+    assert main(["compile", str(tmp_path / "evil.pt"), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "refused" in err
+    assert not marker.exists() and not (tmp_path / "out").exists()
+
+
+def test_an_error_midway_leaves_no_output(tmp_path, monkeypatch):
+    model = random_checkpoint(tmp_path / "m.pt")
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(cgen, "write_c", boom)
+    with pytest.raises(OSError):
+        compile_file(model, tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]
+
+
+def test_checkpoint_and_artifact_give_the_same_c(tmp_path):
+    model = random_checkpoint(tmp_path / "m.pt", obs_dim=24, act_dim=6, env="walker_walk")
+    compile_file(model, tmp_path / "a")
+    compile_file(tmp_path / "a", tmp_path / "b")
+    assert (tmp_path / "a" / "hc_policy.h").read_bytes() == (tmp_path / "b" / "hc_policy.h").read_bytes()
+    assert artifact.policies_identical(artifact.load(tmp_path / "a").policy, artifact.load(tmp_path / "b").policy)
+
+
+def _literals(header: str, array: str) -> np.ndarray:
+    m = re.search(rf"{array}\s*(\[[^\]]*\])+\s*=\s*\{{(.*?)\}};", header, re.S)
+    assert m, array
+    tokens = re.findall(r"(-?0x[0-9a-fA-F.]+p[+-]?\d+|-?\d+\.\d*(?:e[+-]?\d+)?)f", m.group(2))
+    values = [float.fromhex(t) if "0x" in t else float(t) for t in tokens]
+    return np.array(values, dtype=np.float32)
+
+
+def test_coefficients_are_bit_identical_everywhere(tmp_path):
+    model = random_checkpoint(tmp_path / "m.pt", obs_dim=17, act_dim=6, num_subpolicies=8)
+    policy = from_checkpoint(checkpoint.load(model))
+    c = policy.coefficients.copy()
+    c[0, 0, :4] = [np.float32(1e-45), np.float32(-0.0), np.finfo(np.float32).max, np.float32(1.2e-7)]
+    policy = dataclasses.replace(policy, coefficients=c)
+    compile_policy(policy, tmp_path / "out")
+    header = (tmp_path / "out" / "hc_policy.h").read_text()
+    in_c = _literals(header, "hc_policy_coefficients")
+    in_npy = np.load(tmp_path / "out" / "coefficients.npy", allow_pickle=False)
+    loaded = artifact.load(tmp_path / "out").policy.coefficients
+    for other in (in_c, in_npy.ravel(), loaded.ravel()):
+        assert np.array_equal(other.view(np.uint32), c.ravel().view(np.uint32))
+    assert np.array_equal(_literals(header, "hc_policy_bias").view(np.uint32), policy.bias.view(np.uint32))
+
+
+# -- agreement ------------------------------------------------------------------------------
+
+SHAPES = [  # (d_G, |A|, n, gate widths)
+    (1, 1, 5, (16,)),
+    (2, 6, 17, (32, 32)),
+    (8, 1, 5, (64, 64)),
+    (8, 6, 24, (64, 64)),
+    (64, 6, 24, (64, 32, 16)),
+    (64, 1, 17, (128,)),
+]
+
+
+def _visited_cartpole_observations(ckpt, episodes=10):
+    from hcexport.verify import _single, rollout
+
+    torch_policy = TorchPolicy(ckpt)
+    return np.concatenate([rollout("cartpole_swingup", s, _single(torch_policy), ckpt.task.observation_keys).obs
+                           for s in range(episodes)])
+
+
+def agreement(ckpt, obs, build_dir):
+    """Every backend against the float64 bound; actions against torch where k agrees."""
+    policy = from_checkpoint(ckpt)
+    compile_policy(policy, build_dir / "art")
+    art = artifact.load(build_dir / "art")
+    backends = {
+        "torch": TorchPolicy(ckpt),
+        "onnx": OnnxPolicy(art.path / "gate.onnx", art.policy),
+        "c": CPolicy.build(art.path, "hc_policy", policy.obs_dim, policy.act_dim, policy.num_subpolicies,
+                           build_dir / "cbuild"),
+    }
+    gf = gate_forward(policy, obs)
+    ref_actions, ref_k = backends["torch"].act(obs)
+    assert gf.admissible(ref_k).all(), "torch chose a sub-policy the rounding bound cannot explain"
+    out = {}
+    for name, backend in backends.items():
+        stats = BackendStats()
+        actions, k = backend.act(obs)
+        fold(stats, gf, obs, ref_k, ref_actions, k, actions, 1e-5, own_logits=backend.logits(obs))
+        # against the float64 reference too: every choice admissible
+        assert gf.admissible(k).all(), name
+        out[name] = stats
+    return out, gf
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=[f"dG{s[0]}-A{s[1]}-n{s[2]}-{len(s[3])}L" for s in SHAPES])
+def test_backends_agree_on_random_checkpoints(tmp_path, shape):
+    d_g, a, n, hidden = shape
+    model = random_checkpoint(tmp_path / "m.pt", obs_dim=n, act_dim=a, num_subpolicies=d_g, gate_hidden=hidden,
+                              seed=d_g * 100 + n)
+    ckpt = checkpoint.load(model)
+    obs = np.concatenate([random_observations(n, 10_000, seed=n),
+                          boundary_observations(from_checkpoint(ckpt), 2_000, seed=n)])
+    stats, gf = agreement(ckpt, obs, tmp_path)
+    for name, s in stats.items():
+        record_agreement(f"random {shape}, 10^4 random + boundary", name, s, gf)
+        assert s.passed(1e-5), (name, s.first_failure)
+
+
+def test_backends_agree_on_the_bundled_controller(tmp_path):
+    ckpt = checkpoint.load(BUNDLED)
+    visited = _visited_cartpole_observations(ckpt)
+    obs = np.concatenate([visited, random_observations(5, 10_000, seed=1),
+                          boundary_observations(from_checkpoint(ckpt), 2_000)])
+    assert len(visited) == 10_000
+    stats, gf = agreement(ckpt, obs, tmp_path)
+    for name, s in stats.items():
+        record_agreement("bundled cartpole, 10^4 visited + random + boundary", name, s, gf)
+        assert s.passed(1e-5), (name, s.first_failure)
+
+
+# -- planted faults -------------------------------------------------------------------------
+
+
+def _check(policy, faulty, obs, build_dir, backend="c"):
+    """Compare a backend built from ``faulty`` against the true ``policy``."""
+    gf = gate_forward(policy, obs)
+    ref_actions, ref_k = NumpyPolicy(policy).act(obs)
+    if backend == "c":
+        impl = CPolicy.for_policy(faulty, build_dir)
+    else:
+        artifact.write_arrays(faulty, build_dir)
+        impl = OnnxPolicy(build_dir / "gate.onnx", faulty)
+    actions, k = impl.act(obs)
+    stats = BackendStats()
+    fold(stats, gf, obs, ref_k, ref_actions, k, actions, 1e-5, own_logits=impl.logits(obs))
+    return stats
+
+
+@pytest.fixture(scope="module")
+def policy8(tmp_path_factory):
+    model = random_checkpoint(tmp_path_factory.mktemp("p") / "m.pt", obs_dim=5, num_subpolicies=8, seed=5)
+    return from_checkpoint(checkpoint.load(model))
+
+
+@pytest.mark.parametrize("backend", ["c", "onnx"])
+def test_the_faithful_build_passes(tmp_path, policy8, backend):
+    assert _check(policy8, policy8, random_observations(5, 10_000), tmp_path, backend).passed(1e-5)
+
+
+@pytest.mark.parametrize("backend", ["c", "onnx"])
+def test_planted_swapped_subpolicy_is_caught(tmp_path, policy8, backend):
+    c = policy8.coefficients.copy()
+    c[[2, 5]] = c[[5, 2]]
+    s = _check(policy8, dataclasses.replace(policy8, coefficients=c), random_observations(5, 10_000), tmp_path, backend)
+    assert not s.passed(1e-5) and s.max_abs_action_diff > 1e-3 and s.first_failure["step"] >= 0
+
+
+@pytest.mark.parametrize("where", ["coefficient", "gate_weights"])
+def test_planted_weight_off_by_1e3_is_caught(tmp_path, policy8, where):
+    """A coefficient off by 1e-3 moves the action; a row of gate weights off by 1e-3 (one logit's
+    inputs) moves the boundaries by more than the certified bound, and shows as flips.
+
+    A single gate weight off by 1e-3 moves its logit by 1e-3 * h, about the size of the
+    certified worst-case bound itself (3e-4 to 3e-3 here), so it is not reliably visible."""
+    if where == "coefficient":
+        c = policy8.coefficients.copy()
+        c[:, 0, 3] += np.float32(1e-3)
+        faulty = dataclasses.replace(policy8, coefficients=c)
+    else:
+        last = policy8.gate[-1]
+        w = last.weight.copy()
+        w[3, :] += np.float32(1e-3)
+        faulty = dataclasses.replace(policy8, gate=policy8.gate[:-1] + (dataclasses.replace(last, weight=w),))
+    s = _check(policy8, faulty, random_observations(5, 100_000), tmp_path)
+    assert not s.passed(1e-5)
+    if where == "gate_weights":  # gate weights only move logits: caught as sub-policy flips
+        assert s.flips_unexplained > 0 and s.first_failure["reason"] == "unexplained sub-policy flip"
+
+
+def test_planted_dropped_bias_is_caught(tmp_path, policy8):
+    faulty = dataclasses.replace(policy8, bias=np.zeros_like(policy8.bias))
+    s = _check(policy8, faulty, random_observations(5, 10_000), tmp_path)
+    assert not s.passed(1e-5) and s.flips_unexplained == 0 and s.max_abs_action_diff > 1e-3
+
+
+def tied_policy(policy):
+    """Make the last gate layer's rows 2 and 5 identical and dominant: an exact tie always."""
+    last = policy.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[5] = w[2]
+    b[2] = b[5] = np.float32(1e3)
+    return dataclasses.replace(policy, gate=policy.gate[:-1] + (dataclasses.replace(last, weight=w, bias=b),))
+
+
+def test_exact_ties_pick_the_lowest_index_everywhere(tmp_path, policy8):
+    tied = tied_policy(policy8)
+    obs = random_observations(5, 2_000)
+    assert (NumpyPolicy(tied).act(obs)[1] == 2).all()
+    assert (CPolicy.for_policy(tied, tmp_path / "c").act(obs)[1] == 2).all()
+    artifact.write_arrays(tied, tmp_path)
+    assert (OnnxPolicy(tmp_path / "gate.onnx", tied).act(obs)[1] == 2).all()
+
+
+def test_planted_reversed_tie_rule_is_caught(tmp_path, policy8, monkeypatch):
+    tied = tied_policy(policy8)
+    runtime = (cgen.c_runtime_dir() / "hc_runtime.h").read_text()
+    assert "if (x[i] > best_value)" in runtime
+    reversed_rule = runtime.replace("if (x[i] > best_value)", "if (x[i] >= best_value)")
+    real_render = cgen.render
+
+    def render_reversed(policy, name="hc_policy"):
+        files = real_render(policy, name)
+        files["hc_runtime.h"] = reversed_rule
+        return files
+
+    monkeypatch.setattr(cgen, "render", render_reversed)
+    obs = random_observations(5, 2_000)
+    s = _check(tied, tied, obs, tmp_path)
+    assert not s.passed(1e-5)
+    assert s.argmax_mismatches == len(obs)
+    assert "tie rule" in s.first_failure["reason"]
