@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hcexport import __version__
+from hcexport import __version__, resources
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
 
@@ -171,22 +171,12 @@ def c_identifiers(names: tuple[str, ...] | list[str], limit: int = 24) -> list[s
 
 # -- rendering -----------------------------------------------------------------------------
 
-def _repo_or_package_dir(kind: str) -> Path:
-    """hcexport.resources' folder; in an editable checkout, the repository's top-level one."""
-    from hcexport import resources
-
-    try:
-        return resources.templates_dir() if kind == "templates" else resources.c_runtime_dir()
-    except ModuleNotFoundError:  # editable installs cannot map data-only folders as packages
-        return Path(__file__).resolve().parent.parent / kind
-
-
 def templates_dir() -> Path:
-    return _repo_or_package_dir("templates")
+    return resources.templates_dir()
 
 
 def c_runtime_dir() -> Path:
-    return _repo_or_package_dir("c_runtime")
+    return resources.c_runtime_dir()
 
 
 def runtime_header_names() -> tuple[str, ...]:

@@ -84,6 +84,15 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return run_verify(opts, json_path=args.json, plots_dir=args.plots, show_progress=not args.quiet)
 
 
+def _cmd_explain(args: argparse.Namespace) -> int:
+    from hcexport import explain
+
+    summary = explain.run(args.source, args.output, env=args.env, episodes=args.episodes, seed=args.seed,
+                          force=args.force, backend=args.backend)
+    print(f"wrote {args.output}/: {', '.join(summary['files'])}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hcexport", description="Train, compile, verify and explain HyperCombinator controllers.")
     p.add_argument("--version", action="version", version=f"hcexport {__version__}")
@@ -132,6 +141,17 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_verify)
 
+    x = sub.add_parser("explain", help="tables, pictures and a controller card of the sub-policies and their use")
+    x.add_argument("source", type=Path, help="checkpoint .pt, or an artifact folder (explains what is deployed)")
+    x.add_argument("--env", help="task to run the episodes in (default: the policy's)")
+    x.add_argument("--episodes", type=int, default=5, help="deterministic episodes for the usage figures")
+    x.add_argument("--seed", type=int, default=0, help="first task seed")
+    x.add_argument("--backend", choices=["torch", "numpy", "onnx", "c"],
+                   help="backend that acts (default: torch for a checkpoint, C or ONNX for an artifact)")
+    x.add_argument("-o", "--output", type=Path, required=True, help="output folder (written atomically)")
+    x.add_argument("--force", action="store_true", help="replace an existing output folder")
+    x.set_defaults(func=_cmd_explain)
+
     e = sub.add_parser("evaluate", help="deterministic returns of a checkpoint in its task")
     e.add_argument("model")
     e.add_argument("--env", help="task (default: the checkpoint's)")
@@ -155,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     except HcexportError as e:
         print(f"hcexport {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
+    except OSError as e:  # disk full, permissions: one line, nothing half-written (writes are atomic)
+        print(f"hcexport {args.command}: error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"hcexport {args.command}: interrupted", file=sys.stderr)
         return 1

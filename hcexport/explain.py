@@ -31,37 +31,19 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined
 from matplotlib import colormaps
 from matplotlib.colors import to_hex
 
-from hcexport import __version__, artifact, checkpoint, envs
+from hcexport import __version__, artifact, checkpoint, envs, resources
 from hcexport import explain_plots as plots
 from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
-from hcexport.errors import BadInput
+from hcexport.errors import BadInput, VerificationFailed
 from hcexport.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
-from hcexport import resources
 from hcexport.verify import Episode, rollout
 
 BACKENDS = ("torch", "numpy", "onnx", "c")
 SATURATION = 3.0
 """|pre-activation| above which tanh is saturated (tanh(3) = 0.995: the action is at a bound)."""
-PICTURES = {  # file: (title, how to read it)
-    "coefficients.png": ("Coefficients of every sub-policy (low level; paper Fig. 2, right)",
-                         "Rows are features, columns sub-policies, with each one's share of steps under its label. "
-                         "Red pushes the action up when the feature is positive, blue pushes it down; one colour "
-                         "scale, centred on 0, for all panels."),
-    "subpolicies.png": ("Coefficient profile of each sub-policy (paper Fig. 14, left)",
-                        "One line per sub-policy across the features: sub-policies with similar lines act alike; "
-                        "dashed faint lines were never chosen in these episodes."),
-    "sequence.png": ("Chosen sub-policy over time (paper Fig. 2, left) and distinct sub-policies used (Fig. 5)",
-                     "Top: which sub-policy the gate chose at each step of the first episode. Bottom: how many "
-                     "different sub-policies each episode had used so far; it can never exceed d_G."),
-    "transitions.png": ("Which sub-policy follows which",
-                        "Row = sub-policy at step t, column = at step t+1; numbers are counts, colour the share of "
-                        "the row. Left: all steps (a dark diagonal means sub-policies are held for long runs). "
-                        "Right: switches only, which shows the cycles."),
-    "states.png": ("Visited states coloured by the chosen sub-policy",
-                   "Where in the state space each sub-policy is used (for cartpole the pole and cart phase "
-                   "portraits; otherwise the first two principal components of the standardised states)."),
-}
+PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
+"""In card order; their titles and captions are in templates/card.html.j2."""
 
 
 @dataclass(frozen=True)
@@ -160,6 +142,9 @@ def usage(policy: PiecewiseLinearPolicy, episodes: list[Episode]) -> dict[str, A
     trans = np.zeros((d, d), int)
     for ep in episodes:
         k = ep.k.astype(int)
+        if len(k) and (k.min() < 0 or k.max() >= d):
+            raise VerificationFailed(f"the backend chose sub-policy {int(k.max() if k.max() >= d else k.min())}; "
+                                     f"the policy has {d} (0 to {d - 1})")
         steps += np.bincount(k, minlength=d)
         vals, lens = run_lengths(k)
         runs += np.bincount(vals, minlength=d)
@@ -173,7 +158,7 @@ def usage(policy: PiecewiseLinearPolicy, episodes: list[Episode]) -> dict[str, A
              "mean_run_length": float(run_steps[i] / runs[i]) if runs[i] else None,
              "saturated_share": float(sat[i] / steps[i]) if steps[i] else None} for i in range(d)]
     return {
-        "num_subpolicies": d, "steps": total, "episode_steps": [int(len(ep.k)) for ep in episodes],
+        "num_subpolicies": d, "steps": total, "episode_steps": [len(ep.k) for ep in episodes],
         "returns": returns, "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
         "steps_per_subpolicy": [int(v) for v in steps], "share_per_subpolicy": [float(v) for v in share],
         "dead_subpolicies": [i for i in range(d) if steps[i] == 0],
@@ -216,14 +201,16 @@ def visible(name: str) -> str:
 
 
 def _md(name: str) -> str:
-    return "".join("\\" + c if c in "\\`*_[]<>|&~$#!" else c for c in visible(name))
+    """A name as inert Markdown table text: no HTML (entities), no emphasis, links or cell breaks."""
+    ents = {"<": "&lt;", ">": "&gt;", "&": "&amp;"}
+    return "".join(ents.get(c) or ("\\" + c if c in "\\`*_[]|~$#!" else c) for c in visible(name))
 
 
 def coefficients_md(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes:
     head = ["sub-policy", "action", *(_md(f) for f in policy.feature_names), "bias", "share of steps"]
     lines = ["# Sub-policy coefficients", "",
-             "pre = coefficients[k] @ obs + bias; action = low + (tanh(pre) + 1) / 2 * (high - low). "
-             "float32 values, 9 significant digits (exact); coefficients.csv holds the same values.", "",
+             ("pre = coefficients[k] @ obs + bias; action = low + (tanh(pre) + 1) / 2 * (high - low). "
+             "float32 values, 9 significant digits (exact); coefficients.csv holds the same values."), "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i, j in table_rows(policy):
         cells = [f"B{i}", _md(policy.action_names[j]), *(f"{float(v):.9g}" for v in policy.coefficients[i, j]),
@@ -240,7 +227,7 @@ def _short(text: str, limit: int = 48) -> str:
 
 def _cell_color(v: float, lim: float) -> str:
     rgb = np.array(colormaps["RdBu_r"](0.5 + 0.5 * v / lim)[:3])
-    return to_hex(0.45 * rgb + 0.55)  # pale, so the number stays readable
+    return to_hex(0.35 * rgb + 0.65)  # pale, so the number stays readable
 
 
 def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_steps: int | None) -> list[tuple[str, str]]:
@@ -253,7 +240,7 @@ def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_s
     rows = [("Source", f"{src.kind} {src.path.name}"), ("Source sha256", p.source_sha256),
             ("Task trained on", p.env), ("Task explained", env),
             ("Observation", f"{p.obs_dim} features from {', '.join(p.observation_keys)}"),
-            ("Actions", f"{p.act_dim}: " + ", ".join(_short(visible(a), 32) for a in p.action_names)),
+            ("Actions", f"{p.act_dim}: " + ", ".join(_short(a, 32) for a in p.action_names)),
             ("Sub-policies (d_G)", str(p.num_subpolicies)),
             ("Gate", " \u2192 ".join(map(str, (p.obs_dim, *p.gate_hidden, p.num_subpolicies))) +
              f" (ReLU, first argmax); {p.macs_per_step} multiply-adds per step"),
@@ -266,9 +253,11 @@ def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_s
         r = np.asarray(ev["returns"], float)
         rows.append(("Training evaluation returns", f"{r.mean():.1f} \u00b1 {r.std():.1f} over {len(r)} episodes: "
                      + ", ".join(f"{v:.1f}" for v in r)))
-    rows.append(("Episodes explained", f"{len(use['returns'])} deterministic episodes, task seeds {seed}.."
-                 f"{seed + len(use['returns']) - 1}" + (f", at most {max_steps} steps each" if max_steps else "")))
-    return rows
+    e = len(use["returns"])
+    seeds = f"task seed {seed}" if e == 1 else f"task seeds {seed} to {seed + e - 1}"
+    rows.append(("Episodes explained", f"{e} deterministic episode{'s' * (e > 1)} (first-argmax gate), {seeds}"
+                 + (f", at most {max_steps} steps each" if max_steps else "")))
+    return [(key, visible(value)) for key, value in rows]
 
 
 def _templates_dir() -> Path:
@@ -282,20 +271,21 @@ def render_card(src: Source, env: str, backend: str, use: dict, stage: Path, see
     p = src.policy
     lim = float(np.max(np.abs(p.coefficients))) or 1.0
     colors = plots.subpolicy_colors(p.num_subpolicies)
+    wide = p.obs_dim > 12  # a wide table fits the page with 2 decimals
+    fmt, rounding = ("{:.2f}", "2 decimals") if wide else ("{:.3g}", "3 significant digits")
     rows = [{"label": f"B{i}", "color": colors[i], "action": _short(visible(p.action_names[j]), 32),
              "dead": use["steps_per_subpolicy"][i] == 0,
-             "cells": [(f"{float(v):.3g}", _exact(v), _cell_color(float(v), lim)) for v in p.coefficients[i, j]],
-             "bias": f"{float(p.bias[j]):.3g}", "share": f"{100 * use['share_per_subpolicy'][i]:.1f}%"}
+             "cells": [(fmt.format(float(v)), _exact(v), _cell_color(float(v), lim)) for v in p.coefficients[i, j]],
+             "bias": fmt.format(float(p.bias[j])), "share": f"{100 * use['share_per_subpolicy'][i]:.1f}%"}
             for i, j in table_rows(p)]
-    images = [{"file": f, "title": t, "caption": c,
-               "uri": "data:image/png;base64," + base64.b64encode((stage / f).read_bytes()).decode("ascii")}
-              for f, (t, c) in PICTURES.items()]
+    images = {f: "data:image/png;base64," + base64.b64encode((stage / f).read_bytes()).decode("ascii")
+              for f in PICTURES}
     jenv = Environment(loader=FileSystemLoader(str(_templates_dir())), autoescape=True, undefined=StrictUndefined)
     html = jenv.get_template("card.html.j2").render(
         title=f"HC policy card: {_short(visible(p.env), 60)}", provenance=_provenance(src, env, backend, use, seed, max_steps),
         features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],
         rows=rows, subs=[dict(s, color=colors[s["index"]]) for s in use["subpolicies"]], use=use, images=images,
-        threshold=SATURATION, d=p.num_subpolicies)
+        threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide)
     return html.encode("utf-8")
 
 
@@ -305,9 +295,10 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
         backend: str | None = None, max_steps: int | None = None) -> dict[str, Any]:
     """Explain ``source`` (a checkpoint or an artifact folder) into the new folder ``out_dir``.
 
-    Returns {"out_dir", "files", "env", "backend", "source", "source_sha256", "usage"}, where
+    Returns {"out_dir", "files", "env", "backend", "source", "source_sha256", "figures", "usage"}:
     usage is what usage.json holds (share of steps per sub-policy, dead ones, mean run length,
-    saturated share, returns, transitions). ``max_steps`` truncates each episode (tests).
+    saturated share, returns, transitions), figures what each picture drew (its panels).
+    ``backend`` overrides the choice of make_backend; ``max_steps`` truncates each episode.
     """
     source, out_dir = Path(source), Path(out_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:

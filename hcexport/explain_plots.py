@@ -23,6 +23,7 @@ from matplotlib.patches import Patch, Rectangle
 DPI = 110
 SEQUENCE_STEPS = 300
 """How many steps of the first episode the sub-policy sequence shows."""
+NAME_TEXT = {"parse_math": False}
 _PNG_META = {"Software": None}  # no tool version in the bytes: same inputs, same file
 
 
@@ -41,18 +42,15 @@ def labels(d: int) -> list[str]:
 
 def plot_label(name: str, limit: int = 28) -> str:
     """A name as matplotlib may show it: control/format characters (bidi overrides included)
-    and characters outside the BMP become '?', '$' cannot start mathtext, long names are cut."""
-    out = []
-    for ch in str(name):
-        cat = unicodedata.category(ch)
-        if ord(ch) > 0xFFFF or cat[0] == "C" or cat in ("Zl", "Zp"):
-            ch = "?"
-        out.append(r"\$" if ch == "$" else ch)
-    text = "".join(out)
-    # Cut on the source characters (an escaped '$' counts as one) and mark the cut.
-    if len(str(name)) > limit:
-        text = "".join(out[: limit - 1]) + "\u2026"
-    return text
+    and characters outside the BMP become '?', long names are cut. Every text drawn from a
+    name is also given ``parse_math=False`` (NAME_TEXT), so '$' never starts mathtext."""
+    text = "".join("?" if ord(ch) > 0xFFFF or unicodedata.category(ch)[0] == "C" or
+                   unicodedata.category(ch) in ("Zl", "Zp") else ch for ch in str(name))
+    return text if len(text) <= limit else text[: limit - 1] + "\u2026"
+
+
+def _pct(share: float) -> str:
+    return "unused" if share == 0 else "<1%" if share < 0.01 else f"{100 * share:.0f}%"
 
 
 def _save(fig: Figure, path: Path) -> None:
@@ -67,12 +65,12 @@ def coefficients_heatmap(path: Path, coefficients: np.ndarray, bias: np.ndarray,
     One colour scale, centred on 0, is shared by all panels so that they can be compared.
     """
     d, a, n = coefficients.shape
-    ncols = min(a, 3)
+    ncols = min(a, 3 if d <= 16 else 1)
     nrows = -(-a // ncols)
     lim = float(np.max(np.abs(coefficients))) or 1.0
     norm = TwoSlopeNorm(vcenter=0.0, vmin=-lim, vmax=lim)
     annotate = d * n <= 120
-    panel_w, panel_h = max(2.6, 0.42 * d + 0.6), max(1.6, 0.27 * n + 0.9)
+    panel_w, panel_h = min(max(2.6, 0.42 * d + 0.6), 16.0), min(max(1.6, 0.27 * n + 0.9), 14.0)
     fig = Figure(figsize=(1.9 + ncols * panel_w + 1.0, 0.9 + nrows * panel_h), layout="constrained")
     axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
     colors = subpolicy_colors(d)
@@ -83,13 +81,14 @@ def coefficients_heatmap(path: Path, coefficients: np.ndarray, bias: np.ndarray,
             continue
         m = coefficients[:, j, :].T.astype(np.float64)  # [n, d]
         im = ax.imshow(m, cmap="RdBu_r", norm=norm, aspect="auto", interpolation="nearest")
-        ax.set_title(f"{plot_label(action_names[j], 40)}   (shared bias {float(bias[j]):+.3g})", fontsize=9)
-        ax.set_xticks(range(d), [f"B{i}\n{100 * share[i]:.0f}%" for i in range(d)] if d <= 24 else
+        ax.set_title(f"{plot_label(action_names[j], 40)}   (shared bias {float(bias[j]):+.3g})", fontsize=9,
+                     **NAME_TEXT)
+        ax.set_xticks(range(d), [f"B{i}\n{_pct(share[i])}" for i in range(d)] if d <= 24 else
                       [f"B{i}" for i in range(d)], fontsize=7 if d <= 16 else 5)
         for i, t in enumerate(ax.get_xticklabels()):
             t.set_color(colors[i])
             t.set_fontweight("bold")
-        ax.set_yticks(range(n), [plot_label(f) for f in feature_names], fontsize=8 if n <= 30 else 6)
+        ax.set_yticks(range(n), [plot_label(f) for f in feature_names], fontsize=8 if n <= 30 else 6, **NAME_TEXT)
         ax.tick_params(length=0)
         if annotate:
             for r in range(n):
@@ -120,10 +119,14 @@ def subpolicy_profiles(path: Path, coefficients: np.ndarray, feature_names, acti
             ax.plot(x, coefficients[i, j, :], marker="o", ms=4 if used else 3, lw=1.4 if used else 0.9,
                     ls="-" if used else "--", alpha=1.0 if used else 0.45, color=colors[i],
                     label=f"B{i} ({100 * share[i]:.1f}%)" if used else f"B{i} (unused)")
-        ax.set_ylabel(plot_label(action_names[j], 18), fontsize=8)
+        ax.set_ylabel(plot_label(action_names[j], 18), fontsize=8, **NAME_TEXT)
         ax.grid(axis="x", color="0.92")
         ax.tick_params(labelsize=7)
-    axes[-1].set_xticks(x, [plot_label(f) for f in feature_names], rotation=90 if n > 6 else 0, fontsize=8)
+    names = [plot_label(f) for f in feature_names]
+    fits = max(map(len, names)) * 4.9 < fig.get_figwidth() * 0.8 * 72 / n  # ~4.9 pt per 8-pt character
+    axes[-1].set_xticks(x, names, fontsize=8, **NAME_TEXT,
+                        **({"rotation": 0} if fits else {"rotation": 90} if n > 6 else
+                           {"rotation": 30, "ha": "right", "rotation_mode": "anchor"}))
     if d <= 24:
         axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False,
                        title="sub-policy (share)", title_fontsize=7)
@@ -165,19 +168,21 @@ def sequence(path: Path, ks: list[np.ndarray], d: int, steps: int = SEQUENCE_STE
         for t, v in enumerate(k):
             seen[v] = True
             distinct[t] = seen.sum()
-        bottom.step(np.arange(1, len(k) + 1), distinct, where="post", lw=1.4, label=f"episode {e}")
+        # Episodes in greys (black: the one shown above), so no line is read as a sub-policy colour.
+        bottom.step(np.arange(1, len(k) + 1), distinct, where="post", lw=1.8 if e == 0 else 1.0, zorder=3 - (e > 0),
+                    color="black" if e == 0 else "0.6", label="episode 0 (above)" if e == 0 else
+                    ("other episodes" if e == 1 else None))
     bottom.axhline(d, color="0.3", ls="--", lw=1)
     bottom.text(0.995, d, f"cap d_G = {d}", ha="right", va="bottom", fontsize=8, transform=bottom.get_yaxis_transform())
     bottom.set_ylim(0, d * 1.12 + 0.5)
     bottom.set_xlabel("step", fontsize=8)
     bottom.set_ylabel("distinct sub-policies so far", fontsize=8)
     bottom.set_title("Cumulative number of distinct sub-policies used", fontsize=9, loc="left")
-    if len(ks) <= 10:
-        bottom.legend(fontsize=7, loc="lower right", frameon=False)
+    bottom.legend(fontsize=7, loc="lower right", frameon=False)
     for ax in (top, bottom):
         ax.tick_params(labelsize=7)
     _save(fig, path)
-    return {"panels": 2, "steps_shown": int(len(k0))}
+    return {"panels": 2, "steps_shown": len(k0)}
 
 
 def transitions(path: Path, counts: np.ndarray) -> dict:
@@ -209,7 +214,7 @@ def transitions(path: Path, counts: np.ndarray) -> dict:
                                 color="white" if p[r, c] > 0.55 else "black")
         if m is counts:
             for i in range(d):
-                ax.add_patch(Rectangle((i - 0.5, i - 0.5), 1, 1, fill=False, ec="black", lw=1.6))
+                ax.add_patch(Rectangle((i - 0.5, i - 0.5), 1, 1, fill=False, ec="black", lw=1.6 if d <= 16 else 0.6))
         ax.set_xticks(range(d), labels(d), fontsize=7 if d <= 16 else 5, rotation=90 if d > 16 else 0)
         ax.set_yticks(range(d), labels(d), fontsize=7 if d <= 16 else 5)
         for tl in (ax.get_xticklabels(), ax.get_yticklabels()):

@@ -171,8 +171,8 @@ class SAC:
             with torch.no_grad():
                 for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
                     tp.mul_(1 - self.cfg.critic_tau).add_(self.cfg.critic_tau * p)
-        return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss),
-                "alpha": float(self.alpha.detach()), "assignment_entropy": float(h_assig)}
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
+                "alpha": self.alpha.item(), "assignment_entropy": h_assig.item()}
 
 
 def _validate(cfg: TrainConfig) -> None:

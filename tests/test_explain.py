@@ -25,13 +25,13 @@ from hcexport import artifact, checkpoint, envs, explain
 from hcexport.compile import compile_policy
 from hcexport.errors import BadInput
 from hcexport.policy import from_checkpoint
-from hcexport.resources import examples_dir
 
+REPO = Path(__file__).resolve().parent.parent
 PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
 HOSTILE = [
     "<script>alert(1)</script>",
     '"><img src=x onerror=alert(1)>',
-    "{{ 7*7 }} {% if 1 %}x{% endif %}",
+    "{{ 7*7 }} $\\bad{x}$ {% if 1 %}x{% endif %}",  # '$..$' would be (broken) mathtext
     "</td></tr>\u202eevil\u202c \U0001F600 $\\frac{1}{0}$\nnext",
     "&" + "x" * 10_000,
 ]
@@ -159,7 +159,7 @@ def _check_card(out: Path) -> str:
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
     for name in PICTURES:  # each picture is embedded, byte for byte
         assert "data:image/png;base64," + base64.b64encode((out / name).read_bytes()).decode() in srcs
-    assert not re.search(r"<(script|link|iframe|object|embed)\b", text, flags=re.I)
+    assert not re.search(r"<(script|link|iframe|object|embed)\b", text, flags=re.IGNORECASE)
     return text
 
 
@@ -167,7 +167,7 @@ def test_card_holds_the_table_and_every_picture(cartpole):
     model, out, _ = cartpole
     text = _check_card(out)
     policy = _policy(model)
-    table = text[text.index('<table class="grid coef">'):]
+    table = text[text.index('<table class="grid coef'):]
     for f in policy.feature_names:
         assert f"{f}</th>" in table
     for i in range(policy.num_subpolicies):
@@ -217,6 +217,12 @@ def test_an_artifact_is_explained_through_what_it_deploys(tmp_path, cartpole, ta
     art = artifact.load(tmp_path / "art")
     _check_csv(tmp_path / "out", art.policy)
     assert summary["source_sha256"] == checkpoint.load(model).sha256
+    if target == "onnx":
+        with pytest.raises(BadInput, match="no torch actor"):
+            explain.run(tmp_path / "art", tmp_path / "out2", backend="torch", max_steps=5)
+        with pytest.raises(BadInput, match="holds no C"):
+            explain.run(tmp_path / "art", tmp_path / "out2", backend="c", max_steps=5)
+        assert not (tmp_path / "out2").exists()
     # the deployed policy chooses what the checkpoint chose (this random gate has no near-tie)
     explain.run(model, tmp_path / "out_torch", episodes=1, max_steps=50)
     assert np.array_equal(np.load(tmp_path / "out" / "episodes.npz")["k_0"],
@@ -265,7 +271,7 @@ def test_card_renders_in_headless_chromium(cartpole, tmp_path):
 
 def test_bundled_cartpole_controller(tmp_path):
     """The trained controller shipped in examples/: it swings up with several sub-policies."""
-    model = examples_dir() / "cartpole_swingup_hc8.pt"
+    model = REPO / "examples" / "cartpole_swingup_hc8.pt"
     assert model.is_file(), f"{model} is missing: copy the trained controller into examples/"
     summary = explain.run(model, tmp_path / "out", episodes=1, max_steps=300)
     use = summary["usage"]
