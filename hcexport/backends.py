@@ -86,15 +86,14 @@ class TorchPolicy:
             return self.actor.logits(self._torch.from_numpy(as_batch(obs, self.obs_dim))).numpy()
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from hcexport.model import first_argmax_onehot
+        from hcexport.model import deployed_action, first_argmax_onehot
 
         torch = self._torch
         with torch.no_grad():
             x = torch.from_numpy(as_batch(obs, self.obs_dim))
             onehot = first_argmax_onehot(self.actor.logits(x))
             pre = self.actor.pre_activation(x, onehot)
-            action = self._low + (torch.tanh(pre) + 1.0) / 2.0 * (self._high - self._low)
-            return action.numpy(), onehot.argmax(-1).numpy()
+            return deployed_action(pre, self._low, self._high).numpy(), onehot.argmax(-1).numpy()
 
 
 class OnnxPolicy:

@@ -88,7 +88,7 @@ def _cmd_explain(args: argparse.Namespace) -> int:
     from hcexport import explain
 
     summary = explain.run(args.source, args.output, env=args.env, episodes=args.episodes, seed=args.seed,
-                          force=args.force, backend=args.backend)
+                          force=args.force, backend=args.backend, max_steps=args.max_steps)
     print(f"wrote {args.output}/: {', '.join(summary['files'])}")
     return 0
 
@@ -148,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--seed", type=int, default=0, help="first task seed")
     x.add_argument("--backend", choices=["torch", "numpy", "onnx", "c"],
                    help="backend that acts (default: torch for a checkpoint, C or ONNX for an artifact)")
+    x.add_argument("--max-steps", type=int, help="truncate episodes (for quick looks)")
     x.add_argument("-o", "--output", type=Path, required=True, help="output folder (written atomically)")
     x.add_argument("--force", action="store_true", help="replace an existing output folder")
     x.set_defaults(func=_cmd_explain)

@@ -260,13 +260,6 @@ def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_s
     return [(key, visible(value)) for key, value in rows]
 
 
-def _templates_dir() -> Path:
-    try:
-        return resources.templates_dir()
-    except ModuleNotFoundError:  # an editable install cannot map the data-only folder as a package
-        return Path(__file__).resolve().parent.parent / "templates"
-
-
 def render_card(src: Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None) -> bytes:
     p = src.policy
     lim = float(np.max(np.abs(p.coefficients))) or 1.0
@@ -280,7 +273,7 @@ def render_card(src: Source, env: str, backend: str, use: dict, stage: Path, see
             for i, j in table_rows(p)]
     images = {f: "data:image/png;base64," + base64.b64encode((stage / f).read_bytes()).decode("ascii")
               for f in PICTURES}
-    jenv = Environment(loader=FileSystemLoader(str(_templates_dir())), autoescape=True, undefined=StrictUndefined)
+    jenv = Environment(loader=FileSystemLoader(str(resources.templates_dir())), autoescape=True, undefined=StrictUndefined)
     html = jenv.get_template("card.html.j2").render(
         title=f"HC policy card: {_short(visible(p.env), 60)}", provenance=_provenance(src, env, backend, use, seed, max_steps),
         features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],

@@ -150,6 +150,11 @@ class HCActor(nn.Module):
         return coefficients.clone(), self.bias.detach().clone()
 
 
+def deployed_action(pre: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """The action every backend applies, in float32: low + (tanh(pre) + 1) / 2 * (high - low)."""
+    return low + (torch.tanh(pre) + 1.0) / 2.0 * (high - low)
+
+
 def assignment_entropy(onehot: torch.Tensor) -> torch.Tensor:
     """H(mean over the batch of the assignments), the lambda_assig bonus of App. D.1.
 

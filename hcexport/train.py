@@ -26,7 +26,8 @@ from torch import nn
 
 from hcexport import checkpoint, envs
 from hcexport.errors import BadInput
-from hcexport.model import Architecture, HCActor, assignment_entropy, mlp, orthogonal_init
+from hcexport.model import (Architecture, HCActor, assignment_entropy, deployed_action, first_argmax_onehot, mlp,
+                            orthogonal_init)
 
 
 @dataclass
@@ -102,9 +103,16 @@ class Replay:
 
 
 def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...]) -> tuple[list[float], np.ndarray]:
-    """Deterministic returns on the given task seeds, and the sub-policy usage counts."""
+    """Deterministic returns on the given task seeds, and the sub-policy usage counts.
+
+    The action is the deployed one (model.deployed_action, as every backend computes it), so
+    these returns are those hcexport verify's torch reference gets.
+    """
     counts = np.zeros(actor.arch.num_subpolicies, np.int64)
     returns = []
+    spec = envs.spec(task)
+    low = torch.tensor(spec.action_low, dtype=torch.float32)
+    high = torch.tensor(spec.action_high, dtype=torch.float32)
     for s in seeds:
         env = envs.load(task, seed=s)
         ts = env.reset()
@@ -112,7 +120,10 @@ def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...])
         while not ts.last():
             x = torch.as_tensor(envs.flatten(ts.observation, keys), dtype=torch.float32)[None]
             with torch.no_grad():
-                a, k = actor.act_deterministic(x)
+                logits = actor.logits(x)
+                onehot = first_argmax_onehot(logits)
+                a = deployed_action(actor.pre_activation(x, onehot), low, high)
+                k = onehot.argmax(-1)
             counts[int(k)] += 1
             ts = env.step(a[0].numpy().astype(np.float64))
             total += float(ts.reward or 0.0)

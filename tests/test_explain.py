@@ -25,8 +25,8 @@ from hcexport import artifact, checkpoint, envs, explain
 from hcexport.compile import compile_policy
 from hcexport.errors import BadInput
 from hcexport.policy import from_checkpoint
+from hcexport.resources import examples_dir
 
-REPO = Path(__file__).resolve().parent.parent
 PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
 HOSTILE = [
     "<script>alert(1)</script>",
@@ -271,7 +271,7 @@ def test_card_renders_in_headless_chromium(cartpole, tmp_path):
 
 def test_bundled_cartpole_controller(tmp_path):
     """The trained controller shipped in examples/: it swings up with several sub-policies."""
-    model = REPO / "examples" / "cartpole_swingup_hc8.pt"
+    model = examples_dir() / "cartpole_swingup_hc8.pt"
     assert model.is_file(), f"{model} is missing: copy the trained controller into examples/"
     summary = explain.run(model, tmp_path / "out", episodes=1, max_steps=300)
     use = summary["usage"]

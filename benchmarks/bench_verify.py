@@ -1,0 +1,62 @@
+"""How long `hcexport verify` takes, next to the bare dm_control rollouts of the same episodes.
+
+    .venv/bin/python benchmarks/bench_verify.py [--env cartpole_swingup] [--episodes 10]
+
+Verify runs, per episode: one open-loop episode driven by torch (every backend acting on the
+same observations, batched), then one closed-loop episode per exported backend. The bare
+figure replays the same number of episodes through dm_control with a constant action, so the
+ratio shows what the checking itself costs on top of the physics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def bare_rollouts(env_name: str, episodes: int, keys: tuple[str, ...]) -> float:
+    from hcexport import envs
+
+    t0 = time.perf_counter()
+    for seed in range(episodes):
+        env = envs.load(env_name, seed=seed)
+        ts = env.reset()
+        action = np.zeros(env.action_spec().shape)
+        while not ts.last():
+            envs.flatten(ts.observation, keys).astype(np.float32)
+            ts = env.step(action)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    from hcexport import checkpoint
+    from hcexport.verify import VerifyOptions, default_model, run
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="cartpole_swingup")
+    p.add_argument("--episodes", type=int, default=10)
+    args = p.parse_args()
+    model = default_model(args.env)
+    keys = checkpoint.load(model).task.observation_keys
+    backends = ("torch", "onnx", "c")
+    t0 = time.perf_counter()
+    report = run(VerifyOptions(env=args.env, episodes=args.episodes, backends=backends))
+    t_verify = time.perf_counter() - t0
+    episodes_run = args.episodes * (1 + len(backends) - 1)  # open loop (torch) + one closed loop per export
+    t_bare = bare_rollouts(args.env, args.episodes, keys)
+    print(f"verify {args.env}: {args.episodes} episodes, {report['steps']} steps, backends {','.join(backends)}, "
+          f"open and closed loop: {t_verify:.1f} s (passed: {report['passed']})")
+    print(f"bare dm_control rollouts of the same {args.episodes} episodes: {t_bare:.1f} s "
+          f"({episodes_run} episodes are stepped by verify: {episodes_run * t_bare / args.episodes:.1f} s of physics)")
+    print(f"ratio verify / bare rollouts: {t_verify / t_bare:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
