@@ -108,7 +108,7 @@ def _readable_names(domain: str, physics: Any, key: str, size: int) -> list[str]
     return None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def spec(name: str) -> TaskSpec:
     """Sizes and names for task ``name``, read from dm_control itself."""
     env = load(name, seed=0)

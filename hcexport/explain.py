@@ -227,7 +227,8 @@ def _short(text: str, limit: int = 48) -> str:
 
 def _cell_color(v: float, lim: float) -> str:
     rgb = np.array(colormaps["RdBu_r"](0.5 + 0.5 * v / lim)[:3])
-    return to_hex(0.35 * rgb + 0.65)  # pale, so the number stays readable
+    r, g, b = (float(c) for c in 0.35 * rgb + 0.65)  # pale, so the number stays readable
+    return to_hex((r, g, b))
 
 
 def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_steps: int | None) -> list[tuple[str, str]]:
@@ -329,7 +330,7 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
             arrays.update({f"obs_{e}": ep.obs, f"k_{e}": ep.k.astype(np.int64), f"actions_{e}": ep.actions,
                            f"rewards_{e}": ep.rewards})
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub types the first kwarg as a bool
         (stage / "episodes.npz").write_bytes(buf.getvalue())
         meta = {"env": env, "backend": backend, "source": str(source), "source_kind": src.kind,
                 "source_sha256": p.source_sha256, "hcexport_version": __version__, "seeds": arrays["seeds"].tolist(),

@@ -30,9 +30,9 @@ _PNG_META = {"Software": None}  # no tool version in the bytes: same inputs, sam
 def subpolicy_colors(d: int) -> list[str]:
     """One qualitative colour per sub-policy, the same in every picture and on the card."""
     if d <= 10:
-        cols = list(matplotlib.colormaps["tab10"].colors)
+        cols = [matplotlib.colormaps["tab10"](i) for i in range(10)]
     else:
-        cols = [c for name in ("tab20", "tab20b", "tab20c") for c in matplotlib.colormaps[name].colors]
+        cols = [matplotlib.colormaps[name](i) for name in ("tab20", "tab20b", "tab20c") for i in range(20)]
     return [to_hex(cols[i % len(cols)]) for i in range(d)]
 
 
@@ -96,6 +96,7 @@ def coefficients_heatmap(path: Path, coefficients: np.ndarray, bias: np.ndarray,
                     v = m[r, c]
                     ax.text(c, r, f"{v:.2f}", ha="center", va="center", fontsize=7,
                             color="white" if abs(v) > 0.6 * lim else "black")
+    assert im is not None
     fig.colorbar(im, ax=axes, shrink=0.8, label="coefficient")
     fig.suptitle("Sub-policy coefficients per feature (share of steps under each label)", fontsize=10)
     _save(fig, path)

@@ -43,7 +43,7 @@ class Architecture:
         return d
 
     @staticmethod
-    def from_dict(d: dict) -> "Architecture":
+    def from_dict(d: dict) -> Architecture:
         return Architecture(
             obs_dim=int(d["obs_dim"]),
             act_dim=int(d["act_dim"]),

@@ -26,8 +26,15 @@ from torch import nn
 
 from hcexport import checkpoint, envs
 from hcexport.errors import BadInput
-from hcexport.model import (Architecture, HCActor, assignment_entropy, deployed_action, first_argmax_onehot, mlp,
-                            orthogonal_init)
+from hcexport.model import (
+    Architecture,
+    HCActor,
+    assignment_entropy,
+    deployed_action,
+    first_argmax_onehot,
+    mlp,
+    orthogonal_init,
+)
 
 
 @dataclass
@@ -142,9 +149,9 @@ class SAC:
         last = self.actor.gate_last_layer()
         decayed = {id(last.weight)}
         others = [p for p in self.actor.parameters() if id(p) not in decayed]
-        self.actor_opt = torch.optim.Adam(
-            [{"params": others}, {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}], lr=cfg.lr
-        )
+        groups: list[dict[str, Any]] = [{"params": others},
+                                        {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}]
+        self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
 

@@ -118,7 +118,10 @@ def rollout(env_name: str, seed: int, act: Callable[[np.ndarray], tuple[np.ndarr
     """One episode driven by ``act`` (one float32 observation in, action and k out)."""
     env = envs.load(env_name, seed=seed)
     ts = env.reset()
-    obs, ks, actions, rewards = [], [], [], []
+    obs: list[np.ndarray] = []
+    ks: list[int] = []
+    actions: list[np.ndarray] = []
+    rewards: list[float] = []
     while not ts.last() and (max_steps is None or len(obs) < max_steps):
         x = envs.flatten(ts.observation, keys).astype(np.float32)
         a, k = act(x)

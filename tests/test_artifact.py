@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from factories import random_checkpoint
 from test_onnx_export import numpy_policy
 
 from hcexport import artifact, checkpoint
@@ -20,6 +19,8 @@ from hcexport.errors import BadArtifact
 from hcexport.fsutil import sha256_file
 from hcexport.onnx_export import gate_model
 from hcexport.policy import from_checkpoint
+
+from factories import random_checkpoint
 
 FLT_MAX = np.finfo(np.float32).max
 

@@ -2,10 +2,11 @@
 
 import numpy as np
 
-from conftest import REPO
 from hcexport import checkpoint
 from hcexport.policy import from_checkpoint
 from hcexport.train import evaluate
+
+from conftest import REPO
 
 EXAMPLES = REPO / "examples"
 

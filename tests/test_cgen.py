@@ -329,10 +329,10 @@ def test_wide_observations_split_the_table():
 # -- golden file -------------------------------------------------------------------------------
 
 def golden_policy(tmp_path: Path) -> PiecewiseLinearPolicy:
-    from factories import random_checkpoint
-
     from hcexport import checkpoint
     from hcexport.policy import from_checkpoint
+
+    from factories import random_checkpoint
 
     path = random_checkpoint(tmp_path / "small.pt", obs_dim=3, act_dim=2, num_subpolicies=3, gate_hidden=(4,),
                              seed=7)

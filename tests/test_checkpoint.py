@@ -1,19 +1,18 @@
 """Checkpoints: round trip, and one precise one-line error (exit 2) per bad checkpoint."""
 
-import io
 import os
 import subprocess
 import sys
 import zipfile
-from pathlib import Path
 
 import pytest
 import torch
 
-from factories import random_checkpoint
 from hcexport import checkpoint
 from hcexport.cli import main
 from hcexport.errors import BadCheckpoint
+
+from factories import random_checkpoint
 
 
 def raw(path):

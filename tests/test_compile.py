@@ -4,13 +4,10 @@ certified float64 bound on >= 10^4 observations per model, and planted faults ca
 import dataclasses
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import REPO, record_agreement
-from factories import boundary_observations, random_checkpoint, random_observations
 from hcexport import artifact, cgen, checkpoint
 from hcexport.backends import NumpyPolicy, OnnxPolicy, TorchPolicy
 from hcexport.bounds import gate_forward
@@ -19,6 +16,9 @@ from hcexport.cli import main
 from hcexport.compare import BackendStats, fold
 from hcexport.compile import compile_file, compile_policy
 from hcexport.policy import from_checkpoint
+
+from conftest import REPO, record_agreement
+from factories import boundary_observations, random_checkpoint, random_observations
 
 BUNDLED = REPO / "examples" / "cartpole_swingup_hc8.pt"
 MANIFEST_KEYS = {"format", "hcexport_version", "source_sha256", "env", "obs_dim", "act_dim", "num_subpolicies",

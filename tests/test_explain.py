@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from factories import random_checkpoint
 from matplotlib import image as mpimage
 
 from hcexport import artifact, checkpoint, envs, explain
@@ -26,6 +25,8 @@ from hcexport.compile import compile_policy
 from hcexport.errors import BadInput
 from hcexport.policy import from_checkpoint
 from hcexport.resources import examples_dir
+
+from factories import random_checkpoint
 
 PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
 HOSTILE = [

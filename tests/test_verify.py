@@ -5,10 +5,11 @@ import json
 import numpy as np
 import pytest
 
-import faults
-from factories import random_checkpoint
 from hcexport.cli import main
 from hcexport.compile import compile_file
+
+import faults
+from factories import random_checkpoint
 
 QUICK = ["--episodes", "2", "--max-steps", "150", "--quiet"]
 
