@@ -33,6 +33,9 @@ TASKS: dict[str, tuple[str, str]] = {
     if domain not in _NOT_FLAT
 }
 
+# Tasks whose reset uploads a heightfield through a GL context (measured: only this one).
+NEEDS_GL = {"quadruped_escape"}
+
 
 @dataclass(frozen=True)
 class TaskSpec:
@@ -67,6 +70,9 @@ def resolve(name: str) -> tuple[str, str]:
 def load(name: str, seed: int | None = None) -> Any:
     """A dm_control environment for task ``name`` with task seed ``seed``."""
     domain, task = resolve(name)
+    if name in NEEDS_GL and os.environ.get("MUJOCO_GL") == "disable":
+        raise BadInput(f"task {name!r} builds its terrain through an OpenGL context, and MUJOCO_GL is 'disable';"
+                       " run with MUJOCO_GL=egl")
     return suite.load(domain, task, task_kwargs={"random": seed})
 
 
@@ -110,9 +116,9 @@ def _readable_names(domain: str, physics: Any, key: str, size: int) -> list[str]
 
 @functools.cache
 def spec(name: str) -> TaskSpec:
-    """Sizes and names for task ``name``, read from dm_control itself."""
-    env = load(name, seed=0)
-    domain, _ = resolve(name)
+    """Sizes and names for task ``name``, read from dm_control itself (no reset, so no GL)."""
+    domain, task = resolve(name)
+    env = suite.load(domain, task, task_kwargs={"random": 0})
     obs_spec = env.observation_spec()
     keys = tuple(obs_spec)
     sizes = tuple(int(np.prod(obs_spec[k].shape)) for k in keys)

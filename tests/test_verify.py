@@ -1,6 +1,9 @@
 """hcexport verify: passes on a faithful export, fails (exit 1) on each planted fault."""
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -134,3 +137,32 @@ def test_bad_flags_exit_2(tmp_path, model, capsys):
     assert main(["verify", "--env", "cartpole_swingup", "--model", str(model), "--backends", "tflite", *QUICK]) == 2
     assert main(["verify", "--env", "cartpole_swingupp", "--model", str(model), *QUICK]) == 2
     assert main(["verify", "--env", "cartpole_swingup", "--model", str(model), "--episodes", "0"]) == 2
+
+
+GL_TASKS = {"quadruped_escape"}
+
+
+def test_a_task_that_needs_gl_says_so(tmp_path, capsys):
+    model = random_checkpoint(tmp_path / "m.pt", obs_dim=101, act_dim=12, gate_hidden=(8,), env="quadruped_escape")
+    assert main(["verify", "--env", "quadruped_escape", "--model", str(model), *QUICK]) == 2
+    assert "MUJOCO_GL=egl" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("task", sorted(__import__("hcexport.envs", fromlist=["TASKS"]).TASKS))
+def test_verify_runs_on_every_task(tmp_path, task):
+    """Every offered task, with a random checkpoint of its dimensions (a few steps of one episode)."""
+    from hcexport import envs
+
+    spec = envs.spec(task)
+    model = random_checkpoint(tmp_path / "m.pt", obs_dim=spec.obs_dim, act_dim=spec.act_dim, num_subpolicies=4,
+                              gate_hidden=(8,), env=task)
+    args = ["verify", "--env", task, "--model", str(model), "--episodes", "1", "--max-steps", "10", "--quiet",
+            "--json", str(tmp_path / "r.json")]
+    if task in GL_TASKS:  # the terrain needs a GL context: software EGL, in a process of its own
+        env = {**os.environ, "MUJOCO_GL": "egl"}
+        rc = subprocess.run([sys.executable, "-m", "hcexport", *args], env=env, timeout=300).returncode
+    else:
+        rc = main(args)
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert rc == 0, r["summary"]
+    assert r["steps"] == 10 and r["backends"]["c"]["steps"] == 10
