@@ -32,6 +32,7 @@ if [ "$dev" = 1 ]; then
   command -v gcc >/dev/null || need_apt+=(gcc)
   command -v clang >/dev/null || need_apt+=(clang)
   command -v chromium >/dev/null || need_apt+=(chromium)
+  command -v arm-none-eabi-gcc >/dev/null || need_apt+=(gcc-arm-none-eabi)
 fi
 if [ "${#need_apt[@]}" -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
