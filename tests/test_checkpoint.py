@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import warnings
 import zipfile
 
 import pytest
@@ -137,7 +138,9 @@ def file_cases(tmp_path, good):
     legacy = tmp_path / "legacy.pt"
     torch.save(raw(good), legacy, _use_new_zipfile_serialization=False)
     script = tmp_path / "script.pt"
-    torch.jit.script(torch.nn.Linear(2, 2)).save(str(script))
+    with warnings.catch_warnings():  # torch.jit is deprecated, but such files are still around
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(torch.nn.Linear(2, 2)).save(str(script))
     bomb = tmp_path / "bomb.pt"
     with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
         z.writestr("archive/data.pkl", b"\0" * (300 * 1024 * 1024))

@@ -9,8 +9,9 @@ import subprocess
 
 import pytest
 
-from conftest import REPO
 from hcexport.compile import compile_file
+
+from conftest import REPO
 
 WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow", "-Wvla",
             "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]

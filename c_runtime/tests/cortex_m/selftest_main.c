@@ -1,0 +1,147 @@
+/*
+ * selftest_main.c - run the generated controller on an emulated Cortex-M and compare every
+ * result with the host's, bit for bit.
+ *
+ * vectors.h (written by hcexport.selftest.write_vectors) holds the observations and, for
+ * each, the k and the action float bits that the HOST build of the same hc_policy.h returned.
+ * One line is printed (semihosting) per mismatch, then
+ *     selftest: N passed, M failed
+ * and the exit status is 0 only when M == 0. k must match exactly; an action passes when its
+ * bits are within HC_SELFTEST_MAX_ULP units in the last place of the host's (default 0:
+ * bit-exact). The count of bit-exact actions is printed as well.
+ *
+ * With -DHC_SELFTEST_SYSTICK the hc_policy_act calls are timed with SysTick (processor clock)
+ * and a line `selftest: N calls took T systick ticks` is printed.
+ */
+#include <stdint.h>
+
+#define HC_POLICY_IMPLEMENTATION
+#include "hc_policy.h"
+#include "vectors.h"
+
+#ifndef HC_SELFTEST_MAX_ULP
+#define HC_SELFTEST_MAX_ULP 0
+#endif
+
+#if HC_SELFTEST_OBS_DIM != HC_POLICY_OBS_DIM || HC_SELFTEST_ACT_DIM != HC_POLICY_ACT_DIM
+#error "vectors.h was generated for another policy"
+#endif
+
+void hc_write(const char *text);  /* startup.c: semihosting SYS_WRITE0 */
+int main(void);
+
+/* Appends the decimal (or 8-digit hex) form of v at p; returns the new end. */
+static char *put_u32(char *p, uint32_t v, int hex)
+{
+    char digits[10];
+    int n = 0;
+    do {
+        digits[n++] = "0123456789abcdef"[hex ? v % 16u : v % 10u];
+        v = hex ? v / 16u : v / 10u;
+    } while (v != 0u || (hex && n < 8));
+    while (n > 0) {
+        *p++ = digits[--n];
+    }
+    return p;
+}
+
+static char *put_int(char *p, int v)
+{
+    if (v < 0) {
+        *p++ = '-';
+        return put_u32(p, 0u - (uint32_t)v, 0);
+    }
+    return put_u32(p, (uint32_t)v, 0);
+}
+
+static char *put_str(char *p, const char *s)
+{
+    while (*s != '\0') {
+        *p++ = *s++;
+    }
+    return p;
+}
+
+/* Distance in ulps between two floats' bits (both finite, same sign; else "far"). */
+static uint32_t ulp_distance(uint32_t a, uint32_t b)
+{
+    if (((a ^ b) & 0x80000000u) != 0u) {
+        return ((a | b) & 0x7fffffffu) == 0u ? 0u : 0xffffffffu;  /* +0 vs -0 is 0 ulp */
+    }
+    return a > b ? a - b : b - a;
+}
+
+int main(void)
+{
+    char line[160];
+    unsigned passed = 0u, failed = 0u, exact = 0u;
+    size_t i, a;
+    for (i = 0; i < HC_SELFTEST_N; ++i) {
+        union { float f[HC_POLICY_ACT_DIM]; uint32_t u[HC_POLICY_ACT_DIM]; } act;
+        const int k = hc_policy_act(hc_selftest_obs[i], act.f);
+        int ok = k == hc_selftest_k[i], same = 1;
+        for (a = 0; a < HC_POLICY_ACT_DIM; ++a) {
+            const uint32_t want = hc_selftest_action_bits[i][a];
+            same &= act.u[a] == want;
+            ok &= ulp_distance(act.u[a], want) <= (uint32_t)HC_SELFTEST_MAX_ULP;
+            if (act.u[a] != want || k != hc_selftest_k[i]) {
+                char *p = put_str(line, "mismatch: vector ");
+                p = put_u32(p, (uint32_t)i, 0);
+                p = put_str(p, " k ");
+                p = put_int(p, k);
+                p = put_str(p, " (host ");
+                p = put_int(p, hc_selftest_k[i]);
+                p = put_str(p, ") action[");
+                p = put_u32(p, (uint32_t)a, 0);
+                p = put_str(p, "] 0x");
+                p = put_u32(p, act.u[a], 1);
+                p = put_str(p, " (host 0x");
+                p = put_u32(p, want, 1);
+                p = put_str(p, ")\n");
+                *p = '\0';
+                hc_write(line);
+            }
+        }
+        passed += (unsigned)ok;
+        failed += (unsigned)!ok;
+        exact += (unsigned)(ok && same);
+    }
+#if defined(HC_SELFTEST_SYSTICK)
+    {
+        volatile uint32_t *const systick = (volatile uint32_t *)0xE000E010u; /* CSR, RVR, CVR */
+        volatile int sink = 0;
+        uint32_t start, end;
+        float out[HC_POLICY_ACT_DIM];
+        systick[1] = 0x00ffffffu;  /* reload: the 24-bit maximum */
+        systick[2] = 0u;           /* any write clears the current value */
+        systick[0] = 5u;           /* enable, processor clock, no interrupt */
+        start = systick[2];
+        for (i = 0; i < HC_SELFTEST_N; ++i) {
+            sink += hc_policy_act(hc_selftest_obs[i], out);
+        }
+        end = systick[2];
+        {
+            char *p = put_str(line, "selftest: ");
+            p = put_u32(p, (uint32_t)HC_SELFTEST_N, 0);
+            p = put_str(p, " calls took ");
+            p = put_u32(p, (start - end) & 0x00ffffffu, 0);
+            p = put_str(p, " systick ticks\n");
+            *p = '\0';
+            hc_write(line);
+        }
+        (void)sink;
+    }
+#endif
+    {
+        char *p = put_str(line, "selftest: ");
+        p = put_u32(p, passed, 0);
+        p = put_str(p, " passed, ");
+        p = put_u32(p, failed, 0);
+        p = put_str(p, " failed, ");
+        p = put_u32(p, exact, 0);
+        p = put_str(p, " bit-exact\n");
+        *p = '\0';
+        hc_write(line);
+    }
+    return failed != 0u;
+}
