@@ -62,8 +62,9 @@ def atomic_dir(target: Path, force: bool) -> Iterator[Path]:
     if target.exists() and not target.is_dir():
         raise BadInput(f"output {str(target)!r} exists and is not a folder")
     parent = target.resolve().parent
-    if not parent.is_dir():
-        raise BadInput(f"output folder {str(parent)!r} does not exist")
+    if parent.exists() and not parent.is_dir():
+        raise BadInput(f"output parent {str(parent)!r} is not a folder")
+    parent.mkdir(parents=True, exist_ok=True)  # like mkdir -p: only the folders above the output
     if not os.access(parent, os.W_OK):
         raise BadInput(f"output folder {str(parent)!r} is not writable")
     stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=parent))

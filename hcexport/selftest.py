@@ -4,7 +4,7 @@
 
 writes a C header with the observations (exact hexadecimal float literals; NAN/INFINITY for
 non-finite ones) and, for each, the k and the action float bits that the HOST build of the same
-hc_policy.h returns (hcexport.cbuild.CPolicy). c_runtime/tests/cortex_m/selftest_main.c runs
+hc_policy.h returns (hcexport.cbuild.CPolicy), and a per-action tolerance. c_runtime/tests/cortex_m/selftest_main.c runs
 hc_policy_act on every observation on the target and compares bits.
 """
 
@@ -48,6 +48,19 @@ def host_results(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: np
     return actions, k, policy
 
 
+def action_tolerance(policy: PiecewiseLinearPolicy, tanh_ulps: int = 2) -> np.ndarray:
+    """How far a target's action may be from the host's when its tanhf is off by tanh_ulps ulps.
+
+    action = low + (t + 1) / 2 * (high - low) with t = tanhf(pre): t + 1 lies in [0, 2], where one
+    ulp of t can become a step of 2**-23 after the rounding of t + 1, so the action moves by up
+    to tanh_ulps * 2**-24 * (high - low), plus one rounding of the result (2**-23 * max |bound|).
+    An ulp count on the action itself would not do: near action 0 the cancellation turns one
+    ulp of tanhf into thousands of ulps of the action.
+    """
+    low, high = np.asarray(policy.action_low, np.float64), np.asarray(policy.action_high, np.float64)
+    return (tanh_ulps * 2.0**-24 * (high - low) + 2.0**-23 * np.maximum(abs(low), abs(high))).astype(np.float32)
+
+
 def write_vectors(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: np.ndarray, out_path: str | Path,
                   build_dir: str | Path | None = None) -> int:
     """Write vectors.h for obs [N, obs_dim] (float32); returns N. The expected values are the
@@ -77,6 +90,8 @@ def write_vectors(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: n
         f"static const int hc_selftest_k[{n}] = {{",
         *(f"    {', '.join(str(int(v)) for v in k[i:i + 16])}," for i in range(0, n, 16)),
         "};",
+        f"static const float hc_selftest_action_tol[{policy.act_dim}] = "
+        f"{{{', '.join(cgen.c_float_literal(t) for t in action_tolerance(policy))}}};",
         f"static const uint32_t hc_selftest_action_bits[{n}][{policy.act_dim}] = {{",
         *(f"    {{{', '.join(f'0x{int(v):08x}u' for v in row)}}}," for row in bits),
         "};",

@@ -29,7 +29,7 @@ def write_plots(report: dict[str, Any], out_dir: Path, action_names: tuple[str, 
     for ax, (name, ep) in zip(axes[:, 0], rows):
         ax.scatter(np.arange(len(ep.k)), ep.k, c=[cmap(int(k) % cmap.N) for k in ep.k], s=4, marker="s")
         ax.set_ylabel(f"{name}\nsub-policy")
-        ax.set_yticks(range(d_g))
+        ax.set_yticks(range(d_g), [f"B{k}" for k in range(d_g)], fontsize=7 if d_g > 16 else 9)
         ax.set_ylim(-0.5, d_g - 0.5)
         ax.set_title(f"{name}: return {ep.ret:.1f}", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("step (closed loop, same task seed)")

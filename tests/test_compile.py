@@ -311,3 +311,9 @@ def test_planted_reversed_tie_rule_is_caught(tmp_path, policy8, monkeypatch):
     assert not s.passed(1e-5)
     assert s.argmax_mismatches == len(obs)
     assert "tie rule" in s.first_failure["reason"]
+
+
+def test_missing_parent_folders_are_created(tmp_path):
+    out = tmp_path / "out" / "nested" / "cartpole"
+    assert main(["compile", str(random_checkpoint(tmp_path / "m.pt")), "-o", str(out)]) == 0
+    assert (out / "manifest.json").is_file()

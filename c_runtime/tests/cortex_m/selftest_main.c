@@ -6,9 +6,11 @@
  * each, the k and the action float bits that the HOST build of the same hc_policy.h returned.
  * One line is printed (semihosting) per mismatch, then
  *     selftest: N passed, M failed
- * and the exit status is 0 only when M == 0. k must match exactly; an action passes when its
- * bits are within HC_SELFTEST_MAX_ULP units in the last place of the host's (default 0:
- * bit-exact). The count of bit-exact actions is printed as well.
+ * and the exit status is 0 only when M == 0. k must match exactly. An action passes when its
+ * bits equal the host's, or when both are finite and |target - host| <= hc_selftest_action_tol[a]
+ * (vectors.h: a 1-2 ulp difference between newlib's and glibc's tanhf, amplified by the
+ * cancellation in low + (tanhf(pre) + 1) / 2 * (high - low)). Every vector whose bits differ is
+ * printed; the count of bit-exact vectors ends the summary line.
  *
  * With -DHC_SELFTEST_SYSTICK the hc_policy_act calls are timed with SysTick (processor clock)
  * and a line `selftest: N calls took T systick ticks` is printed.
@@ -18,10 +20,6 @@
 #define HC_POLICY_IMPLEMENTATION
 #include "hc_policy.h"
 #include "vectors.h"
-
-#ifndef HC_SELFTEST_MAX_ULP
-#define HC_SELFTEST_MAX_ULP 0
-#endif
 
 #if HC_SELFTEST_OBS_DIM != HC_POLICY_OBS_DIM || HC_SELFTEST_ACT_DIM != HC_POLICY_ACT_DIM
 #error "vectors.h was generated for another policy"
@@ -62,13 +60,20 @@ static char *put_str(char *p, const char *s)
     return p;
 }
 
-/* Distance in ulps between two floats' bits (both finite, same sign; else "far"). */
-static uint32_t ulp_distance(uint32_t a, uint32_t b)
+/* 1 when the target's action is the host's, bit for bit or within the tolerance. */
+static int close_enough(float got, uint32_t got_bits, uint32_t want_bits, float tol)
 {
-    if (((a ^ b) & 0x80000000u) != 0u) {
-        return ((a | b) & 0x7fffffffu) == 0u ? 0u : 0xffffffffu;  /* +0 vs -0 is 0 ulp */
+    union { uint32_t u; float f; } want;
+    float diff;
+    want.u = want_bits;
+    if (got_bits == want_bits) {
+        return 1;
     }
-    return a > b ? a - b : b - a;
+    if (hc_is_nonfinite(got) || hc_is_nonfinite(want.f)) {
+        return 0;
+    }
+    diff = got > want.f ? got - want.f : want.f - got;
+    return diff <= tol;
 }
 
 int main(void)
@@ -83,7 +88,7 @@ int main(void)
         for (a = 0; a < HC_POLICY_ACT_DIM; ++a) {
             const uint32_t want = hc_selftest_action_bits[i][a];
             same &= act.u[a] == want;
-            ok &= ulp_distance(act.u[a], want) <= (uint32_t)HC_SELFTEST_MAX_ULP;
+            ok &= close_enough(act.f[a], act.u[a], want, hc_selftest_action_tol[a]);
             if (act.u[a] != want || k != hc_selftest_k[i]) {
                 char *p = put_str(line, "mismatch: vector ");
                 p = put_u32(p, (uint32_t)i, 0);
@@ -97,14 +102,14 @@ int main(void)
                 p = put_u32(p, act.u[a], 1);
                 p = put_str(p, " (host 0x");
                 p = put_u32(p, want, 1);
-                p = put_str(p, ")\n");
+                p = put_str(p, ok ? ") within tolerance\n" : ")\n");
                 *p = '\0';
                 hc_write(line);
             }
         }
         passed += (unsigned)ok;
         failed += (unsigned)!ok;
-        exact += (unsigned)(ok && same);
+        exact += (unsigned)(k == hc_selftest_k[i] && same);
     }
 #if defined(HC_SELFTEST_SYSTICK)
     {
