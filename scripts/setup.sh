@@ -33,6 +33,8 @@ if [ "$dev" = 1 ]; then
   command -v clang >/dev/null || need_apt+=(clang)
   command -v chromium >/dev/null || need_apt+=(chromium)
   command -v arm-none-eabi-gcc >/dev/null || need_apt+=(gcc-arm-none-eabi)
+  [ -e /usr/lib/arm-none-eabi/newlib/libm.a ] || need_apt+=(libnewlib-arm-none-eabi)
+  command -v qemu-system-arm >/dev/null || need_apt+=(qemu-system-arm)
 fi
 if [ "${#need_apt[@]}" -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
