@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -20,8 +19,6 @@ from hcexport import cgen
 from hcexport.cbuild import CPolicy, build_shared_library
 from hcexport.errors import BadInput, CompileError
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
-
-pytestmark = pytest.mark.skipif(not COMPILERS, reason="needs gcc or clang")
 
 # Calls every function and reads every array, so each is compiled (and warned about).
 MAIN_C = """\
@@ -171,7 +168,6 @@ def symbols(compiler: str, tmp_path: Path, flags: list[str]) -> dict[str, str]:
     return {parts[-1]: parts[-2] for parts in (line.split() for line in out.splitlines())}
 
 
-@pytest.mark.skipif(not shutil.which("nm"), reason="needs nm")
 @pytest.mark.parametrize("compiler", COMPILERS)
 def test_no_mutable_globals(tmp_path, compiler):
     """Reentrant by construction: nothing in .data or .bss, the policy in .rodata."""
@@ -187,7 +183,6 @@ def test_no_mutable_globals(tmp_path, compiler):
     assert set(undefined) <= {"tanhf", "printf", "puts", "putchar"}, undefined
 
 
-@pytest.mark.skipif(not shutil.which("objdump"), reason="needs objdump")
 def test_position_independent_build_only_relocates_the_name_tables(tmp_path):
     """With -fPIC the name tables (arrays of pointers) go to .data.rel.ro: read-only after loading."""
     syms = symbols(COMPILERS[0], tmp_path, ["-fPIC"])
@@ -365,7 +360,6 @@ def test_agrees_with_the_float64_reference(tmp_path, shape):
     assert np.abs(sub - reference_actions(p, obs[:500], kk)).max() <= 1e-5
 
 
-@pytest.mark.skipif(len(COMPILERS) < 2, reason="needs gcc and clang")
 def test_gcc_and_clang_builds_agree_bit_for_bit(tmp_path):
     """Same operations in the same order (axpy order, -ffp-contract=off): the same bits."""
     p = make_policy(obs_dim=24, act_dim=6, num_subpolicies=8, hidden=(64, 64), seed=9)

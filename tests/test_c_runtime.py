@@ -16,7 +16,6 @@ from hcexport import cgen
 
 TEST_C = cgen.c_runtime_dir() / "tests" / "test_hc_runtime.c"
 
-pytestmark = pytest.mark.skipif(not COMPILERS, reason="needs gcc or clang")
 
 
 @pytest.mark.parametrize("flags", [["-O0"], ["-O2"], ["-O2", "-ffast-math"], ["-Ofast"]], ids=" ".join)

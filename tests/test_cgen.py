@@ -25,7 +25,10 @@ from hcexport.errors import BadInput
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
 
 GOLDEN = Path(__file__).parent / "golden" / "hc_policy_small.h"
-COMPILERS = [cc for cc in ("gcc", "clang") if shutil.which(cc)]
+# Both compilers are required (scripts/setup.sh --dev installs clang): a missing one fails here.
+COMPILERS = ["gcc", "clang"]
+for _cc in COMPILERS:
+    assert shutil.which(_cc), f"{_cc} is missing: run scripts/setup.sh --dev"
 WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow",
             "-Wvla", "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
 F32_MAX = float(np.finfo(np.float32).max)
