@@ -21,7 +21,7 @@ import pytest
 from matplotlib import image as mpimage
 
 from hcexport import artifact, checkpoint, envs, explain
-from hcexport.compile import compile_policy
+from hcexport.compile import compile_file, compile_policy
 from hcexport.errors import BadInput
 from hcexport.policy import from_checkpoint
 from hcexport.resources import examples_dir
@@ -282,3 +282,13 @@ def test_bundled_cartpole_controller(tmp_path):
     _check_card(tmp_path / "out")
     rows = _rows(tmp_path / "out")
     assert rows[0][2:7] == list(envs.spec("cartpole_swingup").feature_names)
+
+
+def test_bundled_walker_controller_through_its_c(tmp_path):
+    """The 6-action controller shipped in examples/, compiled, explained through the C it deploys."""
+    compile_file(examples_dir() / "walker_walk_hc8.pt", tmp_path / "art")
+    summary = explain.run(tmp_path / "art", tmp_path / "out", episodes=1, max_steps=200)
+    assert summary["backend"] == "c" and summary["figures"]["coefficients.png"]["panels"] == 6
+    assert summary["usage"]["steps"] == 200
+    _check_csv(tmp_path / "out", artifact.load(tmp_path / "art").policy)
+    _check_card(tmp_path / "out")

@@ -166,3 +166,14 @@ def test_verify_runs_on_every_task(tmp_path, task):
     r = json.loads((tmp_path / "r.json").read_text())
     assert rc == 0, r["summary"]
     assert r["steps"] == 10 and r["backends"]["c"]["steps"] == 10
+
+
+def test_bundled_six_action_walker_verifies(tmp_path):
+    """The bundled walker_walk controller (6 actions), by default model, all backends."""
+    report = tmp_path / "w.json"
+    rc = main(["verify", "--env", "walker_walk", "--episodes", "2", "--max-steps", "300", "--quiet",
+               "--backends", "torch,numpy,onnx,c", "--json", str(report)])
+    r = json.loads(report.read_text())
+    assert rc == 0, r["summary"]
+    assert r["model"].endswith("walker_walk_hc8.pt") and r["steps"] == 600
+    assert all(b["max_abs_action_diff"] <= 1e-5 for b in r["backends"].values())
