@@ -69,15 +69,16 @@ class GateForward:
         others[rows, k] = -np.inf
         return e_top + others.max(axis=1)
 
-    def admissible(self, k: np.ndarray) -> np.ndarray:
-        """Whether choosing sub-policy k[i] can be explained by float32 rounding alone."""
+    def admissible(self, k: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Whether choosing sub-policy k[i] can be explained by float32 rounding alone
+        (``scale`` widens or narrows the bound; 1 is the certified one)."""
         k = np.asarray(k, dtype=np.int64)
         rows = np.arange(len(k))
         valid = (k >= 0) & (k < self.logits.shape[1])
         kc = np.where(valid, k, 0)
         ref = self.reference_k
         gap = self.logits[rows, ref] - self.logits[rows, kc]
-        allowed = self.error_bound[rows, ref] + self.error_bound[rows, kc]
+        allowed = scale * (self.error_bound[rows, ref] + self.error_bound[rows, kc])
         return valid & (gap <= allowed)
 
 

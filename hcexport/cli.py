@@ -81,7 +81,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
     opts = VerifyOptions(env=args.env, model=args.model, artifact=args.artifact, episodes=args.episodes,
                          seed=args.seed, backends=tuple(b.strip() for b in args.backends.split(",") if b.strip()),
-                         action_tol=args.action_tol, max_steps=args.max_steps)
+                         action_tol=args.action_tol, bound_scale=args.bound_scale, max_steps=args.max_steps)
     return run_verify(opts, json_path=args.json, plots_dir=args.plots, show_progress=not args.quiet)
 
 
@@ -136,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, default=0, help="first task seed")
     v.add_argument("--backends", default="torch,onnx,c", help="comma-separated: torch,numpy,onnx,c")
     v.add_argument("--action-tol", type=float, default=1e-5, help="max |delta action| where k agrees")
+    v.add_argument("--bound-scale", type=float, default=1.0,
+                   help="multiply the certified rounding bound that explains a sub-policy flip (1: as certified)")
     v.add_argument("--max-steps", type=int, help="truncate episodes (for quick checks)")
     v.add_argument("--json", type=Path, help="write the machine-readable report here")
     v.add_argument("--plots", type=Path, help="write sub-policy sequence and action plots here")

@@ -60,7 +60,7 @@ def _first_diff(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
 
 def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray,
          k: np.ndarray, actions: np.ndarray, tol: float, where: dict[str, Any] | None = None,
-         own_logits: np.ndarray | None = None) -> None:
+         own_logits: np.ndarray | None = None, bound_scale: float = 1.0) -> None:
     """Add one batch of observations (one episode, or a data set) to ``stats``.
 
     ``own_logits`` are the backend's own logits for the same observations. Its k must be their
@@ -74,7 +74,7 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
     stats.steps += len(ref_k)
     same = k == ref_k
     stats.agree += int(same.sum())
-    explained = gf.admissible(k) & gf.admissible(ref_k)
+    explained = gf.admissible(k, bound_scale) & gf.admissible(ref_k, bound_scale)
     stats.flips_within_bound += int((~same & explained).sum())
     stats.flips_unexplained += int((~same & ~explained).sum())
     finite = np.isfinite(actions).all(axis=1)
@@ -98,6 +98,6 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
             **(where or {}), "step": t, "reason": reason,
             "observation": [float(v) for v in obs[t]],
             "reference_subpolicy": int(ref_k[t]), "backend_subpolicy": int(k[t]),
-            "margin": float(gf.margin()[t]), "bound": float(gf.flip_bound()[t]),
+            "margin": float(gf.margin()[t]), "bound": bound_scale * float(gf.flip_bound()[t]),
             "first_differing_action": _first_diff(ref_actions[t], actions[t]),
         }

@@ -45,6 +45,8 @@ class VerifyOptions:
     backends: tuple[str, ...] = ("torch", "onnx", "c")
     action_tol: float = 1e-5
     """Max |delta action| allowed wherever a backend picks torch's sub-policy."""
+    bound_scale: float = 1.0
+    """Multiplies the certified rounding bound that explains a sub-policy flip (1: as certified)."""
     max_steps: int | None = None
     """Truncate episodes (tests); None runs the task's full episodes."""
 
@@ -160,6 +162,10 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
     unknown = [b for b in opts.backends if b not in BACKENDS]
     if unknown:
         raise BadInput(f"unknown backend {unknown[0]!r}; expected some of {', '.join(BACKENDS)}")
+    if not [b for b in opts.backends if b != "torch"]:
+        raise BadInput("nothing to compare: torch is the reference; give at least one of numpy, onnx, c in --backends")
+    if not opts.action_tol >= 0 or not opts.bound_scale >= 0:
+        raise BadInput("--action-tol and --bound-scale must be >= 0")
     envs.resolve(opts.env)
     model = Path(opts.model) if opts.model else default_model(opts.env)
     ckpt = checkpoint.load(model)
@@ -182,7 +188,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             for name, backend in others.items():
                 actions, k = backend.act(ref.obs)  # one batched call per episode
                 fold(stats[name], gf, ref.obs, ref.k, ref.actions, k, actions, opts.action_tol, {"episode": e},
-                     own_logits=backend.logits(ref.obs))
+                     own_logits=backend.logits(ref.obs), bound_scale=opts.bound_scale)
                 own = rollout(opts.env, seed, _single(backend), keys, opts.max_steps)
                 episodes.setdefault(name, []).append(own)
                 stats[name].returns.append(own.ret)
@@ -202,6 +208,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         "seeds": list(range(opts.seed, opts.seed + opts.episodes)),
         "steps": int(sum(len(ep.k) for ep in episodes["torch"])),
         "action_tol": opts.action_tol,
+        "bound_scale": opts.bound_scale,
         "reference_returns": ref_returns,
         "subpolicies_visited": sorted({int(k) for ep in episodes["torch"] for k in ep.k}),
         "backends": {name: {"passed": s.passed(opts.action_tol), **s.to_json()} for name, s in stats.items()},

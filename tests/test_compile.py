@@ -317,3 +317,18 @@ def test_missing_parent_folders_are_created(tmp_path):
     out = tmp_path / "out" / "nested" / "cartpole"
     assert main(["compile", str(random_checkpoint(tmp_path / "m.pt")), "-o", str(out)]) == 0
     assert (out / "manifest.json").is_file()
+
+
+def test_flips_on_boundaries_are_explained_only_by_the_bound(tmp_path, policy8):
+    """On sub-policy boundaries the C (axpy order) and numpy disagree; the certified bound
+    explains every such flip, and with the bound scaled to 0 the same flips are failures."""
+    obs = boundary_observations(policy8, 2_000, seed=4)
+    impl = CPolicy.for_policy(policy8, tmp_path)
+    gf = gate_forward(policy8, obs)
+    ref_actions, ref_k = NumpyPolicy(policy8).act(obs)
+    actions, k = impl.act(obs)
+    for scale, should_pass in ((1.0, True), (0.0, False)):
+        s = BackendStats()
+        fold(s, gf, obs, ref_k, ref_actions, k, actions, 1e-5, own_logits=impl.logits(obs), bound_scale=scale)
+        assert s.passed(1e-5) == should_pass, (scale, s.flips_within_bound, s.flips_unexplained)
+    assert (k != ref_k).sum() > 0  # the boundary points really are near-ties

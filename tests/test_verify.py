@@ -137,6 +137,10 @@ def test_bad_flags_exit_2(tmp_path, model, capsys):
     assert main(["verify", "--env", "cartpole_swingup", "--model", str(model), "--backends", "tflite", *QUICK]) == 2
     assert main(["verify", "--env", "cartpole_swingupp", "--model", str(model), *QUICK]) == 2
     assert main(["verify", "--env", "cartpole_swingup", "--model", str(model), "--episodes", "0"]) == 2
+    # a comparison with nothing to compare is refused, not passed
+    assert main(["verify", "--env", "cartpole_swingup", "--model", str(model), "--backends", "torch", *QUICK]) == 2
+    assert "nothing to compare" in capsys.readouterr().err
+    assert main(["verify", "--env", "cartpole_swingup", "--model", str(model), "--action-tol", "-1", *QUICK]) == 2
 
 
 GL_TASKS = {"quadruped_escape"}
