@@ -151,8 +151,15 @@ def first_divergence(ref: Episode, other: Episode, reference: PiecewiseLinearPol
         return None
     t = int(diverged[0])
     gf = gate_forward(reference, other.obs[t])
+    # How far the two trajectories had drifted apart by then: float32-level action differences
+    # grow through the dynamics (contacts make walker chaotic), so a flip far outside the bound
+    # in closed loop is a flip on a different state, not a different policy.
+    drift = np.abs(other.obs[:n].astype(np.float64) - ref.obs[:n]).max(axis=1)
+    apart = np.nonzero(drift > 1e-6)[0]
     return {"step": t, "torch_subpolicy": int(ref.k[t]), "backend_subpolicy": int(other.k[t]),
-            "margin": float(gf.margin()[0]), "bound": float(gf.flip_bound()[0])}
+            "margin": float(gf.margin()[0]), "bound": float(gf.flip_bound()[0]),
+            "observation_drift": float(drift[t]),
+            "first_step_observations_differ_by_1e-6": int(apart[0]) if len(apart) else None}
 
 
 def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:

@@ -14,7 +14,8 @@ from hcexport.verify import VerifyOptions, failure_summary, run
 def _table(report: dict[str, Any]):
     from rich.table import Table
 
-    t = Table(title=f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
+    t = Table(caption="closed loop: each backend drives its own episode; a divergence after the states have drifted "
+                      "apart is chaos, not a policy difference", title=f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
                     f"(torch return {_mean_std(report['reference_returns'])}; sub-policies visited: "
                     f"{len(report['subpolicies_visited'])} of {report['num_subpolicies']})")
     for col in ("backend", "steps", "same sub-policy", "flips in bound", "flips unexplained",
@@ -22,8 +23,8 @@ def _table(report: dict[str, Any]):
         t.add_column(col, justify="right" if col != "backend" else "left")
     for name, b in report["backends"].items():
         div = [d for d in b["first_divergence"] if d]
-        first = (f"ep {b['first_divergence'].index(div[0])} step {div[0]['step']} (margin {div[0]['margin']:.2g})"
-                 if div else "none")
+        first = (f"ep {b['first_divergence'].index(div[0])} step {div[0]['step']} (margin {div[0]['margin']:.2g}, "
+                 f"state drift {div[0]['observation_drift']:.1g})" if div else "none")
         ok = b["passed"]
         t.add_row(f"[{'green' if ok else 'red'}]{name}[/]", str(b["steps"]), f"{100 * b['subpolicy_agreement']:.3f}%",
                   str(b["flips_within_bound"]), str(b["flips_unexplained"]), f"{b['max_abs_action_diff']:.2e}",
