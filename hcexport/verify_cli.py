@@ -14,10 +14,12 @@ from hcexport.verify import VerifyOptions, failure_summary, run
 def _table(report: dict[str, Any]):
     from rich.table import Table
 
-    t = Table(caption="closed loop: each backend drives its own episode; a divergence after the states have drifted "
-                      "apart is chaos, not a policy difference", title=f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
-                    f"(torch return {_mean_std(report['reference_returns'])}; sub-policies visited: "
-                    f"{len(report['subpolicies_visited'])} of {report['num_subpolicies']})")
+    title = (f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
+             f"(torch return {_mean_std(report['reference_returns'])}; sub-policies visited: "
+             f"{len(report['subpolicies_visited'])} of {report['num_subpolicies']})")
+    caption = ("closed loop: each backend drives its own episode; a divergence after the states have drifted "
+               "apart is chaos, not a policy difference")
+    t = Table(title=title, caption=caption)
     for col in ("backend", "steps", "same sub-policy", "flips in bound", "flips unexplained",
                 "max |delta action|", "closed-loop return", "first divergence"):
         t.add_column(col, justify="right" if col != "backend" else "left")
