@@ -2,6 +2,7 @@
 
     source --load--> PiecewiseLinearPolicy --> DIR/gate.onnx, coefficients.npy, bias.npy
                                            --> DIR/NAME.h, hc_runtime.h        (--target c)
+                                           --> DIR/NAME_selftest.h             (on-device test vectors)
                                            --> DIR/manifest.json               (last: hashes of all)
 
 Everything is written into a staging folder beside DIR and renamed into place in one step, so
@@ -13,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from hcexport import artifact, cgen, checkpoint
+from hcexport import artifact, cgen, checkpoint, ondevice
 from hcexport.errors import BadInput
 from hcexport.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
@@ -50,7 +51,8 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
         c_info = None
         if target == "c":
             cgen.write_c(policy, stage, name)
-            c_info = {"name": name, "header": f"{name}.h"}
+            ondevice.write_selftest(policy, stage, name)
+            c_info = {"name": name, "header": f"{name}.h", "selftest": f"{name}_selftest.h"}
         manifest = artifact.write_manifest(policy, stage, c=c_info)
         files = tuple(sorted(p.name for p in stage.iterdir()))
     return CompileResult(out_dir=out_dir, policy=policy, manifest=manifest, files=files)

@@ -55,12 +55,12 @@ def vectors(tmp_path_factory):
     return art, root / "vec", n
 
 
-def build(cpu: str, art, vec, elf, extra=()) -> None:
+def build(cpu: str, art, vec, elf, extra=(), main: str = "selftest_main.c") -> None:
     gcc = tool("arm-none-eabi-gcc")
     cmd = [gcc, *TARGETS[cpu][1], "-std=c99", "-O2", "-ffp-contract=off", *WARNINGS, *extra,
            "-ffunction-sections", "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"),
            "-Wl,--gc-sections", "-I", str(art), "-I", str(vec),
-           str(FIRMWARE / "startup.c"), str(FIRMWARE / "selftest_main.c"), "-lm", "-lc", "-lgcc", "-o", str(elf)]
+           str(FIRMWARE / "startup.c"), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
 
@@ -121,3 +121,17 @@ def test_planted_coefficient_fault_is_caught_on_target(vectors, tmp_path):
     passed, failed, _ = map(int, m.groups())
     assert rc != 0 and failed > 0 and passed + failed == n, out
     assert out.count("mismatch: vector") >= failed
+
+
+ONDEVICE = re.compile(r"ondevice: (\d+) failed, first (-?\d+)")
+
+
+@pytest.mark.parametrize("cpu", ["cortex-m4f", "cortex-m0"])
+def test_shipped_selftest_header_passes_on_target(vectors, tmp_path, cpu):
+    """hc_policy_selftest.h from the artifact, run on the target as firmware would at start-up."""
+    art, vec, _ = vectors
+    elf = tmp_path / f"ondevice-{cpu}.elf"
+    build(cpu, art, vec, elf, main="ondevice_main.c")
+    rc, out = emulate(cpu, elf)
+    m = ONDEVICE.search(out)
+    assert m and (int(m.group(1)), int(m.group(2)), rc) == (0, -1, 0), out

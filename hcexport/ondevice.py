@@ -1,0 +1,76 @@
+"""NAME_selftest.h: test vectors the firmware can run at start-up (`--target c` writes it).
+
+The expected values come from the float64 reference (hcexport.backends.NumpyPolicy), not from
+any particular build, and only observations whose top-2 logit margin is at least MARGIN_FACTOR
+times the certified rounding bound (hcexport.bounds) are kept, so every correct float32 build
+must choose the same sub-policy. The observations are seeded and drawn per feature around the
+policy's own scale; one more vector holds a NaN and expects the error code and safe action.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hcexport import __version__, cgen
+from hcexport.backends import NumpyPolicy
+from hcexport.bounds import gate_forward
+from hcexport.fsutil import atomic_write_bytes
+from hcexport.policy import PiecewiseLinearPolicy
+
+COUNT = 32
+MARGIN_FACTOR = 10.0
+TOLERANCE = 1e-5
+"""Largest |action - reference| accepted; backends measured here stay below 2.4e-7 (C) and 1.1e-6 (onnx)."""
+ERR_NONFINITE_INPUT = -1
+
+
+def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) -> tuple[np.ndarray, np.ndarray,
+                                                                                        np.ndarray, float]:
+    """(obs [count, n] float32, k [count], actions [count, A] float32, smallest margin/bound ratio).
+
+    Candidates are standard normal with scale 2, so they reach into every region a trained
+    gate draws near the origin; they are picked round-robin over the sub-policies they fall in,
+    so as many sub-policies as possible are exercised.
+    """
+    rng = np.random.default_rng(seed)
+    candidates = (rng.standard_normal((64 * count, policy.obs_dim)) * 2.0).astype(np.float32)
+    gf = gate_forward(policy, candidates)
+    ratio = gf.margin() / np.maximum(gf.flip_bound(), 1e-300)
+    keep = ratio >= MARGIN_FACTOR
+    candidates, k, ratio = candidates[keep], gf.reference_k[keep], ratio[keep]
+    by_k = [list(np.nonzero(k == j)[0]) for j in range(policy.num_subpolicies)]
+    picked: list[int] = []
+    while len(picked) < count - 1 and any(by_k):
+        for pool in by_k:
+            if pool and len(picked) < count - 1:
+                picked.append(int(pool.pop(0)))
+    obs = candidates[picked]
+    actions, ks = NumpyPolicy(policy).act(obs)
+    nan_obs = np.zeros((1, policy.obs_dim), np.float32)
+    nan_obs[0, 0] = np.nan
+    safe = cgen.safe_action(policy).astype(np.float32)[None]
+    return (np.concatenate([obs, nan_obs]), np.concatenate([ks, [ERR_NONFINITE_INPUT]]),
+            np.concatenate([actions.astype(np.float32), safe]), float(ratio[picked].min()) if picked else float("inf"))
+
+
+def _literal(x: np.float32) -> str:
+    return "NAN" if np.isnan(x) else cgen.c_float_literal(x)
+
+
+def render(policy: PiecewiseLinearPolicy, name: str) -> str:
+    obs, ks, actions, min_ratio = vectors(policy)
+    return cgen.render_template(
+        "selftest.h.j2", name=name, NAME=name.upper(), version=__version__, sha256=policy.source_sha256,
+        count=len(obs), margin_factor=f"{MARGIN_FACTOR:g}", min_ratio=f"{min_ratio:.3g}",
+        tolerance=cgen.c_float_literal(np.float32(TOLERANCE)), tolerance_text=f"{TOLERANCE:g}",
+        obs=[[_literal(x) for x in row] for row in obs], ks=[int(k) for k in ks],
+        actions=[[_literal(x) for x in row] for row in actions],
+    )
+
+
+def write_selftest(policy: PiecewiseLinearPolicy, out_dir: Path, name: str) -> Path:
+    path = Path(out_dir) / f"{name}_selftest.h"
+    atomic_write_bytes(path, render(policy, name).encode("ascii"))
+    return path
