@@ -295,9 +295,9 @@ def load(dir: Path) -> Artifact:
     """Read and check an artifact folder; its policy is bit-for-bit the one that was written."""
     d = Path(dir)
     if not d.exists():
-        raise BadArtifact(f"{d}: artifact folder does not exist")
+        raise BadInput(f"{d}: artifact folder does not exist")
     if not d.is_dir():
-        raise BadArtifact(f"{d}: is not a folder; expected an artifact folder")
+        raise BadInput(f"{d}: is not a folder; expected an artifact folder")
     m = _read_manifest(d)
     mp = d / MANIFEST
     files = _read_files(d, m)

@@ -45,7 +45,7 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
     from rich.progress import Progress
 
     console = Console(width=None if sys.stdout.isatty() else 132)
-    with Progress(console=console, disable=not show_progress, transient=True) as progress:
+    with Progress(console=console, disable=not (show_progress and console.is_terminal), transient=True) as progress:
         task = progress.add_task(f"verify {opts.env}", total=opts.episodes)
         report = run(opts, progress=lambda done, total: progress.update(task, completed=done))
     episodes = report.pop("_episodes")

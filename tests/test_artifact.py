@@ -15,7 +15,7 @@ import pytest
 from test_onnx_export import numpy_policy
 
 from hcexport import artifact, checkpoint
-from hcexport.errors import BadArtifact
+from hcexport.errors import BadArtifact, BadInput
 from hcexport.fsutil import sha256_file
 from hcexport.onnx_export import gate_model
 from hcexport.policy import from_checkpoint
@@ -133,10 +133,10 @@ def test_other_formats_refused(tmp_path, fmt):
 
 
 def test_bad_folder_and_manifest(tmp_path):
-    with pytest.raises(BadArtifact, match="does not exist"):
+    with pytest.raises(BadInput, match="does not exist"):
         artifact.load(tmp_path / "nope")
     (tmp_path / "f").write_text("")
-    with pytest.raises(BadArtifact, match="is not a folder"):
+    with pytest.raises(BadInput, match="is not a folder"):
         artifact.load(tmp_path / "f")
     d = build(tmp_path)
     (d / "manifest.json").write_text("{not json")
