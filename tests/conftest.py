@@ -7,6 +7,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 REPO = Path(__file__).resolve().parent.parent
 
+# The warning flags the generated C must pass with zero warnings (issue "compile").
+WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow", "-Wvla",
+            "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
+
 # Agreement figures gathered by tests/test_compile.py, printed at the end of the run so that
 # sub-policy flips inside the rounding bound are reported, never hidden.
 _AGREEMENT: list[str] = []

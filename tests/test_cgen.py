@@ -24,13 +24,13 @@ from hcexport import __version__, cgen
 from hcexport.errors import BadInput
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
 
+from conftest import WARNINGS
+
 GOLDEN = Path(__file__).parent / "golden" / "hc_policy_small.h"
 # Both compilers are required (scripts/setup.sh --dev installs clang): a missing one fails here.
 COMPILERS = ["gcc", "clang"]
 for _cc in COMPILERS:
     assert shutil.which(_cc), f"{_cc} is missing: run scripts/setup.sh --dev"
-WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow",
-            "-Wvla", "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
 F32_MAX = float(np.finfo(np.float32).max)
 PLANTED = [1e-45, -1e-45, 1e-40, -0.0, 0.0, F32_MAX, -F32_MAX, 1.2e-7, float(np.finfo(np.float32).tiny),
            1.0, -1.0, np.pi, 1 / 3, 65504.0, 2.0 ** -126 * 1.5, 2.0 ** -149 * 3]

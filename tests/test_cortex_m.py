@@ -19,12 +19,10 @@ import pytest
 from hcexport import selftest
 from hcexport.compile import compile_file
 
-from conftest import REPO
+from conftest import REPO, WARNINGS
 
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
 MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
-WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow", "-Wvla",
-            "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
 # cpu -> (QEMU machine, compiler flags). All three boards have code at 0 and RAM at 0x20000000.
 TARGETS = {
     "cortex-m4f": ("mps2-an386", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),

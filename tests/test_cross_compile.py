@@ -11,10 +11,8 @@ import pytest
 
 from hcexport.compile import compile_file
 
-from conftest import REPO
+from conftest import REPO, WARNINGS
 
-WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow", "-Wvla",
-            "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
 CPUS = {
     "cortex-m0": ["-mcpu=cortex-m0", "-mthumb"],
     "cortex-m4f": ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"],

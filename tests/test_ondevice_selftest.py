@@ -14,11 +14,9 @@ from hcexport.compile import compile_file
 from hcexport.policy import from_checkpoint
 
 import faults
-from conftest import REPO
+from conftest import REPO, WARNINGS
 from factories import random_checkpoint
 
-WARNINGS = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow", "-Wvla",
-            "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual"]
 MAIN = r"""
 #include <stdio.h>
 #define HC_POLICY_IMPLEMENTATION
