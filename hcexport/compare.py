@@ -26,6 +26,10 @@ class BackendStats:
     nonfinite_actions: int = 0
     argmax_mismatches: int = 0
     """Steps where k is not the first maximum of the backend's own logits (a wrong tie rule)."""
+    max_abs_logit_diff: float = 0.0
+    """Largest |backend logit - float64 logit| seen: the rounding actually met, next to the bound."""
+    max_flip_bound: float = 0.0
+    """Largest certified bound on the same steps, for comparison."""
     returns: list[float] = field(default_factory=list)
     first_divergence: list[dict[str, Any] | None] = field(default_factory=list)
     first_failure: dict[str, Any] | None = None
@@ -43,6 +47,8 @@ class BackendStats:
             "flips_unexplained": self.flips_unexplained,
             "nonfinite_actions": self.nonfinite_actions,
             "argmax_mismatches": self.argmax_mismatches,
+            "max_abs_logit_diff": self.max_abs_logit_diff,
+            "max_flip_bound": self.max_flip_bound,
             "returns": self.returns,
             "return_mean": float(np.mean(self.returns)) if self.returns else None,
             "return_std": float(np.std(self.returns)) if self.returns else None,
@@ -85,9 +91,16 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
     if agreeing.any():
         stats.max_abs_action_diff = max(stats.max_abs_action_diff, float(diff[agreeing].max()))
     tie_ok = np.ones(len(k), bool)
+    if len(k):
+        stats.max_flip_bound = max(stats.max_flip_bound, float(gf.flip_bound().max()))
     if own_logits is not None:
-        tie_ok = k == np.argmax(np.asarray(own_logits), axis=1)
+        own = np.asarray(own_logits)
+        tie_ok = k == np.argmax(own, axis=1)
         stats.argmax_mismatches += int((~tie_ok).sum())
+        rows = finite & (k >= 0)
+        if rows.any():
+            stats.max_abs_logit_diff = max(stats.max_abs_logit_diff,
+                                           float(np.abs(own[rows].astype(np.float64) - gf.logits[rows]).max()))
     bad = (~same & ~explained) | (same & ~(diff <= tol)) | ~finite | ~tie_ok
     if stats.first_failure is None and bad.any():
         t = int(np.argmax(bad))

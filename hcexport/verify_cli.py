@@ -57,6 +57,10 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
         for p in write_plots({**report, "_episodes": episodes}, plots_dir, names):
             console.print(f"wrote {p}")
     console.print(_table(report))
+    b = report["backends"]
+    console.print("gate rounding actually met: max |logit - float64 logit| "
+                  + ", ".join(f"{v['max_abs_logit_diff']:.1e} ({k})" for k, v in b.items())
+                  + f"; certified flip bound up to {max(v['max_flip_bound'] for v in b.values()):.1e}")
     summary = failure_summary(report)
     if json_path:
         report["summary"] = summary

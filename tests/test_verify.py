@@ -51,6 +51,8 @@ def test_faithful_export_passes_with_the_report_keys(tmp_path, model, art):
             assert key in b
         assert b["flips_unexplained"] == 0 and b["max_abs_action_diff"] <= 1e-5
         assert len(b["returns"]) == 2
+        # the rounding actually met lies inside the certified bound
+        assert 0 < b["max_abs_logit_diff"] < b["max_flip_bound"]
     # the closed-loop returns are real episode returns, close to torch's
     np.testing.assert_allclose(r["backends"]["c"]["returns"], r["reference_returns"], rtol=1e-3, atol=1e-3)
     for png in ("subpolicy_sequence.png", "actions.png"):
