@@ -154,12 +154,9 @@ class CPolicy:
                          Path(build_dir), compiler=compiler, extra_flags=extra_flags)
 
     def _batch(self, obs: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32)
-        if x.ndim == 1:
-            x = x[None]
-        if x.ndim != 2 or x.shape[1] != self.obs_dim:
-            raise BadInput(f"observations have shape {list(np.shape(obs))}, expected [N, {self.obs_dim}]")
-        return np.ascontiguousarray(x)
+        from hcexport.backends import as_batch  # the one shape check every backend shares
+
+        return as_batch(obs, self.obs_dim)
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(actions float32 [N, act_dim], k int64 [N])."""

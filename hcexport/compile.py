@@ -31,6 +31,13 @@ class CompileResult:
     files: tuple[str, ...]
 
 
+def _check_options(target: str, name: str) -> None:
+    if target not in TARGETS:
+        raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+    if target == "c":
+        cgen.check_name(name)
+
+
 def load_source(path: str | Path) -> PiecewiseLinearPolicy:
     """A checkpoint file or an artifact folder, read into the frozen policy description."""
     path = Path(path)
@@ -41,10 +48,7 @@ def load_source(path: str | Path) -> PiecewiseLinearPolicy:
 
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
                    name: str = DEFAULT_NAME, force: bool = False) -> CompileResult:
-    if target not in TARGETS:
-        raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
-    if target == "c":
-        cgen.check_name(name)
+    _check_options(target, name)
     out_dir = Path(out_dir)
     with atomic_dir(out_dir, force=force) as stage:
         artifact.write_arrays(policy, stage)
@@ -60,8 +64,5 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
 
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False) -> CompileResult:
-    if target not in TARGETS:
-        raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
-    if target == "c":
-        cgen.check_name(name)
+    _check_options(target, name)
     return compile_policy(load_source(source), out_dir, target=target, name=name, force=force)

@@ -95,8 +95,7 @@ def _open_artifact(opts: VerifyOptions, ckpt: checkpoint.Checkpoint, reference: 
     return art
 
 
-def _backends(names: tuple[str, ...], ckpt: checkpoint.Checkpoint, art: artifact.Artifact,
-              workdir: Path) -> dict[str, Policy]:
+def _backends(names: tuple[str, ...], art: artifact.Artifact, workdir: Path) -> dict[str, Policy]:
     out: dict[str, Policy] = {}
     for name in names:
         if name == "torch":
@@ -182,7 +181,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
     keys = ckpt.task.observation_keys
     with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp:
         art = _open_artifact(opts, ckpt, reference, Path(tmp))
-        others = _backends(tuple(opts.backends), ckpt, art, Path(tmp))
+        others = _backends(tuple(opts.backends), art, Path(tmp))
         stats = {name: BackendStats() for name in others}
         ref_returns: list[float] = []
         episodes: dict[str, list[Episode]] = {"torch": []}
