@@ -23,8 +23,9 @@ import hashlib
 import io
 import json
 import os
+import re
 import stat
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,7 @@ from hcexport.onnx_export import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, r
 from hcexport.policy import PiecewiseLinearPolicy
 
 FORMAT = "hcexport-artifact/1"
+_VERSION = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
 MANIFEST = "manifest.json"
 GATE, COEFFICIENTS, BIAS = "gate.onnx", "coefficients.npy", "bias.npy"
 ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
@@ -55,6 +57,9 @@ class Artifact:
     path: Path
     manifest: dict
     policy: PiecewiseLinearPolicy
+    files: dict[str, bytes] = field(default_factory=dict, repr=False, compare=False)
+    """The bytes of every file, manifest.json included, exactly as they were checked: use
+    these, never the folder, after ``load`` returned."""
 
 
 # ----------------------------------------------------------------------------- writing
@@ -66,12 +71,27 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def array_files(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> dict[str, bytes]:
+    """The bytes of gate.onnx, coefficients.npy and bias.npy."""
+    return {GATE: model_bytes(policy, opset), COEFFICIENTS: _npy_bytes(policy.coefficients),
+            BIAS: _npy_bytes(policy.bias)}
+
+
 def write_arrays(policy: PiecewiseLinearPolicy, out_dir: Path, opset: int = ONNX_OPSET) -> None:
     """Write gate.onnx, coefficients.npy and bias.npy into the existing folder ``out_dir``."""
     out_dir = Path(out_dir)
-    atomic_write_bytes(out_dir / GATE, model_bytes(policy, opset))
-    atomic_write_bytes(out_dir / COEFFICIENTS, _npy_bytes(policy.coefficients))
-    atomic_write_bytes(out_dir / BIAS, _npy_bytes(policy.bias))
+    for name, data in array_files(policy, opset).items():
+        atomic_write_bytes(out_dir / name, data)
+
+
+def manifest_bytes(policy: PiecewiseLinearPolicy, files: dict[str, bytes], opset: int = ONNX_OPSET,
+                   c: dict | None = None) -> bytes:
+    """manifest.json for ``policy`` and the other files' bytes ({file name: bytes})."""
+    hashes = {name: hashlib.sha256(data).hexdigest() for name, data in files.items() if name != MANIFEST}
+    for name in hashes:
+        _check_name(name, Path(MANIFEST))
+    m = manifest_dict(policy, hashes, opset, c)
+    return (json.dumps(m, indent=2, allow_nan=False, ensure_ascii=True) + "\n").encode("ascii")
 
 
 def _stats(policy: PiecewiseLinearPolicy) -> dict:
@@ -147,6 +167,11 @@ def write_manifest(policy: PiecewiseLinearPolicy, out_dir: Path, opset: int = ON
     return m
 
 
+MAX_MANIFEST_NESTING = 80
+"""Deepest nesting in manifest.json: a checkpoint's training data (64 deep at most) sits
+two levels down, under provenance."""
+
+
 # ----------------------------------------------------------------------------- reading
 
 def _check_name(name: object, where: Path) -> None:
@@ -176,29 +201,55 @@ def _read_regular(path: Path, limit: int = MAX_FILE_BYTES) -> bytes:
         return f.read(limit + 1)
 
 
-def _read_manifest(d: Path) -> dict:
+def _nesting(value: Any, limit: int) -> bool:
+    """Whether ``value`` nests lists and dicts deeper than ``limit`` (walked without recursion)."""
+    todo = [(value, 0)]
+    while todo:
+        v, depth = todo.pop()
+        if depth > limit:
+            return True
+        if isinstance(v, dict):
+            todo.extend((x, depth + 1) for x in v.values())
+        elif isinstance(v, list):
+            todo.extend((x, depth + 1) for x in v)
+    return False
+
+
+def _read_manifest(d: Path) -> tuple[dict, bytes]:
+    """(manifest, its bytes). A folder whose manifest is not an hcexport manifest at all is bad
+    input (BadInput, exit 2); one that is, but is inconsistent, is a broken artifact."""
     path = d / MANIFEST
-    raw = _read_regular(path, 16 * 1024 * 1024)
+    if not os.path.lexists(path):
+        raise BadInput(f"{d}: is not an hcexport artifact (no manifest.json); expected a folder written by "
+                       "`hcexport compile`")
+    try:
+        raw = _read_regular(path, 16 * 1024 * 1024)
+    except BadArtifact as e:
+        raise BadInput(f"{e}; expected an hcexport artifact's manifest") from None
 
     def no_constants(c: str) -> None:
         raise ValueError(f"{c} is not JSON")
 
     try:
         m = json.loads(raw.decode("utf-8"), parse_constant=no_constants)
+    except RecursionError:
+        raise BadInput(f"{path}: is nested too deeply to be an hcexport manifest") from None
     except (UnicodeDecodeError, ValueError) as e:
-        raise BadArtifact(f"{path}: is not valid JSON ({e})") from None
+        raise BadInput(f"{path}: is not valid JSON ({str(e)[:120]}); expected an hcexport manifest") from None
     if not isinstance(m, dict):
-        raise BadArtifact(f"{path}: holds a JSON {type(m).__name__}; expected an object")
+        raise BadInput(f"{path}: holds a JSON {type(m).__name__}; expected an hcexport manifest (an object)")
     if "format" not in m:
-        raise BadArtifact(f"{path}: has no 'format' key; expected format {FORMAT!r}")
+        raise BadInput(f"{path}: has no 'format' key; expected format {FORMAT!r}")
     if m["format"] != FORMAT:
-        raise BadArtifact(f"{path}: format is {m['format']!r}; hcexport {__version__} reads "
-                          f"{FORMAT!r} only")
+        fmt = m["format"] if isinstance(m["format"], str) else type(m["format"]).__name__
+        raise BadInput(f"{path}: format is {fmt[:60]!r}; hcexport {__version__} reads {FORMAT!r} only")
+    if _nesting(m, MAX_MANIFEST_NESTING):
+        raise BadArtifact(f"{path}: is nested more than {MAX_MANIFEST_NESTING} deep; hcexport never writes that")
     missing = [k for k in REQUIRED_KEYS if k not in m]
-    unknown = sorted(set(m) - set(REQUIRED_KEYS) - set(OPTIONAL_KEYS))
+    unknown = sorted(str(k)[:40] for k in set(m) - set(REQUIRED_KEYS) - set(OPTIONAL_KEYS))
     if missing or unknown:
-        raise BadArtifact(f"{path}: missing keys {missing}, unknown keys {unknown}")
-    return m
+        raise BadArtifact(f"{path}: missing keys {missing}, unknown keys {unknown[:8]}")
+    return m, raw
 
 
 def _read_files(d: Path, m: dict) -> dict[str, bytes]:
@@ -298,7 +349,7 @@ def load(dir: Path) -> Artifact:
         raise BadInput(f"{d}: artifact folder does not exist")
     if not d.is_dir():
         raise BadInput(f"{d}: is not a folder; expected an artifact folder")
-    m = _read_manifest(d)
+    m, raw = _read_manifest(d)
     mp = d / MANIFEST
     files = _read_files(d, m)
     for key in ("obs_dim", "act_dim", "num_subpolicies", "onnx_opset"):
@@ -306,6 +357,8 @@ def load(dir: Path) -> Artifact:
     n, a, k = m["obs_dim"], m["act_dim"], m["num_subpolicies"]
     for key in ("env", "source_sha256", "hcexport_version", "action_formula"):
         _expect(isinstance(m[key], str), mp, f"{key!r} is not a string")
+    _expect(_VERSION.fullmatch(m["hcexport_version"]) is not None, mp,
+            f"'hcexport_version' is {m['hcexport_version'][:40]!r}; expected a version string like {__version__!r}")
     _expect(m["action_formula"] == ACTION_FORMULA, mp,
             f"action formula is {m['action_formula']!r}; expected {ACTION_FORMULA!r}")
     _expect(isinstance(m.get("c", {}), dict), mp, f"'c' is {m.get('c')!r}; expected an object")
@@ -341,7 +394,7 @@ def load(dir: Path) -> Artifact:
         raise BadArtifact(f"{d}: {e}") from None
     _expect(m["stats"] == _stats(policy), mp,
             f"'stats' is {m['stats']!r}; the arrays give {_stats(policy)!r}")
-    return Artifact(path=d, manifest=m, policy=policy)
+    return Artifact(path=d, manifest=m, policy=policy, files={**files, MANIFEST: raw})
 
 
 # ----------------------------------------------------------------------------- comparing
@@ -351,17 +404,61 @@ def _same_bits(x: np.ndarray, y: np.ndarray) -> bool:
             and np.array_equal(x.view(np.uint32), y.view(np.uint32)))
 
 
+def _first_bit_difference(x: np.ndarray, y: np.ndarray) -> str:
+    if x.shape != y.shape:
+        return f"shape {list(y.shape)}, expected {list(x.shape)}"
+    idx = tuple(int(i) for i in np.argwhere(x.view(np.uint32) != y.view(np.uint32))[0])
+    count = int((x.view(np.uint32) != y.view(np.uint32)).sum())
+    return f"{count} of {x.size} values differ; first at {list(idx)}: {float(y[idx])!r}, expected {float(x[idx])!r}"
+
+
+def differences(reference: PiecewiseLinearPolicy, candidate: PiecewiseLinearPolicy) -> list[str]:
+    """Every way ``candidate`` differs from ``reference``, bit for bit (-0.0 differs from 0.0),
+    each naming the tensor and, where one is concerned, the sub-policy: empty if identical.
+    Provenance is informational and not compared."""
+    out: list[str] = []
+    c, d = reference.coefficients, candidate.coefficients
+    if c.shape != d.shape:
+        out.append(f"coefficients have shape {list(d.shape)}, expected {list(c.shape)}")
+    else:
+        for k in range(c.shape[0]):
+            if not _same_bits(c[k], d[k]):
+                out.append(f"coefficients of sub-policy {k} differ from the checkpoint's: "
+                           f"{_first_bit_difference(c[k], d[k])}")
+    for f in ("bias", "action_low", "action_high"):
+        x, y = getattr(reference, f), getattr(candidate, f)
+        if not _same_bits(x, y):
+            out.append(f"{f} differs from the checkpoint's: {_first_bit_difference(x, y)}")
+    if len(reference.gate) != len(candidate.gate):
+        out.append(f"gate has {len(candidate.gate)} layers, expected {len(reference.gate)}")
+    else:
+        last = len(reference.gate) - 1
+        for i, (x, y) in enumerate(zip(reference.gate, candidate.gate)):
+            for part in ("weight", "bias"):
+                xa, ya = getattr(x, part), getattr(y, part)
+                if xa.shape != ya.shape:
+                    out.append(f"gate layer {i} {part} has shape {list(ya.shape)}, expected {list(xa.shape)}")
+                elif i == last:  # row j of the last layer is the logit of sub-policy j
+                    for j in range(xa.shape[0]):
+                        if not _same_bits(xa[j], ya[j]):
+                            out.append(f"gate layer {i} {part} of sub-policy {j} (its logit) differs from the "
+                                       f"checkpoint's: {_first_bit_difference(xa[j:j + 1], ya[j:j + 1])}")
+                elif not _same_bits(xa, ya):
+                    out.append(f"gate layer {i} {part} differs from the checkpoint's: {_first_bit_difference(xa, ya)}")
+    for f in ("observation_keys", "feature_names", "action_names"):
+        a, b = tuple(getattr(reference, f)), tuple(getattr(candidate, f))
+        if a != b:
+            i = next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
+            out.append(f"{f} differ at [{i}]" + (f": {b[i][:40]!r}, expected {a[i][:40]!r}" if i < min(len(a), len(b))
+                                                 else f": {len(b)} names, expected {len(a)}"))
+    if candidate.env != reference.env:
+        out.append(f"env is {candidate.env[:60]!r}, expected {reference.env[:60]!r}")
+    if candidate.source_sha256 != reference.source_sha256:
+        out.append(f"source_sha256 is {candidate.source_sha256[:16]}..., expected {reference.source_sha256[:16]}...")
+    return out
+
+
 def policies_identical(a: PiecewiseLinearPolicy, b: PiecewiseLinearPolicy) -> bool:
     """Every field equal and every array equal bit for bit (-0.0 differs from 0.0);
     provenance is informational and not compared, as in the dataclass's own eq."""
-    texts = ("env", "source_sha256")
-    if any(getattr(a, f) != getattr(b, f) for f in texts):
-        return False
-    names = ("observation_keys", "feature_names", "action_names")
-    if any(tuple(getattr(a, f)) != tuple(getattr(b, f)) for f in names):
-        return False
-    arrays = ("action_low", "action_high", "coefficients", "bias")
-    if not all(_same_bits(getattr(a, f), getattr(b, f)) for f in arrays):
-        return False
-    return len(a.gate) == len(b.gate) and all(
-        _same_bits(x.weight, y.weight) and _same_bits(x.bias, y.bias) for x, y in zip(a.gate, b.gate))
+    return not differences(a, b)

@@ -29,6 +29,8 @@ class Policy(Protocol):
 
     def logits(self, obs: np.ndarray) -> np.ndarray: ...
 
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
 
 def as_batch(obs: np.ndarray, obs_dim: int) -> np.ndarray:
     x = np.asarray(obs, dtype=np.float32)
@@ -54,15 +56,17 @@ class NumpyPolicy:
     def logits(self, obs: np.ndarray) -> np.ndarray:
         return gate_forward(self.policy, as_batch(obs, self.policy.obs_dim)).logits
 
-    def act_subpolicy(self, k: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions float64 [N, act_dim] of sub-policy k (one k, or one per row), k [N])."""
         x = as_batch(obs, self.policy.obs_dim).astype(np.float64)
-        pre = np.einsum("ban,bn->ba", self._coef[np.asarray(k)], x) + self._bias
-        return action_from_pre(pre, self._low, self._high)
+        kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),))
+        pre = np.einsum("ban,bn->ba", self._coef[kk], x) + self._bias
+        return action_from_pre(pre, self._low, self._high), kk.copy()
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = as_batch(obs, self.policy.obs_dim)
         k = np.argmax(self.logits(x), axis=1)
-        return self.act_subpolicy(k, x), k
+        return self.act_subpolicy(k, x)[0], k
 
 
 class TorchPolicy:
@@ -95,19 +99,33 @@ class TorchPolicy:
             pre = self.actor.pre_activation(x, onehot)
             return deployed_action(pre, self._low, self._high).numpy(), onehot.argmax(-1).numpy()
 
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The trained actor's action with the gate's choice forced to sub-policy k."""
+        from hcexport.model import deployed_action
+
+        torch = self._torch
+        with torch.no_grad():
+            x = torch.from_numpy(as_batch(obs, self.obs_dim))
+            kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)).copy()
+            onehot = torch.nn.functional.one_hot(torch.from_numpy(kk), self.actor.arch.num_subpolicies)
+            pre = self.actor.pre_activation(x, onehot.to(torch.float32))
+            return deployed_action(pre, self._low, self._high).numpy(), kk
+
 
 class OnnxPolicy:
     """onnxruntime runs gate.onnx; the chosen sub-policy's coefficients give the action."""
 
     name = "onnx"
 
-    def __init__(self, gate_onnx: Path, policy: PiecewiseLinearPolicy) -> None:
+    def __init__(self, gate_onnx: bytes | Path, policy: PiecewiseLinearPolicy) -> None:
+        """``gate_onnx``: the model's bytes (as checked by hcexport.trusted), or a path (tests)."""
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1
         opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(gate_onnx), opts, providers=["CPUExecutionProvider"])
+        model = gate_onnx if isinstance(gate_onnx, bytes) else str(gate_onnx)
+        self.session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
         self.policy = policy
 
     def _run(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,10 +138,16 @@ class OnnxPolicy:
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = as_batch(obs, self.policy.obs_dim)
         _, k = self._run(x)
+        return self.act_subpolicy(k, x)[0], k.astype(np.int64)
+
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The action of sub-policy k (one k, or one per row), in float32 as deployed beside ONNX."""
+        x = as_batch(obs, self.policy.obs_dim)
+        kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),))
         p = self.policy
-        pre = np.einsum("ban,bn->ba", p.coefficients[k], x) + p.bias
+        pre = np.einsum("ban,bn->ba", p.coefficients[kk], x) + p.bias
         action = p.action_low + (np.tanh(pre) + np.float32(1.0)) / np.float32(2.0) * (p.action_high - p.action_low)
-        return action.astype(np.float32), k.astype(np.int64)
+        return action.astype(np.float32), kk.copy()
 
 
 class CBackend:
@@ -142,3 +166,6 @@ class CBackend:
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.impl.act(obs)
+
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.impl.act_subpolicy(k, obs)

@@ -103,6 +103,28 @@ def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
     return GateForward(logits=h, error_bound=err)
 
 
+def action_bound(policy: PiecewiseLinearPolicy, obs: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """float64 [N, act_dim]: how far two float32 evaluations of sub-policy k[i]'s action can
+    drift apart through the rounding of its pre-activation.
+
+    Each backend computes pre = coefficients[k] @ obs + bias, a dot product of n + 1 terms,
+    within gamma_{n+1} (|coefficients[k]| |obs| + |bias|) of the exact value, in any order and
+    with or without FMA; two of them differ by at most twice that. tanh is 1-Lipschitz and the
+    action is low + (tanh(pre) + 1) / 2 * (high - low), so the action differs by at most
+    (high - low) / 2 times the pre-activation's difference. The rounding of tanh itself and of
+    the final formula is not in this bound: the action tolerance covers it. The bound matters
+    only for large observations (for the bundled cartpole's visited states it is about 4e-6).
+    """
+    x = np.abs(np.asarray(obs, np.float32).astype(np.float64))
+    if x.ndim == 1:
+        x = x[None]
+    k = np.clip(np.asarray(k, np.int64), 0, policy.num_subpolicies - 1)
+    coef = np.abs(policy.coefficients.astype(np.float64))[k]
+    magnitude = (coef * x[:, None, :]).sum(axis=2) + np.abs(policy.bias.astype(np.float64))
+    half_range = (policy.action_high.astype(np.float64) - policy.action_low.astype(np.float64)) / 2.0
+    return 2.0 * gamma(policy.obs_dim + 1) * magnitude * half_range
+
+
 def action_from_pre(pre: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """The action formula every backend applies: low + (tanh(pre) + 1) / 2 * (high - low)."""
     return low + (np.tanh(pre) + 1.0) / 2.0 * (high - low)

@@ -18,10 +18,13 @@ with weights_only passed explicitly, which TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cann
 
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 import pickle
 import pickletools
+import re
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,8 +34,9 @@ import torch
 
 from hcexport import __version__
 from hcexport.errors import BadCheckpoint
-from hcexport.fsutil import atomic_write_bytes, sha256_file
+from hcexport.fsutil import atomic_write_bytes
 from hcexport.model import Architecture
+from hcexport.policy import bounds_problem, text_problem
 
 FORMAT = "hcexport-checkpoint/1"
 FORMAT_PREFIX = "hcexport-checkpoint/"
@@ -40,6 +44,7 @@ MAX_FILE_BYTES = 256 * 1024 * 1024
 MAX_SUBPOLICIES = 4096
 MAX_DIM = 100_000
 MAX_WIDTH = 16_384
+_VERSION = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
 TOP_KEYS = ("format", "hcexport_version", "architecture", "actor", "task", "training", "evaluation")
 TASK_KEYS = ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high")
 
@@ -138,80 +143,216 @@ def _fail(path: Path, what: str) -> BadCheckpoint:
     return BadCheckpoint(f"checkpoint {str(path)!r}: {what}")
 
 
-def _check_container(path: Path) -> str:
-    """File-level checks; returns the name of the pickle inside the zip."""
+MAX_NESTING = 64
+"""Deepest nesting of lists and dicts accepted in ``training`` and ``evaluation``."""
+
+
+def _read_bytes(path: Path) -> bytes:
+    """The file's bytes, read once: they are scanned, hashed and loaded, so nothing that
+    changes the file afterwards can slip between the checks and the load."""
     if not path.exists():
         raise _fail(path, "no such file")
+    if path.is_dir():
+        raise _fail(path, "is a folder; expected a checkpoint file (.pt)")
     if not path.is_file():
         raise _fail(path, "is not a regular file")
     size = path.stat().st_size
-    if size == 0:
-        raise _fail(path, "is empty (0 bytes)")
     if size > MAX_FILE_BYTES:
         raise _fail(path, f"is {size} bytes, over the {MAX_FILE_BYTES}-byte limit")
-    if not zipfile.is_zipfile(path):
-        with open(path, "rb") as f:
-            head = f.read(2)
-        if head[:1] == b"\x80":
+    with open(path, "rb") as f:
+        data = f.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise _fail(path, f"is over the {MAX_FILE_BYTES}-byte limit")
+    if not data:
+        raise _fail(path, "is empty (0 bytes)")
+    return data
+
+
+def _check_container(path: Path, data: bytes) -> str:
+    """Zip-level checks; returns the name of the one pickle that torch will read.
+
+    torch's zip reader (miniz) looks names up without regard to case and takes the archive
+    prefix from the first entry, so the scanned pickle must be the one entry whose name is
+    PREFIX/data.pkl in any case, no two names may fold to the same text, and no other pickle
+    may be present.
+    """
+    buf = io.BytesIO(data)
+    if not zipfile.is_zipfile(buf):
+        if data[:1] == b"\x80":
             raise _fail(path, "is a legacy (non-zip) torch file or a raw pickle; re-save it with torch.save")
         raise _fail(path, "is not a torch.save zip file (truncated or not a checkpoint)")
     try:
-        with zipfile.ZipFile(path) as z:
+        with zipfile.ZipFile(buf) as z:
             infos = z.infolist()
-    except (zipfile.BadZipFile, OSError) as e:
-        raise _fail(path, f"is a corrupt zip file ({e})") from None
-    names = [i.filename for i in infos]
-    if any(n.endswith("constants.pkl") or "/code/" in n for n in names):
-        raise _fail(path, "is a TorchScript archive, not an hcexport checkpoint")
-    total = sum(i.file_size for i in infos)
-    if total > MAX_FILE_BYTES:
-        raise _fail(path, f"unpacks to {total} bytes, over the {MAX_FILE_BYTES}-byte limit")
-    if any(i.compress_type != zipfile.ZIP_STORED for i in infos):
-        raise _fail(path, "has compressed entries (torch.save never compresses; possible zip bomb)")
-    pickles = [n for n in names if n.endswith("/data.pkl") or n == "data.pkl"]
-    if len(pickles) != 1:
-        raise _fail(path, f"holds {len(pickles)} data.pkl entries, expected 1")
+            names = [i.filename for i in infos]
+            if not names:
+                raise _fail(path, "is an empty zip file")
+            folded: dict[str, str] = {}
+            for n in names:
+                if n.casefold() in folded:
+                    raise _fail(path, f"holds entries {folded[n.casefold()]!r} and {n!r}, which the torch reader "
+                                      "cannot tell apart (names equal up to case); refused")
+                folded[n.casefold()] = n
+            if any(n.endswith("constants.pkl") or "/code/" in n for n in names):
+                raise _fail(path, "is a TorchScript archive, not an hcexport checkpoint")
+            total = sum(i.file_size for i in infos)
+            if total > MAX_FILE_BYTES:
+                raise _fail(path, f"unpacks to {total} bytes, over the {MAX_FILE_BYTES}-byte limit")
+            if any(i.compress_type != zipfile.ZIP_STORED for i in infos):
+                raise _fail(path, "has compressed entries (torch.save never compresses; possible zip bomb)")
+            prefix = names[0].split("/", 1)[0]
+            if any(not n.startswith(prefix + "/") for n in names):
+                raise _fail(path, f"holds entries outside its archive folder {prefix!r}; torch.save writes one folder")
+            pickles = [n for n in names if n.casefold().endswith(".pkl")]
+            target = f"{prefix}/data.pkl"
+            if pickles != [n for n in names if n.casefold() == target.casefold()] or len(pickles) != 1:
+                raise _fail(path, f"holds the pickle entries {pickles[:4]}; expected exactly one, {target!r}")
+            bad = z.testzip()  # every entry's CRC-32, before any of it is used
+            if bad is not None:
+                raise _fail(path, f"entry {bad!r} fails its CRC-32 check (the file is corrupt)")
+    except BadCheckpoint:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, NotImplementedError) as e:
+        raise _fail(path, f"is a corrupt zip file ({_first_line(e)})") from None
     return pickles[0]
 
 
-def _scan_pickle(path: Path, member: str) -> None:
-    """Refuse any global outside the allow-list, without executing the pickle."""
-    with zipfile.ZipFile(path) as z:
-        data = z.read(member)
-    strings: list[str] = []
+def _first_line(e: BaseException, limit: int = 200) -> str:
+    text = str(e).strip()
+    return (text.splitlines()[0] if text else type(e).__name__)[:limit]
+
+
+class _Opaque:
+    """A value the scan does not know (a computed object): never accepted as a global's name."""
+
+
+_OPAQUE = _Opaque()
+_STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "BINUNICODE8", "STRING", "BINSTRING",
+               "SHORT_BINSTRING"}
+_CODE_OPS = {"INST": "INST", "OBJ": "OBJ", "EXT1": "EXT1", "EXT2": "EXT2", "EXT4": "EXT4"}
+
+
+def _scan_pickle(path: Path, data: bytes) -> None:
+    """Refuse any global outside the allow-list, without executing the pickle.
+
+    The pickle machine's stack and memo are modelled from pickletools' opcode table, so the
+    module and name that STACK_GLOBAL consumes are the ones the unpickler would use, wherever
+    they came from (any string opcode, the memo, DUP). A name the scan cannot know (one that
+    was computed) is refused, as are the opcodes that build objects from names (INST, OBJ)
+    or from the copyreg extension registry (EXT1/2/4).
+    """
+    stack: list[object] = []
+    marks: list[list[object]] = []
+    memo: dict[int, object] = {}
+
+    def pop(n: int) -> list[object]:
+        if n > len(stack):
+            raise _fail(path, "has a malformed pickle (stack underflow); refused")
+        taken = stack[len(stack) - n:] if n else []
+        del stack[len(stack) - n:]
+        return taken
+
     try:
-        for op, arg, _ in pickletools.genops(data):
-            if op.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "BINUNICODE8"):
-                strings.append(str(arg))
-            elif op.name == "GLOBAL":
-                module, _, name = str(arg).partition(" ")
-                _check_global(path, module, name)
-            elif op.name == "STACK_GLOBAL":
-                if len(strings) < 2:
-                    raise _fail(path, "has a malformed pickle (STACK_GLOBAL without names)")
-                _check_global(path, strings[-2], strings[-1])
-            elif op.name in ("INST", "OBJ"):
-                raise _fail(path, f"pickle uses the {op.name} opcode, which can run code; refused")
+        for op, arg_, _ in pickletools.genops(data):
+            name = op.name
+            arg: Any = arg_
+            if name in _CODE_OPS:
+                raise _fail(path, f"pickle uses the {name} opcode, which can run code; refused")
+            if name in _STRING_OPS:
+                stack.append(arg if isinstance(arg, str) else bytes(arg).decode("latin-1"))
+            elif name == "MARK":
+                marks.append(stack)
+                stack = []
+            elif name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE"):
+                if not stack:
+                    raise _fail(path, "has a malformed pickle (memo write on an empty stack); refused")
+                memo[len(memo) if name == "MEMOIZE" else int(arg)] = stack[-1]
+            elif name in ("GET", "BINGET", "LONG_BINGET"):
+                if int(arg) not in memo:
+                    raise _fail(path, f"has a malformed pickle (memo entry {arg} read before it was written); refused")
+                stack.append(memo[int(arg)])
+            elif name == "DUP":
+                stack.append(pop(1)[0])
+                stack.append(stack[-1])
+            elif name == "GLOBAL":
+                module, _, attr = str(arg).partition(" ")
+                _check_global(path, module, attr)
+                stack.append(_OPAQUE)
+            elif name == "STACK_GLOBAL":
+                module_obj, attr_obj = pop(2)
+                if not (isinstance(module_obj, str) and isinstance(attr_obj, str)):
+                    raise _fail(path, "pickle builds a global from a computed name, which could run code; refused")
+                _check_global(path, module_obj, attr_obj)
+                stack.append(_OPAQUE)
+            elif pickletools.markobject in op.stack_before:
+                if not marks:
+                    raise _fail(path, f"has a malformed pickle ({name} without MARK); refused")
+                stack = marks.pop()
+                pop(op.stack_before.index(pickletools.markobject))
+                stack.extend([_OPAQUE] * len(op.stack_after))
+            else:
+                pop(len(op.stack_before))
+                stack.extend([_OPAQUE] * len(op.stack_after))
     except BadCheckpoint:
         raise
     except Exception as e:  # pickletools raises ValueError and others on garbage
-        raise _fail(path, f"has a corrupt pickle ({type(e).__name__}: {e})") from None
+        raise _fail(path, f"has a corrupt pickle ({type(e).__name__}: {_first_line(e)})") from None
 
 
 def _check_global(path: Path, module: str, name: str) -> None:
     if (module, name) not in _ALLOWED_GLOBALS:
-        raise _fail(path, f"pickle references {module}.{name}, which could run code; refused without loading")
+        raise _fail(path, f"pickle references {module[:80]}.{name[:80]}, which could run code; refused without loading")
 
 
-def _torch_load(path: Path) -> Any:
+_TORCH_REASON = re.compile(r"(Unsupported (?:global|operand|class)[^.\n]*|Trying to [^.\n]*)")
+
+
+def _torch_load(path: Path, data: bytes) -> Any:
+    """torch.load of the bytes that were scanned. torch's own text is not passed on whole: it
+    advises re-running with weights_only=False, which a tool for safe loading must never say."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # one line on stderr: the refusal, if any, is ours
+            return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise _fail(path, f"refused by the weights-only unpickler ({first})") from None
-    except Exception as e:  # truncated zips, bad storages, env-variable conflicts
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise _fail(path, f"could not be read ({type(e).__name__}: {first[:200]})") from None
+        found = _TORCH_REASON.search(str(e))
+        reason = found.group(1).strip() if found else "it holds something other than tensors and plain data"
+        raise _fail(path, f"refused by torch's weights-only unpickler ({reason[:160]})") from None
+    except RecursionError:
+        raise _fail(path, "is nested too deeply to load") from None
+    except Exception as e:  # truncated zips, bad storages
+        first = _first_line(e)
+        if "weights_only" in first:
+            first = "unreadable content"
+        raise _fail(path, f"could not be read ({type(e).__name__}: {first})") from None
+
+
+def _check_plain(path: Path, value: Any, where: str) -> None:
+    """``training`` and ``evaluation`` hold plain data only: dicts with string keys, lists,
+    tuples, strings, numbers, booleans and None, nested at most MAX_NESTING deep. Walked
+    without recursion, so a deeply nested value is refused rather than crashing a reader."""
+    todo: list[tuple[Any, int]] = [(value, 0)]
+    while todo:
+        v, depth = todo.pop()
+        if depth > MAX_NESTING:
+            raise _fail(path, f"{where} is nested more than {MAX_NESTING} deep")
+        if isinstance(v, dict):
+            for k, x in v.items():
+                if not isinstance(k, str) or text_problem(k):
+                    raise _fail(path, f"{where} has a key {_short(k)} that is not text")
+                todo.append((x, depth + 1))
+        elif isinstance(v, (list, tuple)):
+            todo.extend((x, depth + 1) for x in v)
+        elif isinstance(v, str):
+            if text_problem(v):
+                raise _fail(path, f"{where} holds a string that {text_problem(v)}")
+        elif not (v is None or isinstance(v, (bool, int, float))):
+            raise _fail(path, f"{where} holds a {type(v).__name__}; expected plain data")
+
+
+def _short(value: object, limit: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _require_keys(path: Path, d: Any, keys: tuple[str, ...], where: str) -> None:
@@ -291,6 +432,10 @@ def _str_list(path: Path, v: Any, name: str, length: int | None) -> tuple[str, .
         raise _fail(path, f"task.{name} must be a list of strings")
     if length is not None and len(v) != length:
         raise _fail(path, f"task.{name} has {len(v)} entries, expected {length}")
+    for i, text in enumerate(v):
+        problem = text_problem(text)
+        if problem:
+            raise _fail(path, f"task.{name}[{i}] {problem}")
     return tuple(v)
 
 
@@ -307,12 +452,13 @@ def _float_list(path: Path, v: Any, name: str, length: int) -> tuple[float, ...]
 
 def _check_task(path: Path, d: Any, arch: Architecture) -> TaskInfo:
     _require_keys(path, d, TASK_KEYS, "task")
-    if not isinstance(d["env"], str) or not d["env"]:
+    if not isinstance(d["env"], str) or not d["env"] or text_problem(d["env"]):
         raise _fail(path, "task.env must be a non-empty string")
     low = _float_list(path, d["action_low"], "action_low", arch.act_dim)
     high = _float_list(path, d["action_high"], "action_high", arch.act_dim)
-    if any(lo >= hi for lo, hi in zip(low, high)):
-        raise _fail(path, "task.action_low must be below task.action_high for every action")
+    problem = bounds_problem(low, high)
+    if problem:
+        raise _fail(path, f"task.{problem}")
     return TaskInfo(
         env=d["env"],
         observation_keys=_str_list(path, d["observation_keys"], "observation_keys", None),
@@ -326,9 +472,11 @@ def _check_task(path: Path, d: Any, arch: Architecture) -> TaskInfo:
 def load(path: str | Path) -> Checkpoint:
     """Read and validate a checkpoint; every problem is one BadCheckpoint line."""
     path = Path(path)
-    member = _check_container(path)
-    _scan_pickle(path, member)
-    data = _torch_load(path)
+    raw = _read_bytes(path)
+    member = _check_container(path, raw)
+    with zipfile.ZipFile(io.BytesIO(raw)) as z:
+        _scan_pickle(path, z.read(member))
+    data = _torch_load(path, raw)
     if not isinstance(data, dict):
         raise _fail(path, f"holds a {type(data).__name__}, expected an hcexport checkpoint dict")
     fmt = data.get("format")
@@ -345,15 +493,19 @@ def load(path: str | Path) -> Checkpoint:
     for name in ("training", "evaluation"):
         if not isinstance(data[name], dict):
             raise _fail(path, f"{name} must be a dict")
+        _check_plain(path, data[name], name)
+    version = data["hcexport_version"]
+    if not isinstance(version, str) or not _VERSION.fullmatch(version):
+        raise _fail(path, f"hcexport_version is {_short(version)}, expected a version string like {__version__!r}")
     return Checkpoint(
         path=path,
-        sha256=sha256_file(path),
+        sha256=hashlib.sha256(raw).hexdigest(),
         arch=arch,
         actor=actor,
         task=task,
         training=data["training"],
         evaluation=data["evaluation"],
-        hcexport_version=str(data["hcexport_version"]),
+        hcexport_version=version,
     )
 
 

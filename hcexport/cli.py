@@ -49,12 +49,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from hcexport import checkpoint
+    from hcexport import checkpoint, envs
     from hcexport.train import evaluate
+    from hcexport.verify import check_seeds
 
+    check_seeds(args.seed, args.episodes)
     ckpt = checkpoint.load(args.model)
-    actor = checkpoint.build_actor(ckpt)
     env = args.env or ckpt.task.env
+    envs.check_contract(env, ckpt.arch.obs_dim, ckpt.arch.act_dim, ckpt.task.observation_keys,
+                        what=f"checkpoint {args.model}")
+    actor = checkpoint.build_actor(ckpt)
     returns, counts = evaluate(actor, env, list(range(args.seed, args.seed + args.episodes)), ckpt.task.observation_keys)
     print(f"{env}: mean return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {len(returns)} episodes "
           f"(task seeds {args.seed}-{args.seed + args.episodes - 1}); sub-policy usage {counts.tolist()}")

@@ -34,11 +34,20 @@ class BackendStats:
     first_divergence: list[dict[str, Any] | None] = field(default_factory=list)
     first_failure: dict[str, Any] | None = None
 
-    def passed(self, action_tol: float) -> bool:
-        return (self.flips_unexplained == 0 and self.max_abs_action_diff <= action_tol
+    action_mismatches: int = 0
+    """Steps where k agrees but an action element differs by more than allowed."""
+
+    def passed(self, action_tol: float | None = None) -> bool:
+        """No unexplained flip, no action outside its tolerance, no non-finite action, and the
+        tie rule held. (``action_tol`` is accepted for older callers; fold applied it.)"""
+        return (self.flips_unexplained == 0 and self.action_mismatches == 0
                 and self.nonfinite_actions == 0 and self.argmax_mismatches == 0)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, open_loop_only: bool = False) -> dict[str, Any]:
+        """The JSON report; ``open_loop_only`` leaves out the closed-loop fields (probe sets)."""
+        if open_loop_only:
+            return {k: v for k, v in self.to_json().items()
+                    if k not in ("returns", "return_mean", "return_std", "first_divergence")}
         return {
             "steps": self.steps,
             "subpolicy_agreement": self.agree / self.steps if self.steps else 1.0,
@@ -46,6 +55,7 @@ class BackendStats:
             "flips_within_bound": self.flips_within_bound,
             "flips_unexplained": self.flips_unexplained,
             "nonfinite_actions": self.nonfinite_actions,
+            "action_mismatches": self.action_mismatches,
             "argmax_mismatches": self.argmax_mismatches,
             "max_abs_logit_diff": self.max_abs_logit_diff,
             "max_flip_bound": self.max_flip_bound,
@@ -66,8 +76,13 @@ def _first_diff(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
 
 def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray,
          k: np.ndarray, actions: np.ndarray, tol: float, where: dict[str, Any] | None = None,
-         own_logits: np.ndarray | None = None, bound_scale: float = 1.0) -> None:
+         own_logits: np.ndarray | None = None, bound_scale: float = 1.0,
+         action_bound: np.ndarray | None = None) -> None:
     """Add one batch of observations (one episode, or a data set) to ``stats``.
+
+    Where k agrees, each action element may differ by ``tol`` plus, if given, ``action_bound``
+    ([N, act_dim], hcexport.bounds.action_bound: the certified rounding of the sub-policy stage,
+    which grows with |obs|).
 
     ``own_logits`` are the backend's own logits for the same observations. Its k must be their
     first maximum: on an exact float32 tie the rounding bound admits either choice, so only
@@ -86,8 +101,12 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
     finite = np.isfinite(actions).all(axis=1)
     stats.nonfinite_actions += int((~finite).sum())
     with np.errstate(invalid="ignore"):
-        diff = np.abs(actions - ref_actions).max(axis=1)
+        elem = np.abs(actions - ref_actions)
+        diff = elem.max(axis=1)
+        allowed = tol + (np.asarray(action_bound, np.float64) if action_bound is not None else 0.0)
+        within = (elem <= allowed).all(axis=1)
     agreeing = same & finite
+    stats.action_mismatches += int((agreeing & ~within).sum())
     if agreeing.any():
         stats.max_abs_action_diff = max(stats.max_abs_action_diff, float(diff[agreeing].max()))
     tie_ok = np.ones(len(k), bool)
@@ -101,12 +120,14 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
         if rows.any():
             stats.max_abs_logit_diff = max(stats.max_abs_logit_diff,
                                            float(np.abs(own[rows].astype(np.float64) - gf.logits[rows]).max()))
-    bad = (~same & ~explained) | (same & ~(diff <= tol)) | ~finite | ~tie_ok
+    bad = (~same & ~explained) | (same & ~within) | ~finite | ~tie_ok
     if stats.first_failure is None and bad.any():
         t = int(np.argmax(bad))
         reason = ("non-finite action" if not finite[t] else
                   "k is not the first maximum of its own logits (tie rule)" if not tie_ok[t] else
-                  "unexplained sub-policy flip" if not same[t] else f"|delta action| {diff[t]:.3g} > {tol:g}")
+                  "unexplained sub-policy flip" if not same[t] else
+                  f"|delta action| {diff[t]:.3g} > {tol:g}" + (" + the sub-policy stage's rounding bound"
+                                                                if action_bound is not None else ""))
         stats.first_failure = {
             **(where or {}), "step": t, "reason": reason,
             "observation": [float(v) for v in obs[t]],

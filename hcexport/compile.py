@@ -11,12 +11,15 @@ an error at any point leaves no DIR that looks complete.
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from hcexport import artifact, cgen, checkpoint, ondevice
 from hcexport.errors import BadInput
 from hcexport.fsutil import atomic_dir
+from hcexport.onnx_export import ONNX_OPSET
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
 
 TARGETS = ("onnx", "c")
@@ -46,20 +49,38 @@ def load_source(path: str | Path) -> PiecewiseLinearPolicy:
     return from_checkpoint(checkpoint.load(path))
 
 
+def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
+                 opset: int = ONNX_OPSET) -> dict[str, bytes]:
+    """Every file of the artifact, {file name: bytes}, manifest.json included.
+
+    This one function defines what an artifact holds: compile writes its result, and
+    hcexport.trusted regenerates it to check an artifact byte for byte.
+    """
+    _check_options(target, name)
+    files = artifact.array_files(policy, opset)
+    c_info = None
+    if target == "c":
+        for file_name, text in cgen.render(policy, name).items():
+            files[file_name] = text.encode("ascii")
+        files[f"{name}_selftest.h"] = ondevice.render(policy, name).encode("ascii")
+        c_info = {"name": name, "header": f"{name}.h", "selftest": f"{name}_selftest.h"}
+    files[artifact.MANIFEST] = artifact.manifest_bytes(policy, files, opset, c_info)
+    return files
+
+
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
                    name: str = DEFAULT_NAME, force: bool = False) -> CompileResult:
     _check_options(target, name)
     out_dir = Path(out_dir)
+    files = render_files(policy, target, name)  # before the staging folder: an error leaves nothing
     with atomic_dir(out_dir, force=force) as stage:
-        artifact.write_arrays(policy, stage)
-        c_info = None
-        if target == "c":
-            cgen.write_c(policy, stage, name)
-            ondevice.write_selftest(policy, stage, name)
-            c_info = {"name": name, "header": f"{name}.h", "selftest": f"{name}_selftest.h"}
-        manifest = artifact.write_manifest(policy, stage, c=c_info)
-        files = tuple(sorted(p.name for p in stage.iterdir()))
-    return CompileResult(out_dir=out_dir, policy=policy, manifest=manifest, files=files)
+        for file_name in sorted(files, key=lambda f: f == artifact.MANIFEST):  # manifest last
+            with open(stage / file_name, "xb") as f:
+                f.write(files[file_name])
+                f.flush()
+                os.fsync(f.fileno())
+    manifest = json.loads(files[artifact.MANIFEST])
+    return CompileResult(out_dir=out_dir, policy=policy, manifest=manifest, files=tuple(sorted(files)))
 
 
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,

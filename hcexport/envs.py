@@ -140,3 +140,15 @@ def spec(name: str) -> TaskSpec:
         action_low=tuple(float(v) for v in low),
         action_high=tuple(float(v) for v in high),
     )
+
+
+def check_contract(env: str, obs_dim: int, act_dim: int, observation_keys: tuple[str, ...] | list[str],
+                   what: str = "policy") -> TaskSpec:
+    """The task must give the observations a policy reads and take the actions it gives: the
+    same sizes and the same observation keys, in order. Returns the task's spec."""
+    s = spec(env)
+    if (obs_dim, act_dim) != (s.obs_dim, s.act_dim) or tuple(observation_keys) != s.observation_keys:
+        raise BadInput(f"{what} reads {obs_dim} features from keys {list(observation_keys)[:8]} and gives "
+                       f"{act_dim} actions; task {env} has {s.obs_dim} features from keys "
+                       f"{list(s.observation_keys)} and {s.act_dim} actions")
+    return s

@@ -31,15 +31,15 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined
 from matplotlib import colormaps
 from matplotlib.colors import to_hex
 
-from hcexport import __version__, artifact, checkpoint, envs, resources
+from hcexport import __version__, checkpoint, envs, resources, trusted
 from hcexport import explain_plots as plots
-from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
+from hcexport.backends import Policy
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
-from hcexport.verify import Episode, rollout
+from hcexport.verify import Episode, check_seeds, rollout
 
-BACKENDS = ("torch", "numpy", "onnx", "c")
+BACKENDS = trusted.BACKENDS
 SATURATION = 3.0
 """|pre-activation| above which tanh is saturated (tanh(3) = 0.995: the action is at a bound)."""
 PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
@@ -52,14 +52,15 @@ class Source:
     kind: str  # "checkpoint" or "artifact"
     policy: PiecewiseLinearPolicy
     ckpt: checkpoint.Checkpoint | None = None
-    art: artifact.Artifact | None = None
+    art: trusted.Trusted | None = None
 
 
 def load_source(path: Path) -> Source:
-    """An artifact folder (hash-checked) or a checkpoint file (safely loaded)."""
+    """An artifact folder (every file regenerated from its arrays and compared, by
+    hcexport.trusted) or a checkpoint file (safely loaded)."""
     path = Path(path)
     if path.is_dir():
-        art = artifact.load(path)
+        art = trusted.open_artifact(path)
         return Source(path, "artifact", art.policy, art=art)
     ckpt = checkpoint.load(path)
     return Source(path, "checkpoint", from_checkpoint(ckpt), ckpt=ckpt)
@@ -67,12 +68,7 @@ def load_source(path: Path) -> Source:
 
 def check_env(policy: PiecewiseLinearPolicy, env: str) -> None:
     """The task must give the observations the policy reads and take the actions it gives."""
-    spec = envs.spec(env)
-    if (policy.obs_dim, policy.act_dim) != (spec.obs_dim, spec.act_dim) or \
-            tuple(policy.observation_keys) != spec.observation_keys:
-        raise BadInput(f"policy reads {policy.obs_dim} features from keys {list(policy.observation_keys)} and gives "
-                       f"{policy.act_dim} actions; task {env} has {spec.obs_dim} features from keys "
-                       f"{list(spec.observation_keys)} and {spec.act_dim} actions")
+    envs.check_contract(env, policy.obs_dim, policy.act_dim, policy.observation_keys)
 
 
 def _check_paths(source: Path, out_dir: Path, force: bool) -> None:
@@ -85,29 +81,18 @@ def _check_paths(source: Path, out_dir: Path, force: bool) -> None:
 
 def make_backend(src: Source, name: str | None, workdir: Path) -> tuple[str, Policy]:
     """The policy that drives the episodes: torch for a checkpoint; for an artifact, its C if it
-    holds C, else onnxruntime on gate.onnx. A checkpoint explained through onnx or c is
-    compiled into ``workdir`` first."""
+    holds C, else onnxruntime on gate.onnx, built from the checked bytes (hcexport.trusted).
+    A checkpoint explained through onnx or c is compiled in memory first."""
     if name is None:
-        name = "torch" if src.kind == "checkpoint" else ("c" if (src.art and src.art.manifest.get("c")) else "onnx")
+        name = "torch" if src.kind == "checkpoint" else ("c" if (src.art and src.art.c_name) else "onnx")
     if name not in BACKENDS:
         raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
-    if name == "torch":
-        if src.ckpt is None:
-            raise BadInput(f"{src.path} is an artifact: it holds no torch actor; use --backend onnx or c")
-        return name, TorchPolicy(src.ckpt)
-    if name == "numpy":
-        return name, NumpyPolicy(src.policy)
-    art = src.art
-    if art is None:
-        from hcexport.compile import compile_policy
-
-        compile_policy(src.policy, workdir / "artifact", target=name)
-        art = artifact.load(workdir / "artifact")
-    if name == "onnx":
-        return name, OnnxPolicy(art.path / artifact.GATE, art.policy)
-    if not art.manifest.get("c"):
-        raise BadInput(f"artifact {art.path} holds no C; compile it with --target c or use --backend onnx")
-    return name, CBackend(art.path, art.manifest["c"]["name"], art.policy, workdir / "cbuild")
+    if name == "torch" and src.ckpt is None:
+        raise BadInput(f"{src.path} is an artifact: it holds no torch actor; use --backend onnx or c")
+    art = src.art or trusted.from_policy(src.policy, "c")
+    if name == "c" and art.c_name is None:
+        raise BadInput(f"artifact {src.path} holds no C; compile it with --target c or use --backend onnx")
+    return name, trusted.make_backend(name, art, workdir, ckpt=src.ckpt)
 
 
 def _single(policy: Policy):
@@ -182,14 +167,25 @@ def table_rows(policy: PiecewiseLinearPolicy) -> list[tuple[int, int]]:
     return [(i, j) for i in range(policy.num_subpolicies) for j in range(policy.act_dim)]
 
 
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+"""A spreadsheet reads a cell that starts with one of these as a formula (OWASP, CSV injection)."""
+
+
+def csv_text(name: str) -> str:
+    """A name as an inert spreadsheet cell: one that would start a formula gets a leading
+    apostrophe, as OWASP advises. Only names pass through here, never numbers, so a
+    coefficient such as -0.5 is written as it is."""
+    return "'" + name if name.startswith(FORMULA_START) else name
+
+
 def coefficients_csv(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes:
     """Columns by position: subpolicy, action, one per feature (in observation order), bias,
-    step_share. One row per (sub-policy, action)."""
+    step_share. One row per (sub-policy, action). Names are made inert (``csv_text``)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n", quoting=csv.QUOTE_MINIMAL)
-    w.writerow(["subpolicy", "action", *policy.feature_names, "bias", "step_share"])
+    w.writerow(["subpolicy", "action", *(csv_text(f) for f in policy.feature_names), "bias", "step_share"])
     for i, j in table_rows(policy):
-        w.writerow([f"B{i}", policy.action_names[j], *(_exact(v) for v in policy.coefficients[i, j]),
+        w.writerow([f"B{i}", csv_text(policy.action_names[j]), *(_exact(v) for v in policy.coefficients[i, j]),
                     _exact(policy.bias[j]), repr(float(share[i]))])
     return buf.getvalue().encode("utf-8")
 
@@ -235,7 +231,7 @@ def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_s
     p, prov = src.policy, src.policy.provenance or {}
     train, ev = prov.get("training") or {}, prov.get("evaluation") or {}
     made_by = (f"checkpoint written by {prov.get('checkpoint_hcexport_version', '?')}" if src.ckpt else
-               f"artifact compiled by {src.art.manifest['hcexport_version']}" if src.art else "")
+               f"artifact compiled by {__version__}" if src.art else "")
     backend_text = {"torch": "torch (the checkpoint's actor)", "numpy": "numpy float64 reference",
                     "onnx": "onnxruntime on gate.onnx", "c": "the generated C, compiled and called through ctypes"}
     rows = [("Source", f"{src.kind} {src.path.name}"), ("Source sha256", p.source_sha256),
@@ -295,10 +291,9 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
     ``backend`` overrides the choice of make_backend; ``max_steps`` truncates each episode.
     """
     source, out_dir = Path(source), Path(out_dir)
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise BadInput(f"--episodes is {episodes!r}, expected an integer >= 1")
-    if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 2):
-        raise BadInput(f"max_steps is {max_steps!r}, expected an integer >= 2 or None")
+    check_seeds(seed, episodes)
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 2):
+        raise BadInput(f"--max-steps is {max_steps!r}, expected an integer >= 2")
     if backend is not None and backend not in BACKENDS:
         raise BadInput(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     _check_paths(source, out_dir, force)

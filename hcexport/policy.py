@@ -19,8 +19,53 @@ import numpy as np
 from hcexport.errors import BadInput
 
 
+def text_problem(text: object) -> str | None:
+    """Why ``text`` cannot be a name (feature, action, task), or None if it can.
+
+    Names are data: every output escapes them, so any printable or unprintable character is
+    kept. What is refused is text that no file can hold: a non-string, or a lone surrogate
+    (U+D800..U+DFFF on its own), which has no UTF-8 encoding.
+    """
+    if not isinstance(text, str):
+        return f"is a {type(text).__name__}, expected a string"
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as e:
+        return f"holds a lone surrogate (U+{ord(text[e.start]):04X} at character {e.start}), which is not Unicode text"
+    return None
+
+
+def bounds_problem(low: object, high: object) -> str | None:
+    """Why action bounds (low, high) cannot be deployed, or None if they can.
+
+    Every bound must be a finite float32, and high - low finite and positive in float32: the
+    deployed action is low + (tanh(pre) + 1) / 2 * (high - low), computed in float32 on the
+    device, so a bound like 1e39 (Inf in float32) or a range like [-3.4e38, 3.4e38] (whose
+    width overflows) would give Inf or NaN actions.
+    """
+    lo64 = np.asarray(low, dtype=np.float64)
+    hi64 = np.asarray(high, dtype=np.float64)
+    if lo64.ndim != 1 or lo64.shape != hi64.shape:
+        return None  # the shape checks name this
+    for name, v in (("action_low", lo64), ("action_high", hi64)):
+        for i, x in enumerate(v.tolist()):
+            if not np.isfinite(x) or abs(x) > float(np.finfo(np.float32).max):
+                return f"{name}[{i}] is {x!r}, which is not a finite float32"
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo, hi = lo64.astype(np.float32), hi64.astype(np.float32)
+        width = hi - lo
+    for i in range(len(width)):
+        if not lo[i] < hi[i]:
+            return f"action_low[{i}] ({float(lo[i])!r}) is not below action_high[{i}] ({float(hi[i])!r})"
+        if not np.isfinite(width[i]):
+            return (f"action_high[{i}] - action_low[{i}] ({float(hi[i])!r} - {float(lo[i])!r}) overflows "
+                    "float32; the deployed action needs a finite range")
+    return None
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float32, copy=True, order="C")
+    with np.errstate(over="ignore"):  # an overflow becomes Inf, which the finiteness check names
+        a = np.array(a, dtype=np.float32, copy=True, order="C")
     a.setflags(write=False)
     return a
 
@@ -69,6 +114,9 @@ class PiecewiseLinearPolicy:
     """Informational: training config, evaluation returns (not part of the policy)."""
 
     def __post_init__(self) -> None:
+        problem = bounds_problem(self.action_low, self.action_high)  # before float32 rounds 1e39 to Inf
+        if problem:
+            raise BadInput(problem)
         for name in ("action_low", "action_high", "coefficients", "bias"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
         object.__setattr__(self, "gate", tuple(self.gate))
@@ -83,6 +131,12 @@ class PiecewiseLinearPolicy:
                 raise BadInput(f"{name} has shape {getattr(self, name).shape}, expected ({size},)")
         if len(self.feature_names) != n or len(self.action_names) != a:
             raise BadInput("feature or action names do not match the dimensions")
+        for what, texts in (("env", [self.env]), ("observation_keys", self.observation_keys),
+                            ("feature_names", self.feature_names), ("action_names", self.action_names)):
+            for i, text in enumerate(texts):
+                problem = text_problem(text)
+                if problem:
+                    raise BadInput(f"{what}[{i}] {problem}" if what != "env" else f"env {problem}")
         arrays = [self.coefficients, self.bias, self.action_low, self.action_high]
         arrays += [layer.weight for layer in self.gate] + [layer.bias for layer in self.gate]
         if not all(np.isfinite(x).all() for x in arrays):

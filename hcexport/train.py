@@ -203,8 +203,19 @@ def _validate(cfg: TrainConfig) -> None:
         raise BadInput(f"--steps is {cfg.steps}, expected >= 1")
     if any(w < 1 for w in cfg.gate_hidden + cfg.logstd_hidden + cfg.critic_hidden):
         raise BadInput("every hidden width must be >= 1")
-    if cfg.temperature <= 0:
-        raise BadInput(f"--temperature is {cfg.temperature}, expected > 0")
+    if not cfg.temperature > 0 or not np.isfinite(cfg.temperature):
+        raise BadInput(f"--temperature is {cfg.temperature}, expected a finite number > 0")
+    if not 0 <= cfg.seed <= 2**32 - 1:
+        raise BadInput(f"--seed is {cfg.seed}, expected 0 .. {2**32 - 1}")
+    for name in ("batch_size", "eval_every", "eval_episodes", "threads"):
+        if getattr(cfg, name) < 1:
+            raise BadInput(f"--{name.replace('_', '-')} is {getattr(cfg, name)}, expected >= 1")
+    for name in ("lr", "lambda_assig", "gate_weight_decay"):
+        v = getattr(cfg, name)
+        if not np.isfinite(v) or v < 0 or (name == "lr" and v == 0):
+            raise BadInput(f"--{name.replace('_', '-')} is {v}, expected a finite number {'> 0' if name == 'lr' else '>= 0'}")
+    if cfg.seed_steps < 0:
+        raise BadInput(f"--seed-steps is {cfg.seed_steps}, expected >= 0")
 
 
 def train(cfg: TrainConfig, out: Path, command: str = "", show_progress: bool = True) -> dict[str, Any]:

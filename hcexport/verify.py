@@ -8,8 +8,22 @@ hcexport.bounds (computed from the checkpoint, the source of truth, never from t
 Closed loop: each backend drives its own episode from the same task seed; we record its
 returns and the first step at which its sub-policy sequence departs from torch's.
 
-Verdict: pass iff no unexplained flip, max |delta action| <= action_tol wherever k agrees,
-and no backend produced a non-finite action.
+Before any episode, the artifact is checked as data (hcexport.trusted): every file must be
+byte-identical to what this hcexport generates from its arrays, and every array must equal the
+checkpoint's bit for bit (hcexport.artifact.differences). Nothing of the artifact folder is
+compiled or loaded: the C is built from the checked bytes in a private folder, ONNX is loaded
+from memory, and the self-test header runs in a subprocess.
+
+Beyond the episodes, every backend is compared on probe observations (hcexport.probe:
+random, on sub-policy boundaries, and found by search for sub-policies that none of those
+chose), and every sub-policy is forced through act_subpolicy, so a fault in a sub-policy that
+no episode visits is still caught.
+
+Verdict: pass iff the artifact is what hcexport generates from the checkpoint's tensors, the
+self-test passes, and on the episodes and the probes: no unexplained flip, |delta action| <=
+action_tol plus the certified rounding of the sub-policy stage (hcexport.bounds.action_bound,
+which grows with |obs|) wherever k agrees, k the first maximum of the backend's own logits (the tie
+rule), and no non-finite action.
 """
 
 from __future__ import annotations
@@ -22,17 +36,27 @@ from typing import Any
 
 import numpy as np
 
-from hcexport import artifact, checkpoint, envs
-from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
-from hcexport.bounds import gate_forward
+from hcexport import artifact, checkpoint, envs, trusted
+from hcexport.backends import Policy, TorchPolicy
+from hcexport.bounds import action_bound, gate_forward
 from hcexport.compare import BackendStats, fold
-from hcexport.compile import compile_policy
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
+from hcexport.probe import Probes, probes
 from hcexport.resources import examples_dir
 
 BUNDLED = {"cartpole_swingup": "cartpole_swingup_hc8.pt", "walker_walk": "walker_walk_hc8.pt"}
-BACKENDS = ("torch", "numpy", "onnx", "c")
+BACKENDS = trusted.BACKENDS
+MAX_SEED = 2**32 - 1
+"""dm_control seeds numpy's RandomState, which takes 0 .. 2**32 - 1; episode e uses seed + e."""
+
+
+def check_seeds(seed: object, episodes: object, flag: str = "--seed") -> None:
+    """Task seeds seed .. seed + episodes - 1 must all be valid dm_control seeds."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise BadInput(f"--episodes is {episodes!r}, expected an integer >= 1")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed + episodes - 1 > MAX_SEED:
+        raise BadInput(f"{flag} is {seed!r}; task seeds {flag} .. {flag} + episodes - 1 must lie in 0 .. {MAX_SEED}")
 
 
 @dataclass
@@ -81,37 +105,22 @@ def _check_model_matches(ckpt: checkpoint.Checkpoint, env: str) -> None:
                        f" {list(spec.observation_keys)}")
 
 
-def _open_artifact(opts: VerifyOptions, ckpt: checkpoint.Checkpoint, reference: PiecewiseLinearPolicy,
-                   workdir: Path) -> artifact.Artifact:
-    if opts.artifact is None:
-        out = workdir / "artifact"
-        compile_policy(reference, out, target="c")
-        return artifact.load(out)
-    art = artifact.load(Path(opts.artifact))
-    if art.manifest.get("source_sha256") != ckpt.sha256:
-        raise VerificationFailed(
-            f"{Path(opts.artifact) / 'manifest.json'}: source_sha256 {str(art.manifest.get('source_sha256'))[:12]}..."
-            f" does not match model {ckpt.path.name} ({ckpt.sha256[:12]}...)")
+def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: PiecewiseLinearPolicy) -> trusted.Trusted:
+    """The artifact to check, trusted only after it regenerates byte for byte (hcexport.trusted)
+    and its tensors equal the checkpoint's bit for bit; without ``path``, the reference
+    compiled in memory."""
+    if path is None:
+        return trusted.from_policy(reference, "c")
+    art = trusted.open_artifact(Path(path))
+    diffs = artifact.differences(reference, art.policy)
+    if diffs:
+        more = f" ({len(diffs) - 1} more difference{'s' * (len(diffs) > 2)})" if len(diffs) > 1 else ""
+        raise VerificationFailed(f"{Path(path)} is not the policy of {ckpt.path.name}: {diffs[0]}{more}")
     return art
 
 
-def _backends(names: tuple[str, ...], art: artifact.Artifact, workdir: Path) -> dict[str, Policy]:
-    out: dict[str, Policy] = {}
-    for name in names:
-        if name == "torch":
-            continue
-        if name == "numpy":
-            out[name] = NumpyPolicy(art.policy)
-        elif name == "onnx":
-            out[name] = OnnxPolicy(art.path / "gate.onnx", art.policy)
-        elif name == "c":
-            c = art.manifest.get("c")
-            if not c:
-                raise BadInput(f"artifact {art.path} has no C target; compile it with --target c")
-            out[name] = CBackend(art.path, c["name"], art.policy, workdir / "cbuild")
-        else:
-            raise BadInput(f"unknown backend {name!r}; expected some of {', '.join(BACKENDS)}")
-    return out
+def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path) -> dict[str, Policy]:
+    return {name: trusted.make_backend(name, art, workdir) for name in names if name != "torch"}
 
 
 def rollout(env_name: str, seed: int, act: Callable[[np.ndarray], tuple[np.ndarray, int]],
@@ -161,17 +170,43 @@ def first_divergence(ref: Episode, other: Episode, reference: PiecewiseLinearPol
             "first_step_observations_differ_by_1e-6": int(apart[0]) if len(apart) else None}
 
 
-def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Run the episodes and return the JSON report (``passed`` is the verdict)."""
-    if opts.episodes < 1:
-        raise BadInput(f"--episodes is {opts.episodes}, expected >= 1")
+def check_options(opts: VerifyOptions) -> None:
+    check_seeds(opts.seed, opts.episodes)
     unknown = [b for b in opts.backends if b not in BACKENDS]
     if unknown:
         raise BadInput(f"unknown backend {unknown[0]!r}; expected some of {', '.join(BACKENDS)}")
     if not [b for b in opts.backends if b != "torch"]:
         raise BadInput("nothing to compare: torch is the reference; give at least one of numpy, onnx, c in --backends")
-    if not opts.action_tol >= 0 or not opts.bound_scale >= 0:
-        raise BadInput("--action-tol and --bound-scale must be >= 0")
+    if not 0 <= opts.action_tol < np.inf or not 0 <= opts.bound_scale < np.inf:
+        raise BadInput("--action-tol and --bound-scale must be finite and >= 0")
+    if opts.max_steps is not None and (isinstance(opts.max_steps, bool) or not isinstance(opts.max_steps, int)
+                                       or opts.max_steps < 1):
+        raise BadInput(f"--max-steps is {opts.max_steps!r}, expected an integer >= 1")
+
+
+def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, reference: PiecewiseLinearPolicy,
+           torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions) -> None:
+    """Compare ``backend`` with torch on every probe set, then with each sub-policy forced."""
+    for set_name, x in pr.sets.items():
+        if not len(x):
+            continue
+        ref_actions, ref_k = torch_policy.act(x)
+        actions, k = backend.act(x)
+        fold(stats, gate_forward(reference, x), x, ref_k, ref_actions, k, actions, opts.action_tol,
+             {"probe_set": set_name}, own_logits=backend.logits(x), bound_scale=opts.bound_scale,
+             action_bound=action_bound(reference, x, ref_k))
+    x = pr.forced
+    gf = gate_forward(reference, x)
+    for j in range(reference.num_subpolicies):
+        ref_actions, ref_k = torch_policy.act_subpolicy(j, x)
+        actions, k = backend.act_subpolicy(j, x)
+        fold(forced, gf, x, ref_k, ref_actions, k, actions, opts.action_tol, {"forced_subpolicy": j},
+             action_bound=action_bound(reference, x, ref_k))
+
+
+def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run the checks and the episodes and return the JSON report (``passed`` is the verdict)."""
+    check_options(opts)
     envs.resolve(opts.env)
     model = Path(opts.model) if opts.model else default_model(opts.env)
     ckpt = checkpoint.load(model)
@@ -180,8 +215,9 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
     torch_policy = TorchPolicy(ckpt)
     keys = ckpt.task.observation_keys
     with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp:
-        art = _open_artifact(opts, ckpt, reference, Path(tmp))
+        art = open_artifact(opts.artifact, ckpt, reference)
         others = _backends(tuple(opts.backends), art, Path(tmp))
+        selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
         stats = {name: BackendStats() for name in others}
         ref_returns: list[float] = []
         episodes: dict[str, list[Episode]] = {"torch": []}
@@ -194,7 +230,8 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             for name, backend in others.items():
                 actions, k = backend.act(ref.obs)  # one batched call per episode
                 fold(stats[name], gf, ref.obs, ref.k, ref.actions, k, actions, opts.action_tol, {"episode": e},
-                     own_logits=backend.logits(ref.obs), bound_scale=opts.bound_scale)
+                     own_logits=backend.logits(ref.obs), bound_scale=opts.bound_scale,
+                     action_bound=action_bound(reference, ref.obs, ref.k))
                 own = rollout(opts.env, seed, _single(backend), keys, opts.max_steps)
                 episodes.setdefault(name, []).append(own)
                 stats[name].returns.append(own.ret)
@@ -202,13 +239,34 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
                 stats[name].first_divergence.append(first_divergence(ref, own, reference))
             if progress:
                 progress(e + 1, opts.episodes)
-    passed = all(s.passed(opts.action_tol) for s in stats.values())
+        visited_obs = np.concatenate([ep.obs for ep in episodes["torch"]])
+        pr = probes(reference, visited_obs, seed=opts.seed)
+        probe_stats = {name: BackendStats() for name in others}
+        forced_stats = {name: BackendStats() for name in others}
+        for name, backend in others.items():
+            _probe(probe_stats[name], forced_stats[name], pr, reference, torch_policy, backend, opts)
+    visited = sorted({int(k) for ep in episodes["torch"] for k in ep.k})
+    chosen = sorted(set(visited).union(*pr.chosen.values()))
+    backends = {}
+    for name, s in stats.items():
+        ok = s.passed(opts.action_tol) and probe_stats[name].passed(opts.action_tol) \
+            and forced_stats[name].passed(opts.action_tol)
+        backends[name] = {"passed": ok, **s.to_json(), "probe": probe_stats[name].to_json(open_loop_only=True),
+                          "forced": forced_stats[name].to_json(open_loop_only=True)}
+    selftest_ok = selftest is None or selftest["failed"] == 0
     report = {
-        "passed": passed,
+        "passed": all(b["passed"] for b in backends.values()) and selftest_ok,
         "env": opts.env,
         "model": str(model),
         "model_sha256": ckpt.sha256,
         "artifact": str(opts.artifact) if opts.artifact else None,
+        "artifact_check": {
+            "files": sorted(art.files),
+            "regenerated_identical": True,
+            "tensors_equal_checkpoint": True,
+            "compiled_in_memory": opts.artifact is None,
+        },
+        "selftest": selftest,
         "episodes": opts.episodes,
         "num_subpolicies": reference.num_subpolicies,
         "seeds": list(range(opts.seed, opts.seed + opts.episodes)),
@@ -216,20 +274,41 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         "action_tol": opts.action_tol,
         "bound_scale": opts.bound_scale,
         "reference_returns": ref_returns,
-        "subpolicies_visited": sorted({int(k) for ep in episodes["torch"] for k in ep.k}),
-        "backends": {name: {"passed": s.passed(opts.action_tol), **s.to_json()} for name, s in stats.items()},
+        "subpolicies_visited": visited,
+        "coverage": {
+            "num_subpolicies": reference.num_subpolicies,
+            "visited_in_episodes": visited,
+            "chosen_on_probes": sorted(set().union(*pr.chosen.values())),
+            "chosen": chosen,
+            "forced": list(range(reference.num_subpolicies)),
+            "exercised": reference.num_subpolicies,
+            "probes": pr.to_json(),
+        },
+        "backends": backends,
     }
     report["_episodes"] = episodes  # for plots; removed before JSON
     return report
 
 
+def _where(f: dict[str, Any]) -> str:
+    if "episode" in f:
+        return f"episode {f['episode']} step {f['step']}"
+    if "probe_set" in f:
+        return f"{f['probe_set']} probe observation {f['step']}"
+    return f"sub-policy {f['forced_subpolicy']} forced (act_subpolicy), observation {f['step']}"
+
+
 def failure_summary(report: dict[str, Any]) -> str:
     """One line naming the first failing backend, episode, step and values."""
+    st = report.get("selftest")
+    if st and st["failed"]:
+        return (f"{st['header']} failed {st['failed']} of {st['vectors']} vectors (first: vector "
+                f"{st['first_failure']})")
     for name, b in report["backends"].items():
-        f = b["first_failure"]
+        f = b["first_failure"] or b["probe"]["first_failure"] or b["forced"]["first_failure"]
         if f:
             d = f["first_differing_action"]
-            return (f"{name} failed at episode {f['episode']} step {f['step']}: {f['reason']}; sub-policy "
+            return (f"{name} failed at {_where(f)}: {f['reason']}; sub-policy "
                     f"torch {f['reference_subpolicy']} vs {name} {f['backend_subpolicy']} (margin {f['margin']:.3g}, "
                     f"bound {f['bound']:.3g}); action[{d['index']}] torch {d['reference']:.9g} vs {name} {d['backend']:.9g};"
                     f" observation {np.array2string(np.array(f['observation']), precision=6, max_line_width=10**6)}")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hcexport import __version__
 from hcexport.fsutil import atomic_write_bytes
 from hcexport.verify import VerifyOptions, failure_summary, run
 
@@ -34,6 +35,35 @@ def _table(report: dict[str, Any]):
     return t
 
 
+def _checks(report: dict[str, Any]) -> list[str]:
+    """The lines under the table: the artifact, the self-test, the probes and the coverage."""
+    b = report["backends"]
+    ac = report["artifact_check"]
+    lines = [("artifact: compiled in memory from the checkpoint" if ac["compiled_in_memory"] else
+              f"artifact: its {len(ac['files'])} files are what hcexport {__version__} generates from its arrays, "
+              "byte for byte, and every tensor equals the checkpoint's bit for bit")]
+    st = report["selftest"]
+    if st:
+        lines.append(f"self-test {st['header']} ({st['compiler']} {' '.join(st['flags'])}, run in a subprocess): "
+                     f"{st['failed']} of {st['vectors']} vectors failed")
+    cov = report["coverage"]
+    counts = cov["probes"]["counts"]
+    lines.append(f"probe observations: {counts['random']} random, {counts['boundary']} on sub-policy boundaries, "
+                 f"{counts['searched']} found by search")
+    lines += [f"  {k}: {100 * v['probe']['subpolicy_agreement']:.3f}% same sub-policy, {v['probe']['flips_within_bound']}"
+              f" flips in bound, {v['probe']['flips_unexplained']} unexplained, max |delta action| "
+              f"{v['probe']['max_abs_action_diff']:.2e}; forced sub-policies: max |delta action| "
+              f"{v['forced']['max_abs_action_diff']:.2e}" for k, v in b.items()]
+    d = cov["num_subpolicies"]
+    lines.append(f"sub-policies exercised: {cov['exercised']} of {d} (chosen by the gate: "
+                 f"{len(cov['visited_in_episodes'])} in the episodes, {len(cov['chosen'])} with the probes; all {d} "
+                 f"forced through act_subpolicy on {cov['probes']['forced_observations']} observations)")
+    lines.append("gate rounding actually met: max |logit - float64 logit| "
+                 + ", ".join(f"{v['max_abs_logit_diff']:.1e} ({k})" for k, v in b.items())
+                 + f"; certified flip bound up to {max(v['max_flip_bound'] for v in b.values()):.1e}")
+    return lines
+
+
 def _mean_std(xs: list[float]) -> str:
     import numpy as np
 
@@ -57,10 +87,8 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
         for p in write_plots({**report, "_episodes": episodes}, plots_dir, names):
             console.print(f"wrote {p}")
     console.print(_table(report))
-    b = report["backends"]
-    console.print("gate rounding actually met: max |logit - float64 logit| "
-                  + ", ".join(f"{v['max_abs_logit_diff']:.1e} ({k})" for k, v in b.items())
-                  + f"; certified flip bound up to {max(v['max_flip_bound'] for v in b.values()):.1e}")
+    for line in _checks(report):
+        console.print(line, highlight=False, soft_wrap=True)
     summary = failure_summary(report)
     if json_path:
         report["summary"] = summary

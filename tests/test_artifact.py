@@ -127,7 +127,8 @@ def test_other_formats_refused(tmp_path, fmt):
     else:
         m["format"] = fmt
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(BadArtifact, match="manifest.json: .*expected format 'hcexport-artifact/1'"
+    # Not an hcexport manifest at all: bad input (exit 2), not a broken artifact.
+    with pytest.raises(BadInput, match="manifest.json: .*expected format 'hcexport-artifact/1'"
                        if fmt is None else f"format is '{fmt}'; .* reads 'hcexport-artifact/1'"):
         artifact.load(d)
 
@@ -140,13 +141,13 @@ def test_bad_folder_and_manifest(tmp_path):
         artifact.load(tmp_path / "f")
     d = build(tmp_path)
     (d / "manifest.json").write_text("{not json")
-    with pytest.raises(BadArtifact, match="manifest.json: is not valid JSON"):
+    with pytest.raises(BadInput, match="manifest.json: is not valid JSON"):
         artifact.load(d)
     (d / "manifest.json").write_text("[1]")
-    with pytest.raises(BadArtifact, match="manifest.json: holds a JSON list; expected an object"):
+    with pytest.raises(BadInput, match="manifest.json: holds a JSON list; expected an hcexport manifest"):
         artifact.load(d)
     (d / "manifest.json").unlink()
-    with pytest.raises(BadArtifact, match="manifest.json: missing"):
+    with pytest.raises(BadInput, match="is not an hcexport artifact .no manifest.json."):
         artifact.load(d)
 
 

@@ -114,7 +114,7 @@ BAD_SCHEMAS = [
     ("nan", mutate(["actor", "gate.2.weight"], lambda t: t.index_fill(0, torch.tensor([0]), float("nan"))), "non-finite"),
     ("inf", mutate(["actor", "bias"], lambda t: torch.full_like(t, float("inf"))), "non-finite"),
     ("names_length", mutate(["task", "feature_names"], ["a", "b"]), "feature_names has 2 entries, expected 5"),
-    ("bounds", mutate(["task", "action_low"], [2.0]), "action_low must be below"),
+    ("bounds", mutate(["task", "action_low"], [2.0]), "is not below action_high"),
     ("not_a_dict", lambda d: [1, 2, 3], "holds a list"),
     ("missing_actor_key", mutate(["actor", "coef_map.bias"], delete=True), "missing key actor.coef_map.bias"),
 ]
@@ -168,7 +168,7 @@ def test_bad_files(tmp_path, good, capsys):
 
 
 def test_a_folder_is_not_a_checkpoint(tmp_path):
-    with pytest.raises(BadCheckpoint, match="not a regular file"):
+    with pytest.raises(BadCheckpoint, match="is a folder; expected a checkpoint file"):
         checkpoint.load(tmp_path)
 
 

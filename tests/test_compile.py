@@ -101,7 +101,7 @@ def test_an_error_midway_leaves_no_output(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(cgen, "write_c", boom)
+    monkeypatch.setattr(cgen, "render", boom)
     with pytest.raises(OSError):
         compile_file(model, tmp_path / "out")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]

@@ -76,32 +76,115 @@ def first_subpolicy(model):
 
 FAULTS = {
     # swap the sub-policy in use with another one: a swap of two unvisited ones is invisible
-    # to any episode, which is why compile's agreement tests also use random observations
-    "swapped_subpolicies": lambda a, k: faults.swap_subpolicies(a, k, (k + 1) % 8),
-    "perturbed_weight": lambda a, k: faults.perturb_coefficient(a, 1e-3),
-    "dropped_bias": lambda a, k: faults.drop_bias(a),
+    # to any episode, which is why verify also probes and forces every sub-policy
+    "swapped_subpolicies": (lambda a, k: faults.swap_subpolicies(a, k, (k + 1) % 8), "coefficients of sub-policy"),
+    "perturbed_weight": (lambda a, k: faults.perturb_coefficient(a, 1e-3), "coefficients of sub-policy 0"),
+    "dropped_bias": (lambda a, k: faults.drop_bias(a), "bias differs from the checkpoint's"),
 }
 
 
 @pytest.mark.parametrize("fault", FAULTS)
-def test_planted_faults_in_the_arrays_fail_with_the_step_and_values(tmp_path, model, art, fault):
-    FAULTS[fault](art, first_subpolicy(model))
-    rc, r = run_verify(model, art, tmp_path, "--backends", "onnx")
+def test_planted_faults_in_the_arrays_are_named_against_the_checkpoint(tmp_path, model, art, fault, capsys):
+    """Arrays edited consistently (hashes rewritten, C regenerated to match): the artifact is
+    self-consistent, so only the bit-for-bit comparison with the checkpoint can catch it."""
+    from hcexport import artifact
+    from hcexport.compile import compile_policy
+
+    edit, message = FAULTS[fault]
+    edit(art, first_subpolicy(model))
+    consistent = tmp_path / "consistent"
+    compile_policy(artifact.load(art).policy, consistent)  # NAME.h etc. now match the edited arrays
+    rc, r = run_verify(model, consistent, tmp_path, "--backends", "onnx")
+    err = capsys.readouterr().err
+    assert rc == 1 and r is None
+    assert message in err and "is not the policy of" in err and len(err.strip().splitlines()) == 1
+
+
+def planted(monkeypatch, model, edit):
+    """Make verify run a faulty policy as if its artifact had passed the artifact checks, so
+    that only the behavioural comparison (episodes, probes, forced sub-policies) stands
+    between the fault and a PASS."""
+    import dataclasses
+
+    from hcexport import checkpoint, trusted, verify
+    from hcexport.policy import from_checkpoint
+
+    good = from_checkpoint(checkpoint.load(model))
+    bad = dataclasses.replace(good, **edit(good))
+    monkeypatch.setattr(verify, "open_artifact", lambda path, ckpt, reference: trusted.from_policy(bad))
+
+
+@pytest.mark.parametrize("backend", ["onnx", "c"])
+def test_a_fault_in_a_visited_subpolicy_fails_with_the_step_and_values(tmp_path, model, monkeypatch, backend):
+    k = first_subpolicy(model)
+
+    def edit(p):
+        c = p.coefficients.copy()
+        c[k] = -c[k]
+        return {"coefficients": c}
+
+    planted(monkeypatch, model, edit)
+    rc, r = run_verify(model, None, tmp_path, "--backends", backend)
     assert rc == 1 and not r["passed"]
-    f = r["backends"]["onnx"]["first_failure"]
+    f = r["backends"][backend]["first_failure"]
     assert f["episode"] == 0 and f["step"] >= 0 and len(f["observation"]) == 5
     d = f["first_differing_action"]
     assert d["reference"] != d["backend"]
     assert "episode 0 step" in r["summary"]
 
 
-def test_altered_c_literals_fail(tmp_path, model, art, capsys):
+@pytest.mark.parametrize("backend", ["onnx", "c"])
+def test_a_fault_in_a_subpolicy_no_episode_visits_is_caught(tmp_path, model, monkeypatch, backend):
+    """Sub-policy j is never chosen in the episodes: only the probes and the forced
+    sub-policies can see its coefficients negated."""
+    rc, r = run_verify(model, None, tmp_path, "--backends", backend)
+    assert rc == 0
+    unvisited = [j for j in range(8) if j not in r["subpolicies_visited"]]
+    assert unvisited, "the test needs a sub-policy that the episodes do not visit"
+    j = unvisited[0]
+
+    def edit(p):
+        c = p.coefficients.copy()
+        c[j] = -c[j]
+        return {"coefficients": c}
+
+    planted(monkeypatch, model, edit)
+    rc, r = run_verify(model, None, tmp_path, "--backends", backend)
+    assert rc == 1 and not r["passed"]
+    b = r["backends"][backend]
+    assert b["first_failure"] is None  # the episodes saw nothing
+    assert b["forced"]["first_failure"]["forced_subpolicy"] == j
+    assert b["probe"]["first_failure"] is not None  # the probes choose j somewhere
+    assert r["coverage"]["exercised"] == 8 and j in r["coverage"]["chosen_on_probes"]
+
+
+def test_a_gate_fault_for_an_unvisited_subpolicy_is_caught_by_the_probes(tmp_path, model, monkeypatch):
+    """The logit row of an unvisited sub-policy raised: its region grows, but no episode state
+    falls in it; the probe observations see flips far outside the rounding bound."""
+    rc, r = run_verify(model, None, tmp_path, "--backends", "onnx")
+    j = [j for j in range(8) if j not in r["subpolicies_visited"]][0]
+
+    def edit(p):
+        from hcexport.policy import DenseLayer
+
+        last = p.gate[-1]
+        b = last.bias.copy()
+        b[j] += 0.5
+        return {"gate": (*p.gate[:-1], DenseLayer(last.weight, b))}
+
+    planted(monkeypatch, model, edit)
+    rc, r = run_verify(model, None, tmp_path, "--backends", "onnx")
+    b = r["backends"]["onnx"]
+    assert rc == 1 and b["probe"]["flips_unexplained"] > 0
+    assert b["probe"]["first_failure"]["backend_subpolicy"] == j
+
+
+def test_altered_c_literals_are_refused_before_anything_is_built(tmp_path, model, art, capsys):
     faults.alter_c_coefficient_literal(art)
     rc, r = run_verify(model, art, tmp_path)
-    assert rc == 1
-    assert r["backends"]["onnx"]["first_failure"] is None  # the arrays were not touched
-    assert r["backends"]["c"]["first_failure"]["step"] == 0
-    assert "c failed at episode 0 step 0" in capsys.readouterr().out.replace("\n", " ")
+    assert rc == 1 and r is None
+    err = capsys.readouterr().err
+    assert "hc_policy.h: differs from what hcexport" in err and len(err.strip().splitlines()) == 1
 
 
 def test_a_tampered_file_without_rehash_is_named(tmp_path, model, art, capsys):
@@ -117,7 +200,55 @@ def test_artifact_of_another_model_is_refused(tmp_path, model, art, capsys):
     rc, _ = run_verify(other, art, tmp_path)
     assert rc == 1
     err = capsys.readouterr().err
-    assert "manifest.json" in err and "source_sha256" in err
+    assert "is not the policy of other.pt" in err and "coefficients of sub-policy 0 differ" in err
+
+
+def test_a_consistent_artifact_from_another_checkpoint_with_rewritten_provenance_is_refused(tmp_path, model,
+                                                                                             capsys):
+    """D2: another checkpoint's artifact whose source_sha256 and provenance were rewritten to
+    claim ``model``: every file regenerates and every hash matches, but the tensors differ."""
+    import dataclasses
+
+    from hcexport import artifact, checkpoint
+    from hcexport.compile import compile_policy
+    from hcexport.policy import from_checkpoint
+
+    other = from_checkpoint(checkpoint.load(random_checkpoint(tmp_path / "o.pt", obs_dim=5, act_dim=1, seed=12)))
+    claim = checkpoint.load(model)
+    forged = dataclasses.replace(other, source_sha256=claim.sha256, provenance=from_checkpoint(claim).provenance)
+    compile_policy(forged, tmp_path / "forged")
+    assert artifact.load(tmp_path / "forged").policy.source_sha256 == claim.sha256
+    rc, _ = run_verify(model, tmp_path / "forged", tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 1 and "is not the policy of" in err and "coefficients of sub-policy 0 differ" in err
+
+
+def test_the_selftest_runs_in_a_subprocess_and_is_reported(tmp_path, model, art):
+    rc, r = run_verify(model, art, tmp_path)
+    assert rc == 0
+    st = r["selftest"]
+    assert st["vectors"] == 32 and st["failed"] == 0 and st["header"] == "hc_policy_selftest.h"
+    assert r["artifact_check"]["regenerated_identical"] and not r["artifact_check"]["compiled_in_memory"]
+
+
+def test_a_failing_selftest_fails_verify(tmp_path, model, art, monkeypatch):
+    """Plant a self-test header whose expected actions are wrong (as if the header had been
+    generated from other arrays): verify builds and runs it, and fails."""
+    from hcexport import ondevice
+
+    real = ondevice.vectors
+
+    def wrong(policy, *a, **k):
+        obs, ks, actions, ratio = real(policy, *a, **k)
+        actions = actions.copy()
+        actions[:5] += 0.5
+        return obs, ks, actions, ratio
+
+    monkeypatch.setattr(ondevice, "vectors", wrong)  # compile and the regeneration both use it
+    compile_file(model, tmp_path / "wrong", target="c")
+    rc, r = run_verify(model, tmp_path / "wrong", tmp_path)
+    assert rc == 1 and r["selftest"]["failed"] == 5 and r["selftest"]["first_failure"] == 0
+    assert "hc_policy_selftest.h failed 5 of 32 vectors" in r["summary"]
 
 
 def test_mismatched_model_and_task(tmp_path, capsys):

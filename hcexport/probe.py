@@ -1,0 +1,161 @@
+"""Observations that make every sub-policy act, for verify's open-loop check.
+
+Episodes visit only the regions a good controller reaches: the bundled cartpole's gate
+chooses 5 of its 8 sub-policies there, so a fault in the other 3 would never show. Beside the
+episodes' observations, verify feeds every backend these probe sets:
+
+    random     uniform in a box around the visited range (its width again on each side, and
+               at least [-4, 4]), and normal with scale 2 around 0, where a trained gate
+               draws its boundaries
+    boundary   pairs of random observations with different float64 choices, bisected 40
+               times onto the boundary between their sub-policies: near-exact ties, where
+               float32 backends may legitimately differ within the certified bound
+    searched   for each sub-policy that no observation so far chose, a projected
+               subgradient ascent of its logit margin from random starts in the box; each
+               point found, and the boundary between it and where it started, are added
+
+A sub-policy that no search reaches may be dead (``hcexport prove`` will say for certain). Its
+coefficients are still compared: verify also forces every sub-policy through
+``act_subpolicy`` on a sample of the random observations.
+
+Everything is seeded, so a verify run is reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hcexport.bounds import gate_forward
+from hcexport.policy import PiecewiseLinearPolicy
+
+RANDOM = 4000
+BOUNDARY = 1000
+BISECTIONS = 40
+SEARCH_STARTS = 64
+SEARCH_STEPS = 150
+FORCED = 256
+"""Observations on which every sub-policy is forced through act_subpolicy."""
+
+
+@dataclass
+class Probes:
+    sets: dict[str, np.ndarray]
+    """{"random", "boundary", "searched"}: float32 [N, obs_dim] each."""
+    box_low: np.ndarray
+    box_high: np.ndarray
+    chosen: dict[str, list[int]] = field(default_factory=dict)
+    """Per set, the sub-policies the float64 reference chooses on it."""
+    unreached: list[int] = field(default_factory=list)
+    """Sub-policies no probe observation chose (the search found no region)."""
+
+    @property
+    def forced(self) -> np.ndarray:
+        return self.sets["random"][:FORCED]
+
+    def to_json(self) -> dict:
+        return {"counts": {k: int(len(v)) for k, v in self.sets.items()},
+                "box_low": [float(v) for v in self.box_low], "box_high": [float(v) for v in self.box_high],
+                "chosen": self.chosen, "unreached": self.unreached, "forced_observations": int(len(self.forced))}
+
+
+def bisect(policy: PiecewiseLinearPolicy, a: np.ndarray, b: np.ndarray, iterations: int = BISECTIONS) -> np.ndarray:
+    """Points on the segments a[i] -> b[i] where the float64 choice changes (a and b must choose
+    differently): bisected ``iterations`` times, keeping the end that chooses a's sub-policy."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ka = gate_forward(policy, a).reference_k
+    lo, hi = np.zeros(len(a)), np.ones(len(a))
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        same = gate_forward(policy, a + mid[:, None] * (b - a)).reference_k == ka
+        lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+    return (a + lo[:, None] * (b - a)).astype(np.float32)
+
+
+def boundary_pairs(policy: PiecewiseLinearPolicy, x: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Up to ``n`` boundary points bisected between random pairs of ``x`` that choose differently."""
+    if policy.num_subpolicies < 2 or len(x) < 2:
+        return np.zeros((0, policy.obs_dim), np.float32)
+    k = gate_forward(policy, x).reference_k
+    i, j = rng.integers(0, len(x), (2, 8 * n))
+    keep = k[i] != k[j]
+    i, j = i[keep][:n], j[keep][:n]
+    return bisect(policy, x[i], x[j])
+
+
+def margin_gradient(policy: PiecewiseLinearPolicy, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(margin, d margin / d x) of sub-policy k at float64 points x, where margin = z_k - max of the
+    other logits. The gate is piecewise linear, so the gradient is exact inside each region."""
+    h = np.asarray(x, np.float64)
+    masks = []
+    for layer in policy.gate[:-1]:
+        a = h @ layer.weight.T.astype(np.float64) + layer.bias.astype(np.float64)
+        masks.append(a > 0)
+        h = np.maximum(a, 0.0)
+    last = policy.gate[-1]
+    w = last.weight.astype(np.float64)
+    z = h @ w.T + last.bias.astype(np.float64)
+    others = z.copy()
+    others[:, k] = -np.inf
+    j = np.argmax(others, axis=1)
+    rows = np.arange(len(z))
+    margin = z[:, k] - z[rows, j]
+    v = w[k][None, :] - w[j]
+    for layer, mask in zip(reversed(policy.gate[:-1]), reversed(masks)):
+        v = (v * mask) @ layer.weight.astype(np.float64)
+    return margin, v
+
+
+def search(policy: PiecewiseLinearPolicy, k: int, low: np.ndarray, high: np.ndarray,
+           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(points where the reference chooses k, the starts they came from): projected subgradient
+    ascent of k's margin, normalised steps shrinking from a tenth of the box."""
+    width = high - low
+    start = low + rng.random((SEARCH_STARTS, policy.obs_dim)) * width
+    x = start.copy()
+    found = np.zeros(len(x), bool)
+    for t in range(SEARCH_STEPS):
+        margin, g = margin_gradient(policy, x, k)
+        found |= (margin > 0) & (gate_forward(policy, x).reference_k == k)
+        if found.all():
+            break
+        g = g * width  # step in box-relative units
+        norm = np.linalg.norm(g, axis=1, keepdims=True)
+        step = 0.1 * (1.0 - t / SEARCH_STEPS) * width * g / np.maximum(norm, 1e-300)
+        x = np.where(found[:, None], x, np.clip(x + step, low, high))
+    x32 = x.astype(np.float32)
+    ok = found & (gate_forward(policy, x32).reference_k == k)
+    return x32[ok], start[ok].astype(np.float32)
+
+
+def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0) -> Probes:
+    """The probe sets for ``policy`` around the observations ``visited`` in the episodes."""
+    rng = np.random.default_rng(seed)
+    n = policy.obs_dim
+    visited = np.asarray(visited, np.float64).reshape(-1, n)
+    vmin = visited.min(axis=0) if len(visited) else np.zeros(n)
+    vmax = visited.max(axis=0) if len(visited) else np.zeros(n)
+    w = vmax - vmin
+    low, high = np.minimum(vmin - w, -4.0), np.maximum(vmax + w, 4.0)
+    half = RANDOM // 2
+    random = np.concatenate([low + rng.random((half, n)) * (high - low),
+                             rng.standard_normal((RANDOM - half, n)) * 2.0]).astype(np.float32)
+    boundary = boundary_pairs(policy, random.astype(np.float64), BOUNDARY, rng)
+    seen = set(gate_forward(policy, random).reference_k.tolist()) | set(gate_forward(policy, boundary).reference_k.tolist())
+    found: list[np.ndarray] = []
+    for k in range(policy.num_subpolicies):
+        if k in seen:
+            continue
+        pts, starts = search(policy, k, low, high, rng)
+        if len(pts):
+            pts, starts = pts[:16], starts[:16]
+            differ = gate_forward(policy, starts).reference_k != k
+            found += [pts, bisect(policy, pts[differ], starts[differ])]
+    searched = np.concatenate(found) if found else np.zeros((0, n), np.float32)
+    sets = {"random": random, "boundary": boundary, "searched": searched}
+    chosen = {name: sorted({int(v) for v in gate_forward(policy, x).reference_k}) if len(x) else []
+              for name, x in sets.items()}
+    reached = set().union(*chosen.values())
+    return Probes(sets, low.astype(np.float32), high.astype(np.float32), chosen,
+                  [k for k in range(policy.num_subpolicies) if k not in reached])

@@ -1,0 +1,167 @@
+"""Trust nothing in an artifact: what verify and explain run is regenerated from its arrays.
+
+    ARTIFACT/ --artifact.load--> arrays + manifest (hashes, formats, dimensions checked)
+              --compile.render_files(arrays)--> the bytes this hcexport writes for them
+              == the artifact's bytes, file by file?   no: BadArtifact naming the file (exit 1)
+              --> Trusted: the checked bytes, in memory
+
+Nothing in the artifact folder is compiled, loaded or re-read after that comparison:
+
+* The C (NAME.h, NAME_selftest.h, hc_runtime.h) is written from the checked bytes into a
+  private temporary folder (mode 0700) and built there. An appended constructor function, a
+  removed NaN guard or an ``#include "/etc/passwd"`` is a byte difference, refused before any
+  compiler runs.
+* gate.onnx is given to onnxruntime from memory.
+* The self-test header is built into an executable and run in a subprocess, never loaded into
+  this process (``run_selftest``).
+
+What this proves is that the artifact is exactly what this hcexport writes for its arrays.
+Whether the arrays are the trained policy is the other half: hcexport.verify compares them
+with the checkpoint bit for bit (hcexport.artifact.differences).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from hcexport import __version__, artifact, cgen
+from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
+from hcexport.cbuild import compiler_command, run_compiler
+from hcexport.compile import DEFAULT_NAME, render_files
+from hcexport.errors import BadArtifact, BadInput, CompileError
+from hcexport.policy import PiecewiseLinearPolicy
+
+BACKENDS = ("torch", "numpy", "onnx", "c")
+SELFTEST_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
+SELFTEST_TIMEOUT_S = 60
+
+
+@dataclass(frozen=True)
+class Trusted:
+    """An artifact's files, each equal to what this hcexport generates from ``policy``."""
+
+    policy: PiecewiseLinearPolicy
+    files: dict[str, bytes]
+    c_name: str | None
+    """The C prefix (NAME), or None for an artifact compiled with --target onnx."""
+    source: Path | None
+    """The artifact folder it was read from; None when generated in this process."""
+
+
+def from_policy(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME) -> Trusted:
+    """The artifact of ``policy`` generated in memory (what verify runs without --artifact)."""
+    return Trusted(policy, render_files(policy, target, name), name if target == "c" else None, None)
+
+
+def _c_name(art: artifact.Artifact) -> str | None:
+    c = art.manifest.get("c")
+    if c is None:
+        return None
+    mp = art.path / artifact.MANIFEST
+    name = c.get("name") if isinstance(c, dict) else None
+    try:
+        cgen.check_name(name)  # type: ignore[arg-type]
+    except BadInput:
+        raise BadArtifact(f"{mp}: 'c.name' is {str(name)[:40]!r}, which hcexport never writes") from None
+    assert isinstance(name, str)
+    return name
+
+
+def _where(expected: bytes, got: bytes) -> str:
+    """Where two files first differ, by line for text (the differing text is never shown:
+    it is the artifact's, and could be anything)."""
+    n = next((i for i, (a, b) in enumerate(zip(expected, got)) if a != b), min(len(expected), len(got)))
+    line = expected[:n].count(b"\n") + 1
+    return f"line {line}, byte {n}"
+
+
+def open_artifact(path: str | Path) -> Trusted:
+    """Load ``path`` (hash and format checks), regenerate every file from its arrays and
+    compare byte for byte. Any difference is a tampered artifact (BadArtifact, exit 1); an
+    artifact of another hcexport version is refused with what to do (BadInput, exit 2)."""
+    art = artifact.load(Path(path))
+    version = art.manifest["hcexport_version"]
+    if version != __version__:
+        raise BadInput(f"{art.path}: was written by hcexport {version}; this is hcexport {__version__}, which "
+                       "checks an artifact by regenerating it and so reads only its own; recompile it with "
+                       f"`hcexport compile {art.path} -o NEW` or check it with hcexport {version}")
+    name = _c_name(art)
+    try:
+        expected = render_files(art.policy, "c" if name else "onnx", name or DEFAULT_NAME,
+                                opset=art.manifest["onnx_opset"])
+    except BadInput as e:
+        raise BadArtifact(f"{art.path}: its arrays cannot be compiled again ({e})") from None
+    got = art.files
+    if set(expected) != set(got):
+        missing, extra = sorted(set(expected) - set(got)), sorted(set(got) - set(expected))
+        raise BadArtifact(f"{art.path}: holds files {sorted(got)}; hcexport writes {sorted(expected)} for it "
+                          f"(missing {missing}, unexpected {extra})")
+    # The C first (the most telling), the manifest last (it hashes the others).
+    for file_name in sorted(expected, key=lambda f: (f == artifact.MANIFEST, not f.endswith(".h"), f)):
+        if expected[file_name] != got[file_name]:
+            raise BadArtifact(f"{art.path / file_name}: differs from what hcexport {__version__} generates from "
+                              f"the artifact's arrays (first at {_where(expected[file_name], got[file_name])}); "
+                              "the artifact was changed after compile; nothing of it was built or loaded")
+    return Trusted(art.policy, dict(got), name, art.path)
+
+
+def write_c(trusted: Trusted, workdir: Path) -> Path:
+    """Write the checked C files into a new private folder under ``workdir``; return it."""
+    if trusted.c_name is None:
+        where = trusted.source or "the policy"
+        raise BadInput(f"artifact {where} holds no C; compile it with --target c")
+    c_dir = Path(tempfile.mkdtemp(prefix="c-", dir=workdir))  # mode 0700
+    for file_name, data in trusted.files.items():
+        if file_name.endswith(".h"):
+            with open(c_dir / file_name, "xb") as f:
+                f.write(data)
+    return c_dir
+
+
+def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Policy:
+    """The one backend factory: torch (needs the checkpoint ``ckpt``), the numpy float64
+    reference, onnxruntime on the checked gate.onnx bytes, or the checked C built in a
+    private folder under ``workdir``."""
+    if name == "torch":
+        if ckpt is None:
+            raise BadInput(f"{trusted.source}: an artifact holds no torch actor; use --backend onnx or c")
+        return TorchPolicy(ckpt)
+    if name == "numpy":
+        return NumpyPolicy(trusted.policy)
+    if name == "onnx":
+        return OnnxPolicy(trusted.files[artifact.GATE], trusted.policy)
+    if name == "c":
+        c_dir = write_c(trusted, Path(workdir))
+        p = trusted.policy
+        assert trusted.c_name is not None
+        return CBackend(c_dir, trusted.c_name, p, c_dir / "build")
+    raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
+
+
+def run_selftest(trusted: Trusted, workdir: Path, compiler: str | None = None) -> dict:
+    """Build NAME_selftest.h (from the checked bytes) into an executable and run it in a
+    subprocess. Returns {"header", "compiler", "flags", "vectors", "failed", "first_failure"}."""
+    c_dir = write_c(trusted, Path(workdir))
+    name = trusted.c_name
+    assert name is not None
+    main = c_dir / f"{name}_selftest_main.c"
+    main.write_text(cgen.render_template("selftest_main.c.j2", name=name, NAME=name.upper()), encoding="ascii")
+    exe = c_dir / f"{name}_selftest"
+    cmd = compiler_command(compiler)
+    run_compiler([*cmd, *SELFTEST_FLAGS, "-I", str(c_dir), str(main), "-o", str(exe), "-lm"])
+    try:
+        proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S,
+                              check=False, env={"PATH": os.environ.get("PATH", "")})
+    except subprocess.TimeoutExpired:
+        raise CompileError(f"the self-test of {name}_selftest.h ran over {SELFTEST_TIMEOUT_S} s") from None
+    words = proc.stdout.split()
+    if len(words) != 4 or words[0] != "hcexport-selftest" or proc.returncode not in (0, 1):
+        raise CompileError(f"the self-test of {name}_selftest.h crashed or printed no result "
+                           f"(exit {proc.returncode})")
+    count, failed, first = (int(w) for w in words[1:])
+    return {"header": f"{name}_selftest.h", "compiler": " ".join(cmd), "flags": list(SELFTEST_FLAGS),
+            "vectors": count, "failed": failed, "first_failure": first if failed else None}
