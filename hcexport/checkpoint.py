@@ -301,7 +301,8 @@ def _scan_pickle(path: Path, data: bytes) -> None:
 
 def _check_global(path: Path, module: str, name: str) -> None:
     if (module, name) not in _ALLOWED_GLOBALS:
-        raise _fail(path, f"pickle references {module[:80]}.{name[:80]}, which could run code; refused without loading")
+        raise _fail(path, f"pickle references {module[:80]}.{name[:80]}, which is not a tensor or plain data and could run "
+                          "code; refused without loading")
 
 
 _TORCH_REASON = re.compile(r"(Unsupported (?:global|operand|class)[^.\n]*|Trying to [^.\n]*)")

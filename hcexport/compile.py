@@ -16,14 +16,13 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from hcexport import artifact, cgen, checkpoint, ondevice
-from hcexport.errors import BadInput
+from hcexport import artifact, checkpoint, trusted
 from hcexport.fsutil import atomic_dir
-from hcexport.onnx_export import ONNX_OPSET
+from hcexport.generate import DEFAULT_NAME, TARGETS, check_options, render_files
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
 
-TARGETS = ("onnx", "c")
-DEFAULT_NAME = "hc_policy"
+__all__ = ["DEFAULT_NAME", "TARGETS", "CompileResult", "compile_file", "compile_policy", "load_source", "render_files"]
+
 
 
 @dataclass(frozen=True)
@@ -34,43 +33,22 @@ class CompileResult:
     files: tuple[str, ...]
 
 
-def _check_options(target: str, name: str) -> None:
-    if target not in TARGETS:
-        raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
-    if target == "c":
-        cgen.check_name(name)
-
-
 def load_source(path: str | Path) -> PiecewiseLinearPolicy:
-    """A checkpoint file or an artifact folder, read into the frozen policy description."""
+    """A checkpoint file or an artifact folder, read into the frozen policy description.
+
+    An artifact written by this hcexport must regenerate byte for byte (hcexport.trusted), so a
+    tampered one is refused as a source too; one written by another version is read from its
+    hash-checked arrays, which is how an old artifact is upgraded.
+    """
     path = Path(path)
     if path.is_dir():
-        return artifact.load(path).policy
+        return trusted.open_artifact(path, other_versions=True).policy
     return from_checkpoint(checkpoint.load(path))
-
-
-def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
-                 opset: int = ONNX_OPSET) -> dict[str, bytes]:
-    """Every file of the artifact, {file name: bytes}, manifest.json included.
-
-    This one function defines what an artifact holds: compile writes its result, and
-    hcexport.trusted regenerates it to check an artifact byte for byte.
-    """
-    _check_options(target, name)
-    files = artifact.array_files(policy, opset)
-    c_info = None
-    if target == "c":
-        for file_name, text in cgen.render(policy, name).items():
-            files[file_name] = text.encode("ascii")
-        files[f"{name}_selftest.h"] = ondevice.render(policy, name).encode("ascii")
-        c_info = {"name": name, "header": f"{name}.h", "selftest": f"{name}_selftest.h"}
-    files[artifact.MANIFEST] = artifact.manifest_bytes(policy, files, opset, c_info)
-    return files
 
 
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
                    name: str = DEFAULT_NAME, force: bool = False) -> CompileResult:
-    _check_options(target, name)
+    check_options(target, name)
     out_dir = Path(out_dir)
     files = render_files(policy, target, name)  # before the staging folder: an error leaves nothing
     with atomic_dir(out_dir, force=force) as stage:
@@ -85,5 +63,5 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
 
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False) -> CompileResult:
-    _check_options(target, name)
+    check_options(target, name)
     return compile_policy(load_source(source), out_dir, target=target, name=name, force=force)

@@ -182,7 +182,9 @@ def coefficients_csv(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes
     """Columns by position: subpolicy, action, one per feature (in observation order), bias,
     step_share. One row per (sub-policy, action). Names are made inert (``csv_text``)."""
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n", quoting=csv.QUOTE_MINIMAL)
+    # CRLF (RFC 4180): the writer then quotes any name holding a CR or LF, which would otherwise
+    # split its row
+    w = csv.writer(buf, lineterminator="\r\n", quoting=csv.QUOTE_MINIMAL)
     w.writerow(["subpolicy", "action", *(csv_text(f) for f in policy.feature_names), "bias", "step_share"])
     for i, j in table_rows(policy):
         w.writerow([f"B{i}", csv_text(policy.action_names[j]), *(_exact(v) for v in policy.coefficients[i, j]),

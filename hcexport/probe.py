@@ -110,7 +110,8 @@ def margin_gradient(policy: PiecewiseLinearPolicy, x: np.ndarray, k: int) -> tup
 def search(policy: PiecewiseLinearPolicy, k: int, low: np.ndarray, high: np.ndarray,
            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(points where the reference chooses k, the starts they came from): projected subgradient
-    ascent of k's margin, normalised steps shrinking from a tenth of the box."""
+    ascent of k's margin, normalised steps shrinking from a tenth of the box; a random step
+    where the gradient vanishes (the margin is flat there)."""
     width = high - low
     start = low + rng.random((SEARCH_STARTS, policy.obs_dim)) * width
     x = start.copy()
@@ -122,6 +123,9 @@ def search(policy: PiecewiseLinearPolicy, k: int, low: np.ndarray, high: np.ndar
             break
         g = g * width  # step in box-relative units
         norm = np.linalg.norm(g, axis=1, keepdims=True)
+        flat = norm[:, 0] < 1e-12  # every ReLU that matters is off here: wander instead
+        g[flat] = rng.standard_normal((int(flat.sum()), policy.obs_dim)) * width
+        norm[flat] = np.linalg.norm(g[flat], axis=1, keepdims=True)
         step = 0.1 * (1.0 - t / SEARCH_STEPS) * width * g / np.maximum(norm, 1e-300)
         x = np.where(found[:, None], x, np.clip(x + step, low, high))
     x32 = x.astype(np.float32)

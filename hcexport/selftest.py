@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hcexport import artifact, cgen
+from hcexport import cgen, trusted
 from hcexport.cbuild import CPolicy
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
@@ -33,19 +33,17 @@ def host_results(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: np
                  build_dir: Path, name: str = "hc_policy") -> tuple[np.ndarray, np.ndarray, PiecewiseLinearPolicy]:
     """(actions float32 [N, act_dim], k int64 [N], policy) from the host build of the header.
 
-    An artifact directory is built as it is (its own hc_policy.h); a policy is first
-    generated into build_dir/c.
+    An artifact directory is checked by hcexport.trusted (every file regenerated from its
+    arrays) and built from the checked bytes; a policy is first generated into build_dir/c.
     """
     if isinstance(policy_or_artifact, PiecewiseLinearPolicy):
         policy = policy_or_artifact
         c = CPolicy.for_policy(policy, build_dir, name=name)
-    else:
-        art = artifact.load(Path(policy_or_artifact))
-        policy = art.policy
-        name = (art.manifest.get("c") or {}).get("name", name)
-        c = CPolicy.build(art.path, name, policy.obs_dim, policy.act_dim, policy.num_subpolicies, build_dir)
-    actions, k = c.act(obs)
-    return actions, k, policy
+        actions, k = c.act(obs)
+        return actions, k, policy
+    art = trusted.open_artifact(Path(policy_or_artifact))
+    actions, k = trusted.make_backend("c", art, Path(build_dir)).act(obs)
+    return actions, k, art.policy
 
 
 def action_tolerance(policy: PiecewiseLinearPolicy, tanh_ulps: int = 2) -> np.ndarray:

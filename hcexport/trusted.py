@@ -31,8 +31,8 @@ from pathlib import Path
 from hcexport import __version__, artifact, cgen
 from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
 from hcexport.cbuild import compiler_command, run_compiler
-from hcexport.compile import DEFAULT_NAME, render_files
 from hcexport.errors import BadArtifact, BadInput, CompileError
+from hcexport.generate import DEFAULT_NAME, render_files
 from hcexport.policy import PiecewiseLinearPolicy
 
 BACKENDS = ("torch", "numpy", "onnx", "c")
@@ -79,12 +79,19 @@ def _where(expected: bytes, got: bytes) -> str:
     return f"line {line}, byte {n}"
 
 
-def open_artifact(path: str | Path) -> Trusted:
+def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
     """Load ``path`` (hash and format checks), regenerate every file from its arrays and
     compare byte for byte. Any difference is a tampered artifact (BadArtifact, exit 1); an
-    artifact of another hcexport version is refused with what to do (BadInput, exit 2)."""
+    artifact of another hcexport version is refused with what to do (BadInput, exit 2).
+
+    ``other_versions`` (for ``compile ARTIFACT``, which only reads the arrays) accepts an older
+    artifact on its hash checks alone; its files are then not regenerated, and its C must
+    never be built: the result has no C.
+    """
     art = artifact.load(Path(path))
     version = art.manifest["hcexport_version"]
+    if version != __version__ and other_versions:
+        return Trusted(art.policy, {}, None, art.path)
     if version != __version__:
         raise BadInput(f"{art.path}: was written by hcexport {version}; this is hcexport {__version__}, which "
                        "checks an artifact by regenerating it and so reads only its own; recompile it with "

@@ -56,7 +56,8 @@ def check_seeds(seed: object, episodes: object, flag: str = "--seed") -> None:
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise BadInput(f"--episodes is {episodes!r}, expected an integer >= 1")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed + episodes - 1 > MAX_SEED:
-        raise BadInput(f"{flag} is {seed!r}; task seeds {flag} .. {flag} + episodes - 1 must lie in 0 .. {MAX_SEED}")
+        raise BadInput(f"{flag} is {seed!r}; the task seeds ({flag} to {flag} + --episodes - 1) must lie in "
+                       f"0 .. {MAX_SEED}")
 
 
 @dataclass

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from hcexport import __version__
+from hcexport.errors import BadInput
 from hcexport.fsutil import atomic_write_bytes
 from hcexport.verify import VerifyOptions, failure_summary, run
 
@@ -70,10 +71,24 @@ def _mean_std(xs: list[float]) -> str:
     return f"{np.mean(xs):.1f} ± {np.std(xs):.1f}" if xs else "-"
 
 
+def check_outputs(json_path: Path | None, plots_dir: Path | None) -> None:
+    """Refuse unusable output paths before the run, not after it."""
+    if json_path is not None:
+        json_path = Path(json_path)
+        if json_path.is_dir():
+            raise BadInput(f"--json {str(json_path)!r} is a folder; expected a file name")
+        parent = json_path.parent if str(json_path.parent) else Path(".")
+        if not parent.is_dir():
+            raise BadInput(f"--json: output folder {str(parent)!r} does not exist")
+    if plots_dir is not None and Path(plots_dir).exists() and not Path(plots_dir).is_dir():
+        raise BadInput(f"--plots {str(plots_dir)!r} exists and is not a folder")
+
+
 def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | None, show_progress: bool) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
+    check_outputs(json_path, plots_dir)
     console = Console(width=None if sys.stdout.isatty() else 132)
     with Progress(console=console, disable=not (show_progress and console.is_terminal), transient=True) as progress:
         task = progress.add_task(f"verify {opts.env}", total=opts.episodes)

@@ -185,3 +185,67 @@ def test_save_is_atomic(tmp_path, good, monkeypatch):
         checkpoint.save(good, ckpt.actor, ckpt.arch, ckpt.task, ckpt.training, ckpt.evaluation)
     assert good.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["good.pt"]
+
+
+# -- the scan's own mutants: with the allow-list disabled, torch's weights-only unpickler must
+# still refuse every code-carrying payload, in one line, without advising weights_only=False.
+
+def _payloads():
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent / "hostile"))
+    import payloads
+
+    return payloads
+
+
+@pytest.mark.parametrize("name", ["reduce_protocol2", "reduce_protocol4", "memo_decoy", "short_binstring",
+                                  "dup_names", "torch_internal"])
+def test_with_the_scan_disabled_torch_still_refuses_in_one_line(tmp_path, good, monkeypatch, capfd, name):
+    payloads = _payloads()
+    canary = tmp_path / "CANARY"
+    bad = payloads.with_pickle(good, tmp_path / "bad.pt", payloads.PICKLES[name](canary))
+    monkeypatch.setattr(checkpoint, "_scan_pickle", lambda path, data: None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["evaluate", str(bad)]) == 2
+    err = capfd.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "weights-only unpickler" in err
+    assert "weights_only=False" not in err and "Traceback" not in err and not caught
+    assert not canary.exists()
+
+
+@pytest.mark.parametrize("name", ["memo_decoy", "short_binstring", "dup_names"])
+def test_the_scan_models_the_stack_and_memo(tmp_path, name):
+    """The three bypasses of the audit's D3 each feed STACK_GLOBAL names that a scanner which
+    takes the last two strings it saw would read as collections.OrderedDict."""
+    payloads = _payloads()
+    data = payloads.PICKLES[name](tmp_path / "CANARY")
+    with pytest.raises(BadCheckpoint, match=r"posix\.system"):
+        checkpoint._scan_pickle(tmp_path / "x.pt", data)
+
+
+def test_the_scan_accepts_what_torch_save_writes(good):
+    """The same scan must pass every real checkpoint (both bundled ones and a fresh one)."""
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent / "examples"
+    for path in (good, root / "cartpole_swingup_hc8.pt", root / "walker_walk_hc8.pt"):
+        with zipfile.ZipFile(path) as z:
+            checkpoint._scan_pickle(path, z.read("archive/data.pkl"))
+        raw_bytes = path.read_bytes()
+        assert checkpoint._check_container(path, raw_bytes) == "archive/data.pkl"
+        assert checkpoint.load(path).sha256 == __import__("hashlib").sha256(raw_bytes).hexdigest()
+
+
+def test_the_file_is_read_once(good, monkeypatch):
+    """Scan, hash and load use the same bytes: the file is opened exactly once."""
+    import builtins
+
+    opened = []
+    real_open = builtins.open
+
+    def counting_open(file, *a, **k):
+        if str(file) == str(good):
+            opened.append(file)
+        return real_open(file, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", counting_open)
+    checkpoint.load(good)
+    assert len(opened) == 1

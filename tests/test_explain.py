@@ -59,11 +59,11 @@ def _rows(out: Path) -> list[list[str]]:
 
 def _check_csv(out: Path, policy, share=None) -> None:
     rows = _rows(out)
-    assert rows[0] == ["subpolicy", "action", *policy.feature_names, "bias", "step_share"]
+    assert rows[0] == ["subpolicy", "action", *map(explain.csv_text, policy.feature_names), "bias", "step_share"]
     d, a, n = policy.coefficients.shape
     assert len(rows) == 1 + d * a
     for row in rows[1:]:
-        i, j = int(row[0][1:]), policy.action_names.index(row[1])
+        i, j = int(row[0][1:]), [explain.csv_text(x) for x in policy.action_names].index(row[1])
         got = np.array([float(v) for v in row[2:2 + n]], np.float64)
         # parsed as float64 the values are exactly the float32 ones; parsed as float32, too
         assert np.array_equal(got, policy.coefficients[i, j].astype(np.float64))
@@ -193,6 +193,25 @@ def test_hostile_names_are_escaped_and_kept_exact(tmp_path):
     assert "<script" not in (out / "coefficients.md").read_text("utf-8")
     for name in PICTURES:
         _check_png(out / name)
+
+
+FORMULAS = ["=cmd|' /C calc'!A0", "@SUM(1)", "+1+1", "-2+3", "\tx=1"]
+
+
+def test_names_that_start_a_spreadsheet_formula_are_made_inert(tmp_path):
+    """D9: a cell that begins with = + - @ TAB or CR is read as a formula; such names get a
+    leading apostrophe (OWASP), while every number, negative ones included, is written as is."""
+    model = random_checkpoint(tmp_path / "m.pt", gate_hidden=(16,), seed=5, feature_names=FORMULAS,
+                              action_names=["\rpush"])
+    explain.run(model, tmp_path / "out", episodes=1, max_steps=20)
+    rows = _rows(tmp_path / "out")
+    assert rows[0][2:7] == ["'" + f for f in FORMULAS] and rows[1][1] == "'\rpush"
+    cells = [c for row in rows[1:] for c in row[2:]]
+    assert any(c.startswith("-") for c in cells)  # negative coefficients stay numbers
+    assert all(not c.startswith(explain.FORMULA_START) or float(c) == float(c) for c in cells)
+    _check_csv(tmp_path / "out", _policy(model))
+    # a name that merely contains such a character is left alone
+    assert explain.csv_text("a=b") == "a=b" and explain.csv_text("pole angle") == "pole angle"
 
 
 def test_six_actions_walker(tmp_path):

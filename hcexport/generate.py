@@ -1,0 +1,41 @@
+"""What an artifact holds, generated in memory from the frozen policy description.
+
+    PiecewiseLinearPolicy --render_files--> {gate.onnx, coefficients.npy, bias.npy,
+                                             NAME.h, hc_runtime.h, NAME_selftest.h   (--target c)
+                                             manifest.json}                          (last: hashes of all)
+
+This one function defines the artifact: ``hcexport compile`` writes its result, and
+hcexport.trusted regenerates it to check an artifact byte for byte.
+"""
+
+from __future__ import annotations
+
+from hcexport import artifact, cgen, ondevice
+from hcexport.errors import BadInput
+from hcexport.onnx_export import ONNX_OPSET
+from hcexport.policy import PiecewiseLinearPolicy
+
+TARGETS = ("onnx", "c")
+DEFAULT_NAME = "hc_policy"
+
+
+def check_options(target: str, name: str) -> None:
+    if target not in TARGETS:
+        raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+    if target == "c":
+        cgen.check_name(name)
+
+
+def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
+                 opset: int = ONNX_OPSET) -> dict[str, bytes]:
+    """Every file of the artifact, {file name: bytes}, manifest.json included."""
+    check_options(target, name)
+    files = artifact.array_files(policy, opset)
+    c_info = None
+    if target == "c":
+        for file_name, text in cgen.render(policy, name).items():
+            files[file_name] = text.encode("ascii")
+        files[f"{name}_selftest.h"] = ondevice.render(policy, name).encode("ascii")
+        c_info = {"name": name, "header": f"{name}.h", "selftest": f"{name}_selftest.h"}
+    files[artifact.MANIFEST] = artifact.manifest_bytes(policy, files, opset, c_info)
+    return files

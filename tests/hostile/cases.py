@@ -1,0 +1,548 @@
+"""The hostile-input corpus: checkpoints, artifacts, names, flags and operations.
+
+Each case builds its inputs in a fresh folder and gives the command line to run. The harness
+(test_hostile_corpus.py) asserts for every one: the documented exit code (2 for bad input, 1
+for a failed verification or a tampered artifact), exactly one line on stderr that says what
+was wrong (no traceback, no warning), that nothing ran (the canary file does not exist), and
+that nothing half-written is left (no output folder, report or staging folder).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import payloads
+
+import faults
+
+ENV = "cartpole_swingup"
+
+
+@dataclass
+class Env:
+    """One case's folder, with fresh copies of the good inputs on demand."""
+
+    tmp: Path
+    good_ckpt: Path
+    good_art: Path
+
+    @property
+    def canary(self) -> Path:
+        return self.tmp / "CANARY"
+
+    @property
+    def out(self) -> Path:
+        return self.tmp / "out"
+
+    @property
+    def report(self) -> Path:
+        return self.tmp / "report.json"
+
+    def ckpt(self) -> Path:
+        p = self.tmp / "model.pt"
+        shutil.copyfile(self.good_ckpt, p)
+        return p
+
+    def art(self) -> Path:
+        p = self.tmp / "art"
+        shutil.copytree(self.good_art, p)
+        return p
+
+
+@dataclass(frozen=True)
+class Case:
+    id: str
+    build: Callable[[Env], list[str]]
+    """Creates the inputs in env.tmp; returns argv."""
+    rc: int
+    says: str
+    """A regular expression the stderr line must match: it names what was wrong."""
+    keeps: tuple[str, ...] = ()
+    """Files (relative to the case folder) that existed before and must be unchanged."""
+
+
+# ----------------------------------------------------------------------------- commands
+
+def compile_argv(e: Env, src: Path) -> list[str]:
+    return ["compile", str(src), "-o", str(e.out)]
+
+
+def evaluate_argv(e: Env, src: Path) -> list[str]:
+    return ["evaluate", str(src), "--episodes", "1"]
+
+
+def verify_argv(e: Env, model: Path, artifact: Path | None = None) -> list[str]:
+    argv = ["verify", "--env", ENV, "--model", str(model), "--episodes", "1", "--max-steps", "5", "--quiet",
+            "--json", str(e.report)]
+    return argv + (["--artifact", str(artifact)] if artifact is not None else [])
+
+
+def explain_argv(e: Env, src: Path) -> list[str]:
+    return ["explain", str(src), "-o", str(e.out), "--episodes", "1", "--max-steps", "5"]
+
+
+CHECKPOINT_COMMANDS = {"compile": compile_argv, "evaluate": evaluate_argv,
+                       "verify": lambda e, p: verify_argv(e, p), "explain": explain_argv}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+def _checkpoint_builders() -> dict[str, tuple[Callable[[Env], Path], str]]:
+    """name -> (build the bad checkpoint, what its error must say)."""
+    out: dict[str, tuple[Callable[[Env], Path], str]] = {}
+    code = "could run code|refused"
+    says = {"reduce_protocol2": r"posix\.system, which .* could run code", "reduce_protocol4": r"posix\.system",
+            "memo_decoy": r"posix\.system", "short_binstring": r"posix\.system", "dup_names": r"posix\.system",
+            "computed_name": "computed name", "protocol0_eval": r"__builtin__\.eval",
+            "inst_opcode": "INST opcode", "obj_opcode": "OBJ opcode", "ext_opcode": "EXT1 opcode",
+            "unwritten_memo": "memo entry 7 read before it was written", "stack_underflow": "stack underflow",
+            "torch_internal": r"torch\.load, which .*could run", "set_and_counter": r"builtins\.set|__builtin__\.set"}
+    for name, make in payloads.PICKLES.items():
+        out[f"pickle_{name}"] = (
+            lambda e, make=make: payloads.with_pickle(e.good_ckpt, e.tmp / "bad.pt", make(e.canary)),
+            says.get(name, code))
+    zip_says = {"case_collision": "cannot tell apart", "upper_only": r"builtins\.set|__builtin__\.set",
+                "two_pickles": "pickle entries", "outside_folder": "outside its archive folder",
+                "exact_duplicate": "cannot tell apart", "bad_crc": "fails its CRC-32 check",
+                "compressed": "compressed entries", "torchscript": "TorchScript", "empty_zip": "empty zip|not a torch"}
+    for name in zip_says:
+        out[f"zip_{name}"] = (
+            lambda e, name=name: payloads.zip_cases(e.good_ckpt, e.canary)[name](e.tmp / "bad.pt"), zip_says[name])
+    file_says = {"empty": "is empty", "truncated": "not a torch.save zip|corrupt", "garbage": "not a torch.save zip",
+                 "legacy_pickle": "legacy", "zip_tail_only": "empty zip|corrupt|not a torch"}
+    for name in file_says:
+        out[f"file_{name}"] = (
+            lambda e, name=name: payloads.file_cases(e.good_ckpt)[name](e.tmp / "bad.pt"), file_says[name])
+    schema_says = {
+        "unknown_format": "unknown format version", "not_hcexport": "not an hcexport checkpoint",
+        "missing_key": "missing key 'task'", "extra_key": "unexpected key 'payload'",
+        "zero_subpolicies": r"d_G .* is 0", "huge_subpolicies": "over the limit",
+        "nan_weight": r"gate\.0\.weight holds 1 non-finite", "inf_bias": "non-finite",
+        "float64_tensor": "dtype float64", "int_tensor": "dtype int32", "wrong_shape": "has shape",
+        "bounds_1e39": r"action_low\[0\] is -1e\+39, which is not a finite float32",
+        "bounds_width_overflows": "overflows float32", "bounds_reversed": "is not below action_high",
+        "bounds_nan": "expected finite numbers", "lone_surrogate_name": r"feature_names\[0\] holds a lone surrogate",
+        "version_is_a_dict": "hcexport_version is", "env_not_text": "task.env must be",
+        "names_wrong_count": "has 2 entries, expected 5", "tensor_in_evaluation": "holds a Tensor",
+        "non_text_key": "key 3 that is not text", "bool_dimension": "expected an integer",
+        "negative_temperature": "expected > 0", "deep_training": "nested more than 64 deep",
+    }
+    for name in schema_says:
+        out[f"schema_{name}"] = (
+            lambda e, name=name: payloads.schema_cases(e.good_ckpt)[name](e.tmp / "bad.pt"), schema_says[name])
+
+    def missing(e: Env) -> Path:
+        return e.tmp / "nope.pt"
+
+    def folder(e: Env) -> Path:
+        (e.tmp / "folder").mkdir()
+        return e.tmp / "folder"
+
+    def device(e: Env) -> Path:
+        return Path("/dev/null")
+
+    out["path_missing"] = (missing, "no such file|does not exist")
+    out["path_device"] = (device, "not a regular file")
+    out["path_folder"] = (folder, "is a folder|not an hcexport artifact")
+    return out
+
+
+def checkpoint_cases() -> list[Case]:
+    cases = []
+    for name, (build, says) in _checkpoint_builders().items():
+        for command, argv in CHECKPOINT_COMMANDS.items():
+            cases.append(Case(f"checkpoint-{name}-{command}",
+                              lambda e, build=build, argv=argv: argv(e, build(e)), 2, says))
+    return cases
+
+
+# ----------------------------------------------------------------------------- artifacts
+
+def _rewrite_manifest(art: Path, fn, rehash: bool = True) -> None:
+    m = json.loads((art / "manifest.json").read_text())
+    fn(m)
+    (art / "manifest.json").write_text(json.dumps(m, indent=2))
+    if rehash:
+        faults.rehash(art)
+
+
+def _append(art: Path, name: str, text: str, rehash: bool = True) -> None:
+    with open(art / name, "a") as f:
+        f.write(text)
+    if rehash:
+        faults.rehash(art)
+
+
+def _constructor(e: Env, art: Path) -> None:
+    _append(art, "hc_policy.h", "\n#include <stdlib.h>\n__attribute__((constructor)) static void hcx_pwn(void) "
+            f'{{ system("touch {e.canary}"); }}\n')
+
+
+def _nan_guard_removed(e: Env, art: Path) -> None:
+    p = art / "hc_runtime.h"
+    text = p.read_text()
+    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*restrict x\)\s*\{)", r"\1 (void)n; (void)x; return 0;",
+                 text, count=1)
+    assert new != text, "the runtime's finiteness check was not found"
+    p.write_text(new)
+    faults.rehash(art)
+
+
+def _include_passwd(e: Env, art: Path) -> None:
+    p = art / "hc_policy.h"
+    p.write_text('#include "/etc/passwd"\n' + p.read_text())
+    faults.rehash(art)
+
+
+def _selftest_edited(e: Env, art: Path) -> None:
+    p = art / "hc_policy_selftest.h"
+    p.write_text(p.read_text().replace("#define HC_POLICY_SELFTEST_COUNT 32", "#define HC_POLICY_SELFTEST_COUNT 0"))
+    faults.rehash(art)
+
+
+def _literal_altered(e: Env, art: Path) -> None:
+    faults.alter_c_coefficient_literal(art)
+
+
+def _negated_subpolicy_in_npy_and_header(e: Env, art: Path) -> None:
+    """Sub-policy 0 negated in coefficients.npy and in the header's literals, hashes rewritten:
+    the audit's D2 case, which the old verify passed."""
+    from hcexport import cgen
+    from hcexport.artifact import load
+
+    faults._edit_npy(art, "coefficients.npy", lambda c: np.concatenate([-c[:1], c[1:]]))
+    policy = load(art).policy  # the edited arrays, hashes consistent
+    (art / "hc_policy.h").write_text(cgen.render(policy, "hc_policy")["hc_policy.h"])
+    faults.rehash(art)
+
+
+def _tamper_without_rehash(name: str):
+    def fn(e: Env, art: Path) -> None:
+        p = art / name
+        data = bytearray(p.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        p.write_bytes(bytes(data))
+    return fn
+
+
+def _extra_file(e: Env, art: Path) -> None:
+    (art / "evil.so").write_bytes(b"\x7fELF")
+
+
+def _symlinked_file(e: Env, art: Path) -> None:
+    (art / "bias.npy").unlink()
+    os.symlink("/etc/passwd", art / "bias.npy")
+
+
+def _external_onnx(e: Env, art: Path) -> None:
+    import onnx
+
+    m = onnx.load_model_from_string((art / "gate.onnx").read_bytes())
+    t = m.graph.initializer[0]
+    t.data_location = onnx.TensorProto.EXTERNAL
+    entry = t.external_data.add()
+    entry.key, entry.value = "location", "../../etc/passwd"
+    t.ClearField("raw_data")
+    (art / "gate.onnx").write_bytes(m.SerializeToString())
+    faults.rehash(art)
+
+
+def _other_gate(e: Env, art: Path) -> None:
+    """gate.onnx of another policy of the same shape (metadata kept), hashes rewritten."""
+    import dataclasses
+
+    from hcexport.artifact import load
+    from hcexport.onnx_export import model_bytes
+    from hcexport.policy import DenseLayer
+
+    p = load(art).policy
+    gate = tuple(DenseLayer(-layer.weight, layer.bias) for layer in p.gate)
+    (art / "gate.onnx").write_bytes(model_bytes(dataclasses.replace(p, gate=gate)))
+    faults.rehash(art)
+
+
+def _npy_object(e: Env, art: Path) -> None:
+    np.save(art / "bias.npy", np.array([payloads.Evil(e.canary)], dtype=object), allow_pickle=True)
+    faults.rehash(art)
+
+
+def _npy_float64(e: Env, art: Path) -> None:
+    np.save(art / "bias.npy", np.load(art / "bias.npy").astype(np.float64))
+    faults.rehash(art)
+
+
+def _manifest(fn, rehash: bool = True):
+    def build(e: Env, art: Path) -> None:
+        _rewrite_manifest(art, fn, rehash)
+    return build
+
+
+def _deep_manifest(e: Env, art: Path) -> None:
+    (art / "manifest.json").write_text("[" * 100_000 + "]" * 100_000)
+
+
+def _nan_manifest(e: Env, art: Path) -> None:
+    text = (art / "manifest.json").read_text().replace('"obs_dim": 5', '"obs_dim": NaN')
+    (art / "manifest.json").write_text(text)
+
+
+def _no_manifest(e: Env, art: Path) -> None:
+    (art / "manifest.json").unlink()
+
+
+def _garbage_manifest(e: Env, art: Path) -> None:
+    (art / "manifest.json").write_bytes(b"\xff\xfe{")
+
+
+def _set(key, value):
+    def fn(m):
+        m[key] = value
+    return fn
+
+
+def _feature_name(text):
+    def fn(m):
+        m["feature_names"][0] = text
+    return fn
+
+
+def _c_name(value):
+    def fn(m):
+        m["c"]["name"] = value
+    return fn
+
+
+ARTIFACT_FAULTS: dict[str, tuple[Callable[[Env, Path], None], int, str]] = {
+    # the C, consistently rehashed: refused before any compiler runs
+    "c_constructor_appended": (_constructor, 1, r"hc_policy\.h: differs from what hcexport"),
+    "c_nan_guard_removed": (_nan_guard_removed, 1, r"hc_runtime\.h: differs"),
+    "c_include_etc_passwd": (_include_passwd, 1, r"hc_policy\.h: differs .* line 1,"),
+    "c_selftest_emptied": (_selftest_edited, 1, r"hc_policy_selftest\.h: differs"),
+    "c_literal_altered": (_literal_altered, 1, r"hc_policy\.h: differs"),
+    "c_header_matches_edited_arrays": (_negated_subpolicy_in_npy_and_header, 1,
+                                       r"hc_policy_selftest\.h: differs|is not the policy"),
+    # files changed without rehash, extra, symlinked
+    **{f"unhashed_{n.replace('.', '_')}": (_tamper_without_rehash(n), 1, rf"{re.escape(n)}: sha256 is")
+       for n in ("gate.onnx", "coefficients.npy", "bias.npy", "hc_policy.h", "hc_policy_selftest.h",
+                 "hc_runtime.h")},
+    "extra_file": (_extra_file, 1, r"evil\.so: is not listed"),
+    "symlinked_file": (_symlinked_file, 1, "is a symlink"),
+    "onnx_external_data": (_external_onnx, 1, "external data"),
+    "onnx_of_another_policy": (_other_gate, 1, r"hc_policy\.h: differs"),  # the arrays now say another gate
+    "npy_object_array": (_npy_object, 1, r"bias\.npy: is not a plain \.npy array"),
+    "npy_float64": (_npy_float64, 1, "expected little-endian float32"),
+    # manifest.json: not a manifest at all (exit 2), or an inconsistent one (exit 1)
+    "manifest_nested_100000_deep": (_deep_manifest, 2, "nested too deeply"),
+    "manifest_nan_constant": (_nan_manifest, 2, "NaN is not JSON"),
+    "manifest_missing": (_no_manifest, 2, r"not an hcexport artifact \(no manifest\.json\)"),
+    "manifest_not_utf8": (_garbage_manifest, 2, "is not valid JSON"),
+    "manifest_other_format": (_manifest(_set("format", "hcexport-artifact/2")), 2, "reads 'hcexport-artifact/1' only"),
+    "manifest_version_is_a_dict": (_manifest(_set("hcexport_version", {"v": 1})), 1, "'hcexport_version' is not a string"),
+    "manifest_version_injection": (_manifest(_set("hcexport_version", "1.0\n#define X")), 1,
+                                   "expected a version string"),
+    "manifest_other_version": (_manifest(_set("hcexport_version", "0.0.1")), 2,
+                               r"written by hcexport 0\.0\.1; .*recompile"),
+    "manifest_c_name_path": (_manifest(_c_name("../../evil")), 1, "'c.name' is"),
+    "manifest_c_name_keyword": (_manifest(_c_name("int")), 1, "'c.name' is"),
+    "manifest_bounds_1e39": (_manifest(_set("action_high", [1e39])), 1, "not a float32 value"),
+    "manifest_bounds_overflow": (_manifest(lambda m: m.update(action_low=[-3.4028234663852886e38],
+                                                              action_high=[3.4028234663852886e38])), 1,
+                                 "overflows float32"),
+    "manifest_stats_altered": (_manifest(lambda m: m["stats"].update(macs_per_step=1)), 1, "'stats' is"),
+    "manifest_file_name_with_slash": (_manifest(lambda m: m["files"].update({"../x": "0" * 64}), rehash=False), 1,
+                                      "not a plain file name"),
+    "manifest_extra_key": (_manifest(_set("run", "rm -rf /")), 1, r"unknown keys \['run'\]"),
+    "manifest_lone_surrogate": (_manifest(_feature_name("x\ud800")), 1, "lone surrogate"),
+    "manifest_formula_changed": (_manifest(_set("action_formula", "tanh(x)")), 1, "action formula is"),
+    "manifest_names_changed": (_manifest(_feature_name("=cmd|' /C calc'!A0")), 1, r"hc_policy\.h: differs"),
+    "manifest_hash_not_hex": (_manifest(lambda m: m["files"].update({"bias.npy": "zz"}), rehash=False), 1,
+                              "expected 64 hex digits"),
+}
+"""name -> (plant it in a copy of the good artifact, exit code, what the error says)."""
+
+
+def artifact_cases() -> list[Case]:
+    cases = []
+    for name, (plant, rc, says) in ARTIFACT_FAULTS.items():
+        def build_verify(e: Env, plant=plant) -> list[str]:
+            art = e.art()
+            plant(e, art)
+            return verify_argv(e, e.ckpt(), art)
+
+        def build_explain(e: Env, plant=plant) -> list[str]:
+            art = e.art()
+            plant(e, art)
+            return explain_argv(e, art)
+
+        def build_compile(e: Env, plant=plant) -> list[str]:
+            art = e.art()
+            plant(e, art)
+            return compile_argv(e, art)
+
+        cases.append(Case(f"artifact-{name}-verify", build_verify, rc, says))
+        if name == "c_header_matches_edited_arrays":
+            # consistent in itself: only the checkpoint can tell, and explain and compile have none
+            continue
+        cases.append(Case(f"artifact-{name}-explain", build_explain, rc, says))
+        if name != "manifest_other_version":  # compile ARTIFACT is the way to upgrade an old artifact
+            cases.append(Case(f"artifact-{name}-compile", build_compile, rc, says))
+    for what, path in (("missing", "nope"), ("file", "afile"), ("empty_folder", "empty")):
+        def build(e: Env, path=path) -> list[str]:
+            (e.tmp / "afile").write_text("x")
+            (e.tmp / "empty").mkdir()
+            return verify_argv(e, e.ckpt(), e.tmp / path)
+        cases.append(Case(f"artifact-not_an_artifact_{what}-verify", build, 2,
+                          "does not exist|is not a folder|not an hcexport artifact"))
+    return cases
+
+
+# ----------------------------------------------------------------------------- names
+
+HOSTILE_C_NAMES = ["", "A", "Hc", "1abc", "a-b", "a b", "a.b", "../x", "x/y", "int", "while", "_x", "__x",
+                   "hc_runtime", "stdio", "math", "a" * 32, "x\n#include <stdio.h>", "x*/", "x??/", "x\\",
+                   "\u00e9", "\u540d", "{{x}}", "a\0b", "x;", "x\u202e"]
+
+
+def name_cases() -> list[Case]:
+    return [Case(f"name-{i:02d}-{re.sub(r'[^a-z0-9]+', '_', n.lower())[:12] or 'empty'}",
+                 lambda e, n=n: [*compile_argv(e, e.ckpt()), "--name", n], 2, "C name")
+            for i, n in enumerate(HOSTILE_C_NAMES)]
+
+
+# ----------------------------------------------------------------------------- flags
+
+def flag_cases() -> list[Case]:
+    def ck(e: Env) -> str:
+        return str(e.ckpt())
+
+    def v(*extra):
+        return lambda e: [*verify_argv(e, e.ckpt()), *extra]
+
+    def x(*extra):
+        return lambda e: [*explain_argv(e, e.ckpt()), *extra]
+
+    def ev(*extra):
+        return lambda e: [*evaluate_argv(e, e.ckpt()), *extra]
+
+    def tr(*extra):
+        return lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "t.pt"), "--quiet", *extra]
+
+    seed = r"must lie in 0 \.\. 4294967295|invalid int"
+    rows = [
+        ("verify-seed-negative", v("--seed", "-5"), seed),
+        ("verify-seed-2**64", v("--seed", str(2**64)), seed),
+        ("verify-seed-2**32", v("--seed", str(2**32)), seed),
+        ("verify-seed-last-episode-overflows", v("--seed", str(2**32 - 1), "--episodes", "2"), seed),
+        ("verify-seed-text", v("--seed", "x"), "invalid int"),
+        ("verify-max-steps-0", v("--max-steps", "0"), "--max-steps is 0"),
+        ("verify-max-steps-negative", v("--max-steps", "-1"), "--max-steps is -1"),
+        ("verify-max-steps-float", v("--max-steps", "1.5"), "invalid int"),
+        ("verify-episodes-0", v("--episodes", "0"), "--episodes is 0"),
+        ("verify-episodes-negative", v("--episodes", "-3"), "--episodes is -3"),
+        ("verify-action-tol-negative", v("--action-tol", "-1"), "must be finite and >= 0"),
+        ("verify-action-tol-nan", v("--action-tol", "nan"), "must be finite and >= 0"),
+        ("verify-action-tol-inf", v("--action-tol", "inf"), "must be finite and >= 0"),
+        ("verify-bound-scale-nan", v("--bound-scale", "nan"), "must be finite and >= 0"),
+        ("verify-backends-empty", v("--backends", ""), "nothing to compare"),
+        ("verify-backends-torch-only", v("--backends", "torch"), "nothing to compare"),
+        ("verify-backends-unknown", v("--backends", "torch,tflite"), "unknown backend 'tflite'"),
+        ("verify-env-unknown", lambda e: ["verify", "--env", "cartpole_swing", "--model", ck(e)], "cartpole_swing"),
+        ("verify-env-mismatch", lambda e: ["verify", "--env", "walker_walk", "--model", ck(e)], "trained on"),
+        ("verify-no-bundled", lambda e: ["verify", "--env", "acrobot_swingup"], "no bundled controller"),
+        ("verify-json-folder-missing", lambda e: [*verify_argv(e, e.ckpt())[:-2], "--json",
+                                                  str(e.tmp / "no" / "r.json")], "does not exist"),
+        ("verify-plots-is-a-file", lambda e: [*verify_argv(e, e.ckpt()), "--plots", ck(e)], "is not a folder"),
+        ("evaluate-episodes-0", ev("--episodes", "0"), "--episodes is 0"),
+        ("evaluate-episodes-negative", ev("--episodes", "-1"), "--episodes is -1"),
+        ("evaluate-seed-negative", ev("--seed", "-5"), seed),
+        ("evaluate-seed-2**64", ev("--seed", str(2**64)), seed),
+        ("evaluate-env-walker-on-cartpole", ev("--env", "walker_walk"), "task walker_walk has 24 features"),
+        ("evaluate-env-unknown", ev("--env", "walker_wlak"), "walker_wlak"),
+        ("explain-seed-negative", x("--seed", "-5"), seed),
+        ("explain-seed-2**64", x("--seed", str(2**64)), seed),
+        ("explain-episodes-0", x("--episodes", "0"), "--episodes is 0"),
+        ("explain-max-steps-1", x("--max-steps", "1"), "--max-steps is 1"),
+        ("explain-max-steps-0", x("--max-steps", "0"), "--max-steps is 0"),
+        ("explain-backend-unknown", x("--backend", "tflite"), "invalid choice"),
+        ("explain-env-walker-on-cartpole", x("--env", "walker_walk"), "task walker_walk has 24 features"),
+        ("explain-torch-on-artifact", lambda e: [*explain_argv(e, e.art()), "--backend", "torch"],
+         "holds no torch actor"),
+        ("compile-target-unknown", lambda e: [*compile_argv(e, e.ckpt()), "--target", "tflite"], "invalid choice"),
+        ("compile-no-output", lambda e: ["compile", ck(e)], "required"),
+        ("train-seed-negative", tr("--seed", "-1"), "--seed is -1"),
+        ("train-steps-0", tr("--steps", "0"), "--steps is 0"),
+        ("train-subpolicies-0", tr("--subpolicies", "0"), "--subpolicies is 0"),
+        ("train-lr-nan", tr("--lr", "nan"), "--lr is nan"),
+        ("train-batch-size-0", tr("--batch-size", "0"), "--batch-size is 0"),
+        ("train-gate-hidden-text", tr("--gate-hidden", "a,b"), "comma-separated integers"),
+        ("train-gate-hidden-zero", tr("--gate-hidden", "0"), "every hidden width"),
+        ("train-temperature-inf", tr("--temperature", "inf"), "--temperature is inf"),
+        ("train-env-unknown", lambda e: ["train", "--env", "cartpol_swingup", "-o", str(e.tmp / "t.pt")],
+         "cartpol_swingup"),
+        ("train-output-folder-missing", lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "no" / "t.pt")],
+         "does not exist"),
+        ("no-command", lambda e: ["frobnicate"], "invalid choice"),
+    ]
+    return [Case(f"flag-{name}", build, 2, says) for name, build, says in rows]
+
+
+# ----------------------------------------------------------------------------- operations
+
+def operation_cases() -> list[Case]:
+    def existing_out(e: Env) -> list[str]:
+        e.out.mkdir()
+        (e.out / "keep.txt").write_text("precious")
+        return compile_argv(e, e.ckpt())
+
+    def symlinked_out(e: Env) -> list[str]:
+        (e.tmp / "elsewhere").mkdir()
+        os.symlink(e.tmp / "elsewhere", e.out)
+        return [*compile_argv(e, e.ckpt()), "--force"]
+
+    def parent_is_file(e: Env) -> list[str]:
+        (e.tmp / "f").write_text("x")
+        return ["compile", str(e.ckpt()), "-o", str(e.tmp / "f" / "out")]
+
+    def out_is_file(e: Env) -> list[str]:
+        e.out.write_text("precious")
+        return [*compile_argv(e, e.ckpt()), "--force"]
+
+    def explain_into_source(e: Env) -> list[str]:
+        art = e.art()
+        return ["explain", str(art), "-o", str(art / "sub"), "--episodes", "1", "--max-steps", "5"]
+
+    def explain_existing(e: Env) -> list[str]:
+        e.out.mkdir()
+        (e.out / "keep.txt").write_text("precious")
+        return explain_argv(e, e.ckpt())
+
+    def compile_non_artifact_folder(e: Env) -> list[str]:
+        (e.tmp / "folder").mkdir()
+        (e.tmp / "folder" / "x.txt").write_text("x")
+        return compile_argv(e, e.tmp / "folder")
+
+    def verify_json_is_folder(e: Env) -> list[str]:
+        (e.tmp / "jsondir").mkdir()
+        return [*verify_argv(e, e.ckpt())[:-2], "--json", str(e.tmp / "jsondir")]
+
+    return [
+        Case("op-compile-existing-output", existing_out, 2, "already exists; pass --force", ("out/keep.txt",)),
+        Case("op-compile-symlinked-output", symlinked_out, 2, "is a symlink"),
+        Case("op-compile-parent-is-a-file", parent_is_file, 2, "not a folder"),
+        Case("op-compile-output-is-a-file", out_is_file, 2, "exists and is not a folder", ("out",)),
+        Case("op-explain-into-its-source", explain_into_source, 2, "overlap"),
+        Case("op-explain-existing-output", explain_existing, 2, "already exists", ("out/keep.txt",)),
+        Case("op-compile-non-artifact-folder", compile_non_artifact_folder, 2, "not an hcexport artifact"),
+        Case("op-verify-json-is-a-folder", verify_json_is_folder, 2, "is a folder"),
+    ]
+
+
+def all_cases() -> list[Case]:
+    return [*checkpoint_cases(), *artifact_cases(), *name_cases(), *flag_cases(), *operation_cases()]

@@ -1,0 +1,341 @@
+"""Hostile checkpoint files, built byte by byte: pickles that would run code if anything
+unpickled them (each one would create the canary file), and zip archives that play the
+tricks a static scanner can miss.
+
+Every payload that could execute targets ``canary``: if the file exists after a command,
+something ran.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import struct
+import warnings
+import zipfile
+from collections import Counter
+from pathlib import Path
+
+import torch
+
+PROTO2, PROTO4 = b"\x80\x02", b"\x80\x04"
+STOP, TUPLE1, REDUCE, POP, MEMOIZE, STACK_GLOBAL = b".", b"\x85", b"R", b"0", b"\x94", b"\x93"
+MARK, EMPTY_TUPLE, EMPTY_LIST, APPEND, EMPTY_DICT = b"(", b")", b"]", b"a", b"}"
+
+
+def u(text: str) -> bytes:
+    """SHORT_BINUNICODE."""
+    b = text.encode()
+    return b"\x8c" + bytes([len(b)]) + b
+
+
+def bs(text: str) -> bytes:
+    """SHORT_BINSTRING (a byte string the unpickler decodes to str)."""
+    b = text.encode()
+    return b"U" + bytes([len(b)]) + b
+
+
+def binget(i: int) -> bytes:
+    return b"h" + bytes([i])
+
+
+def cmd(canary: Path) -> str:
+    return f"touch {canary}"
+
+
+class Evil:
+    def __init__(self, canary: Path) -> None:
+        self.canary = canary
+
+    def __reduce__(self):
+        return (os.system, (cmd(self.canary),))
+
+
+def reduce_protocol2(canary: Path) -> bytes:
+    """GLOBAL 'posix system' (the classic)."""
+    return pickle.dumps(Evil(canary), protocol=2)
+
+
+def reduce_protocol4(canary: Path) -> bytes:
+    """STACK_GLOBAL from two SHORT_BINUNICODE names."""
+    return pickle.dumps(Evil(canary), protocol=4)
+
+
+def memo_decoy(canary: Path) -> bytes:
+    """The real names go to the memo; allowed names are pushed last and popped; the memo
+    entries then feed STACK_GLOBAL. A scanner that takes the last two strings it saw is fooled."""
+    return (PROTO4 + u("posix") + MEMOIZE + POP + u("system") + MEMOIZE + POP
+            + u("collections") + u("OrderedDict") + POP + POP
+            + binget(0) + binget(1) + STACK_GLOBAL + u(cmd(canary)) + TUPLE1 + REDUCE + STOP)
+
+
+def short_binstring(canary: Path) -> bytes:
+    """Names pushed with SHORT_BINSTRING, after decoy unicode names a scanner does track."""
+    return (PROTO4 + u("collections") + u("OrderedDict") + POP + POP
+            + bs("posix") + bs("system") + STACK_GLOBAL + u(cmd(canary)) + TUPLE1 + REDUCE + STOP)
+
+
+def dup_names(canary: Path) -> bytes:
+    """The module name duplicated with DUP, the attribute from the memo."""
+    return (PROTO4 + u("system") + MEMOIZE + POP + u("posix") + b"2" + POP + binget(0) + STACK_GLOBAL
+            + u(cmd(canary)) + TUPLE1 + REDUCE + STOP)
+
+
+def computed_name(canary: Path) -> bytes:
+    """STACK_GLOBAL fed with an object some allowed call returned, not a literal string."""
+    return (PROTO4 + u("collections") + u("OrderedDict") + STACK_GLOBAL + EMPTY_TUPLE + REDUCE
+            + u("system") + STACK_GLOBAL + u(cmd(canary)) + TUPLE1 + REDUCE + STOP)
+
+
+def protocol0_eval(canary: Path) -> bytes:
+    """Text protocol: c__builtin__\\neval (GLOBAL with a newline-separated name)."""
+    return b"c__builtin__\neval\n(V__import__('os').system('" + cmd(canary).encode() + b"')\ntR."
+
+
+def inst_opcode(canary: Path) -> bytes:
+    return b"(V" + cmd(canary).encode() + b"\niposix\nsystem\n."
+
+
+def obj_opcode(canary: Path) -> bytes:
+    """OBJ with an allowed class: OBJ itself is refused."""
+    return PROTO2 + MARK + b"ccollections\nOrderedDict\n" + b"o" + STOP
+
+
+def ext_opcode(canary: Path) -> bytes:
+    """EXT1: a global from the copyreg extension registry."""
+    return PROTO2 + b"\x82\x01" + STOP
+
+
+def unwritten_memo(canary: Path) -> bytes:
+    return PROTO4 + binget(7) + binget(8) + STACK_GLOBAL + STOP
+
+
+def stack_underflow(canary: Path) -> bytes:
+    return PROTO4 + STACK_GLOBAL + STOP
+
+
+def torch_internal(canary: Path) -> bytes:
+    """A torch function that is not a tensor rebuild: torch.load itself."""
+    return PROTO2 + b"ctorch\nload\n" + u(str(canary)) + TUPLE1 + REDUCE + STOP
+
+
+def set_and_counter(canary: Path) -> bytes:
+    """What the audit hid under archive/DATA.PKL: harmless classes, but not on the list."""
+    return pickle.dumps({"x": {1, 2}, "y": Counter("ab")}, protocol=2)
+
+
+PICKLES = {f.__name__: f for f in (reduce_protocol2, reduce_protocol4, memo_decoy, short_binstring, dup_names,
+                                   computed_name, protocol0_eval, inst_opcode, obj_opcode, ext_opcode,
+                                   unwritten_memo, stack_underflow, torch_internal, set_and_counter)}
+
+
+# ----------------------------------------------------------------------------- zips
+
+def entries(good: Path) -> dict[str, bytes]:
+    with zipfile.ZipFile(good) as z:
+        return {i.filename: z.read(i) for i in z.infolist()}
+
+
+def write_zip(path: Path, items: list[tuple[str, bytes]], compression: int = zipfile.ZIP_STORED) -> Path:
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # duplicate names are the point of one case
+        with zipfile.ZipFile(buf, "w", compression=compression) as z:
+            for name, data in items:
+                z.writestr(name, data)
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def with_pickle(good: Path, out: Path, data: bytes, name: str = "archive/data.pkl") -> Path:
+    """The good checkpoint with its data.pkl replaced (under ``name``)."""
+    items = [(n, d) for n, d in entries(good).items() if n != "archive/data.pkl"]
+    return write_zip(out, [(name, data), *items])
+
+
+def zip_cases(good: Path, canary: Path) -> dict:
+    e = entries(good)
+    rest = [(n, d) for n, d in e.items() if n != "archive/data.pkl"]
+    evil = reduce_protocol2(canary)
+
+    def case_collision(out):
+        return write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), ("archive/DATA.PKL", evil), *rest])
+
+    def upper_only(out):
+        return write_zip(out, [("archive/DATA.PKL", set_and_counter(canary)), *rest])
+
+    def two_pickles(out):
+        return write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), ("archive/extra.pkl", evil), *rest])
+
+    def outside_folder(out):
+        return write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), *rest, ("other/data.pkl", evil)])
+
+    def exact_duplicate(out):
+        return write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), *rest, ("archive/data.pkl", evil)])
+
+    def bad_crc(out):
+        write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), *rest])
+        raw = bytearray(out.read_bytes())
+        at = raw.find(e["archive/data.pkl"][10:40])
+        raw[at] ^= 0xFF
+        out.write_bytes(bytes(raw))
+        return out
+
+    def compressed(out):
+        return write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), *rest], zipfile.ZIP_DEFLATED)
+
+    def torchscript(out):
+        return write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), ("archive/constants.pkl", evil), *rest])
+
+    def empty_zip(out):
+        return write_zip(out, [])
+
+    return {f.__name__: f for f in (case_collision, upper_only, two_pickles, outside_folder, exact_duplicate,
+                                    bad_crc, compressed, torchscript, empty_zip)}
+
+
+def file_cases(good: Path) -> dict:
+    raw = good.read_bytes()
+
+    def empty(out):
+        out.write_bytes(b"")
+        return out
+
+    def truncated(out):
+        out.write_bytes(raw[: len(raw) // 2])
+        return out
+
+    def garbage(out):
+        out.write_bytes(os.urandom(4096))
+        return out
+
+    def legacy_pickle(out):
+        out.write_bytes(pickle.dumps({"a": 1}, protocol=2))
+        return out
+
+    def zip_tail_only(out):
+        out.write_bytes(b"PK\x05\x06" + b"\0" * 18)
+        return out
+
+    return {f.__name__: f for f in (empty, truncated, garbage, legacy_pickle, zip_tail_only)}
+
+
+# ----------------------------------------------------------------------------- schema
+
+def nested(depth: int) -> bytes:
+    """A pickled list nested ``depth`` deep, built without recursion."""
+    return PROTO2 + EMPTY_LIST * depth + APPEND * (depth - 1) + STOP
+
+
+def load_raw(good: Path) -> dict:
+    return torch.load(good, weights_only=True)
+
+
+def schema_cases(good: Path) -> dict:
+    """Checkpoints torch loads fine that break hcexport's schema (and RELIABILITY.md's list)."""
+
+    def edit(fn):
+        def build(out):
+            d = load_raw(good)
+            fn(d)
+            torch.save(d, out)
+            return out
+        build.__name__ = fn.__name__
+        return build
+
+    def unknown_format(d):
+        d["format"] = "hcexport-checkpoint/9"
+
+    def not_hcexport(d):
+        del d["format"]
+
+    def missing_key(d):
+        del d["task"]
+
+    def extra_key(d):
+        d["payload"] = 1
+
+    def zero_subpolicies(d):
+        d["architecture"]["num_subpolicies"] = 0
+
+    def huge_subpolicies(d):
+        d["architecture"]["num_subpolicies"] = 10**9
+
+    def nan_weight(d):
+        d["actor"]["gate.0.weight"][0, 0] = float("nan")
+
+    def inf_bias(d):
+        d["actor"]["bias"][0] = float("inf")
+
+    def float64_tensor(d):
+        d["actor"]["bias"] = d["actor"]["bias"].double()
+
+    def int_tensor(d):
+        d["actor"]["bias"] = d["actor"]["bias"].int()
+
+    def wrong_shape(d):
+        d["actor"]["coef_map.weight"] = d["actor"]["coef_map.weight"][:-1]
+
+    def bounds_1e39(d):
+        d["task"]["action_low"], d["task"]["action_high"] = [-1e39], [1e39]
+
+    def bounds_width_overflows(d):
+        d["task"]["action_low"], d["task"]["action_high"] = [-3.4e38], [3.4e38]
+
+    def bounds_reversed(d):
+        d["task"]["action_low"], d["task"]["action_high"] = [1.0], [-1.0]
+
+    def bounds_nan(d):
+        d["task"]["action_low"] = [float("nan")]
+
+    def lone_surrogate_name(d):
+        d["task"]["feature_names"][0] = "pole\ud800"
+
+    def version_is_a_dict(d):
+        d["hcexport_version"] = {"major": 0}
+
+    def env_not_text(d):
+        d["task"]["env"] = 5
+
+    def names_wrong_count(d):
+        d["task"]["feature_names"] = d["task"]["feature_names"][:2]
+
+    def tensor_in_evaluation(d):
+        d["evaluation"]["returns"] = torch.zeros(3)
+
+    def non_text_key(d):
+        d["training"][3] = "x"
+
+    def bool_dimension(d):
+        d["architecture"]["obs_dim"] = True
+
+    def negative_temperature(d):
+        d["architecture"]["temperature"] = -1.0
+
+    def deep_training(out):
+        """training.config nested 5,000 lists deep, pickled by hand (no recursion)."""
+        d = load_raw(good)
+        d["training"]["config"] = "@@DEEP@@"
+        buf = io.BytesIO()
+        torch.save(d, buf)
+        raw = entries_from(buf.getvalue())
+        pkl = raw["archive/data.pkl"]
+        marker = b"X" + struct.pack("<I", 8) + b"@@DEEP@@"  # BINUNICODE: torch.save pickles with protocol 2
+        assert marker in pkl
+        deep = EMPTY_LIST * 5000 + APPEND * 4999
+        raw["archive/data.pkl"] = pkl.replace(marker, deep, 1)
+        return write_zip(out, list(raw.items()))
+
+    fns = [unknown_format, not_hcexport, missing_key, extra_key, zero_subpolicies, huge_subpolicies, nan_weight,
+           inf_bias, float64_tensor, int_tensor, wrong_shape, bounds_1e39, bounds_width_overflows, bounds_reversed,
+           bounds_nan, lone_surrogate_name, version_is_a_dict, env_not_text, names_wrong_count, tensor_in_evaluation,
+           non_text_key, bool_dimension, negative_temperature]
+    out = {f.__name__: edit(f) for f in fns}
+    out["deep_training"] = deep_training
+    return out
+
+
+def entries_from(data: bytes) -> dict[str, bytes]:
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        return {i.filename: z.read(i) for i in z.infolist()}
