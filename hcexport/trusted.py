@@ -121,6 +121,7 @@ def write_c(trusted: Trusted, workdir: Path) -> Path:
     if trusted.c_name is None:
         where = trusted.source or "the policy"
         raise BadInput(f"artifact {where} holds no C; compile it with --target c")
+    Path(workdir).mkdir(parents=True, exist_ok=True)
     c_dir = Path(tempfile.mkdtemp(prefix="c-", dir=workdir))  # mode 0700
     for file_name, data in trusted.files.items():
         if file_name.endswith(".h"):
