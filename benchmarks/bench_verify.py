@@ -2,8 +2,10 @@
 
     .venv/bin/python benchmarks/bench_verify.py [--env cartpole_swingup] [--episodes 10]
 
-Verify runs, per episode: one open-loop episode driven by torch (every backend acting on the
-same observations, batched), then one closed-loop episode per exported backend. The bare
+Verify checks a ready artifact (compiled before the clock starts): it regenerates every file
+and compares bytes, builds the C, runs the self-test in a subprocess, then, per episode, one
+open-loop episode driven by torch (every backend acting on the same observations, batched) and
+one closed-loop episode per exported backend, and last the probe observations. The bare
 figure replays the same number of episodes through dm_control with a constant action, so the
 ratio shows what the checking itself costs on top of the physics.
 """
@@ -43,12 +45,19 @@ def main() -> None:
     p.add_argument("--env", default="cartpole_swingup")
     p.add_argument("--episodes", type=int, default=10)
     args = p.parse_args()
+    import tempfile
+
+    from hcexport.compile import compile_file
+
     model = default_model(args.env)
     keys = checkpoint.load(model).task.observation_keys
     backends = ("torch", "onnx", "c")
-    t0 = time.perf_counter()
-    report = run(VerifyOptions(env=args.env, episodes=args.episodes, backends=backends))
-    t_verify = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        compile_file(model, Path(tmp) / "art")  # a ready artifact, as in the README's main job
+        t0 = time.perf_counter()
+        report = run(VerifyOptions(env=args.env, episodes=args.episodes, backends=backends,
+                                   artifact=Path(tmp) / "art"))
+        t_verify = time.perf_counter() - t0
     episodes_run = args.episodes * (1 + len(backends) - 1)  # open loop (torch) + one closed loop per export
     t_bare = bare_rollouts(args.env, args.episodes, keys)
     print(f"verify {args.env}: {args.episodes} episodes, {report['steps']} steps, backends {','.join(backends)}, "
@@ -56,6 +65,9 @@ def main() -> None:
     print(f"bare dm_control rollouts of the same {args.episodes} episodes: {t_bare:.1f} s "
           f"({episodes_run} episodes are stepped by verify: {episodes_run * t_bare / args.episodes:.1f} s of physics)")
     print(f"ratio verify / bare rollouts: {t_verify / t_bare:.1f}x")
+    stages = report["seconds"]
+    print("stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
+          + f"; the rest (loading the checkpoint, torch) {t_verify - sum(stages.values()):.2f}")
 
 
 if __name__ == "__main__":

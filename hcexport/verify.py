@@ -29,6 +29,7 @@ rule), and no non-finite action.
 from __future__ import annotations
 
 import tempfile
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,10 +216,22 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
     reference = from_checkpoint(ckpt)
     torch_policy = TorchPolicy(ckpt)
     keys = ckpt.task.observation_keys
+    seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[name] = round(now - clock, 3)
+        clock = now
+
     with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp:
         art = open_artifact(opts.artifact, ckpt, reference)
+        lap("artifact_check")
         others = _backends(tuple(opts.backends), art, Path(tmp))
+        lap("build")
         selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
+        lap("selftest")
         stats = {name: BackendStats() for name in others}
         ref_returns: list[float] = []
         episodes: dict[str, list[Episode]] = {"torch": []}
@@ -240,12 +253,14 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
                 stats[name].first_divergence.append(first_divergence(ref, own, reference))
             if progress:
                 progress(e + 1, opts.episodes)
+        lap("episodes")
         visited_obs = np.concatenate([ep.obs for ep in episodes["torch"]])
         pr = probes(reference, visited_obs, seed=opts.seed)
         probe_stats = {name: BackendStats() for name in others}
         forced_stats = {name: BackendStats() for name in others}
         for name, backend in others.items():
             _probe(probe_stats[name], forced_stats[name], pr, reference, torch_policy, backend, opts)
+        lap("probes")
     visited = sorted({int(k) for ep in episodes["torch"] for k in ep.k})
     chosen = sorted(set(visited).union(*pr.chosen.values()))
     backends = {}
@@ -286,6 +301,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             "probes": pr.to_json(),
         },
         "backends": backends,
+        "seconds": seconds,
     }
     report["_episodes"] = episodes  # for plots; removed before JSON
     return report

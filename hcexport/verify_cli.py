@@ -49,8 +49,8 @@ def _checks(report: dict[str, Any]) -> list[str]:
                      f"{st['failed']} of {st['vectors']} vectors failed")
     cov = report["coverage"]
     counts = cov["probes"]["counts"]
-    lines.append(f"probe observations: {counts['random']} random, {counts['boundary']} on sub-policy boundaries, "
-                 f"{counts['searched']} found by search")
+    lines.append(f"probe observations: {counts['random']} random, {counts['boundary']} on sub-policy boundaries "
+                 f"(near-exact ties: flips in bound are expected there), {counts['searched']} found by search")
     lines += [f"  {k}: {100 * v['probe']['subpolicy_agreement']:.3f}% same sub-policy, {v['probe']['flips_within_bound']}"
               f" flips in bound, {v['probe']['flips_unexplained']} unexplained, max |delta action| "
               f"{v['probe']['max_abs_action_diff']:.2e}; forced sub-policies: max |delta action| "
