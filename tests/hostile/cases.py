@@ -5,6 +5,26 @@ Each case builds its inputs in a fresh folder and gives the command line to run.
 for a failed verification or a tampered artifact), exactly one line on stderr that says what
 was wrong (no traceback, no warning), that nothing ran (the canary file does not exist), and
 that nothing half-written is left (no output folder, report or staging folder).
+
+Where each defect of the hostile audit (issue "verify must trust nothing") is reproduced:
+
+    D1   artifact-c_constructor_appended-*, -c_nan_guard_removed-*, -c_include_etc_passwd-*
+         (controls that show each payload is live: tests/test_trusted.py)
+    D2   artifact-c_header_matches_edited_arrays-verify; tests/test_verify.py (consistent arrays,
+         another checkpoint with rewritten provenance, a fault in a sub-policy no episode visits)
+    D3   checkpoint-zip_case_collision-*, -zip_upper_only-*, -pickle_memo_decoy-*,
+         -pickle_short_binstring-*; tests/test_checkpoint.py (the scan disabled: torch's refusal)
+    D4   checkpoint-schema_bounds_1e39-*, -schema_bounds_width_overflows-*, artifact-manifest_bounds_*
+    D5   checkpoint-zip_bad_crc-*          D6   checkpoint-schema_deep_training-*
+    D7   artifact-manifest_nested_100000_deep-*
+    D8   checkpoint-schema_lone_surrogate_name-*, artifact-manifest_lone_surrogate-*
+    D9   tests/test_explain.py::test_names_that_start_a_spreadsheet_formula_are_made_inert
+    D10  flag-*-seed-*                     D11  flag-verify-max-steps-*, flag-explain-max-steps-*
+    D12  flag-evaluate-episodes-0          D13  flag-evaluate-env-walker-on-cartpole
+    D14  tests/test_fsutil.py (a race of two processes, ten times; an output created meanwhile)
+    D15  tests/test_fsutil.py (a run killed after the exchange, and between the fallback's renames)
+    D16  checkpoint-path_folder-*, op-compile-non-artifact-folder, artifact-not_an_artifact_*,
+         artifact-manifest_version_is_a_dict-*, checkpoint-schema_version_is_a_dict-*
 """
 
 from __future__ import annotations
