@@ -60,9 +60,9 @@ int main(int argc, char **argv) {
 
 
 def visited_observations(model: Path, episodes: int = 2) -> np.ndarray:
-    from hcexport import checkpoint
     from hcexport.backends import TorchPolicy
-    from hcexport.verify import _single, rollout
+    from hcexport.commands.verify.run import _single, rollout
+    from hcexport.formats import checkpoint
 
     ckpt = checkpoint.load(model)
     policy = TorchPolicy(ckpt)
@@ -112,7 +112,7 @@ def object_size(art: Path, work: Path, flags: list[str]) -> tuple[int, int]:
 
 
 def main() -> None:
-    from hcexport.compile import compile_file
+    from hcexport.commands.compile import compile_file
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, default=REPO / "examples" / "cartpole_swingup_hc8.pt")

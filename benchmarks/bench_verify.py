@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 
 
 def bare_rollouts(env_name: str, episodes: int, keys: tuple[str, ...]) -> float:
-    from hcexport import envs
+    from hcexport.sim import envs
 
     t0 = time.perf_counter()
     for seed in range(episodes):
@@ -38,8 +38,8 @@ def bare_rollouts(env_name: str, episodes: int, keys: tuple[str, ...]) -> float:
 
 
 def main() -> None:
-    from hcexport import checkpoint
-    from hcexport.verify import VerifyOptions, default_model, run
+    from hcexport.commands.verify.run import VerifyOptions, default_model, run
+    from hcexport.formats import checkpoint
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="cartpole_swingup")
@@ -47,7 +47,7 @@ def main() -> None:
     args = p.parse_args()
     import tempfile
 
-    from hcexport.compile import compile_file
+    from hcexport.commands.compile import compile_file
 
     model = default_model(args.env)
     keys = checkpoint.load(model).task.observation_keys

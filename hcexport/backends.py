@@ -15,9 +15,9 @@ from typing import Protocol
 
 import numpy as np
 
-from hcexport.bounds import action_from_pre, gate_forward
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.reference import action_from_pre, gate_forward
 
 NAMES = ("torch", "numpy", "onnx", "c")
 
@@ -74,10 +74,10 @@ class TorchPolicy:
 
     name = "torch"
 
-    def __init__(self, ckpt) -> None:  # ckpt: hcexport.checkpoint.Checkpoint
+    def __init__(self, ckpt) -> None:  # ckpt: hcexport.formats.checkpoint.Checkpoint
         import torch
 
-        from hcexport.checkpoint import build_actor
+        from hcexport.formats.checkpoint import build_actor
 
         self._torch = torch
         self.actor = build_actor(ckpt)
@@ -156,7 +156,7 @@ class CBackend:
     name = "c"
 
     def __init__(self, c_dir: Path, c_name: str, policy: PiecewiseLinearPolicy, build_dir: Path) -> None:
-        from hcexport.cbuild import CPolicy
+        from hcexport.targets.c.build import CPolicy
 
         self.impl = CPolicy.build(Path(c_dir), c_name, policy.obs_dim, policy.act_dim, policy.num_subpolicies,
                                   Path(build_dir))

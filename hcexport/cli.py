@@ -29,7 +29,7 @@ def _ints(text: str) -> list[int]:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from hcexport.train import TrainConfig, train
+    from hcexport.learn.train import TrainConfig, train
 
     cfg = TrainConfig(env=args.env, subpolicies=args.subpolicies, steps=args.steps, seed=args.seed)
     for name in ("gate_hidden", "critic_hidden", "logstd_hidden"):
@@ -49,9 +49,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from hcexport import checkpoint, envs
-    from hcexport.train import evaluate
-    from hcexport.verify import check_seeds
+    from hcexport.commands.verify.run import check_seeds
+    from hcexport.formats import checkpoint
+    from hcexport.learn.train import evaluate
+    from hcexport.sim import envs
 
     check_seeds(args.seed, args.episodes)
     ckpt = checkpoint.load(args.model)
@@ -66,7 +67,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_compile(args: argparse.Namespace) -> int:
-    from hcexport.compile import compile_file
+    from hcexport.commands.compile import compile_file
 
     result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force)
     stats = result.manifest["stats"]
@@ -80,8 +81,8 @@ def _cmd_compile(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from hcexport.verify import VerifyOptions
-    from hcexport.verify_cli import run_verify
+    from hcexport.commands.verify.report import run_verify
+    from hcexport.commands.verify.run import VerifyOptions
 
     opts = VerifyOptions(env=args.env, model=args.model, artifact=args.artifact, episodes=args.episodes,
                          seed=args.seed, backends=tuple(b.strip() for b in args.backends.split(",") if b.strip()),
@@ -90,7 +91,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_explain(args: argparse.Namespace) -> int:
-    from hcexport import explain
+    from hcexport.commands.explain import run as explain
 
     summary = explain.run(args.source, args.output, env=args.env, episodes=args.episodes, seed=args.seed,
                           force=args.force, backend=args.backend, max_steps=args.max_steps)

@@ -6,7 +6,7 @@
     action = low + (tanh(pre) + 1) / 2 * (high - low)
 
 It is built once, from a checkpoint (``from_checkpoint``) or from an artifact
-(hcexport.artifact.load). ONNX, C, the numpy reference and the reports are all made from it;
+(hcexport.formats.artifact.load). ONNX, C, the numpy reference and the reports are all made from it;
 nothing reaches back into torch afterwards. Arrays are float32 and read-only.
 """
 
@@ -182,9 +182,9 @@ class PiecewiseLinearPolicy:
         return 4 * 2 * max(layer.out_dim for layer in self.gate)
 
 
-def from_checkpoint(ckpt) -> PiecewiseLinearPolicy:  # ckpt: hcexport.checkpoint.Checkpoint
+def from_checkpoint(ckpt) -> PiecewiseLinearPolicy:  # ckpt: hcexport.formats.checkpoint.Checkpoint
     """Read the piecewise-linear form out of a loaded checkpoint (the only torch contact)."""
-    from hcexport.checkpoint import build_actor
+    from hcexport.formats.checkpoint import build_actor
 
     actor = build_actor(ckpt)
     coefficients, bias = actor.piecewise_linear()

@@ -16,8 +16,8 @@ Nothing in the artifact folder is compiled, loaded or re-read after that compari
   this process (``run_selftest``).
 
 What this proves is that the artifact is exactly what this hcexport writes for its arrays.
-Whether the arrays are the trained policy is the other half: hcexport.verify compares them
-with the checkpoint bit for bit (hcexport.artifact.differences).
+Whether the arrays are the trained policy is the other half: hcexport.commands.verify compares them
+with the checkpoint bit for bit (hcexport.formats.artifact.differences).
 """
 
 from __future__ import annotations
@@ -28,12 +28,14 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from hcexport import __version__, artifact, cgen
+from hcexport import __version__
 from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
-from hcexport.cbuild import compiler_command, run_compiler
 from hcexport.errors import BadArtifact, BadInput, CompileError
-from hcexport.generate import DEFAULT_NAME, render_files
+from hcexport.formats import artifact
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.targets.c import generate as cgen
+from hcexport.targets.c.build import compiler_command, run_compiler
+from hcexport.targets.render import DEFAULT_NAME, render_files
 
 BACKENDS = ("torch", "numpy", "onnx", "c")
 SELFTEST_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off")

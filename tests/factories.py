@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hcexport import checkpoint, envs
+from hcexport.formats import checkpoint
 from hcexport.model import Architecture, HCActor
+from hcexport.sim import envs
 
 
 def random_checkpoint(
@@ -70,7 +71,7 @@ def boundary_observations(policy, n: int, seed: int = 0, scale: float = 2.0, ite
     points end up within ~1e-12 of a boundary: near-exact ties, where float32 backends may
     legitimately choose differently. These stress the flip-within-bound accounting.
     """
-    from hcexport.bounds import gate_forward
+    from hcexport.reference import gate_forward
 
     if policy.num_subpolicies < 2:
         return np.zeros((0, policy.obs_dim), np.float32)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hcexport.fsutil import sha256_file
+from hcexport.formats.fsutil import sha256_file
 
 
 def rehash(art: Path) -> None:

@@ -14,10 +14,10 @@ import onnx
 import pytest
 from test_onnx_export import numpy_policy
 
-from hcexport import artifact, checkpoint
 from hcexport.errors import BadArtifact, BadInput
-from hcexport.fsutil import sha256_file
-from hcexport.onnx_export import gate_model
+from hcexport.formats import artifact, checkpoint
+from hcexport.formats.fsutil import sha256_file
+from hcexport.formats.onnx_gate import gate_model
 from hcexport.policy import from_checkpoint
 
 from factories import random_checkpoint

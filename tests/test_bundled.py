@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from hcexport import checkpoint
+from hcexport.formats import checkpoint
+from hcexport.learn.train import evaluate
 from hcexport.policy import from_checkpoint
-from hcexport.train import evaluate
 
 from conftest import REPO
 

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from test_cgen import COMPILERS, WARNINGS, compile_c, f32_bits, make_policy, policy_arrays, run_exe
 
-from hcexport import cgen
-from hcexport.cbuild import CPolicy, build_shared_library
 from hcexport.errors import BadInput, CompileError
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.targets.c import generate as cgen
+from hcexport.targets.c.build import CPolicy, build_shared_library
 
 # Calls every function and reads every array, so each is compiled (and warned about).
 MAIN_C = """\

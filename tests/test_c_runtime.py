@@ -12,7 +12,7 @@ import re
 import pytest
 from test_cgen import COMPILERS, WARNINGS, compile_c, run_exe
 
-from hcexport import cgen
+from hcexport.targets.c import generate as cgen
 
 TEST_C = cgen.c_runtime_dir() / "tests" / "test_hc_runtime.c"
 

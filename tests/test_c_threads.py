@@ -5,7 +5,7 @@ import subprocess
 
 import numpy as np
 
-from hcexport.compile import compile_file
+from hcexport.commands.compile import compile_file
 
 from factories import random_checkpoint, random_observations
 

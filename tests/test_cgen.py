@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hcexport import __version__, cgen
+from hcexport import __version__
 from hcexport.errors import BadInput
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.targets.c import generate as cgen
 
 from conftest import WARNINGS
 
@@ -332,7 +333,7 @@ def test_wide_observations_split_the_table():
 # -- golden file -------------------------------------------------------------------------------
 
 def golden_policy(tmp_path: Path) -> PiecewiseLinearPolicy:
-    from hcexport import checkpoint
+    from hcexport.formats import checkpoint
     from hcexport.policy import from_checkpoint
 
     from factories import random_checkpoint

@@ -9,9 +9,9 @@ import zipfile
 import pytest
 import torch
 
-from hcexport import checkpoint
 from hcexport.cli import main
 from hcexport.errors import BadCheckpoint
+from hcexport.formats import checkpoint
 
 from factories import random_checkpoint
 

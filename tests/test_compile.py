@@ -8,14 +8,15 @@ import re
 import numpy as np
 import pytest
 
-from hcexport import artifact, cgen, checkpoint
 from hcexport.backends import NumpyPolicy, OnnxPolicy, TorchPolicy
-from hcexport.bounds import gate_forward
-from hcexport.cbuild import CPolicy
 from hcexport.cli import main
-from hcexport.compare import BackendStats, fold
-from hcexport.compile import compile_file, compile_policy
+from hcexport.commands.compile import compile_file, compile_policy
+from hcexport.commands.verify.compare import BackendStats, fold
+from hcexport.formats import artifact, checkpoint
 from hcexport.policy import from_checkpoint
+from hcexport.reference import gate_forward
+from hcexport.targets.c import generate as cgen
+from hcexport.targets.c.build import CPolicy
 
 from conftest import REPO, record_agreement
 from factories import boundary_observations, random_checkpoint, random_observations
@@ -152,7 +153,7 @@ SHAPES = [  # (d_G, |A|, n, gate widths)
 
 
 def _visited_cartpole_observations(ckpt, episodes=10):
-    from hcexport.verify import _single, rollout
+    from hcexport.commands.verify.run import _single, rollout
 
     torch_policy = TorchPolicy(ckpt)
     return np.concatenate([rollout("cartpole_swingup", s, _single(torch_policy), ckpt.task.observation_keys).obs

@@ -1,6 +1,6 @@
 """The generated C, run on emulated Cortex-M4F, M3 and M0 (qemu-system-arm, bare metal), returns
 what the host build of the same header returns: the same k and the same action bits (or, for a
-newlib-vs-glibc tanhf ulp, an action within hcexport.selftest.action_tolerance).
+newlib-vs-glibc tanhf ulp, an action within cortex_m_vectors.action_tolerance).
 
 c_runtime/tests/cortex_m/ holds the firmware (start-up, linker script, self-test main); it
 talks to the host through semihosting, so no UART model is needed. qemu-system-arm and
@@ -14,10 +14,10 @@ import re
 import shutil
 import subprocess
 
+import cortex_m_vectors as selftest
 import pytest
 
-from hcexport import selftest
-from hcexport.compile import compile_file
+from hcexport.commands.compile import compile_file
 
 from conftest import REPO, WARNINGS
 

@@ -9,7 +9,7 @@ import subprocess
 
 import pytest
 
-from hcexport.compile import compile_file
+from hcexport.commands.compile import compile_file
 
 from conftest import REPO, WARNINGS
 

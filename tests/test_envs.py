@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from dm_control import suite
 
-from hcexport import envs
 from hcexport.errors import BadInput
+from hcexport.sim import envs
 
 
 def test_every_flat_task_is_offered_and_resolves():

@@ -20,11 +20,13 @@ import numpy as np
 import pytest
 from matplotlib import image as mpimage
 
-from hcexport import artifact, checkpoint, envs, explain
-from hcexport.compile import compile_file, compile_policy
+from hcexport.commands.compile import compile_file, compile_policy
+from hcexport.commands.explain import run as explain
 from hcexport.errors import BadInput
+from hcexport.formats import artifact, checkpoint
 from hcexport.policy import from_checkpoint
 from hcexport.resources import examples_dir
+from hcexport.sim import envs
 
 from factories import random_checkpoint
 

@@ -12,8 +12,8 @@ import textwrap
 
 import pytest
 
-from hcexport import fsutil
 from hcexport.errors import BadInput
+from hcexport.formats import fsutil
 
 
 def _write(stage, text):
@@ -91,7 +91,7 @@ def test_force_swaps_in_one_step(tmp_path, monkeypatch):
 CHILD = textwrap.dedent("""
     import os, signal, sys
     from pathlib import Path
-    from hcexport import fsutil
+    from hcexport.formats import fsutil
     out, where = Path(sys.argv[1]), sys.argv[2]
     if where == "between-renames":
         fsutil._renameat2 = lambda s, d, flags: False  # a system without renameat2

@@ -8,10 +8,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from hcexport import checkpoint, ondevice
-from hcexport.bounds import gate_forward
-from hcexport.compile import compile_file
+from hcexport.commands.compile import compile_file
+from hcexport.formats import checkpoint
 from hcexport.policy import from_checkpoint
+from hcexport.reference import gate_forward
+from hcexport.targets.c import selftest_header as ondevice
 
 import faults
 from conftest import REPO, WARNINGS

@@ -13,7 +13,7 @@ import pytest
 from onnx import TensorProto
 
 from hcexport.errors import BadArtifact, BadInput
-from hcexport.onnx_export import ONNX_OPSET, gate_model, read_gate
+from hcexport.formats.onnx_gate import ONNX_OPSET, gate_model, read_gate
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
 
 RANDOM_OPS = {"RandomNormal", "RandomNormalLike", "RandomUniform", "RandomUniformLike",

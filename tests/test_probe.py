@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hcexport import probe
-from hcexport.bounds import gate_forward
+from hcexport.commands.verify import probe
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.reference import gate_forward
 
 
 def corner_policy() -> PiecewiseLinearPolicy:

@@ -2,8 +2,8 @@
 
 import json
 
-from hcexport import checkpoint
 from hcexport.cli import main
+from hcexport.formats import checkpoint
 
 
 def test_short_training_run_writes_a_loadable_checkpoint(tmp_path):

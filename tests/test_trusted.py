@@ -16,9 +16,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from hcexport import artifact, cbuild, trusted
-from hcexport.compile import compile_file
+from hcexport import trusted
+from hcexport.commands.compile import compile_file
 from hcexport.errors import BadArtifact, BadInput
+from hcexport.formats import artifact
+from hcexport.targets.c import build as cbuild
 
 import faults
 from factories import random_checkpoint

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hcexport.cli import main
-from hcexport.compile import compile_file
+from hcexport.commands.compile import compile_file
 
 import faults
 from factories import random_checkpoint
@@ -66,8 +66,9 @@ def test_without_artifact_it_compiles_into_a_temporary_folder(tmp_path, model):
 
 def first_subpolicy(model):
     """The sub-policy torch uses at the first step of episode 0 (task seed 0)."""
-    from hcexport import checkpoint, envs
     from hcexport.backends import TorchPolicy
+    from hcexport.formats import checkpoint
+    from hcexport.sim import envs
 
     ckpt = checkpoint.load(model)
     ts = envs.load("cartpole_swingup", seed=0).reset()
@@ -87,8 +88,8 @@ FAULTS = {
 def test_planted_faults_in_the_arrays_are_named_against_the_checkpoint(tmp_path, model, art, fault, capsys):
     """Arrays edited consistently (hashes rewritten, C regenerated to match): the artifact is
     self-consistent, so only the bit-for-bit comparison with the checkpoint can catch it."""
-    from hcexport import artifact
-    from hcexport.compile import compile_policy
+    from hcexport.commands.compile import compile_policy
+    from hcexport.formats import artifact
 
     edit, message = FAULTS[fault]
     edit(art, first_subpolicy(model))
@@ -106,7 +107,9 @@ def planted(monkeypatch, model, edit):
     between the fault and a PASS."""
     import dataclasses
 
-    from hcexport import checkpoint, trusted, verify
+    from hcexport import trusted
+    from hcexport.commands.verify import run as verify
+    from hcexport.formats import checkpoint
     from hcexport.policy import from_checkpoint
 
     good = from_checkpoint(checkpoint.load(model))
@@ -209,8 +212,8 @@ def test_a_consistent_artifact_from_another_checkpoint_with_rewritten_provenance
     claim ``model``: every file regenerates and every hash matches, but the tensors differ."""
     import dataclasses
 
-    from hcexport import artifact, checkpoint
-    from hcexport.compile import compile_policy
+    from hcexport.commands.compile import compile_policy
+    from hcexport.formats import artifact, checkpoint
     from hcexport.policy import from_checkpoint
 
     other = from_checkpoint(checkpoint.load(random_checkpoint(tmp_path / "o.pt", obs_dim=5, act_dim=1, seed=12)))
@@ -234,7 +237,7 @@ def test_the_selftest_runs_in_a_subprocess_and_is_reported(tmp_path, model, art)
 def test_a_failing_selftest_fails_verify(tmp_path, model, art, monkeypatch):
     """Plant a self-test header whose expected actions are wrong (as if the header had been
     generated from other arrays): verify builds and runs it, and fails."""
-    from hcexport import ondevice
+    from hcexport.targets.c import selftest_header as ondevice
 
     real = ondevice.vectors
 
@@ -285,10 +288,10 @@ def test_a_task_that_needs_gl_says_so(tmp_path, capsys):
     assert "MUJOCO_GL=egl" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("task", sorted(__import__("hcexport.envs", fromlist=["TASKS"]).TASKS))
+@pytest.mark.parametrize("task", sorted(__import__("hcexport.sim.envs", fromlist=["TASKS"]).TASKS))
 def test_verify_runs_on_every_task(tmp_path, task):
     """Every offered task, with a random checkpoint of its dimensions (a few steps of one episode)."""
-    from hcexport import envs
+    from hcexport.sim import envs
 
     spec = envs.spec(task)
     model = random_checkpoint(tmp_path / "m.pt", obs_dim=spec.obs_dim, act_dim=spec.act_dim, num_subpolicies=4,

@@ -234,8 +234,8 @@ def _literal_altered(e: Env, art: Path) -> None:
 def _negated_subpolicy_in_npy_and_header(e: Env, art: Path) -> None:
     """Sub-policy 0 negated in coefficients.npy and in the header's literals, hashes rewritten:
     the audit's D2 case, which the old verify passed."""
-    from hcexport import cgen
-    from hcexport.artifact import load
+    from hcexport.formats.artifact import load
+    from hcexport.targets.c import generate as cgen
 
     faults._edit_npy(art, "coefficients.npy", lambda c: np.concatenate([-c[:1], c[1:]]))
     policy = load(art).policy  # the edited arrays, hashes consistent
@@ -278,8 +278,8 @@ def _other_gate(e: Env, art: Path) -> None:
     """gate.onnx of another policy of the same shape (metadata kept), hashes rewritten."""
     import dataclasses
 
-    from hcexport.artifact import load
-    from hcexport.onnx_export import model_bytes
+    from hcexport.formats.artifact import load
+    from hcexport.formats.onnx_gate import model_bytes
     from hcexport.policy import DenseLayer
 
     p = load(art).policy

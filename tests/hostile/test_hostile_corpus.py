@@ -15,7 +15,7 @@ import pytest
 from cases import Env, all_cases
 
 from hcexport.cli import main
-from hcexport.compile import compile_file
+from hcexport.commands.compile import compile_file
 
 from factories import random_checkpoint
 

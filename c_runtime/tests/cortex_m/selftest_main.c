@@ -2,7 +2,7 @@
  * selftest_main.c - run the generated controller on an emulated Cortex-M and compare every
  * result with the host's, bit for bit.
  *
- * vectors.h (written by hcexport.selftest.write_vectors) holds the observations and, for
+ * vectors.h (written by tests/cortex_m_vectors.py) holds the observations and, for
  * each, the k and the action float bits that the HOST build of the same hc_policy.h returned.
  * One line is printed (semihosting) per mismatch, then
  *     selftest: N passed, M failed

@@ -34,7 +34,7 @@ import torch
 
 from hcexport import __version__
 from hcexport.errors import BadCheckpoint
-from hcexport.fsutil import atomic_write_bytes
+from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.model import Architecture
 from hcexport.policy import bounds_problem, text_problem
 

@@ -3,25 +3,25 @@
 Open loop: torch drives each episode; at every step every backend acts on the same float32
 observation. A chosen-sub-policy disagreement is reported apart from action error, and is
 explained only if both choices are admissible under the certified rounding bound of
-hcexport.bounds (computed from the checkpoint, the source of truth, never from the artifact).
+hcexport.reference (computed from the checkpoint, the source of truth, never from the artifact).
 
 Closed loop: each backend drives its own episode from the same task seed; we record its
 returns and the first step at which its sub-policy sequence departs from torch's.
 
 Before any episode, the artifact is checked as data (hcexport.trusted): every file must be
 byte-identical to what this hcexport generates from its arrays, and every array must equal the
-checkpoint's bit for bit (hcexport.artifact.differences). Nothing of the artifact folder is
+checkpoint's bit for bit (hcexport.formats.artifact.differences). Nothing of the artifact folder is
 compiled or loaded: the C is built from the checked bytes in a private folder, ONNX is loaded
 from memory, and the self-test header runs in a subprocess.
 
-Beyond the episodes, every backend is compared on probe observations (hcexport.probe:
+Beyond the episodes, every backend is compared on probe observations (hcexport.commands.verify.probe:
 random, on sub-policy boundaries, and found by search for sub-policies that none of those
 chose), and every sub-policy is forced through act_subpolicy, so a fault in a sub-policy that
 no episode visits is still caught.
 
 Verdict: pass iff the artifact is what hcexport generates from the checkpoint's tensors, the
 self-test passes, and on the episodes and the probes: no unexplained flip, |delta action| <=
-action_tol plus the certified rounding of the sub-policy stage (hcexport.bounds.action_bound,
+action_tol plus the certified rounding of the sub-policy stage (hcexport.reference.action_bound,
 which grows with |obs|) wherever k agrees, k the first maximum of the backend's own logits (the tie
 rule), and no non-finite action.
 """
@@ -37,14 +37,16 @@ from typing import Any
 
 import numpy as np
 
-from hcexport import artifact, checkpoint, envs, trusted
+from hcexport import trusted
 from hcexport.backends import Policy, TorchPolicy
-from hcexport.bounds import action_bound, gate_forward
-from hcexport.compare import BackendStats, fold
+from hcexport.commands.verify.compare import BackendStats, fold
+from hcexport.commands.verify.probe import Probes, probes
 from hcexport.errors import BadInput, VerificationFailed
+from hcexport.formats import artifact, checkpoint
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
-from hcexport.probe import Probes, probes
+from hcexport.reference import action_bound, gate_forward
 from hcexport.resources import examples_dir
+from hcexport.sim import envs
 
 BUNDLED = {"cartpole_swingup": "cartpole_swingup_hc8.pt", "walker_walk": "walker_walk_hc8.pt"}
 BACKENDS = trusted.BACKENDS

@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Any
 
 from hcexport import __version__
+from hcexport.commands.verify.run import VerifyOptions, failure_summary, run
 from hcexport.errors import BadInput
-from hcexport.fsutil import atomic_write_bytes
-from hcexport.verify import VerifyOptions, failure_summary, run
+from hcexport.formats.fsutil import atomic_write_bytes
 
 
 def _table(report: dict[str, Any]):
@@ -95,8 +95,8 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
         report = run(opts, progress=lambda done, total: progress.update(task, completed=done))
     episodes = report.pop("_episodes")
     if plots_dir:
-        from hcexport.checkpoint import load
-        from hcexport.verify_plots import write_plots
+        from hcexport.commands.verify.plots import write_plots
+        from hcexport.formats.checkpoint import load
 
         names = load(report["model"]).task.action_names
         for p in write_plots({**report, "_episodes": episodes}, plots_dir, names):

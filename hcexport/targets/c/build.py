@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hcexport import cgen
 from hcexport.errors import BadInput, CompileError
+from hcexport.targets.c import generate as cgen
 
 BASE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fvisibility=hidden")
 # Flags that make the loaded library change the floating-point state of the whole process.

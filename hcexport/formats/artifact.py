@@ -1,6 +1,6 @@
 """The frozen artifact of ``hcexport compile``: write it, and read it back without trusting it.
 
-    DIR/gate.onnx           the gate (hcexport.onnx_export), self-contained
+    DIR/gate.onnx           the gate (hcexport.formats.onnx_gate), self-contained
     DIR/coefficients.npy    float32 [d_G, act_dim, obs_dim], the folded sub-policy maps
     DIR/bias.npy            float32 [act_dim], shared by every sub-policy
     DIR/...                 any other file the caller adds (the generated C)
@@ -35,8 +35,8 @@ from google.protobuf.message import DecodeError
 
 from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
-from hcexport.fsutil import atomic_write_bytes, sha256_file
-from hcexport.onnx_export import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
+from hcexport.formats.fsutil import atomic_write_bytes, sha256_file
+from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
 from hcexport.policy import PiecewiseLinearPolicy
 
 FORMAT = "hcexport-artifact/1"

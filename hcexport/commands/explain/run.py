@@ -31,13 +31,15 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined
 from matplotlib import colormaps
 from matplotlib.colors import to_hex
 
-from hcexport import __version__, checkpoint, envs, resources, trusted
-from hcexport import explain_plots as plots
+from hcexport import __version__, resources, trusted
 from hcexport.backends import Policy
+from hcexport.commands.explain import plots
+from hcexport.commands.verify.run import Episode, check_seeds, rollout
 from hcexport.errors import BadInput, VerificationFailed
-from hcexport.fsutil import atomic_dir
+from hcexport.formats import checkpoint
+from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
-from hcexport.verify import Episode, check_seeds, rollout
+from hcexport.sim import envs
 
 BACKENDS = trusted.BACKENDS
 SATURATION = 3.0

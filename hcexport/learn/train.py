@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hcexport import checkpoint, envs
 from hcexport.errors import BadInput
+from hcexport.formats import checkpoint
 from hcexport.model import (
     Architecture,
     HCActor,
@@ -35,6 +35,7 @@ from hcexport.model import (
     mlp,
     orthogonal_init,
 )
+from hcexport.sim import envs
 
 
 @dataclass

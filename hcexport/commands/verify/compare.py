@@ -1,7 +1,7 @@
 """Compare a backend with the reference on the same observations, step by step.
 
 A chosen-sub-policy disagreement is counted apart from action error. It is "within bound" when
-both choices are admissible under the certified rounding bound (hcexport.bounds), and
+both choices are admissible under the certified rounding bound (hcexport.reference), and
 "unexplained" otherwise. The action error is only meaningful where the sub-policies agree.
 The first failing step is kept with everything needed to reproduce it.
 """
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from hcexport.bounds import GateForward
+from hcexport.reference import GateForward
 
 
 @dataclass
@@ -81,7 +81,7 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
     """Add one batch of observations (one episode, or a data set) to ``stats``.
 
     Where k agrees, each action element may differ by ``tol`` plus, if given, ``action_bound``
-    ([N, act_dim], hcexport.bounds.action_bound: the certified rounding of the sub-policy stage,
+    ([N, act_dim], hcexport.reference.action_bound: the certified rounding of the sub-policy stage,
     which grows with |obs|).
 
     ``own_logits`` are the backend's own logits for the same observations. Its k must be their

@@ -2,7 +2,7 @@
 
 The expected values come from the float64 reference (hcexport.backends.NumpyPolicy), not from
 any particular build, and only observations whose top-2 logit margin is at least MARGIN_FACTOR
-times the certified rounding bound (hcexport.bounds) are kept, so every correct float32 build
+times the certified rounding bound (hcexport.reference) are kept, so every correct float32 build
 must choose the same sub-policy. The observations are seeded and drawn per feature around the
 policy's own scale; one more vector holds a NaN and expects the error code and safe action.
 """
@@ -13,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hcexport import __version__, cgen
+from hcexport import __version__
 from hcexport.backends import NumpyPolicy
-from hcexport.bounds import gate_forward
-from hcexport.fsutil import atomic_write_bytes
+from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.reference import gate_forward
+from hcexport.targets.c import generate as cgen
 
 COUNT = 32
 MARGIN_FACTOR = 10.0

@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hcexport.bounds import gate_forward
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.reference import gate_forward
 
 RANDOM = 4000
 BOUNDARY = 1000

@@ -10,10 +10,12 @@ hcexport.trusted regenerates it to check an artifact byte for byte.
 
 from __future__ import annotations
 
-from hcexport import artifact, cgen, ondevice
 from hcexport.errors import BadInput
-from hcexport.onnx_export import ONNX_OPSET
+from hcexport.formats import artifact
+from hcexport.formats.onnx_gate import ONNX_OPSET
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.targets.c import generate as cgen
+from hcexport.targets.c import selftest_header as ondevice
 
 TARGETS = ("onnx", "c")
 DEFAULT_NAME = "hc_policy"

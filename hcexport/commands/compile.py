@@ -16,10 +16,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from hcexport import artifact, checkpoint, trusted
-from hcexport.fsutil import atomic_dir
-from hcexport.generate import DEFAULT_NAME, TARGETS, check_options, render_files
+from hcexport import trusted
+from hcexport.formats import artifact, checkpoint
+from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
+from hcexport.targets.render import DEFAULT_NAME, TARGETS, check_options, render_files
 
 __all__ = ["DEFAULT_NAME", "TARGETS", "CompileResult", "compile_file", "compile_policy", "load_source", "render_files"]
 
