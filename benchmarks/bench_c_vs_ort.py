@@ -61,12 +61,12 @@ int main(int argc, char **argv) {
 
 def visited_observations(model: Path, episodes: int = 2) -> np.ndarray:
     from hcexport.backends import TorchPolicy
-    from hcexport.commands.verify.run import _single, rollout
     from hcexport.formats import checkpoint
+    from hcexport.sim.rollout import rollout, single
 
     ckpt = checkpoint.load(model)
     policy = TorchPolicy(ckpt)
-    return np.concatenate([rollout(ckpt.task.env, s, _single(policy), ckpt.task.observation_keys).obs
+    return np.concatenate([rollout(ckpt.task.env, s, single(policy), ckpt.task.observation_keys).obs
                            for s in range(episodes)])
 
 

@@ -1,11 +1,14 @@
 """One Policy interface over torch, a numpy float64 reference, onnxruntime and compiled C.
 
-    act(obs)    -> (action [N, |A|], k [N])   batched; a 1-D observation is a batch of one
-    logits(obs) -> [N, d_G]
+    act(obs)               -> (action [N, |A|], k [N])   batched; a 1-D observation is a batch of one
+    logits(obs)            -> [N, d_G]
+    act_subpolicy(k, obs)  -> (action [N, |A|], k [N])   the gate's choice forced to k
 
 Every backend picks the first maximal logit and applies the same action formula,
-low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low), with low and high from the
-checkpoint or manifest. Observations are float32 for all of them.
+low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low) (hcexport.policy), with
+low and high from the checkpoint or manifest. Observations are float32 for all of them. The
+compiled C is hcexport.targets.c.build.CPolicy, which has the same methods; the one factory
+that builds any of them from checked files is hcexport.trusted.make_backend.
 """
 
 from __future__ import annotations
@@ -15,11 +18,8 @@ from typing import Protocol
 
 import numpy as np
 
-from hcexport.errors import BadInput
-from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.reference import action_from_pre, gate_forward
-
-NAMES = ("torch", "numpy", "onnx", "c")
+from hcexport import reference
+from hcexport.policy import PiecewiseLinearPolicy, as_batch, deployed_action, pre_activation
 
 
 class Policy(Protocol):
@@ -32,41 +32,24 @@ class Policy(Protocol):
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
-def as_batch(obs: np.ndarray, obs_dim: int) -> np.ndarray:
-    x = np.asarray(obs, dtype=np.float32)
-    if x.ndim == 1:
-        x = x[None]
-    if x.ndim != 2 or x.shape[1] != obs_dim:
-        raise BadInput(f"observations have shape {list(np.shape(obs))}, expected [N, {obs_dim}]")
-    return np.ascontiguousarray(x)
-
-
 class NumpyPolicy:
-    """The float64 reference: float32 weights and inputs, every operation in float64."""
+    """The float64 reference (hcexport.reference): float32 weights and inputs, every operation
+    in float64."""
 
     name = "numpy"
 
     def __init__(self, policy: PiecewiseLinearPolicy) -> None:
         self.policy = policy
-        self._coef = policy.coefficients.astype(np.float64)
-        self._bias = policy.bias.astype(np.float64)
-        self._low = policy.action_low.astype(np.float64)
-        self._high = policy.action_high.astype(np.float64)
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
-        return gate_forward(self.policy, as_batch(obs, self.policy.obs_dim)).logits
+        return reference.gate_forward(self.policy, as_batch(obs, self.policy.obs_dim)).logits
 
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(actions float64 [N, act_dim] of sub-policy k (one k, or one per row), k [N])."""
-        x = as_batch(obs, self.policy.obs_dim).astype(np.float64)
-        kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),))
-        pre = np.einsum("ban,bn->ba", self._coef[kk], x) + self._bias
-        return action_from_pre(pre, self._low, self._high), kk.copy()
+        x = as_batch(obs, self.policy.obs_dim)
+        return reference.act_subpolicy(self.policy, k, x), np.broadcast_to(np.asarray(k, np.int64), (len(x),)).copy()
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = as_batch(obs, self.policy.obs_dim)
-        k = np.argmax(self.logits(x), axis=1)
-        return self.act_subpolicy(k, x)[0], k
+        return reference.act(self.policy, obs)
 
 
 class TorchPolicy:
@@ -82,38 +65,39 @@ class TorchPolicy:
         self._torch = torch
         self.actor = build_actor(ckpt)
         self.obs_dim = ckpt.arch.obs_dim
-        self._low = torch.tensor(ckpt.task.action_low, dtype=torch.float32)
-        self._high = torch.tensor(ckpt.task.action_high, dtype=torch.float32)
+        self._low = torch.from_numpy(np.array(ckpt.task.action_low, np.float32))
+        self._high = torch.from_numpy(np.array(ckpt.task.action_high, np.float32))
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
         with self._torch.no_grad():
             return self.actor.logits(self._torch.from_numpy(as_batch(obs, self.obs_dim))).numpy()
 
-    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from hcexport.model import deployed_action, first_argmax_onehot
+    def _act(self, x: np.ndarray, k: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        from hcexport.model import deployed_action as torch_action
+        from hcexport.model import first_argmax_onehot
 
         torch = self._torch
         with torch.no_grad():
-            x = torch.from_numpy(as_batch(obs, self.obs_dim))
-            onehot = first_argmax_onehot(self.actor.logits(x))
-            pre = self.actor.pre_activation(x, onehot)
-            return deployed_action(pre, self._low, self._high).numpy(), onehot.argmax(-1).numpy()
+            xt = torch.from_numpy(as_batch(x, self.obs_dim))
+            if k is None:
+                onehot = first_argmax_onehot(self.actor.logits(xt))
+            else:
+                kk = torch.from_numpy(np.broadcast_to(np.asarray(k, np.int64), (len(xt),)).copy())
+                onehot = torch.nn.functional.one_hot(kk, self.actor.arch.num_subpolicies).to(torch.float32)
+            pre = self.actor.pre_activation(xt, onehot)
+            return torch_action(pre, self._low, self._high).numpy(), onehot.argmax(-1).numpy()
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._act(obs, None)
 
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The trained actor's action with the gate's choice forced to sub-policy k."""
-        from hcexport.model import deployed_action
-
-        torch = self._torch
-        with torch.no_grad():
-            x = torch.from_numpy(as_batch(obs, self.obs_dim))
-            kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)).copy()
-            onehot = torch.nn.functional.one_hot(torch.from_numpy(kk), self.actor.arch.num_subpolicies)
-            pre = self.actor.pre_activation(x, onehot.to(torch.float32))
-            return deployed_action(pre, self._low, self._high).numpy(), kk
+        return self._act(obs, np.asarray(k))
 
 
 class OnnxPolicy:
-    """onnxruntime runs gate.onnx; the chosen sub-policy's coefficients give the action."""
+    """onnxruntime runs gate.onnx; the chosen sub-policy's coefficients give the action, in
+    float32 as a runtime beside the ONNX gate would compute it."""
 
     name = "onnx"
 
@@ -141,31 +125,8 @@ class OnnxPolicy:
         return self.act_subpolicy(k, x)[0], k.astype(np.int64)
 
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The action of sub-policy k (one k, or one per row), in float32 as deployed beside ONNX."""
         x = as_batch(obs, self.policy.obs_dim)
-        kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),))
+        kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)).copy()
         p = self.policy
-        pre = np.einsum("ban,bn->ba", p.coefficients[kk], x) + p.bias
-        action = p.action_low + (np.tanh(pre) + np.float32(1.0)) / np.float32(2.0) * (p.action_high - p.action_low)
-        return action.astype(np.float32), kk.copy()
-
-
-class CBackend:
-    """The generated C, built into a shared library and called in batches through ctypes."""
-
-    name = "c"
-
-    def __init__(self, c_dir: Path, c_name: str, policy: PiecewiseLinearPolicy, build_dir: Path) -> None:
-        from hcexport.targets.c.build import CPolicy
-
-        self.impl = CPolicy.build(Path(c_dir), c_name, policy.obs_dim, policy.act_dim, policy.num_subpolicies,
-                                  Path(build_dir))
-
-    def logits(self, obs: np.ndarray) -> np.ndarray:
-        return self.impl.logits(obs)
-
-    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.impl.act(obs)
-
-    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.impl.act_subpolicy(k, obs)
+        action = deployed_action(pre_activation(p.coefficients, p.bias, kk, x), p.action_low, p.action_high)
+        return action.astype(np.float32), kk

@@ -49,10 +49,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from hcexport.commands.verify.run import check_seeds
     from hcexport.formats import checkpoint
     from hcexport.learn.train import evaluate
     from hcexport.sim import envs
+    from hcexport.sim.envs import check_seeds
 
     check_seeds(args.seed, args.episodes)
     ckpt = checkpoint.load(args.model)

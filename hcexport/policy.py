@@ -2,21 +2,27 @@
 
     logits = gate(obs)                 Dense -> ReLU -> ... -> Dense, float32 weights
     k      = first argmax of logits    (ties go to the lowest index)
-    pre    = coefficients[k] @ obs + bias
-    action = low + (tanh(pre) + 1) / 2 * (high - low)
+    pre    = coefficients[k] @ obs + bias                    (``pre_activation``)
+    action = low + (tanh(pre) + 1) / 2 * (high - low)        (``deployed_action``)
 
-It is built once, from a checkpoint (``from_checkpoint``) or from an artifact
-(hcexport.formats.artifact.load). ONNX, C, the numpy reference and the reports are all made from it;
-nothing reaches back into torch afterwards. Arrays are float32 and read-only.
+It is built once, from a checkpoint (hcexport.formats.checkpoint.to_policy) or from an artifact
+(hcexport.formats.artifact.load). ONNX, C, the numpy reference and the reports are all made
+from it; nothing reaches back into torch afterwards. Arrays are float32 and read-only.
+
+``TaskContract`` is the one description of the task side (task name, observation keys, names,
+action bounds) with the one validating reader that checkpoints and artifacts share.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from hcexport.errors import BadInput
+
+ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
 
 
 def text_problem(text: object) -> str | None:
@@ -92,8 +98,12 @@ class DenseLayer:
         return int(self.weight.shape[0])
 
 
-@dataclass(frozen=True)
-class PiecewiseLinearPolicy:
+@dataclass(frozen=True, eq=False)
+class TaskContract:
+    """What a policy reads and gives: the task it was trained on, the observation keys in the
+    order their arrays are concatenated, a name per feature and per action, and the action
+    bounds (float32, finite, with a finite positive range)."""
+
     env: str
     observation_keys: tuple[str, ...]
     feature_names: tuple[str, ...]
@@ -102,6 +112,98 @@ class PiecewiseLinearPolicy:
     """float32 [act_dim]"""
     action_high: np.ndarray
     """float32 [act_dim]"""
+
+    def __post_init__(self) -> None:
+        problem = bounds_problem(self.action_low, self.action_high)  # before float32 rounds 1e39 to Inf
+        if problem:
+            raise BadInput(problem)
+        for name in ("observation_keys", "feature_names", "action_names"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        for name in ("action_low", "action_high"):
+            object.__setattr__(self, name, _frozen(getattr(self, name)))
+        for what, texts in (("env", [self.env]), ("observation_keys", self.observation_keys),
+                            ("feature_names", self.feature_names), ("action_names", self.action_names)):
+            for i, text in enumerate(texts):
+                problem = text_problem(text)
+                if problem:
+                    raise BadInput(f"{what}[{i}] {problem}" if what != "env" else f"env {problem}")
+        if not self.env:
+            raise BadInput("env is empty")
+        for name in ("action_low", "action_high"):
+            if getattr(self, name).shape != (self.act_dim,):
+                raise BadInput(f"{name} has shape {getattr(self, name).shape}, expected ({self.act_dim},)")
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.feature_names)
+
+    @property
+    def act_dim(self) -> int:
+        return len(self.action_names)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (float32 bounds as the doubles that hold them exactly)."""
+        return {"env": self.env, "observation_keys": list(self.observation_keys),
+                "feature_names": list(self.feature_names), "action_names": list(self.action_names),
+                "action_low": [float(v) for v in self.action_low], "action_high": [float(v) for v in self.action_high]}
+
+    @classmethod
+    def read(cls, d: Any, where: str = "", obs_dim: int | None = None, act_dim: int | None = None,
+             exact_float32: bool = False) -> TaskContract:
+        """The one validating reader, for a checkpoint's ``task`` dict and a manifest alike.
+
+        ``where`` prefixes every key in messages ("task."); ``obs_dim`` and ``act_dim`` are the
+        sizes the names must have; ``exact_float32`` refuses bounds that are not float32 values
+        (a manifest stores them exactly, so any other number was edited in). Every problem is
+        one BadInput line naming the key.
+        """
+        if not isinstance(d, dict):
+            raise BadInput(f"{where.rstrip('.') or 'task'} is a {type(d).__name__}, expected a dict")
+        for key in ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high"):
+            if key not in d:
+                raise BadInput(f"missing key {where}{key}")
+        if not isinstance(d["env"], str) or not d["env"] or text_problem(d["env"]):
+            raise BadInput(f"{where}env must be a non-empty string")
+
+        def names(key: str, n: int | None) -> tuple[str, ...]:
+            v = d[key]
+            if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+                raise BadInput(f"{where}{key} must be a list of strings")
+            if n is not None and len(v) != n:
+                raise BadInput(f"{where}{key} has {len(v)} entries, expected {n}")
+            for i, text in enumerate(v):
+                problem = text_problem(text)
+                if problem:
+                    raise BadInput(f"{where}{key}[{i}] {problem}")
+            return tuple(v)
+
+        action_names = names("action_names", act_dim)
+
+        def bounds(key: str) -> list[float]:
+            v = d[key]
+            if not isinstance(v, list) or len(v) != len(action_names):
+                raise BadInput(f"{where}{key} must be a list of {len(action_names)} numbers")
+            for x in v:
+                if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+                    raise BadInput(f"{where}{key} holds {x!r}, expected finite numbers")
+                if exact_float32:
+                    with np.errstate(over="ignore"):
+                        if float(np.float32(x)) != x:
+                            raise BadInput(f"{where}{key} holds {x!r}, which is not a float32 value")
+            return [float(x) for x in v]
+
+        low, high = bounds("action_low"), bounds("action_high")
+        problem = bounds_problem(low, high)
+        if problem:
+            raise BadInput(f"{where}{problem}")
+        return cls(env=d["env"], observation_keys=names("observation_keys", None),
+                   feature_names=names("feature_names", obs_dim), action_names=action_names,
+                   action_low=np.asarray(low), action_high=np.asarray(high))
+
+
+@dataclass(frozen=True)
+class PiecewiseLinearPolicy:
+    task: TaskContract
     gate: tuple[DenseLayer, ...]
     """ReLU between layers, none after the last; the last has num_subpolicies outputs."""
     coefficients: np.ndarray
@@ -114,33 +216,50 @@ class PiecewiseLinearPolicy:
     """Informational: training config, evaluation returns (not part of the policy)."""
 
     def __post_init__(self) -> None:
-        problem = bounds_problem(self.action_low, self.action_high)  # before float32 rounds 1e39 to Inf
-        if problem:
-            raise BadInput(problem)
-        for name in ("action_low", "action_high", "coefficients", "bias"):
+        for name in ("coefficients", "bias"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
         object.__setattr__(self, "gate", tuple(self.gate))
+        if self.coefficients.ndim != 3:
+            raise BadInput(f"coefficients have shape {self.coefficients.shape}, expected [d_G, act_dim, obs_dim]")
         d, a, n = self.coefficients.shape
         if not self.gate or self.gate[0].in_dim != n or self.gate[-1].out_dim != d:
             raise BadInput("gate input/output sizes do not match the coefficient tensor")
         for prev, nxt in zip(self.gate[:-1], self.gate[1:]):
             if prev.out_dim != nxt.in_dim:
                 raise BadInput(f"gate layers of {prev.out_dim} and {nxt.in_dim} units do not chain")
-        for name, size in (("bias", a), ("action_low", a), ("action_high", a)):
-            if getattr(self, name).shape != (size,):
-                raise BadInput(f"{name} has shape {getattr(self, name).shape}, expected ({size},)")
-        if len(self.feature_names) != n or len(self.action_names) != a:
+        if self.bias.shape != (a,):
+            raise BadInput(f"bias has shape {self.bias.shape}, expected ({a},)")
+        if (self.task.obs_dim, self.task.act_dim) != (n, a):
             raise BadInput("feature or action names do not match the dimensions")
-        for what, texts in (("env", [self.env]), ("observation_keys", self.observation_keys),
-                            ("feature_names", self.feature_names), ("action_names", self.action_names)):
-            for i, text in enumerate(texts):
-                problem = text_problem(text)
-                if problem:
-                    raise BadInput(f"{what}[{i}] {problem}" if what != "env" else f"env {problem}")
-        arrays = [self.coefficients, self.bias, self.action_low, self.action_high]
+        arrays = [self.coefficients, self.bias]
         arrays += [layer.weight for layer in self.gate] + [layer.bias for layer in self.gate]
         if not all(np.isfinite(x).all() for x in arrays):
             raise BadInput("policy holds a non-finite weight (NaN or Inf)")
+
+    # the task side, read through
+    @property
+    def env(self) -> str:
+        return self.task.env
+
+    @property
+    def observation_keys(self) -> tuple[str, ...]:
+        return self.task.observation_keys
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return self.task.feature_names
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return self.task.action_names
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return self.task.action_low
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return self.task.action_high
 
     @property
     def obs_dim(self) -> int:
@@ -182,26 +301,25 @@ class PiecewiseLinearPolicy:
         return 4 * 2 * max(layer.out_dim for layer in self.gate)
 
 
-def from_checkpoint(ckpt) -> PiecewiseLinearPolicy:  # ckpt: hcexport.formats.checkpoint.Checkpoint
-    """Read the piecewise-linear form out of a loaded checkpoint (the only torch contact)."""
-    from hcexport.formats.checkpoint import build_actor
+def as_batch(obs: np.ndarray, obs_dim: int) -> np.ndarray:
+    """The one shape check every backend shares: float32 [N, obs_dim], a 1-D observation being
+    a batch of one."""
+    x = np.asarray(obs, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or x.shape[1] != obs_dim:
+        raise BadInput(f"observations have shape {list(np.shape(obs))}, expected [N, {obs_dim}]")
+    return np.ascontiguousarray(x)
 
-    actor = build_actor(ckpt)
-    coefficients, bias = actor.piecewise_linear()
-    layers = [m for m in actor.gate if hasattr(m, "weight")]
-    gate = tuple(DenseLayer(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in layers)
-    task = ckpt.task
-    return PiecewiseLinearPolicy(
-        env=task.env,
-        observation_keys=task.observation_keys,
-        feature_names=task.feature_names,
-        action_names=task.action_names,
-        action_low=np.asarray(task.action_low, np.float32),
-        action_high=np.asarray(task.action_high, np.float32),
-        gate=gate,
-        coefficients=coefficients.numpy(),
-        bias=bias.numpy(),
-        source_sha256=ckpt.sha256,
-        provenance={"training": ckpt.training, "evaluation": ckpt.evaluation,
-                    "checkpoint_hcexport_version": ckpt.hcexport_version},
-    )
+
+def pre_activation(coefficients: np.ndarray, bias: np.ndarray, k: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """coefficients[k[i]] @ obs[i] + bias for every row, in the dtype of the arguments
+    (float32 as deployed beside ONNX, float64 for the reference)."""
+    return np.einsum("ban,bn->ba", coefficients[np.asarray(k)], obs) + bias
+
+
+def deployed_action(pre: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The action of every backend, low + (tanh(pre) + 1) / 2 * (high - low), in the dtype of the
+    arguments (the C and torch compute the same formula in float32; hcexport.model has torch's)."""
+    one = np.asarray(1.0, dtype=np.result_type(pre, low, high))
+    return low + (np.tanh(pre) + one) / (one + one) * (high - low)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.policy import PiecewiseLinearPolicy, as_batch, deployed_action, pre_activation
 
 U32 = 2.0**-24
 TINY32 = 2.0**-126
@@ -125,6 +125,18 @@ def action_bound(policy: PiecewiseLinearPolicy, obs: np.ndarray, k: np.ndarray) 
     return 2.0 * gamma(policy.obs_dim + 1) * magnitude * half_range
 
 
-def action_from_pre(pre: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """The action formula every backend applies: low + (tanh(pre) + 1) / 2 * (high - low)."""
-    return low + (np.tanh(pre) + 1.0) / 2.0 * (high - low)
+def act_subpolicy(policy: PiecewiseLinearPolicy, k: np.ndarray | int, obs: np.ndarray) -> np.ndarray:
+    """float64 [N, act_dim]: the action of sub-policy k (one k, or one per row) from float32
+    inputs and weights, every operation in float64."""
+    x = as_batch(obs, policy.obs_dim).astype(np.float64)
+    kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),))
+    pre = pre_activation(policy.coefficients.astype(np.float64), policy.bias.astype(np.float64), kk, x)
+    return deployed_action(pre, policy.action_low.astype(np.float64), policy.action_high.astype(np.float64))
+
+
+def act(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The float64 reference of the whole policy: (actions float64 [N, act_dim], k int64 [N]),
+    k the first maximal float64 logit."""
+    x = as_batch(obs, policy.obs_dim)
+    k = gate_forward(policy, x).reference_k
+    return act_subpolicy(policy, k, x), k

@@ -29,12 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hcexport import __version__
-from hcexport.backends import CBackend, NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
+from hcexport.backends import NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
 from hcexport.errors import BadArtifact, BadInput, CompileError
 from hcexport.formats import artifact
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.c import generate as cgen
-from hcexport.targets.c.build import compiler_command, run_compiler
+from hcexport.targets.c.build import CPolicy, compiler_command, run_compiler
 from hcexport.targets.render import DEFAULT_NAME, render_files
 
 BACKENDS = ("torch", "numpy", "onnx", "c")
@@ -148,7 +148,7 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
         c_dir = write_c(trusted, Path(workdir))
         p = trusted.policy
         assert trusted.c_name is not None
-        return CBackend(c_dir, trusted.c_name, p, c_dir / "build")
+        return CPolicy.build(c_dir, trusted.c_name, p.obs_dim, p.act_dim, p.num_subpolicies, c_dir / "build")
     raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
 
 

@@ -106,11 +106,11 @@ def default_observations(model: str | Path, steps: int = 150, n_random: int = 42
     episode, ``n_random`` random ones around them (some far outside), a few huge finite ones
     (logits overflow) and 8 with NaN or +-Inf."""
     from hcexport.backends import TorchPolicy
-    from hcexport.commands.verify.run import _single, rollout
     from hcexport.formats import checkpoint
+    from hcexport.sim.rollout import rollout, single
 
     ckpt = checkpoint.load(model)
-    ep = rollout(ckpt.task.env, seed, _single(TorchPolicy(ckpt)), ckpt.task.observation_keys, steps)
+    ep = rollout(ckpt.task.env, seed, single(TorchPolicy(ckpt)), ckpt.task.observation_keys, steps)
     rng = np.random.default_rng(seed)
     n = ckpt.arch.obs_dim
     scale = np.maximum(ep.obs.std(axis=0), 1e-3)

@@ -9,6 +9,7 @@ import torch
 
 from hcexport.formats import checkpoint
 from hcexport.model import Architecture, HCActor
+from hcexport.policy import TaskContract
 from hcexport.sim import envs
 
 
@@ -41,7 +42,7 @@ def random_checkpoint(
         actor.bias.normal_(0.0, 0.3)
     spec = envs.spec(env)
     matches = (spec.obs_dim, spec.act_dim) == (obs_dim, act_dim)
-    task = checkpoint.TaskInfo(
+    task = TaskContract(
         env=env,
         # the task's own contract when the dimensions fit it, so verify can run it
         observation_keys=spec.observation_keys if matches else ("observations",),
@@ -87,3 +88,10 @@ def boundary_observations(policy, n: int, seed: int = 0, scale: float = 2.0, ite
         same = gate_forward(policy, a + mid[:, None] * (b - a)).reference_k == ka
         lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
     return (a + lo[:, None] * (b - a)).astype(np.float32)
+
+
+def with_task(policy, **fields):
+    """``policy`` with some fields of its task contract replaced (names, keys, bounds)."""
+    import dataclasses
+
+    return dataclasses.replace(policy, task=dataclasses.replace(policy.task, **fields))

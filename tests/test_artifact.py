@@ -16,9 +16,9 @@ from test_onnx_export import numpy_policy
 
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats import artifact, checkpoint
+from hcexport.formats.checkpoint import to_policy
 from hcexport.formats.fsutil import sha256_file
 from hcexport.formats.onnx_gate import gate_model
-from hcexport.policy import from_checkpoint
 
 from factories import random_checkpoint
 
@@ -51,10 +51,10 @@ def npy(a) -> bytes:
     return buf.getvalue()
 
 
-def test_round_trip_from_checkpoint(tmp_path):
+def test_round_trip_to_policy(tmp_path):
     ckpt = random_checkpoint(tmp_path / "c.pt", obs_dim=5, act_dim=1, num_subpolicies=8,
                              gate_hidden=(64, 64), seed=1)
-    p = from_checkpoint(checkpoint.load(ckpt))
+    p = to_policy(checkpoint.load(ckpt))
     d = build(tmp_path, p, {"hc_policy.h": b"/* c */\n"}, c={"name": "hc_policy", "header": "hc_policy.h"})
     loaded = artifact.load(d)
     assert artifact.policies_identical(p, loaded.policy)
@@ -74,8 +74,9 @@ def test_planted_values_round_trip_bit_for_bit(tmp_path):
     c = np.array(p.coefficients)
     c[0, 0, :4] = [np.float32(1e-45), -0.0, FLT_MAX, -FLT_MAX]
     b = np.array([-0.0, np.float32(1e-45)])
-    p = dataclasses.replace(p, coefficients=c, bias=b, action_low=np.array([-0.0, np.float32(0.1)]),
-                            action_high=np.array([FLT_MAX, np.float32(1 / 3)]))
+    task = dataclasses.replace(p.task, action_low=np.array([-0.0, np.float32(0.1)]),
+                               action_high=np.array([FLT_MAX, np.float32(1 / 3)]))
+    p = dataclasses.replace(p, task=task, coefficients=c, bias=b)
     loaded = artifact.load(build(tmp_path, p)).policy
     assert artifact.policies_identical(p, loaded)
     assert np.array_equal(loaded.coefficients.view(np.uint32), c.astype(np.float32).view(np.uint32))
@@ -153,9 +154,9 @@ def test_bad_folder_and_manifest(tmp_path):
 
 @pytest.mark.parametrize("changes,match", [
     ({"obs_dim": 6}, "manifest.json says obs_dim 6"),
-    ({"act_dim": 3}, "list of 3 strings"),
+    ({"act_dim": 3}, "action_names has 2 entries, expected 3"),
     ({"action_low": [0.1, -1.0]}, "0.1, which is not a float32 value"),
-    ({"feature_names": ["a"]}, "'feature_names' must be a list of 5 strings"),
+    ({"feature_names": ["a"]}, "feature_names has 1 entries, expected 5"),
     ({"source_sha256": "cd" * 32}, "gate.onnx: metadata source_sha256"),
     ({"stats": {"macs_per_step": 1}}, "'stats' is"),
     ({"onnx_opset": 13}, "imports opsets"),

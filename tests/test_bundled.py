@@ -3,8 +3,8 @@
 import numpy as np
 
 from hcexport.formats import checkpoint
+from hcexport.formats.checkpoint import to_policy
 from hcexport.learn.train import evaluate
-from hcexport.policy import from_checkpoint
 
 from conftest import REPO
 
@@ -14,7 +14,7 @@ EXAMPLES = REPO / "examples"
 def test_bundled_cartpole_solves_swingup():
     ckpt = checkpoint.load(EXAMPLES / "cartpole_swingup_hc8.pt")
     assert ckpt.task.env == "cartpole_swingup" and ckpt.arch.num_subpolicies == 8
-    policy = from_checkpoint(ckpt)
+    policy = to_policy(ckpt)
     assert 4 * policy.gate_parameter_count <= 64 * 1024  # all gate weights and biases in float32
     returns, counts = evaluate(checkpoint.build_actor(ckpt), "cartpole_swingup", list(range(10)),
                                ckpt.task.observation_keys)

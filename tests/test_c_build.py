@@ -20,6 +20,8 @@ from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy, build_shared_library
 
+from factories import with_task
+
 # Calls every function and reads every array, so each is compiled (and warned about).
 MAIN_C = """\
 #define {N}_IMPLEMENTATION
@@ -385,7 +387,6 @@ def test_cpolicy_interface(tmp_path):
     assert np.array_equal(a1, a2) and np.array_equal(k1, k2)
     assert c.logits(x).shape == (1, 4) and c.contributions(x)[0].shape == (1, 2, 5)
     assert c.act(np.zeros((0, 5), np.float32))[0].shape == (0, 2)
-    assert c.scratch_bytes == p.scratch_bytes
     with pytest.raises(BadInput, match=r"expected \[N, 5\]"):
         c.act(np.zeros((3, 4), np.float32))
     with pytest.raises(BadInput, match="built for"):
@@ -429,8 +430,8 @@ def test_hostile_names_compile_and_change_nothing(tmp_path):
     from test_cgen import hostile_policy
 
     hostile = hostile_policy()
-    plain = dataclasses.replace(hostile, feature_names=tuple(f"f{i}" for i in range(hostile.obs_dim)),
-                                action_names=("a", "b", "c"), env="plain", observation_keys=("obs",))
+    plain = with_task(hostile, feature_names=tuple(f"f{i}" for i in range(hostile.obs_dim)),
+                      action_names=("a", "b", "c"), env="plain", observation_keys=("obs",))
     outputs = []
     for label, p in (("hostile", hostile), ("plain", plain)):
         d = tmp_path / label

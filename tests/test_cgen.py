@@ -22,10 +22,11 @@ import pytest
 
 from hcexport import __version__
 from hcexport.errors import BadInput
-from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract
 from hcexport.targets.c import generate as cgen
 
 from conftest import WARNINGS
+from factories import with_task
 
 GOLDEN = Path(__file__).parent / "golden" / "hc_policy_small.h"
 # Both compilers are required (scripts/setup.sh --dev installs clang): a missing one fails here.
@@ -55,7 +56,9 @@ def make_policy(obs_dim: int = 5, act_dim: int = 1, num_subpolicies: int = 8, hi
         "coefficients": rng.standard_normal((num_subpolicies, act_dim, obs_dim)) * 0.5,
         "bias": rng.standard_normal(act_dim) * 0.3, "source_sha256": f"{seed:02x}" * 32}
     fields.update(overrides)
-    return PiecewiseLinearPolicy(**fields)
+    task_keys = ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high")
+    task = TaskContract(**{k: fields.pop(k) for k in task_keys})
+    return PiecewiseLinearPolicy(task=task, **fields)
 
 
 def f32_bits(values) -> np.ndarray:
@@ -95,10 +98,10 @@ def planted_policy() -> PiecewiseLinearPolicy:
     w0 = p.gate[0].weight.copy()
     w0.ravel()[:len(PLANTED)] = PLANTED[::-1]
     gate = (DenseLayer(w0, p.gate[0].bias), p.gate[1])
+    p = with_task(p, action_low=np.array([-F32_MAX / 4, -2.0, -1e-40]),
+                  action_high=np.array([F32_MAX / 4, 0.5, 1e-40]))
     return dataclasses.replace(p, coefficients=coef.reshape(p.coefficients.shape), gate=gate,
-                               bias=np.array([1e-45, -0.0, 1.2e-7]),
-                               action_low=np.array([-F32_MAX / 4, -2.0, -1e-40]),
-                               action_high=np.array([F32_MAX / 4, 0.5, 1e-40]))
+                               bias=np.array([1e-45, -0.0, 1.2e-7]))
 
 
 def compile_c(compiler: str, source: Path, out: Path, flags: list[str], cwd: Path | None = None) -> None:
@@ -238,9 +241,8 @@ DANGEROUS = [h for h in HOSTILE if len(h) > 3 and h not in ("a b", "a-b", "a_b")
 
 def hostile_policy() -> PiecewiseLinearPolicy:
     base = make_policy(obs_dim=len(HOSTILE), act_dim=3, num_subpolicies=3, hidden=(8,), seed=5)
-    return dataclasses.replace(base, feature_names=tuple(HOSTILE),
-                               action_names=("*/ #error x", "\u202e\\", "int"),
-                               env="cartpole */\n#error boom ??/", observation_keys=("obs */", "{{ x }}"))
+    return with_task(base, feature_names=tuple(HOSTILE), action_names=("*/ #error x", "\u202e\\", "int"),
+                     env="cartpole */\n#error boom ??/", observation_keys=("obs */", "{{ x }}"))
 
 
 def test_comment_and_string_sanitisers():
@@ -334,13 +336,13 @@ def test_wide_observations_split_the_table():
 
 def golden_policy(tmp_path: Path) -> PiecewiseLinearPolicy:
     from hcexport.formats import checkpoint
-    from hcexport.policy import from_checkpoint
+    from hcexport.formats.checkpoint import to_policy
 
     from factories import random_checkpoint
 
     path = random_checkpoint(tmp_path / "small.pt", obs_dim=3, act_dim=2, num_subpolicies=3, gate_hidden=(4,),
                              seed=7)
-    return from_checkpoint(checkpoint.load(path))
+    return to_policy(checkpoint.load(path))
 
 
 def test_golden_header(tmp_path):

@@ -13,7 +13,7 @@ from hcexport.cli import main
 from hcexport.commands.compile import compile_file, compile_policy
 from hcexport.commands.verify.compare import BackendStats, fold
 from hcexport.formats import artifact, checkpoint
-from hcexport.policy import from_checkpoint
+from hcexport.formats.checkpoint import to_policy
 from hcexport.reference import gate_forward
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy
@@ -126,7 +126,7 @@ def _literals(header: str, array: str) -> np.ndarray:
 
 def test_coefficients_are_bit_identical_everywhere(tmp_path):
     model = random_checkpoint(tmp_path / "m.pt", obs_dim=17, act_dim=6, num_subpolicies=8)
-    policy = from_checkpoint(checkpoint.load(model))
+    policy = to_policy(checkpoint.load(model))
     c = policy.coefficients.copy()
     c[0, 0, :4] = [np.float32(1e-45), np.float32(-0.0), np.finfo(np.float32).max, np.float32(1.2e-7)]
     policy = dataclasses.replace(policy, coefficients=c)
@@ -153,16 +153,16 @@ SHAPES = [  # (d_G, |A|, n, gate widths)
 
 
 def _visited_cartpole_observations(ckpt, episodes=10):
-    from hcexport.commands.verify.run import _single, rollout
+    from hcexport.sim.rollout import rollout, single
 
     torch_policy = TorchPolicy(ckpt)
-    return np.concatenate([rollout("cartpole_swingup", s, _single(torch_policy), ckpt.task.observation_keys).obs
+    return np.concatenate([rollout("cartpole_swingup", s, single(torch_policy), ckpt.task.observation_keys).obs
                            for s in range(episodes)])
 
 
 def agreement(ckpt, obs, build_dir):
     """Every backend against the float64 bound; actions against torch where k agrees."""
-    policy = from_checkpoint(ckpt)
+    policy = to_policy(ckpt)
     compile_policy(policy, build_dir / "art")
     art = artifact.load(build_dir / "art")
     backends = {
@@ -192,7 +192,7 @@ def test_backends_agree_on_random_checkpoints(tmp_path, shape):
                               seed=d_g * 100 + n)
     ckpt = checkpoint.load(model)
     obs = np.concatenate([random_observations(n, 10_000, seed=n),
-                          boundary_observations(from_checkpoint(ckpt), 2_000, seed=n)])
+                          boundary_observations(to_policy(ckpt), 2_000, seed=n)])
     stats, gf = agreement(ckpt, obs, tmp_path)
     for name, s in stats.items():
         record_agreement(f"random {shape}, 10^4 random + boundary", name, s, gf)
@@ -203,7 +203,7 @@ def test_backends_agree_on_the_bundled_controller(tmp_path):
     ckpt = checkpoint.load(BUNDLED)
     visited = _visited_cartpole_observations(ckpt)
     obs = np.concatenate([visited, random_observations(5, 10_000, seed=1),
-                          boundary_observations(from_checkpoint(ckpt), 2_000)])
+                          boundary_observations(to_policy(ckpt), 2_000)])
     assert len(visited) == 10_000
     stats, gf = agreement(ckpt, obs, tmp_path)
     for name, s in stats.items():
@@ -232,7 +232,7 @@ def _check(policy, faulty, obs, build_dir, backend="c"):
 @pytest.fixture(scope="module")
 def policy8(tmp_path_factory):
     model = random_checkpoint(tmp_path_factory.mktemp("p") / "m.pt", obs_dim=5, num_subpolicies=8, seed=5)
-    return from_checkpoint(checkpoint.load(model))
+    return to_policy(checkpoint.load(model))
 
 
 @pytest.mark.parametrize("backend", ["c", "onnx"])

@@ -24,7 +24,7 @@ from hcexport.commands.compile import compile_file, compile_policy
 from hcexport.commands.explain import run as explain
 from hcexport.errors import BadInput
 from hcexport.formats import artifact, checkpoint
-from hcexport.policy import from_checkpoint
+from hcexport.formats.checkpoint import to_policy
 from hcexport.resources import examples_dir
 from hcexport.sim import envs
 
@@ -42,7 +42,7 @@ HOSTILE_ACTION = "</th><script>b()</script>\u202e"
 
 
 def _policy(path: Path):
-    return from_checkpoint(checkpoint.load(path))
+    return to_policy(checkpoint.load(path))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 
 from hcexport.commands.compile import compile_file
 from hcexport.formats import checkpoint
-from hcexport.policy import from_checkpoint
+from hcexport.formats.checkpoint import to_policy
 from hcexport.reference import gate_forward
 from hcexport.targets.c import selftest_header as ondevice
 
@@ -59,7 +59,7 @@ def test_selftest_passes_on_a_faithful_build(art, compiler, flags):
 
 
 def test_vectors_follow_the_reference_and_keep_a_margin():
-    policy = from_checkpoint(checkpoint.load(REPO / "examples" / "cartpole_swingup_hc8.pt"))
+    policy = to_policy(checkpoint.load(REPO / "examples" / "cartpole_swingup_hc8.pt"))
     obs, ks, actions, min_ratio = ondevice.vectors(policy)
     assert len(obs) == ondevice.COUNT and min_ratio >= ondevice.MARGIN_FACTOR
     gf = gate_forward(policy, obs[:-1])

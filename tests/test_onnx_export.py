@@ -14,7 +14,7 @@ from onnx import TensorProto
 
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats.onnx_gate import ONNX_OPSET, gate_model, read_gate
-from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract
 
 RANDOM_OPS = {"RandomNormal", "RandomNormalLike", "RandomUniform", "RandomUniformLike",
               "Multinomial", "Bernoulli", "Dropout"}
@@ -27,11 +27,12 @@ def numpy_policy(obs_dim: int = 5, act_dim: int = 2, num_subpolicies: int = 8,
     sizes = [obs_dim, *hidden, num_subpolicies]
     gate = [DenseLayer(rng.standard_normal((o, i)) / np.sqrt(i), rng.normal(0, 0.3, o))
             for i, o in itertools.pairwise(sizes)]
+    task = TaskContract(env="cartpole_swingup", observation_keys=("observations",),
+                        feature_names=tuple(f"observations[{i}]" for i in range(obs_dim)),
+                        action_names=tuple(f"action[{i}]" for i in range(act_dim)),
+                        action_low=-np.ones(act_dim), action_high=np.ones(act_dim))
     return PiecewiseLinearPolicy(
-        env="cartpole_swingup", observation_keys=("observations",),
-        feature_names=tuple(f"observations[{i}]" for i in range(obs_dim)),
-        action_names=tuple(f"action[{i}]" for i in range(act_dim)),
-        action_low=-np.ones(act_dim), action_high=np.ones(act_dim), gate=gate,
+        task=task, gate=gate,
         coefficients=rng.standard_normal((num_subpolicies, act_dim, obs_dim)),
         bias=rng.normal(0, 0.3, act_dim), source_sha256="ab" * 32)
 

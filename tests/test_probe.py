@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hcexport.commands.verify import probe
-from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract
 from hcexport.reference import gate_forward
 
 
@@ -18,10 +18,10 @@ def corner_policy() -> PiecewiseLinearPolicy:
     w[1] = 5.0
     logits = DenseLayer(w, np.array([0.0, -347.5, -100.0], np.float32))  # z1 = 5 (sum x + 50) - 347.5
     coef = np.random.default_rng(0).standard_normal((3, 1, n)).astype(np.float32)
-    return PiecewiseLinearPolicy(env="cartpole_swingup", observation_keys=("position", "velocity"),
-                                 feature_names=tuple(f"x{i}" for i in range(n)), action_names=("a",),
-                                 action_low=np.array([-1.0], np.float32), action_high=np.array([1.0], np.float32),
-                                 gate=(hidden, logits), coefficients=coef, bias=np.zeros(1, np.float32),
+    task = TaskContract(env="cartpole_swingup", observation_keys=("position", "velocity"),
+                        feature_names=tuple(f"x{i}" for i in range(n)), action_names=("a",),
+                        action_low=np.array([-1.0], np.float32), action_high=np.array([1.0], np.float32))
+    return PiecewiseLinearPolicy(task=task, gate=(hidden, logits), coefficients=coef, bias=np.zeros(1, np.float32),
                                  source_sha256="0" * 64)
 
 

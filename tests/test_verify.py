@@ -110,9 +110,9 @@ def planted(monkeypatch, model, edit):
     from hcexport import trusted
     from hcexport.commands.verify import run as verify
     from hcexport.formats import checkpoint
-    from hcexport.policy import from_checkpoint
+    from hcexport.formats.checkpoint import to_policy
 
-    good = from_checkpoint(checkpoint.load(model))
+    good = to_policy(checkpoint.load(model))
     bad = dataclasses.replace(good, **edit(good))
     monkeypatch.setattr(verify, "open_artifact", lambda path, ckpt, reference: trusted.from_policy(bad))
 
@@ -214,11 +214,11 @@ def test_a_consistent_artifact_from_another_checkpoint_with_rewritten_provenance
 
     from hcexport.commands.compile import compile_policy
     from hcexport.formats import artifact, checkpoint
-    from hcexport.policy import from_checkpoint
+    from hcexport.formats.checkpoint import to_policy
 
-    other = from_checkpoint(checkpoint.load(random_checkpoint(tmp_path / "o.pt", obs_dim=5, act_dim=1, seed=12)))
+    other = to_policy(checkpoint.load(random_checkpoint(tmp_path / "o.pt", obs_dim=5, act_dim=1, seed=12)))
     claim = checkpoint.load(model)
-    forged = dataclasses.replace(other, source_sha256=claim.sha256, provenance=from_checkpoint(claim).provenance)
+    forged = dataclasses.replace(other, source_sha256=claim.sha256, provenance=to_policy(claim).provenance)
     compile_policy(forged, tmp_path / "forged")
     assert artifact.load(tmp_path / "forged").policy.source_sha256 == claim.sha256
     rc, _ = run_verify(model, tmp_path / "forged", tmp_path)
@@ -260,7 +260,7 @@ def test_mismatched_model_and_task(tmp_path, capsys):
     assert "trained on 'walker_walk'" in capsys.readouterr().err
     wrong_dims = random_checkpoint(tmp_path / "x.pt", obs_dim=7, act_dim=1, env="cartpole_swingup")
     assert main(["verify", "--env", "cartpole_swingup", "--model", str(wrong_dims), *QUICK]) == 2
-    assert "obs_dim 7" in capsys.readouterr().err
+    assert "reads 7 features" in capsys.readouterr().err
 
 
 def test_no_bundled_controller_lists_the_bundled_tasks(capsys):

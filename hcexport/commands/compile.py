@@ -19,7 +19,7 @@ from pathlib import Path
 from hcexport import trusted
 from hcexport.formats import artifact, checkpoint
 from hcexport.formats.fsutil import atomic_dir
-from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
+from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.render import DEFAULT_NAME, TARGETS, check_options, render_files
 
 __all__ = ["DEFAULT_NAME", "TARGETS", "CompileResult", "compile_file", "compile_policy", "load_source", "render_files"]
@@ -44,7 +44,7 @@ def load_source(path: str | Path) -> PiecewiseLinearPolicy:
     path = Path(path)
     if path.is_dir():
         return trusted.open_artifact(path, other_versions=True).policy
-    return from_checkpoint(checkpoint.load(path))
+    return checkpoint.to_policy(checkpoint.load(path))
 
 
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",

@@ -37,13 +37,12 @@ from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats.fsutil import atomic_write_bytes, sha256_file
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
-from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.policy import ACTION_FORMULA, PiecewiseLinearPolicy, TaskContract
 
 FORMAT = "hcexport-artifact/1"
 _VERSION = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
 MANIFEST = "manifest.json"
 GATE, COEFFICIENTS, BIAS = "gate.onnx", "coefficients.npy", "bias.npy"
-ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
 MAX_FILE_BYTES = 256 * 1024 * 1024
 REQUIRED_KEYS = ("format", "hcexport_version", "source_sha256", "env", "obs_dim", "act_dim",
                  "num_subpolicies", "observation_keys", "feature_names", "action_names",
@@ -321,27 +320,6 @@ def _is_int(x: object) -> bool:
     return isinstance(x, int) and not isinstance(x, bool) and x >= 1
 
 
-def _strings(m: dict, key: str, n: int | None, path: Path) -> tuple[str, ...]:
-    v = m[key]
-    ok = isinstance(v, list) and all(isinstance(s, str) for s in v) and (n is None or len(v) == n)
-    _expect(ok, path, f"{key!r} must be a list of {n if n is not None else 'any number of'} strings")
-    return tuple(v)
-
-
-def _bounds(m: dict, key: str, n: int, path: Path) -> np.ndarray:
-    v = m[key]
-    _expect(isinstance(v, list) and len(v) == n and
-            all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v),
-            path, f"{key!r} must be a list of {n} numbers")
-    a = np.array(v, dtype=np.float64)
-    with np.errstate(over="ignore"):
-        f32 = a.astype(np.float32)
-    for x, y in zip(v, f32):
-        # The writer stores float32 values exactly; anything else was edited by hand.
-        _expect(float(y) == x, path, f"{key!r} holds {x!r}, which is not a float32 value")
-    return f32
-
-
 def load(dir: Path) -> Artifact:
     """Read and check an artifact folder; its policy is bit-for-bit the one that was written."""
     d = Path(dir)
@@ -375,13 +353,12 @@ def load(dir: Path) -> Artifact:
             f"maps {gate[0].in_dim} inputs to {gate[-1].out_dim} logits; manifest.json says "
             f"obs_dim {n} and num_subpolicies {k}")
     try:
+        task = TaskContract.read(m, "", n, a, exact_float32=True)
+    except BadInput as e:
+        raise BadArtifact(f"{mp}: {e}") from None
+    try:
         policy = PiecewiseLinearPolicy(
-            env=m["env"],
-            observation_keys=_strings(m, "observation_keys", None, mp),
-            feature_names=_strings(m, "feature_names", n, mp),
-            action_names=_strings(m, "action_names", a, mp),
-            action_low=_bounds(m, "action_low", a, mp),
-            action_high=_bounds(m, "action_high", a, mp),
+            task=task,
             gate=gate,
             coefficients=_load_npy(d / COEFFICIENTS, files[COEFFICIENTS], (k, a, n)),
             bias=_load_npy(d / BIAS, files[BIAS], (a,)),

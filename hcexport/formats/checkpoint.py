@@ -33,10 +33,10 @@ from typing import Any
 import torch
 
 from hcexport import __version__
-from hcexport.errors import BadCheckpoint
+from hcexport.errors import BadCheckpoint, BadInput
 from hcexport.formats.fsutil import atomic_write_bytes
-from hcexport.model import Architecture
-from hcexport.policy import bounds_problem, text_problem
+from hcexport.model import Architecture, HCActor
+from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
 
 FORMAT = "hcexport-checkpoint/1"
 FORMAT_PREFIX = "hcexport-checkpoint/"
@@ -67,22 +67,12 @@ _ALLOWED_GLOBALS = {
 
 
 @dataclass(frozen=True)
-class TaskInfo:
-    env: str
-    observation_keys: tuple[str, ...]
-    feature_names: tuple[str, ...]
-    action_names: tuple[str, ...]
-    action_low: tuple[float, ...]
-    action_high: tuple[float, ...]
-
-
-@dataclass(frozen=True)
 class Checkpoint:
     path: Path
     sha256: str
     arch: Architecture
     actor: dict[str, torch.Tensor]
-    task: TaskInfo
+    task: TaskContract
     training: dict[str, Any]
     evaluation: dict[str, Any]
     hcexport_version: str
@@ -110,7 +100,7 @@ def save(
     path: Path,
     actor_state: dict[str, torch.Tensor],
     arch: Architecture,
-    task: TaskInfo,
+    task: TaskContract,
     training: dict[str, Any],
     evaluation: dict[str, Any],
 ) -> None:
@@ -120,14 +110,7 @@ def save(
         "hcexport_version": __version__,
         "architecture": arch.to_dict(),
         "actor": {k: v.detach().to(torch.float32).cpu().clone() for k, v in actor_state.items()},
-        "task": {
-            "env": task.env,
-            "observation_keys": list(task.observation_keys),
-            "feature_names": list(task.feature_names),
-            "action_names": list(task.action_names),
-            "action_low": [float(v) for v in task.action_low],
-            "action_high": [float(v) for v in task.action_high],
-        },
+        "task": task.to_dict(),
         "training": training,
         "evaluation": evaluation,
     }
@@ -428,46 +411,12 @@ def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, torch.
     return out
 
 
-def _str_list(path: Path, v: Any, name: str, length: int | None) -> tuple[str, ...]:
-    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
-        raise _fail(path, f"task.{name} must be a list of strings")
-    if length is not None and len(v) != length:
-        raise _fail(path, f"task.{name} has {len(v)} entries, expected {length}")
-    for i, text in enumerate(v):
-        problem = text_problem(text)
-        if problem:
-            raise _fail(path, f"task.{name}[{i}] {problem}")
-    return tuple(v)
-
-
-def _float_list(path: Path, v: Any, name: str, length: int) -> tuple[float, ...]:
-    if not isinstance(v, list) or len(v) != length:
-        raise _fail(path, f"task.{name} must be a list of {length} numbers")
-    out = []
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            raise _fail(path, f"task.{name} holds {x!r}, expected finite numbers")
-        out.append(float(x))
-    return tuple(out)
-
-
-def _check_task(path: Path, d: Any, arch: Architecture) -> TaskInfo:
+def _check_task(path: Path, d: Any, arch: Architecture) -> TaskContract:
     _require_keys(path, d, TASK_KEYS, "task")
-    if not isinstance(d["env"], str) or not d["env"] or text_problem(d["env"]):
-        raise _fail(path, "task.env must be a non-empty string")
-    low = _float_list(path, d["action_low"], "action_low", arch.act_dim)
-    high = _float_list(path, d["action_high"], "action_high", arch.act_dim)
-    problem = bounds_problem(low, high)
-    if problem:
-        raise _fail(path, f"task.{problem}")
-    return TaskInfo(
-        env=d["env"],
-        observation_keys=_str_list(path, d["observation_keys"], "observation_keys", None),
-        feature_names=_str_list(path, d["feature_names"], "feature_names", arch.obs_dim),
-        action_names=_str_list(path, d["action_names"], "action_names", arch.act_dim),
-        action_low=low,
-        action_high=high,
-    )
+    try:
+        return TaskContract.read(d, "task.", arch.obs_dim, arch.act_dim)
+    except BadInput as e:
+        raise _fail(path, str(e)) from None
 
 
 def load(path: str | Path) -> Checkpoint:
@@ -510,10 +459,28 @@ def load(path: str | Path) -> Checkpoint:
     )
 
 
-def build_actor(ckpt: Checkpoint):  # -> HCActor (imported lazily to keep this module light)
-    from hcexport.model import HCActor
-
+def build_actor(ckpt: Checkpoint) -> HCActor:
+    """The trained actor, in eval mode."""
     actor = HCActor(ckpt.arch)
     actor.load_state_dict(ckpt.actor)
     actor.eval()
     return actor
+
+
+def to_policy(ckpt: Checkpoint) -> PiecewiseLinearPolicy:
+    """The frozen piecewise-linear description of a loaded checkpoint: the gate's layers as
+    they are, the coefficients with the linear map's bias folded in (HCActor.piecewise_linear).
+    After this nothing reaches back into torch."""
+    actor = build_actor(ckpt)
+    coefficients, bias = actor.piecewise_linear()
+    layers = [m for m in actor.gate if isinstance(m, torch.nn.Linear)]
+    gate = tuple(DenseLayer(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in layers)
+    return PiecewiseLinearPolicy(
+        task=ckpt.task,
+        gate=gate,
+        coefficients=coefficients.numpy(),
+        bias=bias.numpy(),
+        source_sha256=ckpt.sha256,
+        provenance={"training": ckpt.training, "evaluation": ckpt.evaluation,
+                    "checkpoint_hcexport_version": ckpt.hcexport_version},
+    )

@@ -240,10 +240,7 @@ def train(cfg: TrainConfig, out: Path, command: str = "", show_progress: bool = 
         gate_hidden=tuple(cfg.gate_hidden), logstd_hidden=tuple(cfg.logstd_hidden),
         temperature=cfg.temperature,
     )
-    task = checkpoint.TaskInfo(
-        env=cfg.env, observation_keys=spec.observation_keys, feature_names=spec.feature_names,
-        action_names=spec.action_names, action_low=spec.action_low, action_high=spec.action_high,
-    )
+    task = spec.contract
     agent = SAC(cfg, arch)
     replay = Replay(cfg.steps, arch.obs_dim, arch.act_dim)
     env = envs.load(cfg.env, seed=cfg.seed)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from hcexport.errors import BadInput
+from hcexport.policy import TaskContract
 
 # dm_control needs a GL backend choice before import; tests and verify need none.
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -39,23 +40,43 @@ NEEDS_GL = {"quadruped_escape"}
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """What a policy must know about a task: sizes, names and the action bounds."""
+    """What dm_control says of a task: its contract (hcexport.policy.TaskContract: keys, names,
+    bounds) and the size of each observation array."""
 
-    name: str
-    observation_keys: tuple[str, ...]
+    contract: TaskContract
     observation_sizes: tuple[int, ...]
-    feature_names: tuple[str, ...]
-    action_names: tuple[str, ...]
-    action_low: tuple[float, ...]
-    action_high: tuple[float, ...]
+
+    @property
+    def name(self) -> str:
+        return self.contract.env
+
+    @property
+    def observation_keys(self) -> tuple[str, ...]:
+        return self.contract.observation_keys
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return self.contract.feature_names
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return self.contract.action_names
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return self.contract.action_low
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return self.contract.action_high
 
     @property
     def obs_dim(self) -> int:
-        return len(self.feature_names)
+        return self.contract.obs_dim
 
     @property
     def act_dim(self) -> int:
-        return len(self.action_names)
+        return self.contract.act_dim
 
 
 def resolve(name: str) -> tuple[str, str]:
@@ -131,15 +152,9 @@ def spec(name: str) -> TaskSpec:
     action_spec = env.action_spec()
     low = np.broadcast_to(action_spec.minimum, action_spec.shape).astype(float)
     high = np.broadcast_to(action_spec.maximum, action_spec.shape).astype(float)
-    return TaskSpec(
-        name=name,
-        observation_keys=keys,
-        observation_sizes=sizes,
-        feature_names=tuple(features),
-        action_names=actions,
-        action_low=tuple(float(v) for v in low),
-        action_high=tuple(float(v) for v in high),
-    )
+    contract = TaskContract(env=name, observation_keys=keys, feature_names=tuple(features), action_names=actions,
+                            action_low=low, action_high=high)
+    return TaskSpec(contract=contract, observation_sizes=sizes)
 
 
 def check_contract(env: str, obs_dim: int, act_dim: int, observation_keys: tuple[str, ...] | list[str],
@@ -152,3 +167,16 @@ def check_contract(env: str, obs_dim: int, act_dim: int, observation_keys: tuple
                        f"{act_dim} actions; task {env} has {s.obs_dim} features from keys "
                        f"{list(s.observation_keys)} and {s.act_dim} actions")
     return s
+
+
+MAX_SEED = 2**32 - 1
+"""dm_control seeds numpy's RandomState, which takes 0 .. 2**32 - 1; episode e uses seed + e."""
+
+
+def check_seeds(seed: object, episodes: object, flag: str = "--seed") -> None:
+    """Task seeds seed .. seed + episodes - 1 must all be valid dm_control seeds."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise BadInput(f"--episodes is {episodes!r}, expected an integer >= 1")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed + episodes - 1 > MAX_SEED:
+        raise BadInput(f"{flag} is {seed!r}; the task seeds ({flag} to {flag} + --episodes - 1) must lie in "
+                       f"0 .. {MAX_SEED}")

@@ -34,12 +34,13 @@ from matplotlib.colors import to_hex
 from hcexport import __version__, resources, trusted
 from hcexport.backends import Policy
 from hcexport.commands.explain import plots
-from hcexport.commands.verify.run import Episode, check_seeds, rollout
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import checkpoint
 from hcexport.formats.fsutil import atomic_dir
-from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
+from hcexport.policy import PiecewiseLinearPolicy, pre_activation
 from hcexport.sim import envs
+from hcexport.sim.envs import check_seeds
+from hcexport.sim.rollout import Episode, rollout, single
 
 BACKENDS = trusted.BACKENDS
 SATURATION = 3.0
@@ -65,7 +66,7 @@ def load_source(path: Path) -> Source:
         art = trusted.open_artifact(path)
         return Source(path, "artifact", art.policy, art=art)
     ckpt = checkpoint.load(path)
-    return Source(path, "checkpoint", from_checkpoint(ckpt), ckpt=ckpt)
+    return Source(path, "checkpoint", checkpoint.to_policy(ckpt), ckpt=ckpt)
 
 
 def check_env(policy: PiecewiseLinearPolicy, env: str) -> None:
@@ -97,13 +98,6 @@ def make_backend(src: Source, name: str | None, workdir: Path) -> tuple[str, Pol
     return name, trusted.make_backend(name, art, workdir, ckpt=src.ckpt)
 
 
-def _single(policy: Policy):
-    def act(x: np.ndarray) -> tuple[np.ndarray, int]:
-        a, k = policy.act(x[None])
-        return a[0], int(k[0])
-    return act
-
-
 # ----------------------------------------------------------------------------- usage figures
 
 def run_lengths(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -117,8 +111,9 @@ def run_lengths(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def saturated(policy: PiecewiseLinearPolicy, obs: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Per step: is |coefficients[k] @ obs + bias| > SATURATION for any action (float64)?"""
-    pre = np.einsum("tan,tn->ta", policy.coefficients.astype(np.float64)[k], obs.astype(np.float64))
-    return np.abs(pre + policy.bias.astype(np.float64)).max(axis=1) > SATURATION
+    pre = pre_activation(policy.coefficients.astype(np.float64), policy.bias.astype(np.float64), k,
+                         obs.astype(np.float64))
+    return np.abs(pre).max(axis=1) > SATURATION
 
 
 def usage(policy: PiecewiseLinearPolicy, episodes: list[Episode]) -> dict[str, Any]:
@@ -307,7 +302,7 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
     p = src.policy
     with tempfile.TemporaryDirectory(prefix="hcexport-explain-") as tmp, atomic_dir(out_dir, force) as stage:
         backend, actor = make_backend(src, backend, Path(tmp))
-        eps = [rollout(env, seed + e, _single(actor), p.observation_keys, max_steps) for e in range(episodes)]
+        eps = [rollout(env, seed + e, single(actor), p.observation_keys, max_steps) for e in range(episodes)]
         use = usage(p, eps)
         share = use["share_per_subpolicy"]
         (stage / "coefficients.csv").write_bytes(coefficients_csv(p, share))

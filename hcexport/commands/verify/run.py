@@ -43,26 +43,15 @@ from hcexport.commands.verify.compare import BackendStats, fold
 from hcexport.commands.verify.probe import Probes, probes
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
-from hcexport.policy import PiecewiseLinearPolicy, from_checkpoint
+from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import action_bound, gate_forward
 from hcexport.resources import examples_dir
 from hcexport.sim import envs
+from hcexport.sim.envs import check_seeds
+from hcexport.sim.rollout import Episode, rollout, single
 
 BUNDLED = {"cartpole_swingup": "cartpole_swingup_hc8.pt", "walker_walk": "walker_walk_hc8.pt"}
 BACKENDS = trusted.BACKENDS
-MAX_SEED = 2**32 - 1
-"""dm_control seeds numpy's RandomState, which takes 0 .. 2**32 - 1; episode e uses seed + e."""
-
-
-def check_seeds(seed: object, episodes: object, flag: str = "--seed") -> None:
-    """Task seeds seed .. seed + episodes - 1 must all be valid dm_control seeds."""
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise BadInput(f"--episodes is {episodes!r}, expected an integer >= 1")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed + episodes - 1 > MAX_SEED:
-        raise BadInput(f"{flag} is {seed!r}; the task seeds ({flag} to {flag} + --episodes - 1) must lie in "
-                       f"0 .. {MAX_SEED}")
-
-
 @dataclass
 class VerifyOptions:
     env: str
@@ -79,18 +68,6 @@ class VerifyOptions:
     """Truncate episodes (tests); None runs the task's full episodes."""
 
 
-@dataclass
-class Episode:
-    obs: np.ndarray
-    k: np.ndarray
-    actions: np.ndarray
-    rewards: np.ndarray
-
-    @property
-    def ret(self) -> float:
-        return float(self.rewards.sum())
-
-
 def default_model(env: str) -> Path:
     if env not in BUNDLED:
         raise BadInput(f"no bundled controller for {env!r}; bundled: {', '.join(sorted(BUNDLED))}; pass --model")
@@ -98,15 +75,10 @@ def default_model(env: str) -> Path:
 
 
 def _check_model_matches(ckpt: checkpoint.Checkpoint, env: str) -> None:
-    spec = envs.spec(env)
     if ckpt.task.env != env:
         raise BadInput(f"checkpoint {ckpt.path.name} was trained on {ckpt.task.env!r}, not {env!r}")
-    if (ckpt.arch.obs_dim, ckpt.arch.act_dim) != (spec.obs_dim, spec.act_dim):
-        raise BadInput(f"checkpoint {ckpt.path.name} has obs_dim {ckpt.arch.obs_dim}, act_dim {ckpt.arch.act_dim};"
-                       f" {env} has {spec.obs_dim} and {spec.act_dim}")
-    if ckpt.task.observation_keys != spec.observation_keys:
-        raise BadInput(f"checkpoint observation keys {list(ckpt.task.observation_keys)} differ from {env}'s"
-                       f" {list(spec.observation_keys)}")
+    envs.check_contract(env, ckpt.arch.obs_dim, ckpt.arch.act_dim, ckpt.task.observation_keys,
+                        what=f"checkpoint {ckpt.path.name}")
 
 
 def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: PiecewiseLinearPolicy) -> trusted.Trusted:
@@ -125,35 +97,6 @@ def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: Pie
 
 def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path) -> dict[str, Policy]:
     return {name: trusted.make_backend(name, art, workdir) for name in names if name != "torch"}
-
-
-def rollout(env_name: str, seed: int, act: Callable[[np.ndarray], tuple[np.ndarray, int]],
-            keys: tuple[str, ...], max_steps: int | None = None) -> Episode:
-    """One episode driven by ``act`` (one float32 observation in, action and k out)."""
-    env = envs.load(env_name, seed=seed)
-    ts = env.reset()
-    obs: list[np.ndarray] = []
-    ks: list[int] = []
-    actions: list[np.ndarray] = []
-    rewards: list[float] = []
-    while not ts.last() and (max_steps is None or len(obs) < max_steps):
-        x = envs.flatten(ts.observation, keys).astype(np.float32)
-        a, k = act(x)
-        obs.append(x)
-        ks.append(k)
-        actions.append(a)
-        a64 = np.asarray(a, np.float64)
-        ts = env.step(np.where(np.isfinite(a64), a64, 0.0))
-        rewards.append(float(ts.reward or 0.0))
-    return Episode(np.array(obs, np.float32), np.array(ks, np.int64), np.array(actions, np.float64),
-                   np.array(rewards))
-
-
-def _single(policy: Policy) -> Callable[[np.ndarray], tuple[np.ndarray, int]]:
-    def act(x: np.ndarray) -> tuple[np.ndarray, int]:
-        a, k = policy.act(x[None])
-        return a[0], int(k[0])
-    return act
 
 
 def first_divergence(ref: Episode, other: Episode, reference: PiecewiseLinearPolicy) -> dict[str, Any] | None:
@@ -215,7 +158,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
     model = Path(opts.model) if opts.model else default_model(opts.env)
     ckpt = checkpoint.load(model)
     _check_model_matches(ckpt, opts.env)
-    reference = from_checkpoint(ckpt)
+    reference = checkpoint.to_policy(ckpt)
     torch_policy = TorchPolicy(ckpt)
     keys = ckpt.task.observation_keys
     seconds: dict[str, float] = {}
@@ -239,7 +182,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         episodes: dict[str, list[Episode]] = {"torch": []}
         for e in range(opts.episodes):
             seed = opts.seed + e
-            ref = rollout(opts.env, seed, _single(torch_policy), keys, opts.max_steps)
+            ref = rollout(opts.env, seed, single(torch_policy), keys, opts.max_steps)
             ref_returns.append(ref.ret)
             episodes["torch"].append(ref)
             gf = gate_forward(reference, ref.obs)
@@ -248,7 +191,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
                 fold(stats[name], gf, ref.obs, ref.k, ref.actions, k, actions, opts.action_tol, {"episode": e},
                      own_logits=backend.logits(ref.obs), bound_scale=opts.bound_scale,
                      action_bound=action_bound(reference, ref.obs, ref.k))
-                own = rollout(opts.env, seed, _single(backend), keys, opts.max_steps)
+                own = rollout(opts.env, seed, single(backend), keys, opts.max_steps)
                 episodes.setdefault(name, []).append(own)
                 stats[name].returns.append(own.ret)
                 stats[name].nonfinite_actions += int((~np.isfinite(own.actions).all(axis=1)).sum())

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from hcexport.errors import BadInput, CompileError
+from hcexport.policy import as_batch
 from hcexport.targets.c import generate as cgen
 
 BASE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fvisibility=hidden")
@@ -112,8 +113,11 @@ class CPolicy:
     non-finite action); on error the action is the safe action (low + high) / 2.
     """
 
-    def __init__(self, so_path: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int) -> None:
-        self.so_path, self.name = Path(so_path), name
+    name = "c"
+    """The backend's name (hcexport.backends.Policy); the C prefix is ``c_name``."""
+
+    def __init__(self, so_path: Path, c_name: str, obs_dim: int, act_dim: int, num_subpolicies: int) -> None:
+        self.so_path, self.c_name = Path(so_path), c_name
         self.obs_dim, self.act_dim, self.num_subpolicies = int(obs_dim), int(act_dim), int(num_subpolicies)
         try:
             lib = ctypes.CDLL(str(self.so_path))
@@ -127,7 +131,6 @@ class CPolicy:
         if tuple(dims[:3]) != expected:
             raise BadInput(f"{self.so_path.name} was built for (obs_dim, act_dim, d_G) = "
                            f"{tuple(dims[:3])}, expected {expected}")
-        self.scratch_bytes = int(dims[3])
         n = ctypes.c_long
         for fn, args in (("hcx_act_batch", [_F32, n, _F32, _I32]),
                          ("hcx_logits_batch", [_F32, n, _F32, _I32]),
@@ -154,8 +157,6 @@ class CPolicy:
                          Path(build_dir), compiler=compiler, extra_flags=extra_flags)
 
     def _batch(self, obs: np.ndarray) -> np.ndarray:
-        from hcexport.backends import as_batch  # the one shape check every backend shares
-
         return as_batch(obs, self.obs_dim)
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

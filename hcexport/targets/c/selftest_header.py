@@ -1,6 +1,6 @@
 """NAME_selftest.h: test vectors the firmware can run at start-up (`--target c` writes it).
 
-The expected values come from the float64 reference (hcexport.backends.NumpyPolicy), not from
+The expected values come from the float64 reference (hcexport.reference.act), not from
 any particular build, and only observations whose top-2 logit margin is at least MARGIN_FACTOR
 times the certified rounding bound (hcexport.reference) are kept, so every correct float32 build
 must choose the same sub-policy. The observations are seeded and drawn per feature around the
@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from hcexport import __version__
-from hcexport.backends import NumpyPolicy
 from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.reference import gate_forward
+from hcexport.reference import act, gate_forward
 from hcexport.targets.c import generate as cgen
 
 COUNT = 32
@@ -48,7 +47,7 @@ def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) ->
             if pool and len(picked) < count - 1:
                 picked.append(int(pool.pop(0)))
     obs = candidates[picked]
-    actions, ks = NumpyPolicy(policy).act(obs)
+    actions, ks = act(policy, obs)
     nan_obs = np.zeros((1, policy.obs_dim), np.float32)
     nan_obs[0, 0] = np.nan
     safe = cgen.safe_action(policy).astype(np.float32)[None]

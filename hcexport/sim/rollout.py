@@ -1,0 +1,68 @@
+"""One rollout: a deterministic episode of a dm_control task driven by any backend.
+
+    rollout(task, seed, single(policy), keys)  ->  Episode(obs, k, actions, rewards)
+
+``single`` adapts a batched backend (hcexport.backends.Policy) to one observation at a time.
+A non-finite action is replaced by 0 before it reaches the physics (and is still recorded, so
+the caller sees it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from hcexport.sim import envs
+
+
+@dataclass
+class Episode:
+    obs: np.ndarray
+    """float32 [T, obs_dim]: what the policy saw."""
+    k: np.ndarray
+    """int64 [T]: the sub-policy (or negative error code) it chose."""
+    actions: np.ndarray
+    """float64 [T, act_dim]: what it did."""
+    rewards: np.ndarray
+    """float64 [T]"""
+
+    @property
+    def ret(self) -> float:
+        return float(self.rewards.sum())
+
+
+class _Batched(Protocol):
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def single(policy: _Batched) -> Callable[[np.ndarray], tuple[np.ndarray, int]]:
+    """One float32 observation in, (action, k) out, through a batched backend."""
+    def act(x: np.ndarray) -> tuple[np.ndarray, int]:
+        a, k = policy.act(x[None])
+        return a[0], int(k[0])
+    return act
+
+
+def rollout(env_name: str, seed: int, act: Callable[[np.ndarray], tuple[np.ndarray, int]],
+            keys: tuple[str, ...], max_steps: int | None = None) -> Episode:
+    """One episode driven by ``act`` (one float32 observation in, action and k out)."""
+    env = envs.load(env_name, seed=seed)
+    ts = env.reset()
+    obs: list[np.ndarray] = []
+    ks: list[int] = []
+    actions: list[np.ndarray] = []
+    rewards: list[float] = []
+    while not ts.last() and (max_steps is None or len(obs) < max_steps):
+        x = envs.flatten(ts.observation, keys).astype(np.float32)
+        a, k = act(x)
+        obs.append(x)
+        ks.append(k)
+        actions.append(a)
+        a64 = np.asarray(a, np.float64)
+        ts = env.step(np.where(np.isfinite(a64), a64, 0.0))
+        rewards.append(float(ts.reward or 0.0))
+    return Episode(np.array(obs, np.float32), np.array(ks, np.int64), np.array(actions, np.float64),
+                   np.array(rewards))
