@@ -35,6 +35,7 @@ from hcexport.formats import artifact
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy, compiler_command, run_compiler
+from hcexport.targets.c.names import CNames
 from hcexport.targets.render import DEFAULT_NAME, render_files
 
 BACKENDS = ("torch", "numpy", "onnx", "c")
@@ -66,11 +67,9 @@ def _c_name(art: artifact.Artifact) -> str | None:
     mp = art.path / artifact.MANIFEST
     name = c.get("name") if isinstance(c, dict) else None
     try:
-        cgen.check_name(name)  # type: ignore[arg-type]
+        return CNames(name).prefix  # type: ignore[arg-type]
     except BadInput:
         raise BadArtifact(f"{mp}: 'c.name' is {str(name)[:40]!r}, which hcexport never writes") from None
-    assert isinstance(name, str)
-    return name
 
 
 def _where(expected: bytes, got: bytes) -> str:
@@ -156,22 +155,22 @@ def run_selftest(trusted: Trusted, workdir: Path, compiler: str | None = None) -
     """Build NAME_selftest.h (from the checked bytes) into an executable and run it in a
     subprocess. Returns {"header", "compiler", "flags", "vectors", "failed", "first_failure"}."""
     c_dir = write_c(trusted, Path(workdir))
-    name = trusted.c_name
-    assert name is not None
-    main = c_dir / f"{name}_selftest_main.c"
-    main.write_text(cgen.render_template("selftest_main.c.j2", name=name, NAME=name.upper()), encoding="ascii")
-    exe = c_dir / f"{name}_selftest"
+    assert trusted.c_name is not None
+    names = CNames(trusted.c_name)
+    main = c_dir / names.selftest_main
+    main.write_text(cgen.render_template("selftest_main.c.j2", name=names.prefix, NAME=names.macro), encoding="ascii")
+    exe = c_dir / names.selftest_executable
     cmd = compiler_command(compiler)
     run_compiler([*cmd, *SELFTEST_FLAGS, "-I", str(c_dir), str(main), "-o", str(exe), "-lm"])
     try:
         proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S,
                               check=False, env={"PATH": os.environ.get("PATH", "")})
     except subprocess.TimeoutExpired:
-        raise CompileError(f"the self-test of {name}_selftest.h ran over {SELFTEST_TIMEOUT_S} s") from None
+        raise CompileError(f"the self-test of {names.selftest_header} ran over {SELFTEST_TIMEOUT_S} s") from None
     words = proc.stdout.split()
     if len(words) != 4 or words[0] != "hcexport-selftest" or proc.returncode not in (0, 1):
-        raise CompileError(f"the self-test of {name}_selftest.h crashed or printed no result "
+        raise CompileError(f"the self-test of {names.selftest_header} crashed or printed no result "
                            f"(exit {proc.returncode})")
     count, failed, first = (int(w) for w in words[1:])
-    return {"header": f"{name}_selftest.h", "compiler": " ".join(cmd), "flags": list(SELFTEST_FLAGS),
+    return {"header": names.selftest_header, "compiler": " ".join(cmd), "flags": list(SELFTEST_FLAGS),
             "vectors": count, "failed": failed, "first_failure": first if failed else None}

@@ -24,6 +24,7 @@ from hcexport import __version__
 from hcexport.errors import BadInput
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract
 from hcexport.targets.c import generate as cgen
+from hcexport.targets.c import names as cnames
 
 from conftest import WARNINGS
 from factories import with_task
@@ -198,14 +199,14 @@ def test_compiled_literals_have_the_exact_bits(tmp_path, compiler):
 
 @pytest.mark.parametrize("name", ["hc_policy", "a", "cartpole_hc8", "x" * 31, "policy2", "int_", "hc"])
 def test_good_names(name):
-    assert cgen.check_name(name) == name
+    assert cnames.check_name(name) == name
 
 
 @pytest.mark.parametrize("name", ["Hc", "1abc", "int", "a-b", "x" * 32, "_ok", "__x", "", "a b", "hc_runtime",
                                   "math", "while", "_Bool", "bool", "n\u00e4me", "x\n", 3])
 def test_bad_names(name):
     with pytest.raises(BadInput) as err:
-        cgen.check_name(name)
+        cnames.check_name(name)
     assert "\n" not in str(err.value)
 
 
@@ -247,20 +248,20 @@ def hostile_policy() -> PiecewiseLinearPolicy:
 
 def test_comment_and_string_sanitisers():
     for text in HOSTILE + ["*/*/", "/*/", "???/", "**//"]:
-        c, s = cgen.comment_text(text), cgen.c_string(text)
+        c, s = cnames.comment_text(text), cnames.c_string(text)
         for out in (c, s):
             assert all(" " <= ch <= "~" for ch in out), repr(out)
             assert len(out) < 120
         assert "*/" not in c and "/*" not in c and "??" not in c and "\\" not in c
         assert re.fullmatch(r'(?:[^"\\]|\\")*', s), s  # the only escape is \", no bare quote
-    assert cgen.comment_text("observations[0]") == "observations[0]"
-    assert cgen.comment_text("a\u202eb") == "a<U+202E>b"
-    assert cgen.comment_text("A" * 10000).endswith("more chars]")
+    assert cnames.comment_text("observations[0]") == "observations[0]"
+    assert cnames.comment_text("a\u202eb") == "a<U+202E>b"
+    assert cnames.comment_text("A" * 10000).endswith("more chars]")
 
 
 def test_identifiers_are_unique_after_cleaning():
     names = ["a b", "a-b", "a_b", "A_B_1", "", "", "position[0]", "x" * 300, "int"]
-    ids = cgen.c_identifiers(names)
+    ids = cnames.c_identifiers(names)
     assert len(set(ids)) == len(ids), ids
     assert all(re.fullmatch(r"[A-Z0-9_]{1,40}", i) for i in ids), ids
     assert ids[6] == "POSITION_0" and ids[8] == "INT"

@@ -16,6 +16,7 @@ from hcexport.formats.onnx_gate import ONNX_OPSET
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c import selftest_header as ondevice
+from hcexport.targets.c.names import CNames
 
 TARGETS = ("onnx", "c")
 DEFAULT_NAME = "hc_policy"
@@ -25,7 +26,7 @@ def check_options(target: str, name: str) -> None:
     if target not in TARGETS:
         raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
     if target == "c":
-        cgen.check_name(name)
+        CNames(name)
 
 
 def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
@@ -35,9 +36,10 @@ def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = D
     files = artifact.array_files(policy, opset)
     c_info = None
     if target == "c":
+        names = CNames(name)
         for file_name, text in cgen.render(policy, name).items():
             files[file_name] = text.encode("ascii")
-        files[f"{name}_selftest.h"] = ondevice.render(policy, name).encode("ascii")
-        c_info = {"name": name, "header": f"{name}.h", "selftest": f"{name}_selftest.h"}
+        files[names.selftest_header] = ondevice.render(policy, name).encode("ascii")
+        c_info = names.manifest_entry()
     files[artifact.MANIFEST] = artifact.manifest_bytes(policy, files, opset, c_info)
     return files

@@ -28,6 +28,7 @@ import numpy as np
 from hcexport.errors import BadInput, CompileError
 from hcexport.policy import as_batch
 from hcexport.targets.c import generate as cgen
+from hcexport.targets.c.names import RUNTIME_HEADERS, CNames
 
 BASE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fvisibility=hidden")
 # Flags that make the loaded library change the floating-point state of the whole process.
@@ -70,13 +71,13 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
 
     A library with the same sources, compiler and flags is reused, not rebuilt.
     """
-    cgen.check_name(name)
+    names = CNames(name)
     c_dir, build_dir = Path(c_dir).resolve(), Path(build_dir)
     for flag in extra_flags:
         if flag in _IN_PROCESS_FORBIDDEN:
             raise BadInput(f"refusing {flag} for a library loaded into Python: it turns denormals "
                            "off for the whole process; test such builds in a separate executable")
-    header = c_dir / f"{name}.h"
+    header = c_dir / names.header
     if not header.is_file():
         raise BadInput(f"no generated header {header}; run `hcexport compile --target c` first")
     cmd = compiler_command(compiler)
@@ -84,17 +85,17 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
     digest = hashlib.sha256()
     for part in [shim, header.read_text(encoding="ascii", errors="replace"),
                  *((c_dir / h).read_text(encoding="ascii", errors="replace")
-                   for h in cgen.runtime_header_names() if (c_dir / h).is_file()),
+                   for h in RUNTIME_HEADERS if (c_dir / h).is_file()),
                  *cmd, *BASE_FLAGS, *extra_flags]:
         digest.update(part.encode() + b"\0")
     tag = digest.hexdigest()[:16]
     build_dir.mkdir(parents=True, exist_ok=True)
-    so_path = build_dir / f"lib{name}-{tag}.so"
+    so_path = build_dir / names.shared_library(tag)
     if so_path.is_file():
         return so_path
-    shim_path = build_dir / f"{name}_batch_shim-{tag}.c"
+    shim_path = build_dir / names.batch_shim(tag)
     shim_path.write_text(shim, encoding="ascii")
-    tmp = build_dir / f".lib{name}-{tag}.{os.getpid()}.so"
+    tmp = build_dir / f".{names.shared_library(tag)}.{os.getpid()}"
     run_compiler([*cmd, *BASE_FLAGS, *extra_flags, "-I", str(c_dir), str(shim_path), "-o", str(tmp), "-lm"])
     os.replace(tmp, so_path)  # appears complete or not at all
     return so_path

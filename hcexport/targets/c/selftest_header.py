@@ -9,15 +9,13 @@ policy's own scale; one more vector holds a NaN and expects the error code and s
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from hcexport import __version__
-from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import act, gate_forward
 from hcexport.targets.c import generate as cgen
+from hcexport.targets.c.names import CNames
 
 COUNT = 32
 MARGIN_FACTOR = 10.0
@@ -60,17 +58,13 @@ def _literal(x: np.float32) -> str:
 
 
 def render(policy: PiecewiseLinearPolicy, name: str) -> str:
+    """The text of NAME_selftest.h."""
+    names = CNames(name)
     obs, ks, actions, min_ratio = vectors(policy)
     return cgen.render_template(
-        "selftest.h.j2", name=name, NAME=name.upper(), version=__version__, sha256=policy.source_sha256,
+        "selftest.h.j2", name=names.prefix, NAME=names.macro, version=__version__, sha256=policy.source_sha256,
         count=len(obs), margin_factor=f"{MARGIN_FACTOR:g}", min_ratio=f"{min_ratio:.3g}",
         tolerance=cgen.c_float_literal(np.float32(TOLERANCE)), tolerance_text=f"{TOLERANCE:g}",
         obs=[[_literal(x) for x in row] for row in obs], ks=[int(k) for k in ks],
         actions=[[_literal(x) for x in row] for row in actions],
     )
-
-
-def write_selftest(policy: PiecewiseLinearPolicy, out_dir: Path, name: str) -> Path:
-    path = Path(out_dir) / f"{name}_selftest.h"
-    atomic_write_bytes(path, render(policy, name).encode("ascii"))
-    return path
