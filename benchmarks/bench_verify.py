@@ -56,7 +56,7 @@ def main() -> None:
         compile_file(model, Path(tmp) / "art")  # a ready artifact, as in the README's main job
         t0 = time.perf_counter()
         report = run(VerifyOptions(env=args.env, episodes=args.episodes, backends=backends,
-                                   artifact=Path(tmp) / "art"))
+                                   artifact=Path(tmp) / "art")).report
         t_verify = time.perf_counter() - t0
     episodes_run = args.episodes * (1 + len(backends) - 1)  # open loop (torch) + one closed loop per export
     t_bare = bare_rollouts(args.env, args.episodes, keys)

@@ -6,6 +6,7 @@ Exit codes: 0 ok, 1 failure (a failed export or verification), 2 usage error or 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 from collections.abc import Callable
@@ -14,6 +15,10 @@ from typing import NoReturn
 
 from hcexport import __version__
 from hcexport.errors import HcexportError
+from hcexport.learn.config import TrainConfig, field_docs
+
+_HELP = argparse.ArgumentDefaultsHelpFormatter
+"""Every command's --help shows each flag's default."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -29,40 +34,36 @@ def _ints(text: str) -> list[int]:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from hcexport.learn.train import TrainConfig, train
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    cfg = TrainConfig(env=args.env, subpolicies=args.subpolicies, steps=args.steps, seed=args.seed)
-    for name in ("gate_hidden", "critic_hidden", "logstd_hidden"):
-        if getattr(args, name) is not None:
-            setattr(cfg, name, getattr(args, name))
-    for name in ("batch_size", "lr", "eval_every", "eval_episodes", "seed_steps", "lambda_assig",
-                 "temperature", "gate_weight_decay", "threads"):
-        if getattr(args, name) is not None:
-            setattr(cfg, name, getattr(args, name))
+    from hcexport.learn.train import train
+
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     command = "hcexport " + shlex.join(args.argv)
-    row = train(cfg, Path(args.output), command=command, show_progress=not args.quiet)
+    columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+               TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, disable=args.quiet, transient=False) as bar:
+        task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
+
+        def progress(step: int, row: dict | None) -> None:
+            if row is not None:
+                bar.update(task, ret=f"{row['mean_return']:.1f}")
+                if step < cfg.steps:
+                    bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
+            bar.update(task, completed=step)
+
+        row = train(cfg, Path(args.output), command=command, progress=progress)
     print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
           f"(task seeds {row['seeds'][0]}-{row['seeds'][-1]}), usage {row['subpolicy_usage']}")
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    import numpy as np
+    from hcexport.commands import evaluate
 
-    from hcexport.formats import checkpoint
-    from hcexport.learn.train import evaluate
-    from hcexport.sim import envs
-    from hcexport.sim.envs import check_seeds
-
-    check_seeds(args.seed, args.episodes)
-    ckpt = checkpoint.load(args.model)
-    env = args.env or ckpt.task.env
-    envs.check_contract(env, ckpt.arch.obs_dim, ckpt.arch.act_dim, ckpt.task.observation_keys,
-                        what=f"checkpoint {args.model}")
-    actor = checkpoint.build_actor(ckpt)
-    returns, counts = evaluate(actor, env, list(range(args.seed, args.seed + args.episodes)), ckpt.task.observation_keys)
-    print(f"{env}: mean return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {len(returns)} episodes "
-          f"(task seeds {args.seed}-{args.seed + args.episodes - 1}); sub-policy usage {counts.tolist()}")
+    r = evaluate.run(args.model, env=args.env, episodes=args.episodes, seed=args.seed)
+    print(f"{r['env']}: mean return {r['mean']:.1f} ± {r['std']:.1f} over {len(r['returns'])} episodes "
+          f"(task seeds {r['seeds'][0]}-{r['seeds'][-1]}); sub-policy usage {r['usage']}")
     return 0
 
 
@@ -100,32 +101,25 @@ def _cmd_explain(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+
     p = _Parser(prog="hcexport", description="Train, compile, verify and explain HyperCombinator controllers.")
     p.add_argument("--version", action="version", version=f"hcexport {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    t = sub.add_parser("train", help="train an HC actor with SAC on a dm_control task")
-    t.add_argument("--env", default="cartpole_swingup", help="dm_control task, domain_task")
-    t.add_argument("--subpolicies", type=int, default=8, help="d_G, the number of linear sub-policies")
-    t.add_argument("--steps", type=int, default=100_000, help="environment steps")
-    t.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("train", formatter_class=_HELP,
+                       help="train an HC actor with SAC on a dm_control task")
+    docs = field_docs()  # one flag per TrainConfig field, its docstring as the help
+    for f in dataclasses.fields(TrainConfig):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
+        kind = _ints if isinstance(default, list) else type(default)
+        t.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=default, help=docs[f.name],
+                       metavar="W,W,..." if kind is _ints else f.name.upper())
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
-    t.add_argument("--gate-hidden", type=_ints, help="Gumbel MLP widths, e.g. 64,64")
-    t.add_argument("--critic-hidden", type=_ints)
-    t.add_argument("--logstd-hidden", type=_ints)
-    t.add_argument("--batch-size", type=int)
-    t.add_argument("--lr", type=float)
-    t.add_argument("--eval-every", type=int)
-    t.add_argument("--eval-episodes", type=int)
-    t.add_argument("--seed-steps", type=int)
-    t.add_argument("--lambda-assig", type=float)
-    t.add_argument("--temperature", type=float)
-    t.add_argument("--gate-weight-decay", type=float)
-    t.add_argument("--threads", type=int)
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_cmd_train)
 
-    c = sub.add_parser("compile", help="freeze a checkpoint into an artifact (ONNX gate, coefficients) and C")
+    c = sub.add_parser("compile", formatter_class=_HELP,
+                       help="freeze a checkpoint into an artifact (ONNX gate, coefficients) and C")
     c.add_argument("model", help="checkpoint .pt, or an artifact folder")
     c.add_argument("--target", choices=["onnx", "c"], default="c", help="onnx: the artifact only; c: also NAME.h")
     c.add_argument("-o", "--output", required=True, help="output folder (written atomically)")
@@ -133,11 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--force", action="store_true", help="replace an existing output folder")
     c.set_defaults(func=_cmd_compile)
 
-    v = sub.add_parser("verify", help="run MuJoCo episodes: torch vs onnxruntime vs compiled C, open and closed loop")
+    v = sub.add_parser("verify", formatter_class=_HELP,
+                       help="run MuJoCo episodes: torch vs onnxruntime vs compiled C, open and closed loop")
     v.add_argument("--env", required=True, help="dm_control task, domain_task")
     v.add_argument("--model", type=Path, help="checkpoint (default: the controller bundled for ENV)")
     v.add_argument("--artifact", type=Path, help="compiled artifact folder to check (default: compile MODEL)")
-    v.add_argument("--episodes", type=int, default=10)
+    v.add_argument("--episodes", type=int, default=10, help="episodes, on task seeds SEED, SEED + 1, ...")
     v.add_argument("--seed", type=int, default=0, help="first task seed")
     v.add_argument("--backends", default="torch,onnx,c", help="comma-separated: torch,numpy,onnx,c")
     v.add_argument("--action-tol", type=float, default=1e-5, help="max |delta action| where k agrees")
@@ -149,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_verify)
 
-    x = sub.add_parser("explain", help="tables, pictures and a controller card of the sub-policies and their use")
+    x = sub.add_parser("explain", formatter_class=_HELP,
+                       help="tables, pictures and a controller card of the sub-policies and their use")
     x.add_argument("source", type=Path, help="checkpoint .pt, or an artifact folder (explains what is deployed)")
     x.add_argument("--env", help="task to run the episodes in (default: the policy's)")
     x.add_argument("--episodes", type=int, default=5, help="deterministic episodes for the usage figures")
@@ -161,10 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--force", action="store_true", help="replace an existing output folder")
     x.set_defaults(func=_cmd_explain)
 
-    e = sub.add_parser("evaluate", help="deterministic returns of a checkpoint in its task")
-    e.add_argument("model")
+    e = sub.add_parser("evaluate", formatter_class=_HELP,
+                       help="deterministic returns of a checkpoint in its task")
+    e.add_argument("model", help="checkpoint .pt")
     e.add_argument("--env", help="task (default: the checkpoint's)")
-    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--episodes", type=int, default=10, help="deterministic episodes")
     e.add_argument("--seed", type=int, default=0, help="first task seed")
     e.set_defaults(func=_cmd_evaluate)
     return p

@@ -318,8 +318,14 @@ def pre_activation(coefficients: np.ndarray, bias: np.ndarray, k: np.ndarray, ob
     return np.einsum("ban,bn->ba", coefficients[np.asarray(k)], obs) + bias
 
 
+def scale_action(t: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map t in [-1, 1] onto [low, high]: low + (t + 1) / 2 * (high - low), in the dtype of
+    the arguments (a sampled action during training, tanh(pre) when deployed)."""
+    one = np.asarray(1.0, dtype=np.result_type(t, low, high))
+    return low + (t + one) / (one + one) * (high - low)
+
+
 def deployed_action(pre: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """The action of every backend, low + (tanh(pre) + 1) / 2 * (high - low), in the dtype of the
     arguments (the C and torch compute the same formula in float32; hcexport.model has torch's)."""
-    one = np.asarray(1.0, dtype=np.result_type(pre, low, high))
-    return low + (np.tanh(pre) + one) / (one + one) * (high - low)
+    return scale_action(np.tanh(pre), low, high)

@@ -13,9 +13,18 @@ float32 evaluation, in any summation order, lies within E of z:
       gamma_k = k u / (1 - k u),  u = 2^-24 (float32 unit roundoff).
 
   This holds for every order of summation and with or without fused multiply-add (an FMA only
-  removes roundings). ReLU is 1-Lipschitz, so the bound passes through it unchanged. A term
-  (m + 1) * 2^-126 per layer covers flush-to-zero of subnormal partial results, and a relative
-  1e-12 covers the float64 reference's own rounding.
+  removes roundings). ReLU is 1-Lipschitz, so the bound passes through it unchanged.
+
+  Two more terms, per layer:
+
+  * Flush-to-zero: a length-m dot product plus the bias rounds 2m + 1 times (m products, m
+    additions, and the bias; FMA fuses some, never adds any), and a build that flushes
+    subnormals to zero can lose up to 2^-126 at each: (2m + 1) 2^-126.
+  * The reference is itself rounded: z is computed in float64, not exactly, so what the bound
+    compares against is off from the exact logits by the same standard bound with the float64
+    unit roundoff, gamma64_{m+1} (|W| (|h| + e) + |b|), u64 = 2^-53, carried through the layers
+    like the float32 term. (A fixed relative 1e-12 would stand for this only while m + 1 <
+    1e-12 / 2^-53, about 9,000; the checkpoint reader accepts widths up to 16,384.)
 
 A backend may pick sub-policy k instead of the reference's k* only if z[k*] - z[k] <= E[k*] +
 E[k]: the two float32 values can then cross. Such a choice is "admissible"; two backends that
@@ -32,11 +41,18 @@ import numpy as np
 from hcexport.policy import PiecewiseLinearPolicy, as_batch, deployed_action, pre_activation
 
 U32 = 2.0**-24
+U64 = 2.0**-53
 TINY32 = 2.0**-126
 
 
 def gamma(k: int) -> float:
+    """gamma_k for float32: k u / (1 - k u), u = 2^-24."""
     return k * U32 / (1.0 - k * U32)
+
+
+def gamma64(k: int) -> float:
+    """gamma_k for float64, the reference's own arithmetic: k u / (1 - k u), u = 2^-53."""
+    return k * U64 / (1.0 - k * U64)
 
 
 @dataclass(frozen=True)
@@ -96,7 +112,7 @@ def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
         m = layer.in_dim
         y = h @ w.T + b
         magnitude = (np.abs(h) + err) @ aw.T + np.abs(b)
-        err = err @ aw.T + gamma(m + 1) * magnitude + (m + 1) * TINY32 + 1e-12 * magnitude
+        err = err @ aw.T + (gamma(m + 1) + gamma64(m + 1)) * magnitude + (2 * m + 1) * TINY32
         if i < last:
             y = np.maximum(y, 0.0)
         h = y

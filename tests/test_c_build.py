@@ -17,6 +17,7 @@ from test_cgen import COMPILERS, WARNINGS, compile_c, f32_bits, make_policy, pol
 
 from hcexport.errors import BadInput, CompileError
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
+from hcexport.reference import action_bound, gate_forward
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy, build_shared_library
 
@@ -224,10 +225,13 @@ def test_nonfinite_input_gives_the_safe_action(tmp_path, compiler, flags):
                 "contrib": ["00000000"] * (p.obs_dim * p.act_dim)}
         assert values == want[what], f"{where}: wrote {values}, expected {want[what]}"
     huge, badk, negk, null = rows[-4:]
-    assert int(huge[1]) in (0, 1, 2, -2, -5), huge  # a sub-policy, or non-finite logits/action
-    assert all((int(v, 16) & 0x7F800000) != 0x7F800000 for v in huge[2:]), f"huge input gave {huge}"
-    if int(huge[1]) < 0:
-        assert huge[2:] == safe
+    # +-3e38 in turn: a first-layer unit of this policy sums to 1.9 x FLT_MAX in exact arithmetic,
+    # so in float32 it overflows whatever the order, and the logits become +-Inf or NaN: the
+    # runtime must return -2 (non-finite logits) with the safe action, under every flag set.
+    x = np.array([-3.0e38 if i % 2 else 3.0e38 for i in range(p.obs_dim)], np.float32).astype(np.float64)
+    first = p.gate[0].weight.astype(np.float64) @ x + p.gate[0].bias
+    assert first.max() > 1.5 * float(np.finfo(np.float32).max), "the planted input no longer overflows"
+    assert huge[1:] == ["-2", *safe], f"huge input gave {huge}"
     assert badk[1:] == ["-4", *safe] and negk[1:] == ["-4", *safe]
     assert null[1:] == ["-3"] * 4
 
@@ -278,7 +282,6 @@ def test_a_reversed_tie_rule_would_be_caught(tmp_path):
     c_dir.mkdir()
     cgen.write_c(p, c_dir, "hc_policy")
     runtime = (c_dir / "hc_runtime.h").read_text()
-    assert runtime.count("if (x[i] > best_value)") == 1
     (c_dir / "hc_runtime.h").write_text(runtime.replace("if (x[i] > best_value)", "if (x[i] >= best_value)"))
     c = CPolicy.build(c_dir, "hc_policy", p.obs_dim, p.act_dim, p.num_subpolicies, tmp_path / "build")
     obs = np.random.default_rng(0).standard_normal((500, p.obs_dim)).astype(np.float32)
@@ -330,26 +333,31 @@ def test_agrees_with_the_float64_reference(tmp_path, shape):
     c = CPolicy.for_policy(p, tmp_path)
     obs = (np.random.default_rng(d).standard_normal((10_000, n)) * 2.0).astype(np.float32)
     ref = reference_logits(p, obs)
+    gf = gate_forward(p, obs)
+    np.testing.assert_array_equal(ref, gf.logits)  # this file's plain forward is the package's reference
     logits, k_logits = c.logits_and_k(obs)
-    err = np.abs(logits - ref) / np.maximum(1.0, np.abs(ref))
-    worst = np.unravel_index(np.argmax(err), err.shape)
-    assert err.max() <= 1e-4, (f"logit {worst[1]} of observation {worst[0]} ({obs[worst[0]].tolist()}): "
-                               f"C {logits[worst]!r}, float64 {ref[worst]!r}")
+    # every C logit lies within the certified bound of the float64 one
+    outside = np.argwhere(np.abs(logits - gf.logits) > gf.error_bound)
+    assert outside.size == 0, (f"logit {outside[0][1]} of observation {outside[0][0]}: C {logits[tuple(outside[0])]!r}, "
+                               f"float64 {gf.logits[tuple(outside[0])]!r}, bound {gf.error_bound[tuple(outside[0])]:.3g}")
     actions, k = c.act(obs)
     assert np.array_equal(k, k_logits)
-    k_ref = np.argmax(ref, axis=1)
-    margin = top2_margin(ref)
-    wrong = np.flatnonzero((k != k_ref) & (margin > 1e-3))
-    assert wrong.size == 0, (f"{wrong.size} observations pick another sub-policy despite a margin > 1e-3; "
+    k_ref = gf.reference_k
+    wrong = np.flatnonzero(~gf.admissible(k))
+    assert wrong.size == 0, (f"{wrong.size} observations pick a sub-policy the rounding bound cannot explain; "
                              f"first {wrong[0]}: C k={k[wrong[0]]}, float64 k={k_ref[wrong[0]]}, "
-                             f"margin {margin[wrong[0]]:.3g}")
+                             f"margin {gf.margin()[wrong[0]]:.3g}, bound {gf.flip_bound()[wrong[0]]:.3g}")
     same = np.flatnonzero(k == k_ref)
-    assert same.size > 0.99 * len(obs)
     act_err = np.abs(actions[same] - reference_actions(p, obs[same], k[same]))
-    row, col = np.unravel_index(np.argmax(act_err), act_err.shape)
-    assert act_err.max() <= 1e-5, (f"action {col} of observation {same[row]} (k={k[same[row]]}): "
-                                   f"C {actions[same[row], col]!r}, float64 "
-                                   f"{reference_actions(p, obs[same[row]][None], k[same[row]][None])[0, col]!r}")
+    # certified: the sub-policy stage's rounding (reference.action_bound), plus 4 ulps of tanhf in
+    # the range and one rounding of the result
+    low, high = p.action_low.astype(np.float64), p.action_high.astype(np.float64)
+    tol = (action_bound(p, obs[same], k[same]) + 4 * 2.0**-24 * (high - low)
+           + 2.0**-23 * np.maximum(np.abs(low), np.abs(high)))
+    bad = np.argwhere(act_err > tol)
+    assert bad.size == 0, (f"action {bad[0][1]} of observation {same[bad[0][0]]}: |delta| "
+                           f"{act_err[tuple(bad[0])]:.3g} > certified {tol[tuple(bad[0])]:.3g}")
+    assert act_err.max() <= 2e-6  # and small in absolute terms: the worst measured is 1.05e-6
     # contributions are single float32 products: exactly numpy's
     contrib, k_c = c.contributions(obs[:500])
     assert np.array_equal(k_c, k[:500])

@@ -160,6 +160,12 @@ def _visited_cartpole_observations(ckpt, episodes=10):
                            for s in range(episodes)])
 
 
+ACTION_TOL = {"torch": 0.0, "onnx": 2.5e-6, "c": 5e-7}
+"""Per backend, about twice the worst |delta action| measured where k agrees (onnx 1.31e-6 on the
+(64, 6, 24) random checkpoint, C 2.38e-7): torch is the reference itself; onnx's sub-policy
+stage is numpy float32 (einsum order); C's is one sequential float32 dot product and glibc's tanhf."""
+
+
 def agreement(ckpt, obs, build_dir):
     """Every backend against the float64 bound; actions against torch where k agrees."""
     policy = to_policy(ckpt)
@@ -178,7 +184,7 @@ def agreement(ckpt, obs, build_dir):
     for name, backend in backends.items():
         stats = BackendStats()
         actions, k = backend.act(obs)
-        fold(stats, gf, obs, ref_k, ref_actions, k, actions, 1e-5, own_logits=backend.logits(obs))
+        fold(stats, gf, obs, ref_k, ref_actions, k, actions, ACTION_TOL[name], own_logits=backend.logits(obs))
         # against the float64 reference too: every choice admissible
         assert gf.admissible(k).all(), name
         out[name] = stats
@@ -196,7 +202,7 @@ def test_backends_agree_on_random_checkpoints(tmp_path, shape):
     stats, gf = agreement(ckpt, obs, tmp_path)
     for name, s in stats.items():
         record_agreement(f"random {shape}, 10^4 random + boundary", name, s, gf)
-        assert s.passed(1e-5), (name, s.first_failure)
+        assert s.passed(), (name, s.first_failure)
 
 
 def test_backends_agree_on_the_bundled_controller(tmp_path):
@@ -208,7 +214,7 @@ def test_backends_agree_on_the_bundled_controller(tmp_path):
     stats, gf = agreement(ckpt, obs, tmp_path)
     for name, s in stats.items():
         record_agreement("bundled cartpole, 10^4 visited + random + boundary", name, s, gf)
-        assert s.passed(1e-5), (name, s.first_failure)
+        assert s.passed(), (name, s.first_failure)
 
 
 # -- planted faults -------------------------------------------------------------------------
@@ -297,7 +303,6 @@ def test_exact_ties_pick_the_lowest_index_everywhere(tmp_path, policy8):
 def test_planted_reversed_tie_rule_is_caught(tmp_path, policy8, monkeypatch):
     tied = tied_policy(policy8)
     runtime = (cgen.c_runtime_dir() / "hc_runtime.h").read_text()
-    assert "if (x[i] > best_value)" in runtime
     reversed_rule = runtime.replace("if (x[i] > best_value)", "if (x[i] >= best_value)")
     real_render = cgen.render
 

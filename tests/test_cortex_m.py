@@ -29,6 +29,9 @@ TARGETS = {
     "cortex-m3": ("mps2-an385", ["-mcpu=cortex-m3", "-mthumb"]),
     "cortex-m0": ("microbit", ["-mcpu=cortex-m0", "-mthumb"]),
 }
+M4F_INSNS_PER_CALL = 35_600
+"""Emulated Cortex-M4F instructions per hc_policy_act of the bundled cartpole, averaged over the 202
+vectors (8 of them non-finite, which return early), as the README quotes it."""
 SUMMARY = re.compile(r"selftest: (\d+) passed, (\d+) failed, (\d+) bit-exact")
 TICKS = re.compile(r"selftest: (\d+) calls took (\d+) systick ticks")
 # MPS2's SysTick runs at the 25 MHz system clock; under -icount shift=0 one instruction is 1 ns.
@@ -82,13 +85,13 @@ def test_emulated_target_matches_host(vectors, tmp_path, cpu):
     assert m, f"no summary line from the emulated {cpu}: {out}"
     passed, failed, exact = map(int, m.groups())
     assert (passed, failed, rc) == (n, 0, 0), out
-    assert exact <= n
+    assert exact == n, f"{n - exact} of {n} vectors are not bit-identical to the host build: {out}"
     if timed:
         t = TICKS.search(out)
         assert t, out
         insns_per_call = int(t.group(2)) * INSNS_PER_MPS2_TICK / int(t.group(1))
-        # ~5k multiply-adds a step: a loose sanity bound, not a benchmark.
-        assert 5_000 < insns_per_call < 100_000, insns_per_call
+        # The README quotes this figure; QEMU's -icount makes it deterministic for one build.
+        assert abs(insns_per_call - M4F_INSNS_PER_CALL) <= 0.02 * M4F_INSNS_PER_CALL, insns_per_call
 
 
 def flip_coefficient_sign(header, k: int, feature: int) -> None:

@@ -15,6 +15,7 @@ from onnx import TensorProto
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats.onnx_gate import ONNX_OPSET, gate_model, read_gate
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract
+from hcexport.reference import gate_forward
 
 RANDOM_OPS = {"RandomNormal", "RandomNormalLike", "RandomUniform", "RandomUniformLike",
               "Multinomial", "Bernoulli", "Dropout"}
@@ -121,9 +122,11 @@ def test_ort_agrees_with_float64_forward(d_g, n, hidden):
     obs = (np.random.default_rng(n).standard_normal((10_000, n)) * 2.0).astype(np.float32)
     logits, sub = session(gate_model(p)).run(None, {"obs": obs})
     assert logits.dtype == np.float32 and sub.dtype == np.int64 and sub.shape == (10_000,)
-    ref = forward64(p, obs)
-    err = np.abs(logits - ref) / np.maximum(1.0, np.abs(ref))
-    assert err.max() < 1e-4, f"worst relative logit error {err.max():.2e} at {np.unravel_index(err.argmax(), err.shape)}"
+    gf = gate_forward(p, obs)
+    np.testing.assert_array_equal(forward64(p, obs), gf.logits)
+    outside = np.argwhere(np.abs(logits - gf.logits) > gf.error_bound)
+    assert outside.size == 0, f"logit {outside[0].tolist()} outside the certified bound"
+    assert gf.admissible(sub).all()  # every choice explained by rounding
     np.testing.assert_array_equal(sub, np.argmax(logits, axis=1))  # ORT's own logits, first max
 
 
@@ -147,7 +150,11 @@ def test_exact_tie_goes_to_lower_index():
 def test_opset_range():
     with pytest.raises(BadInput, match="opset 11"):
         gate_model(numpy_policy(), opset=11)
-    assert session(gate_model(numpy_policy(), opset=13)) is not None
+    # the oldest opset hcexport writes computes what the default one does, bit for bit
+    p = numpy_policy(hidden=(8,))
+    obs = np.random.default_rng(5).standard_normal((500, p.obs_dim)).astype(np.float32)
+    old, new = session(gate_model(p, opset=13)).run(None, {"obs": obs}), session(gate_model(p)).run(None, {"obs": obs})
+    assert np.array_equal(old[0].view(np.uint32), new[0].view(np.uint32)) and np.array_equal(old[1], new[1])
 
 
 def _mutated(fn) -> onnx.ModelProto:

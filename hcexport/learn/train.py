@@ -13,9 +13,9 @@ from __future__ import annotations
 import copy
 import json
 import math
-import sys
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ from torch import nn
 
 from hcexport.errors import BadInput
 from hcexport.formats import checkpoint
+from hcexport.learn.config import TrainConfig
 from hcexport.model import (
     Architecture,
     HCActor,
@@ -35,47 +36,8 @@ from hcexport.model import (
     mlp,
     orthogonal_init,
 )
+from hcexport.policy import scale_action
 from hcexport.sim import envs
-
-
-@dataclass
-class TrainConfig:
-    env: str = "cartpole_swingup"
-    """dm_control task, domain_task."""
-    subpolicies: int = 8
-    """d_G, the number of linear sub-policies."""
-    steps: int = 100_000
-    """Environment steps (one gradient update per step after the seed steps)."""
-    seed: int = 0
-    """Seeds torch, numpy and the training task."""
-    gate_hidden: list[int] = field(default_factory=lambda: [64, 64])
-    """Gumbel MLP widths. [64, 64] is ~20 KiB of float32: it fits a microcontroller."""
-    logstd_hidden: list[int] = field(default_factory=lambda: [256, 256])
-    critic_hidden: list[int] = field(default_factory=lambda: [256, 256])
-    batch_size: int = 256
-    lr: float = 3e-4
-    """Adam learning rate of actor and critics."""
-    alpha_lr: float = 1e-4
-    init_alpha: float = 0.1
-    discount: float = 0.99
-    critic_tau: float = 0.005
-    """Exponential moving average ratio of the target critics."""
-    target_update_every: int = 2
-    seed_steps: int = 5000
-    """Uniform random actions before learning starts."""
-    temperature: float = 1.0
-    """Gumbel-softmax temperature (guard 1)."""
-    lambda_assig: float = 0.001
-    """Bonus on the entropy of the batch-averaged assignment (guard 2)."""
-    gate_weight_decay: float = 1e-3
-    """L2 weight decay on the gate's last layer (guard 3)."""
-    eval_every: int = 10_000
-    eval_episodes: int = 5
-    """Deterministic episodes per evaluation (task seeds 0..N-1)."""
-    final_eval_episodes: int = 10
-    """Deterministic episodes of the final evaluation, on task seeds 0..N-1."""
-    threads: int = 1
-    """torch intra-op threads."""
 
 
 class Critic(nn.Module):
@@ -219,14 +181,15 @@ def _validate(cfg: TrainConfig) -> None:
         raise BadInput(f"--seed-steps is {cfg.seed_steps}, expected >= 0")
 
 
-def train(cfg: TrainConfig, out: Path, command: str = "", show_progress: bool = True) -> dict[str, Any]:
+def train(cfg: TrainConfig, out: Path, command: str = "",
+          progress: Callable[[int, dict[str, Any] | None], None] | None = None) -> dict[str, Any]:
     """Train, evaluate every ``eval_every`` steps, and write ``out`` plus its logs beside it.
 
     Beside ``out`` (say model.pt): model.train.jsonl (one line per evaluation, with the
-    sub-policy usage histogram), model.curve.png, and model.command.txt.
+    sub-policy usage histogram; appended as training goes), model.curve.png, and
+    model.command.txt. ``progress(step, row)`` is called after every environment step, with
+    the evaluation's log row when one was just made (else None); the UI is the caller's.
     """
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     _validate(cfg)
     out = Path(out)
     if not out.parent.is_dir():
@@ -250,7 +213,6 @@ def train(cfg: TrainConfig, out: Path, command: str = "", show_progress: bool = 
     if command:
         out.with_suffix(".command.txt").write_text(command + "\n")
     history: list[dict[str, Any]] = []
-    latest = float("nan")
     t0 = time.time()
     updates, t_updates = 0, 0.0
 
@@ -277,38 +239,36 @@ def train(cfg: TrainConfig, out: Path, command: str = "", show_progress: bool = 
     ts = env.reset()
     obs = envs.flatten(ts.observation, keys).astype(np.float32)
     info: dict[str, float] = {}
-    columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-               TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, disable=not show_progress, transient=False) as progress:
-        bar = progress.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
-        for step in range(1, cfg.steps + 1):
-            if step <= cfg.seed_steps:
-                action = rng.uniform(-1.0, 1.0, arch.act_dim).astype(np.float32)
-            else:
-                with torch.no_grad():
-                    a, _, _ = agent.actor.sample(torch.from_numpy(obs)[None], gumbel=False)
-                action = a[0].numpy()
-            low, high = np.array(spec.action_low), np.array(spec.action_high)
-            ts = env.step(low + (action.astype(np.float64) + 1.0) / 2.0 * (high - low))
-            next_obs = envs.flatten(ts.observation, keys).astype(np.float32)
-            # dm_control episodes end by a time limit only: bootstrap through it (not done).
-            replay.add(obs, action, float(ts.reward or 0.0), next_obs, done=False)
-            obs = next_obs
-            if ts.last():
-                ts = env.reset()
-                obs = envs.flatten(ts.observation, keys).astype(np.float32)
-            if step > cfg.seed_steps:
-                t = time.time()
-                info = agent.update(replay.sample(rng, cfg.batch_size), step)
-                t_updates += time.time() - t
-                updates += 1
-            if step % cfg.eval_every == 0 and step < cfg.steps:
-                latest = float(np.mean(run_eval(step, cfg.eval_episodes, info)))
-                progress.update(bar, ret=f"{latest:.1f}")
-                progress.console.log(f"step {step}: eval return {latest:.1f}, usage {history[-1]['subpolicy_usage']}")
-            progress.update(bar, advance=1)
-        final = run_eval(cfg.steps, cfg.final_eval_episodes, info)
-        progress.update(bar, ret=f"{np.mean(final):.1f}")
+    low, high = np.array(spec.action_low, np.float64), np.array(spec.action_high, np.float64)
+    for step in range(1, cfg.steps + 1):
+        if step <= cfg.seed_steps:
+            action = rng.uniform(-1.0, 1.0, arch.act_dim).astype(np.float32)
+        else:
+            with torch.no_grad():
+                a, _, _ = agent.actor.sample(torch.from_numpy(obs)[None], gumbel=False)
+            action = a[0].numpy()
+        ts = env.step(scale_action(action.astype(np.float64), low, high))
+        next_obs = envs.flatten(ts.observation, keys).astype(np.float32)
+        # dm_control episodes end by a time limit only: bootstrap through it (not done).
+        replay.add(obs, action, float(ts.reward or 0.0), next_obs, done=False)
+        obs = next_obs
+        if ts.last():
+            ts = env.reset()
+            obs = envs.flatten(ts.observation, keys).astype(np.float32)
+        if step > cfg.seed_steps:
+            t = time.time()
+            info = agent.update(replay.sample(rng, cfg.batch_size), step)
+            t_updates += time.time() - t
+            updates += 1
+        row = None
+        if step % cfg.eval_every == 0 and step < cfg.steps:
+            run_eval(step, cfg.eval_episodes, info)
+            row = history[-1]
+        if step == cfg.steps:
+            run_eval(cfg.steps, cfg.final_eval_episodes, info)
+            row = history[-1]
+        if progress:
+            progress(step, row)
     plot_curve(history, out.with_suffix(".curve.png"), cfg.env, cfg.subpolicies)
     return history[-1]
 
@@ -341,7 +301,3 @@ def plot_curve(history: list[dict[str, Any]], path: Path, env: str, d_g: int) ->
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def main_command(argv: list[str]) -> str:
-    return "hcexport " + " ".join(argv) if argv else "hcexport " + " ".join(sys.argv[1:])

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from hcexport.sim.rollout import Episode
 
-def write_plots(report: dict[str, Any], out_dir: Path, action_names: tuple[str, ...], episode: int = 0) -> list[Path]:
+
+def write_plots(env: str, episodes: dict[str, list[Episode]], out_dir: Path, action_names: tuple[str, ...] | list[str],
+                episode: int = 0) -> list[Path]:
+    """subpolicy_sequence.png and actions.png of one episode: torch's own, and the deployed
+    backend's (C when it ran) own closed-loop episode from the same task seed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -16,7 +20,6 @@ def write_plots(report: dict[str, Any], out_dir: Path, action_names: tuple[str, 
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    episodes = report["_episodes"]
     ref = episodes["torch"][episode]
     other_name = "c" if "c" in episodes else next((n for n in episodes if n != "torch"), None)
     written = []
@@ -33,14 +36,14 @@ def write_plots(report: dict[str, Any], out_dir: Path, action_names: tuple[str, 
         ax.set_ylim(-0.5, d_g - 0.5)
         ax.set_title(f"{name}: return {ep.ret:.1f}", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("step (closed loop, same task seed)")
-    fig.suptitle(f"{report['env']}, episode {episode}: chosen sub-policy per step")
+    fig.suptitle(f"{env}, episode {episode}: chosen sub-policy per step")
     fig.tight_layout()
     path = out_dir / "subpolicy_sequence.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     written.append(path)
 
-    # Actions over time: torch's and the backend's (open loop, same observations).
+    # Actions over time: torch's and the backend's, each in its own closed-loop episode.
     act_dim = ref.actions.shape[1]
     fig, axes = plt.subplots(act_dim, 1, figsize=(11, 1.2 + 1.6 * act_dim), sharex=True, squeeze=False)
     for a, ax in enumerate(axes[:, 0]):
@@ -51,7 +54,7 @@ def write_plots(report: dict[str, Any], out_dir: Path, action_names: tuple[str, 
         ax.set_ylabel(action_names[a] if a < len(action_names) else f"action[{a}]", fontsize=8)
     axes[0, 0].legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("step")
-    fig.suptitle(f"{report['env']}, episode {episode}: actions")
+    fig.suptitle(f"{env}, episode {episode}: actions")
     fig.tight_layout()
     path = out_dir / "actions.png"
     fig.savefig(path, dpi=110)

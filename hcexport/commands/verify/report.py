@@ -92,14 +92,12 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
     console = Console(width=None if sys.stdout.isatty() else 132)
     with Progress(console=console, disable=not (show_progress and console.is_terminal), transient=True) as progress:
         task = progress.add_task(f"verify {opts.env}", total=opts.episodes)
-        report = run(opts, progress=lambda done, total: progress.update(task, completed=done))
-    episodes = report.pop("_episodes")
+        result = run(opts, progress=lambda done, total: progress.update(task, completed=done))
+    report = result.report
     if plots_dir:
         from hcexport.commands.verify.plots import write_plots
-        from hcexport.formats.checkpoint import load
 
-        names = load(report["model"]).task.action_names
-        for p in write_plots({**report, "_episodes": episodes}, plots_dir, names):
+        for p in write_plots(opts.env, result.episodes, plots_dir, report["action_names"]):
             console.print(f"wrote {p}")
     console.print(_table(report))
     for line in _checks(report):

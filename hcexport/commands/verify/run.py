@@ -151,8 +151,16 @@ def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, reference: Pie
              action_bound=action_bound(reference, x, ref_k))
 
 
-def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Run the checks and the episodes and return the JSON report (``passed`` is the verdict)."""
+@dataclass
+class VerifyResult:
+    report: dict[str, Any]
+    """The JSON report; ``passed`` is the verdict."""
+    episodes: dict[str, list[Episode]]
+    """Every episode, by backend ("torch": the open-loop reference; the others: their own closed loop)."""
+
+
+def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> VerifyResult:
+    """Run the checks and the episodes."""
     check_options(opts)
     envs.resolve(opts.env)
     model = Path(opts.model) if opts.model else default_model(opts.env)
@@ -230,6 +238,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         "selftest": selftest,
         "episodes": opts.episodes,
         "num_subpolicies": reference.num_subpolicies,
+        "action_names": list(reference.action_names),
         "seeds": list(range(opts.seed, opts.seed + opts.episodes)),
         "steps": int(sum(len(ep.k) for ep in episodes["torch"])),
         "action_tol": opts.action_tol,
@@ -248,8 +257,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         "backends": backends,
         "seconds": seconds,
     }
-    report["_episodes"] = episodes  # for plots; removed before JSON
-    return report
+    return VerifyResult(report, episodes)
 
 
 def _where(f: dict[str, Any]) -> str:
