@@ -11,7 +11,6 @@ Prints ns per step and the ratio, plus the code and data size of the controller'
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import subprocess
 import sys
@@ -70,11 +69,18 @@ def visited_observations(model: Path, episodes: int = 2) -> np.ndarray:
                            for s in range(episodes)])
 
 
+HOST_CC = "gcc"
+"""The host compiler, named (not whatever `cc` is): the figures say which compiler made them."""
+
+
+def compiler_version(cc: str) -> str:
+    return subprocess.run([cc, "--version"], check=True, capture_output=True, text=True).stdout.splitlines()[0]
+
+
 def time_c(art: Path, obs: np.ndarray, flags: list[str], work: Path) -> float:
     (work / "timer.c").write_text(TIMER_C)
     exe = work / "timer"
-    cc = os.environ.get("CC", "cc")
-    subprocess.run([cc, *flags, "-I", str(art), str(work / "timer.c"), "-o", str(exe), "-lm"], check=True)
+    subprocess.run([HOST_CC, *flags, "-I", str(art), str(work / "timer.c"), "-o", str(exe), "-lm"], check=True)
     (work / "obs.bin").write_bytes(np.ascontiguousarray(obs, np.float32).tobytes())
     out = subprocess.run([str(exe), str(work / "obs.bin"), str(len(obs)), "20"], check=True,
                          capture_output=True, text=True).stdout
@@ -98,17 +104,21 @@ def time_ort(art: Path, obs: np.ndarray, reps: int = 5) -> float:
     return best * 1e9
 
 
-def object_size(art: Path, work: Path, flags: list[str]) -> tuple[int, int]:
-    """(text, data+rodata) bytes of a translation unit holding the controller."""
+def object_size(art: Path, work: Path, cc: str, flags: list[str]) -> dict[str, int]:
+    """{".text", ".rodata", ".data", ".bss"}: bytes of each in a translation unit holding the
+    controller, each section family summed over its subsections (.rodata.cst4 ...), none mixed."""
     src = work / "unit.c"
     src.write_text('#define HC_POLICY_IMPLEMENTATION\n#include "hc_policy.h"\n')
     obj = work / "unit.o"
-    subprocess.run([os.environ.get("CC", "cc"), *flags, "-c", "-I", str(art), str(src), "-o", str(obj)], check=True)
+    subprocess.run([cc, *flags, "-c", "-I", str(art), str(src), "-o", str(obj)], check=True)
     out = subprocess.run(["size", "-A", str(obj)], check=True, capture_output=True, text=True).stdout
     sizes = {line.split()[0]: int(line.split()[1]) for line in out.splitlines() if line.startswith(".")}
-    text = sizes.get(".text", 0)
-    data = sum(v for k, v in sizes.items() if k.startswith((".rodata", ".data", ".bss")))
-    return text, data
+    return {family: sum(v for k, v in sizes.items() if k == family or k.startswith(family + "."))
+            for family in (".text", ".rodata", ".data", ".bss")}
+
+
+def _sizes(s: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v} B" for k, v in s.items())
 
 
 def main() -> None:
@@ -125,6 +135,7 @@ def main() -> None:
         pol = result.policy
         print(f"model {args.model.name}: obs {pol.obs_dim}, act {pol.act_dim}, d_G {pol.num_subpolicies}, "
               f"gate {list(pol.gate_hidden)}, {pol.macs_per_step} MACs/step, {len(obs)} visited observations")
+        print(f"host compiler: {compiler_version(HOST_CC)}")
         c_o2 = time_c(art, obs, ["-O2", "-std=c99"], work)
         ort_ns = time_ort(art, obs)
         print(f"C  hc_policy_act, gcc -O2 (no -march, no -ffast-math): {c_o2:9.1f} ns/step")
@@ -133,13 +144,11 @@ def main() -> None:
         print(f"onnxruntime session.run(gate.onnx), batch 1, 1 thread: {ort_ns:9.1f} ns/step")
         print(f"ratio onnxruntime / C -O2: {ort_ns / c_o2:.1f}x")
         for flags in (["-Os"], ["-O2"]):
-            text, data = object_size(art, work, flags)
-            print(f"object size at {flags[0]}: .text {text} B, .rodata/.data {data} B (x86-64 host)")
+            print(f"object size, {HOST_CC} {flags[0]} (x86-64 host): {_sizes(object_size(art, work, HOST_CC, flags))}")
         if shutil.which("arm-none-eabi-gcc"):
-            os.environ["CC"] = "arm-none-eabi-gcc"
-            text, data = object_size(art, work, ["-Os", "-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard",
-                                                 "-mfpu=fpv4-sp-d16"])
-            print(f"object size, arm-none-eabi-gcc -Os cortex-m4: .text {text} B, .rodata/.data {data} B")
+            arm = ["-Os", "-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
+            print(f"object size, arm-none-eabi-gcc -Os cortex-m4: "
+                  f"{_sizes(object_size(art, work, 'arm-none-eabi-gcc', arm))}")
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="cartpole_swingup")
     p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=3, help="verify runs; the median is reported")
     args = p.parse_args()
     import tempfile
 
@@ -52,12 +53,17 @@ def main() -> None:
     model = default_model(args.env)
     keys = checkpoint.load(model).task.observation_keys
     backends = ("torch", "onnx", "c")
+    times, reports = [], []
     with tempfile.TemporaryDirectory() as tmp:
         compile_file(model, Path(tmp) / "art")  # a ready artifact, as in the README's main job
-        t0 = time.perf_counter()
-        report = run(VerifyOptions(env=args.env, episodes=args.episodes, backends=backends,
-                                   artifact=Path(tmp) / "art")).report
-        t_verify = time.perf_counter() - t0
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            reports.append(run(VerifyOptions(env=args.env, episodes=args.episodes, backends=backends,
+                                             artifact=Path(tmp) / "art")).report)
+            times.append(time.perf_counter() - t0)
+    i = sorted(range(len(times)), key=times.__getitem__)[len(times) // 2]
+    t_verify, report = times[i], reports[i]
+    print(f"verify runs: {', '.join(f'{t:.1f}' for t in times)} s; the median is shown")
     episodes_run = args.episodes * (1 + len(backends) - 1)  # open loop (torch) + one closed loop per export
     t_bare = bare_rollouts(args.env, args.episodes, keys)
     print(f"verify {args.env}: {args.episodes} episodes, {report['steps']} steps, backends {','.join(backends)}, "

@@ -34,25 +34,10 @@ def _ints(text: str) -> list[int]:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    from hcexport.learn.train import train
+    from hcexport.commands import train
 
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    command = "hcexport " + shlex.join(args.argv)
-    columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-               TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, disable=args.quiet, transient=False) as bar:
-        task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
-
-        def progress(step: int, row: dict | None) -> None:
-            if row is not None:
-                bar.update(task, ret=f"{row['mean_return']:.1f}")
-                if step < cfg.steps:
-                    bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
-            bar.update(task, completed=step)
-
-        row = train(cfg, Path(args.output), command=command, progress=progress)
+    row = train.run(cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), quiet=args.quiet)
     print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
           f"(task seeds {row['seeds'][0]}-{row['seeds'][-1]}), usage {row['subpolicy_usage']}")
     return 0

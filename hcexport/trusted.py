@@ -31,7 +31,7 @@ from pathlib import Path
 from hcexport import __version__
 from hcexport.backends import NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
 from hcexport.errors import BadArtifact, BadInput, CompileError
-from hcexport.formats import artifact
+from hcexport.formats import artifact, checkpoint
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy, compiler_command, run_compiler
@@ -174,3 +174,26 @@ def run_selftest(trusted: Trusted, workdir: Path, compiler: str | None = None) -
     count, failed, first = (int(w) for w in words[1:])
     return {"header": names.selftest_header, "compiler": " ".join(cmd), "flags": list(SELFTEST_FLAGS),
             "vectors": count, "failed": failed, "first_failure": first if failed else None}
+
+
+@dataclass(frozen=True)
+class Source:
+    """What a command was pointed at: a checkpoint file or an artifact folder."""
+
+    path: Path
+    kind: str
+    """"checkpoint" or "artifact"."""
+    policy: PiecewiseLinearPolicy
+    ckpt: checkpoint.Checkpoint | None = None
+    art: Trusted | None = None
+
+
+def open_source(path: str | Path, other_versions: bool = False) -> Source:
+    """The one reader of a command's input: a folder is an artifact (``open_artifact``: every file
+    regenerated and compared), anything else a checkpoint (read once, scanned, weights-only)."""
+    path = Path(path)
+    if path.is_dir():
+        art = open_artifact(path, other_versions=other_versions)
+        return Source(path, "artifact", art.policy, art=art)
+    ckpt = checkpoint.load(path)
+    return Source(path, "checkpoint", checkpoint.to_policy(ckpt), ckpt=ckpt)

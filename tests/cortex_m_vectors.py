@@ -22,14 +22,6 @@ from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy
 
 
-def _obs_literal(x: np.float32) -> str:
-    if np.isnan(x):
-        return "NAN"
-    if np.isinf(x):
-        return "-INFINITY" if x < 0 else "INFINITY"
-    return cgen.c_float_literal(x)
-
-
 def host_results(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: np.ndarray,
                  build_dir: Path, name: str = "hc_policy") -> tuple[np.ndarray, np.ndarray, PiecewiseLinearPolicy]:
     """(actions float32 [N, act_dim], k int64 [N], policy) from the host build of the header.
@@ -84,7 +76,7 @@ def write_vectors(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: n
         f"#define HC_SELFTEST_OBS_DIM {policy.obs_dim}",
         f"#define HC_SELFTEST_ACT_DIM {policy.act_dim}",
         f"static const float hc_selftest_obs[{n}][{policy.obs_dim}] = {{",
-        *(f"    {{{', '.join(_obs_literal(v) for v in row)}}}," for row in obs),
+        *(f"    {{{', '.join(cgen.c_value_literal(v) for v in row)}}}," for row in obs),
         "};",
         f"static const int hc_selftest_k[{n}] = {{",
         *(f"    {', '.join(str(int(v)) for v in k[i:i + 16])}," for i in range(0, n, 16)),

@@ -18,17 +18,36 @@ def test_bundled_cartpole_solves_swingup():
     assert 4 * policy.gate_parameter_count <= 64 * 1024  # all gate weights and biases in float32
     returns, counts = evaluate(checkpoint.build_actor(ckpt), "cartpole_swingup", list(range(10)),
                                ckpt.task.observation_keys)
-    assert np.mean(returns) >= 750, returns
+    # the README's figures: 859.0 +- 0.3 over task seeds 0-9, usage of B1, B3, B4, B5, B7
+    assert round(float(np.mean(returns)), 1) == 859.0 and round(float(np.std(returns)), 1) == 0.3, returns
+    assert counts.tolist() == [0, 8486, 0, 277, 584, 356, 0, 297]
     assert np.mean(ckpt.evaluation["returns"]) >= 750 and ckpt.evaluation["seeds"] == list(range(10))
     assert (EXAMPLES / "cartpole_swingup_hc8.command.txt").read_text().startswith("hcexport train")
     assert (EXAMPLES / "cartpole_swingup_hc8.train.jsonl").stat().st_size > 0
     assert (EXAMPLES / "cartpole_swingup_hc8.curve.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_bundled_walker_has_six_actions_and_a_recorded_return():
+def test_bundled_walker_walks_as_the_readme_says():
     ckpt = checkpoint.load(EXAMPLES / "walker_walk_hc8.pt")
     assert ckpt.task.env == "walker_walk"
     assert (ckpt.arch.obs_dim, ckpt.arch.act_dim, ckpt.arch.num_subpolicies) == (24, 6, 8)
     assert len(ckpt.evaluation["returns"]) == 10
+    returns, counts = evaluate(checkpoint.build_actor(ckpt), "walker_walk", list(range(10)), ckpt.task.observation_keys)
+    # the README's figures: 748.6 +- 48.4 over task seeds 0-9, all 8 sub-policies in use
+    assert round(float(np.mean(returns)), 1) == 748.6 and round(float(np.std(returns)), 1) == 48.4, returns
+    assert (counts > 0).all()
     assert ckpt.task.action_names[0] == "right_hip"
     assert (EXAMPLES / "walker_walk_hc8.command.txt").read_text().startswith("hcexport train")
+
+
+def test_the_sizes_the_readme_quotes_are_counted_by_hand():
+    """MACs per step, weight bytes and scratch bytes of the bundled cartpole, from its shape
+    alone (5 features, gate 5-64-64-8, 1 action), not from the code that computes them."""
+    p = to_policy(checkpoint.load(EXAMPLES / "cartpole_swingup_hc8.pt"))
+    assert (p.obs_dim, p.gate_hidden, p.num_subpolicies, p.act_dim) == (5, (64, 64), 8, 1)
+    macs = 5 * 64 + 64 * 64 + 64 * 8 + 1 * 5  # three gate layers, then one sub-policy's 1 x 5 product
+    gate_params = (5 * 64 + 64) + (64 * 64 + 64) + (64 * 8 + 8)
+    weight_bytes = 4 * (gate_params + 8 * 1 * 5 + 1 + 2 * 1)  # + coefficients, bias, low and high
+    assert (macs, weight_bytes, 2 * 4 * 64) == (4933, 20428, 512)
+    assert (p.macs_per_step, p.weight_bytes, p.scratch_bytes) == (macs, weight_bytes, 512)
+    assert 4 * gate_params == 20256  # "[64, 64], 20,256 B of float32" in the README's table

@@ -249,3 +249,27 @@ def test_the_file_is_read_once(good, monkeypatch):
     monkeypatch.setattr(builtins, "open", counting_open)
     checkpoint.load(good)
     assert len(opened) == 1
+
+
+CODE_CARRYING = ["reduce_protocol2", "reduce_protocol4", "memo_decoy", "short_binstring", "dup_names",
+                 "computed_name", "protocol0_eval", "inst_opcode", "obj_opcode", "ext_opcode", "torch_internal"]
+
+
+@pytest.mark.parametrize("name", CODE_CARRYING)
+def test_the_scan_alone_refuses_every_code_carrying_payload(tmp_path, name):
+    """Without torch: the static scan raises on its own (whatever its message says)."""
+    payloads = _payloads()
+    with pytest.raises(BadCheckpoint):
+        checkpoint._scan_pickle(tmp_path / "x.pt", payloads.PICKLES[name](tmp_path / "CANARY"))
+
+
+@pytest.mark.parametrize("name", CODE_CARRYING)
+def test_a_code_carrying_pickle_never_reaches_torch(tmp_path, good, monkeypatch, name):
+    """The scan is the first line: torch.load is not even called on a refused checkpoint."""
+    payloads = _payloads()
+    bad = payloads.with_pickle(good, tmp_path / "bad.pt", payloads.PICKLES[name](tmp_path / "CANARY"))
+    calls = []
+    monkeypatch.setattr(checkpoint.torch, "load", lambda *a, **k: calls.append(a))
+    with pytest.raises(BadCheckpoint):
+        checkpoint.load(bad)
+    assert calls == [] and not (tmp_path / "CANARY").exists()

@@ -62,17 +62,41 @@ def test_vectors_follow_the_reference_and_keep_a_margin():
     policy = to_policy(checkpoint.load(REPO / "examples" / "cartpole_swingup_hc8.pt"))
     obs, ks, actions, min_ratio = ondevice.vectors(policy)
     assert len(obs) == ondevice.COUNT and min_ratio >= ondevice.MARGIN_FACTOR
-    gf = gate_forward(policy, obs[:-1])
-    assert np.array_equal(gf.reference_k, ks[:-1])
+    regular = ondevice.COUNT - ondevice.NONFINITE
+    gf = gate_forward(policy, obs[:regular])
+    assert np.array_equal(gf.reference_k, ks[:regular])
     assert (gf.margin() >= ondevice.MARGIN_FACTOR * gf.flip_bound()).all()
-    assert np.isnan(obs[-1]).any() and ks[-1] == -1 and (actions[-1] == 0).all()
-    assert len(set(ks[:-1].tolist())) >= 3  # several sub-policies are exercised
+    # +Inf in the middle element, NaN in the last: a guard that reads obs[0] only misses both
+    inf_row, nan_row = obs[regular], obs[regular + 1]
+    assert np.isposinf(inf_row[policy.obs_dim // 2]) and np.isfinite(np.delete(inf_row, policy.obs_dim // 2)).all()
+    assert np.isnan(nan_row[-1]) and np.isfinite(nan_row[:-1]).all()
+    assert (ks[regular:] == -1).all() and (actions[regular:] == 0).all()
+    assert len(set(ks[:regular].tolist())) >= 3  # several sub-policies are exercised
 
 
 def test_a_planted_coefficient_fault_fails_the_selftest(art):
     faults.alter_c_coefficient_literal(art)
     rc, failed, first = run(art, "gcc", ["-std=c99", "-O2"])
     assert rc == 1 and failed > 0 and first >= 0
+
+
+@pytest.mark.parametrize("model", ["cartpole_swingup_hc8.pt", "walker_walk_hc8.pt"])
+def test_a_guard_that_reads_only_the_first_element_fails_the_selftest(model, tmp_path):
+    """Planted: the runtime's non-finite check reads x[0] only. The +Inf (middle element) and
+    NaN (last element) vectors catch it; a NaN in element 0 alone would not."""
+    import re
+
+    planted = tmp_path / "planted"
+    compile_file(REPO / "examples" / model, planted)
+    runtime = planted / "hc_runtime.h"
+    text = runtime.read_text()
+    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*restrict x\)\s*\{)",
+                 r"\1 (void)n; return hc_is_nonfinite(x[0]);", text, count=1)
+    assert new != text
+    runtime.write_text(new)
+    (tmp_path / "main.c").write_text(MAIN)
+    rc, failed, first = run(planted, "gcc", ["-std=c99", "-O2"])
+    assert (rc, failed, first) == (1, 2, ondevice.COUNT - ondevice.NONFINITE)
 
 
 def test_selftest_cross_compiles_for_cortex_m4f_warning_free(tmp_path):

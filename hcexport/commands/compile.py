@@ -17,12 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hcexport import trusted
-from hcexport.formats import artifact, checkpoint
+from hcexport.formats import artifact
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.render import DEFAULT_NAME, TARGETS, check_options, render_files
 
-__all__ = ["DEFAULT_NAME", "TARGETS", "CompileResult", "compile_file", "compile_policy", "load_source", "render_files"]
+__all__ = ["DEFAULT_NAME", "TARGETS", "CompileResult", "compile_file", "compile_policy", "render_files"]
 
 
 
@@ -32,19 +32,6 @@ class CompileResult:
     policy: PiecewiseLinearPolicy
     manifest: dict
     files: tuple[str, ...]
-
-
-def load_source(path: str | Path) -> PiecewiseLinearPolicy:
-    """A checkpoint file or an artifact folder, read into the frozen policy description.
-
-    An artifact written by this hcexport must regenerate byte for byte (hcexport.trusted), so a
-    tampered one is refused as a source too; one written by another version is read from its
-    hash-checked arrays, which is how an old artifact is upgraded.
-    """
-    path = Path(path)
-    if path.is_dir():
-        return trusted.open_artifact(path, other_versions=True).policy
-    return checkpoint.to_policy(checkpoint.load(path))
 
 
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
@@ -65,4 +52,7 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False) -> CompileResult:
     check_options(target, name)
-    return compile_policy(load_source(source), out_dir, target=target, name=name, force=force)
+    # A tampered artifact is refused as a source too; one of another hcexport version is read from
+    # its hash-checked arrays, which is how an old artifact is upgraded.
+    policy = trusted.open_source(source, other_versions=True).policy
+    return compile_policy(policy, out_dir, target=target, name=name, force=force)

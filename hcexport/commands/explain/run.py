@@ -22,7 +22,6 @@ import io
 import json
 import tempfile
 import unicodedata
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +34,6 @@ from hcexport import __version__, resources, trusted
 from hcexport.backends import Policy
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
-from hcexport.formats import checkpoint
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, pre_activation
 from hcexport.sim import envs
@@ -47,26 +45,6 @@ SATURATION = 3.0
 """|pre-activation| above which tanh is saturated (tanh(3) = 0.995: the action is at a bound)."""
 PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
 """In card order; their titles and captions are in templates/card.html.j2."""
-
-
-@dataclass(frozen=True)
-class Source:
-    path: Path
-    kind: str  # "checkpoint" or "artifact"
-    policy: PiecewiseLinearPolicy
-    ckpt: checkpoint.Checkpoint | None = None
-    art: trusted.Trusted | None = None
-
-
-def load_source(path: Path) -> Source:
-    """An artifact folder (every file regenerated from its arrays and compared, by
-    hcexport.trusted) or a checkpoint file (safely loaded)."""
-    path = Path(path)
-    if path.is_dir():
-        art = trusted.open_artifact(path)
-        return Source(path, "artifact", art.policy, art=art)
-    ckpt = checkpoint.load(path)
-    return Source(path, "checkpoint", checkpoint.to_policy(ckpt), ckpt=ckpt)
 
 
 def check_env(policy: PiecewiseLinearPolicy, env: str) -> None:
@@ -82,7 +60,7 @@ def _check_paths(source: Path, out_dir: Path, force: bool) -> None:
         raise BadInput(f"output {str(out_dir)!r} and source {str(source)!r} overlap; write the explanation elsewhere")
 
 
-def make_backend(src: Source, name: str | None, workdir: Path) -> tuple[str, Policy]:
+def make_backend(src: trusted.Source, name: str | None, workdir: Path) -> tuple[str, Policy]:
     """The policy that drives the episodes: torch for a checkpoint; for an artifact, its C if it
     holds C, else onnxruntime on gate.onnx, built from the checked bytes (hcexport.trusted).
     A checkpoint explained through onnx or c is compiled in memory first."""
@@ -226,7 +204,8 @@ def _cell_color(v: float, lim: float) -> str:
     return to_hex((r, g, b))
 
 
-def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_steps: int | None) -> list[tuple[str, str]]:
+def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: int,
+                max_steps: int | None) -> list[tuple[str, str]]:
     p, prov = src.policy, src.policy.provenance or {}
     train, ev = prov.get("training") or {}, prov.get("evaluation") or {}
     made_by = (f"checkpoint written by {prov.get('checkpoint_hcexport_version', '?')}" if src.ckpt else
@@ -256,7 +235,7 @@ def _provenance(src: Source, env: str, backend: str, use: dict, seed: int, max_s
     return [(key, visible(value)) for key, value in rows]
 
 
-def render_card(src: Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None) -> bytes:
+def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None) -> bytes:
     p = src.policy
     lim = float(np.max(np.abs(p.coefficients))) or 1.0
     colors = plots.subpolicy_colors(p.num_subpolicies)
@@ -296,7 +275,7 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
     if backend is not None and backend not in BACKENDS:
         raise BadInput(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     _check_paths(source, out_dir, force)
-    src = load_source(source)
+    src = trusted.open_source(source)
     env = env or src.policy.env
     check_env(src.policy, env)
     p = src.policy

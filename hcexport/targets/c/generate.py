@@ -49,6 +49,17 @@ def c_float_literal(x: float | np.floating) -> str:
     return f"{mantissa}p{exponent}f"
 
 
+def c_value_literal(x: float | np.floating) -> str:
+    """``c_float_literal``, or NAN, INFINITY, -INFINITY (from <math.h>) for a non-finite value:
+    for test vectors, never for weights."""
+    f = np.float32(x)
+    if np.isnan(f):
+        return "NAN"
+    if np.isinf(f):
+        return "-INFINITY" if f < 0 else "INFINITY"
+    return c_float_literal(f)
+
+
 # -- rendering -----------------------------------------------------------------------------
 
 def templates_dir() -> Path:

@@ -4,7 +4,8 @@ The expected values come from the float64 reference (hcexport.reference.act), no
 any particular build, and only observations whose top-2 logit margin is at least MARGIN_FACTOR
 times the certified rounding bound (hcexport.reference) are kept, so every correct float32 build
 must choose the same sub-policy. The observations are seeded and drawn per feature around the
-policy's own scale; one more vector holds a NaN and expects the error code and safe action.
+policy's own scale; the last two hold +Inf (middle element) and NaN (last element) and expect
+the error code and the safe action.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ MARGIN_FACTOR = 10.0
 TOLERANCE = 1e-5
 """Largest |action - reference| accepted; backends measured here stay below 2.4e-7 (C) and 1.1e-6 (onnx)."""
 ERR_NONFINITE_INPUT = -1
+NONFINITE = 2
+"""The last vectors: +Inf in the middle element, then NaN in the last one."""
 
 
 def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) -> tuple[np.ndarray, np.ndarray,
@@ -40,21 +43,20 @@ def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) ->
     candidates, k, ratio = candidates[keep], gf.reference_k[keep], ratio[keep]
     by_k = [list(np.nonzero(k == j)[0]) for j in range(policy.num_subpolicies)]
     picked: list[int] = []
-    while len(picked) < count - 1 and any(by_k):
+    regular = count - NONFINITE
+    while len(picked) < regular and any(by_k):
         for pool in by_k:
-            if pool and len(picked) < count - 1:
+            if pool and len(picked) < regular:
                 picked.append(int(pool.pop(0)))
     obs = candidates[picked]
     actions, ks = act(policy, obs)
-    nan_obs = np.zeros((1, policy.obs_dim), np.float32)
-    nan_obs[0, 0] = np.nan
-    safe = cgen.safe_action(policy).astype(np.float32)[None]
-    return (np.concatenate([obs, nan_obs]), np.concatenate([ks, [ERR_NONFINITE_INPUT]]),
+    # +Inf in the middle element, NaN in the last: a guard that tests only obs[0] fails both.
+    bad = np.zeros((NONFINITE, policy.obs_dim), np.float32)
+    bad[0, policy.obs_dim // 2] = np.inf
+    bad[1, policy.obs_dim - 1] = np.nan
+    safe = np.repeat(cgen.safe_action(policy).astype(np.float32)[None], NONFINITE, axis=0)
+    return (np.concatenate([obs, bad]), np.concatenate([ks, [ERR_NONFINITE_INPUT] * NONFINITE]),
             np.concatenate([actions.astype(np.float32), safe]), float(ratio[picked].min()) if picked else float("inf"))
-
-
-def _literal(x: np.float32) -> str:
-    return "NAN" if np.isnan(x) else cgen.c_float_literal(x)
 
 
 def render(policy: PiecewiseLinearPolicy, name: str) -> str:
@@ -65,6 +67,6 @@ def render(policy: PiecewiseLinearPolicy, name: str) -> str:
         "selftest.h.j2", name=names.prefix, NAME=names.macro, version=__version__, sha256=policy.source_sha256,
         count=len(obs), margin_factor=f"{MARGIN_FACTOR:g}", min_ratio=f"{min_ratio:.3g}",
         tolerance=cgen.c_float_literal(np.float32(TOLERANCE)), tolerance_text=f"{TOLERANCE:g}",
-        obs=[[_literal(x) for x in row] for row in obs], ks=[int(k) for k in ks],
-        actions=[[_literal(x) for x in row] for row in actions],
+        obs=[[cgen.c_value_literal(x) for x in row] for row in obs], ks=[int(k) for k in ks],
+        actions=[[cgen.c_value_literal(x) for x in row] for row in actions],
     )

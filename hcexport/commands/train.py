@@ -1,0 +1,29 @@
+"""`hcexport train`: the trainer (hcexport.learn.train) with its progress bar."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hcexport.learn.config import TrainConfig
+from hcexport.learn.train import train
+
+
+def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False) -> dict[str, Any]:
+    """Train with a progress bar (none when ``quiet``) and a log line per evaluation; returns
+    the final evaluation's log row."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+               TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, disable=quiet, transient=False) as bar:
+        task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
+
+        def progress(step: int, row: dict[str, Any] | None) -> None:
+            if row is not None:
+                bar.update(task, ret=f"{row['mean_return']:.1f}")
+                if step < cfg.steps:
+                    bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
+            bar.update(task, completed=step)
+
+        return train(cfg, Path(out), command=command, progress=progress)
