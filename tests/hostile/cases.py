@@ -490,7 +490,7 @@ def flag_cases() -> list[Case]:
         ("explain-episodes-0", x("--episodes", "0"), "--episodes is 0"),
         ("explain-max-steps-1", x("--max-steps", "1"), "--max-steps is 1"),
         ("explain-max-steps-0", x("--max-steps", "0"), "--max-steps is 0"),
-        ("explain-backend-unknown", x("--backend", "tflite"), "invalid choice"),
+        ("explain-backend-unknown", x("--backend", "tflite"), "unknown backend 'tflite'"),
         ("explain-env-walker-on-cartpole", x("--env", "walker_walk"), "task walker_walk has 24 features"),
         ("explain-torch-on-artifact", lambda e: [*explain_argv(e, e.art()), "--backend", "torch"],
          "holds no torch actor"),
