@@ -105,16 +105,23 @@ def time_ort(art: Path, obs: np.ndarray, reps: int = 5) -> float:
 
 
 def object_size(art: Path, work: Path, cc: str, flags: list[str]) -> dict[str, int]:
-    """{".text", ".rodata", ".data", ".bss"}: bytes of each in a translation unit holding the
-    controller, each section family summed over its subsections (.rodata.cst4 ...), none mixed."""
+    """{".text", ".rodata", ".data.rel.ro", ".data", ".bss"}: bytes of each in a translation unit
+    holding the controller, each section summed with its subsections (.rodata.cst4 ...) under the
+    longest family it starts with, none mixed. .data.rel.ro holds const pointers that a
+    position-independent build relocates at load (the name tables): read-only after that."""
     src = work / "unit.c"
     src.write_text('#define HC_POLICY_IMPLEMENTATION\n#include "hc_policy.h"\n')
     obj = work / "unit.o"
     subprocess.run([cc, *flags, "-c", "-I", str(art), str(src), "-o", str(obj)], check=True)
     out = subprocess.run(["size", "-A", str(obj)], check=True, capture_output=True, text=True).stdout
     sizes = {line.split()[0]: int(line.split()[1]) for line in out.splitlines() if line.startswith(".")}
-    return {family: sum(v for k, v in sizes.items() if k == family or k.startswith(family + "."))
-            for family in (".text", ".rodata", ".data", ".bss")}
+    families = (".text", ".rodata", ".data.rel.ro", ".data", ".bss")
+
+    def family(section: str) -> str | None:
+        hits = [f for f in families if section == f or section.startswith(f + ".")]
+        return max(hits, key=len) if hits else None
+
+    return {f: sum(v for k, v in sizes.items() if family(k) == f) for f in families}
 
 
 def _sizes(s: dict[str, int]) -> str:
