@@ -11,9 +11,12 @@ strings, lists and dicts only:
     training        config (dict), seed (int), steps (int)
     evaluation      returns (list of float), seeds (list of int)
 
-Loading never runs code. Before torch sees the file, its pickle is scanned statically and any
-global outside a short allow-list is refused; then torch.load(..., weights_only=True) is called
-with weights_only passed explicitly, which TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override.
+Loading never runs code. The file is read once; those bytes are checked as a zip (one pickle,
+at the name torch's reader will use, no names equal up to case, CRCs), the pickle is scanned
+statically with a model of the unpickler's stack and memo, and any global outside a short
+allow-list is refused; then torch.load(..., weights_only=True) runs on the same bytes, with
+weights_only passed explicitly, which TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override. The
+sha256 that becomes the policy's ``source_sha256`` is of those bytes too.
 """
 
 from __future__ import annotations
