@@ -72,6 +72,7 @@ def boundary_observations(policy, n: int, seed: int = 0, scale: float = 2.0, ite
     points end up within ~1e-12 of a boundary: near-exact ties, where float32 backends may
     legitimately choose differently. These stress the flip-within-bound accounting.
     """
+    from hcexport.commands.verify.probe import bisect
     from hcexport.reference import gate_forward
 
     if policy.num_subpolicies < 2:
@@ -79,15 +80,8 @@ def boundary_observations(policy, n: int, seed: int = 0, scale: float = 2.0, ite
     x = random_observations(policy.obs_dim, 8 * n, seed=seed, scale=scale).astype(np.float64)
     k = gate_forward(policy, x).reference_k
     a, b = x[: 4 * n], x[4 * n:]
-    ka = k[: 4 * n]
-    keep = ka != k[4 * n:]
-    a, b, ka = a[keep][:n], b[keep][:n], ka[keep][:n]
-    lo, hi = np.zeros(len(a)), np.ones(len(a))
-    for _ in range(iterations):
-        mid = (lo + hi) / 2
-        same = gate_forward(policy, a + mid[:, None] * (b - a)).reference_k == ka
-        lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
-    return (a + lo[:, None] * (b - a)).astype(np.float32)
+    keep = k[: 4 * n] != k[4 * n:]
+    return bisect(policy, a[keep][:n], b[keep][:n], iterations)
 
 
 def with_task(policy, **fields):
