@@ -131,6 +131,28 @@ HC_INLINE void hc_mul(size_t n, const float *restrict w, const float *restrict x
     }
 }
 
+/*
+ * CRC-32 (IEEE 802.3: reflected, polynomial 0xEDB88320) of the bit patterns of x[0..n), each
+ * float fed as its 4 bytes, least significant first, so the value is the same on little- and
+ * big-endian cores. Continues from crc: start at 0xFFFFFFFF and finish with ^ 0xFFFFFFFF (then
+ * it equals zlib.crc32 of the little-endian float32 bytes). Bitwise, no table: 32 rounds a float.
+ */
+HC_INLINE uint32_t hc_crc32_floats(uint32_t crc, size_t n, const float *x)
+{
+    size_t i;
+    unsigned byte, bit;
+    for (i = 0; i < n; ++i) {
+        const uint32_t bits = hc_float_bits(x[i]);
+        for (byte = 0u; byte < 4u; ++byte) {
+            crc ^= (bits >> (8u * byte)) & 0xFFu;
+            for (bit = 0u; bit < 8u; ++bit) {
+                crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+            }
+        }
+    }
+    return crc;
+}
+
 HC_INLINE void hc_copy(size_t n, const float *restrict src, float *restrict dst)
 {
     size_t i;

@@ -121,6 +121,19 @@ int main(void)
     print_row("negk", hc_policy_act_subpolicy(-1, obs, action), action, HC_POLICY_ACT_DIM);
     printf("null %d %d %d %d\\n", hc_policy_act(NULL, action), hc_policy_logits(obs, NULL),
            hc_policy_act_subpolicy(0, NULL, action), hc_policy_contributions(obs, NULL));
+    /* a NULL obs with an output: the output is written (the safe action, zero logits) */
+    for (i = 0; i < HC_POLICY_ACT_DIM; ++i) {
+        action[i] = 123.0f;
+    }
+    print_row("nullobs", hc_policy_act(NULL, action), action, HC_POLICY_ACT_DIM);
+    for (i = 0; i < HC_POLICY_ACT_DIM; ++i) {
+        action[i] = 123.0f;
+    }
+    print_row("nullsub", hc_policy_act_subpolicy(0, NULL, action), action, HC_POLICY_ACT_DIM);
+    for (i = 0; i < HC_POLICY_NUM_SUBPOLICIES; ++i) {
+        logits[i] = 123.0f;
+    }
+    print_row("nulllog", hc_policy_logits(NULL, logits), logits, HC_POLICY_NUM_SUBPOLICIES);
     return 0;
 }
 """
@@ -215,7 +228,7 @@ def test_nonfinite_input_gives_the_safe_action(tmp_path, compiler, flags):
     safe = [f"{int(u):08x}" for u in f32_bits(cgen.safe_action(p))]
     assert safe == ["00000000", "bf400000"]  # 0 and -0.75
     rows = [line.split() for line in run_exe(tmp_path / "nf").splitlines()]
-    expected_rows = 3 * p.obs_dim * 4 + 4
+    expected_rows = 3 * p.obs_dim * 4 + 4 + 3
     assert len(rows) == expected_rows
     for i, row in enumerate(rows[: 3 * p.obs_dim * 4]):
         what, code, values = row[0], int(row[1]), row[2:]
@@ -224,7 +237,7 @@ def test_nonfinite_input_gives_the_safe_action(tmp_path, compiler, flags):
         want = {"act": safe, "sub": safe, "logits": ["00000000"] * p.num_subpolicies,
                 "contrib": ["00000000"] * (p.obs_dim * p.act_dim)}
         assert values == want[what], f"{where}: wrote {values}, expected {want[what]}"
-    huge, badk, negk, null = rows[-4:]
+    huge, badk, negk, null, nullobs, nullsub, nulllog = rows[-7:]
     # +-3e38 in turn: a first-layer unit of this policy sums to 1.9 x FLT_MAX in exact arithmetic,
     # so in float32 it overflows whatever the order, and the logits become +-Inf or NaN: the
     # runtime must return -2 (non-finite logits) with the safe action, under every flag set.
@@ -234,6 +247,9 @@ def test_nonfinite_input_gives_the_safe_action(tmp_path, compiler, flags):
     assert huge[1:] == ["-2", *safe], f"huge input gave {huge}"
     assert badk[1:] == ["-4", *safe] and negk[1:] == ["-4", *safe]
     assert null[1:] == ["-3"] * 4
+    # a NULL obs still writes the safe action (a caller that ignores the code sends no stale data)
+    assert nullobs[1:] == ["-3", *safe] and nullsub[1:] == ["-3", *safe]
+    assert nulllog[1:] == ["-3"] + ["00000000"] * p.num_subpolicies
 
 
 def test_cpolicy_reports_nonfinite_rows(tmp_path):
@@ -476,3 +492,120 @@ def test_compiled_arrays_hold_the_exact_bits(tmp_path):
         symbol, *words = line.split()
         got = np.array([int(w, 16) for w in words], dtype=np.uint32)
         assert np.array_equal(got, arrays[symbol].view(np.uint32)), symbol
+
+
+# -- flash integrity ----------------------------------------------------------------------------
+
+CRC_C = r"""
+#include <stdio.h>
+#define HC_POLICY_IMPLEMENTATION
+#include "hc_policy.h"
+int main(void)
+{
+    printf("%08lx %08lx\n", (unsigned long)hc_policy_tables_crc32(), (unsigned long)HC_POLICY_TABLES_CRC32);
+    return 0;
+}
+"""
+
+
+@pytest.mark.parametrize("compiler", COMPILERS)
+def test_tables_crc32_matches_the_generator_and_catches_a_flipped_literal(tmp_path, compiler):
+    p = make_policy(obs_dim=5, act_dim=2, num_subpolicies=4, hidden=(8,), seed=21)
+    main = write_main(tmp_path, p, "hc_policy", CRC_C)
+    compile_c(compiler, main, tmp_path / "crc", ["-std=c99", "-O2", *WARNINGS, "-I", str(tmp_path)])
+    run, macro = run_exe(tmp_path / "crc").split()
+    assert run == macro == f"{cgen.tables_crc32(p):08x}"
+    # flip the lowest bit of one literal of the last gate bias: the run-time CRC no longer matches
+    header = tmp_path / "hc_policy.h"
+    text = header.read_text()
+    definition = text.index("const float hc_policy_gate_bias1[", text.index("#ifdef HC_POLICY_IMPLEMENTATION"))
+    m = re.compile(r"-?0x[0-9a-f.]+p[+-]\d+f").search(text, definition)
+    bits = np.array([float.fromhex(m.group(0)[:-1])], np.float32).view(np.uint32) ^ np.uint32(1)
+    header.write_text(text[:m.start()] + cgen.c_float_literal(bits.view(np.float32)[0]) + text[m.end():])
+    compile_c(compiler, main, tmp_path / "crc2", ["-std=c99", "-O2", *WARNINGS, "-I", str(tmp_path)])
+    run2, macro2 = run_exe(tmp_path / "crc2").split()
+    assert macro2 == macro and run2 != macro
+
+
+def test_rodata_attr_puts_the_tables_in_their_own_section(tmp_path):
+    p = make_policy(obs_dim=5, act_dim=2, num_subpolicies=4, hidden=(8,), seed=21)
+    cgen.write_c(p, tmp_path, "hc_policy")
+    unit = tmp_path / "unit.c"
+    unit.write_text('#define HC_POLICY_IMPLEMENTATION\n#include "hc_policy.h"\n')
+    attr = '-DHC_POLICY_RODATA_ATTR=__attribute__((section(".hc_tables")))'
+    compile_c("gcc", unit, tmp_path / "unit.o", ["-std=c99", "-O2", "-c", *WARNINGS, attr, "-I", str(tmp_path)])
+    out = subprocess.run(["size", "-A", str(tmp_path / "unit.o")], capture_output=True, text=True, check=True).stdout
+    sizes = {line.split()[0]: int(line.split()[1]) for line in out.splitlines() if line.startswith(".")}
+    floats = p.coefficients.size + 4 * p.act_dim + sum(layer.weight.size + layer.bias.size for layer in p.gate)
+    assert sizes.get(".hc_tables", 0) >= 4 * floats, sizes
+
+
+# -- per-step explanation ---------------------------------------------------------------------
+
+EXPLAIN_C = r"""
+#include <stdio.h>
+#include <string.h>
+#define HC_POLICY_IMPLEMENTATION
+#include "hc_policy.h"
+#include "obs.h"
+static unsigned long bits(float x) { unsigned int u; memcpy(&u, &x, sizeof u); return (unsigned long)u; }
+int main(void)
+{
+    int r, a, i;
+    for (r = 0; r < N_OBS; ++r) {
+        hc_policy_explanation e;
+        float action[HC_POLICY_ACT_DIM], logits[HC_POLICY_NUM_SUBPOLICIES];
+        int k = hc_policy_act(OBS[r], action);
+        int ret = hc_policy_explain(OBS[r], &e);
+        hc_policy_logits(OBS[r], logits);
+        printf("%d %d %d %d %08lx", ret, e.k, k, e.runner_up, bits(e.margin));
+        for (i = 0; i < HC_POLICY_NUM_SUBPOLICIES; ++i) printf(" %08lx", bits(logits[i]));
+        for (a = 0; a < HC_POLICY_ACT_DIM; ++a) printf(" %08lx %08lx %08lx", bits(e.action[a]), bits(action[a]), bits(e.pre[a]));
+        for (a = 0; a < HC_POLICY_ACT_DIM; ++a)
+            for (i = 0; i < HC_POLICY_OBS_DIM; ++i) printf(" %08lx", bits(e.contributions[a][i]));
+        printf("\n");
+    }
+    {
+        hc_policy_explanation e;
+        int ret = hc_policy_explain(NULL, &e);
+        printf("null %d %d %d\n", ret, e.runner_up, hc_policy_explain(OBS[0], NULL));
+    }
+    return 0;
+}
+"""
+
+
+def test_explain_gives_the_step_and_its_reasons(tmp_path):
+    p = make_policy(obs_dim=4, act_dim=2, num_subpolicies=5, hidden=(8,), seed=31)
+    obs = np.random.default_rng(3).standard_normal((200, 4)).astype(np.float32) * 2
+    obs[-1, 2] = np.nan
+    main = write_main(tmp_path, p, "hc_policy", EXPLAIN_C)
+    (tmp_path / "obs.h").write_text(f"#define N_OBS {len(obs)}\nstatic const float OBS[N_OBS][4] = {{\n"
+                                    + ",\n".join("{" + ", ".join(cgen.c_value_literal(v) for v in row) + "}" for row in obs)
+                                    + "};\n")
+    compile_c("gcc", main, tmp_path / "ex", ["-std=c99", "-O2", "-ffp-contract=off", *WARNINGS, "-I", str(tmp_path)])
+    lines = run_exe(tmp_path / "ex").splitlines()
+    assert lines[-1] == "null -3 -1 -3"
+    f = lambda h: np.array([int(h, 16)], np.uint32).view(np.float32)[0]  # noqa: E731
+    d, a_dim, n = 5, 2, 4
+    for r, line in enumerate(lines[:-1]):
+        w = line.split()
+        ret, k, k_act, runner = (int(v) for v in w[:4])
+        logits = np.array([f(h) for h in w[5:5 + d]], np.float32)
+        per_action = w[5 + d:5 + d + 3 * a_dim]
+        contrib = np.array([f(h) for h in w[5 + d + 3 * a_dim:]], np.float32).reshape(a_dim, n)
+        assert ret == k == k_act
+        assert [per_action[3 * a] for a in range(a_dim)] == [per_action[3 * a + 1] for a in range(a_dim)], \
+            "explain's action is not act's, bit for bit"
+        if k < 0:
+            assert r == len(obs) - 1 and runner == -1 and f(w[4]) == 0 and not contrib.any()
+            continue
+        others = np.where(np.arange(d) == k, -np.inf, logits)
+        assert runner == int(np.argmax(others)) and f(w[4]) == np.float32(logits[k] - logits[runner]) >= 0
+        x = obs[r]
+        assert np.array_equal(contrib, p.coefficients[k] * x)  # single float32 products
+        for a in range(a_dim):  # hc_dot: sequential float32 sum from 0, then the bias
+            s = np.float32(0)
+            for i in range(n):
+                s = np.float32(s + np.float32(p.coefficients[k, a, i] * x[i]))
+            assert f(per_action[3 * a + 2]) == np.float32(s + p.bias[a])

@@ -25,9 +25,9 @@ def test_runtime_unit_tests(tmp_path, compiler, flags):
     compile_c(compiler, TEST_C, exe, ["-std=c99", *flags, *WARNINGS])
     out = run_exe(exe)
     m = re.search(r"(\d+) checks, (\d+) failed", out)
-    # 67 checks; under -ffast-math the 3 that depend on IEEE sums are skipped (see TEST_C).
+    # 68 checks; under -ffast-math the 3 that depend on IEEE sums are skipped (see TEST_C).
     fast = "-ffast-math" in flags or "-Ofast" in flags
-    assert m and int(m.group(2)) == 0 and int(m.group(1)) == (64 if fast else 67), out
+    assert m and int(m.group(2)) == 0 and int(m.group(1)) == (65 if fast else 68), out
 
 
 def test_runtime_header_is_plain_c99():

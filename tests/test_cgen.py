@@ -74,7 +74,8 @@ def literal_value(text: str) -> float:
 
 def array_literals(header: str, symbol: str) -> list[str]:
     """Every float literal in the initializer of ``symbol`` (comments removed)."""
-    m = re.search(rf"^const float {re.escape(symbol)}\[[^\n]*\] = \{{\n(.*?)^\}};", header, re.DOTALL | re.MULTILINE)
+    m = re.search(rf"^HC_POLICY_RODATA_ATTR const float {re.escape(symbol)}\[[^\n]*\] = \{{\n(.*?)^\}};", header,
+                  re.DOTALL | re.MULTILINE)
     assert m, f"no definition of {symbol} in the header"
     body = re.sub(r"/\*.*?\*/", "", m.group(1), flags=re.DOTALL)
     return LITERAL_RE.findall(body)
@@ -278,13 +279,15 @@ def test_hostile_names_stay_data():
     # every comment closes where the generator closed it: code lines never start inside a name
     assert len(re.findall(r"/\*", header)) == len(re.findall(r"\*/", header))
     assert re.findall(r"^#include.*$", header, re.MULTILINE) == [
-        "#include <stdint.h>", "#include <stddef.h>", "#include <math.h>", '#include "hc_runtime.h"']
+        "#include <stdint.h>", "#include <stdint.h>", "#include <stddef.h>", "#include <math.h>",
+        '#include "hc_runtime.h"']
 
 
 def test_header_includes_and_calls_nothing_else():
     header = cgen.render(make_policy())["hc_policy.h"]
     includes = re.findall(r"^\s*#\s*include\s*(.*)$", header, re.MULTILINE)
-    assert includes == ["<stdint.h>", "<stddef.h>", "<math.h>", '"hc_runtime.h"']
+    # <stdint.h> for the declarations (uint32_t), then the implementation's own
+    assert includes == ["<stdint.h>", "<stdint.h>", "<stddef.h>", "<math.h>", '"hc_runtime.h"']
     runtime = cgen.render(make_policy())["hc_runtime.h"]
     assert re.findall(r"^\s*#\s*include\s*(.*)$", runtime, re.MULTILINE) == ["<stdint.h>", "<stddef.h>", "<math.h>"]
     for text in (header, runtime):
@@ -303,9 +306,9 @@ def test_header_describes_itself():
                  "[0] observations[0]", "[2] observations[2]", "[1] action[1]: [-1, 1], safe 0",
                  "first maximal logit", "strict >", "select_last_index=0", "NaN or +-Inf"):
         assert text in head, f"{text!r} missing from the opening comment"
-    rows = [line for line in head.splitlines() if re.match(r"^ \*   \d+  action\[\d\] \|", line)]
+    rows = [line for line in head.splitlines() if re.match(r"^ \*   \d+  \[\d\] +\|", line)]
     assert len(rows) == p.num_subpolicies * p.act_dim
-    assert "observations[0]" in next(line for line in head.splitlines() if "k  action" in line)
+    assert "[0]" in next(line for line in head.splitlines() if "k  action" in line)
     first = rows[0].split("|")
     assert float(first[1]) == pytest.approx(float(p.bias[0]), rel=1e-5)
     assert [float(v) for v in first[2].split()] == pytest.approx(p.coefficients[0, 0].tolist(), rel=1e-5)
@@ -363,3 +366,15 @@ def test_struct_and_numpy_agree_on_float_bits():
     """The bit comparisons above use numpy's view; struct gives the same bits."""
     for x in PLANTED:
         assert struct.unpack("<I", struct.pack("<f", x))[0] == int(f32_bits(x))
+
+
+def test_the_coefficient_table_never_cuts_a_name():
+    """Columns and rows are labelled by index; every name appears whole in the contracts."""
+    names = ["pole_angular_velocity_of_the_long_pole", "cart_position_along_the_rail_in_metres", "c"]
+    p = make_policy(obs_dim=3, act_dim=1, num_subpolicies=2, feature_names=tuple(names))
+    head = cgen.render(p)["hc_policy.h"].split("*/", 1)[0]
+    assert "more chars" not in head
+    for i, name in enumerate(names):
+        assert f"[{i}] {name}" in head  # the observation contract, in full
+    table = head[head.index("k  action"):]
+    assert "[0]" in table and "[2]" in table and names[0] not in table

@@ -142,6 +142,12 @@ static void test_dot_and_action(void)
           (double)dst[2]);
     hc_fill(2, -0.0f, dst);
     CHECK(hc_float_bits(dst[0]) == 0x80000000u && dst[2] == 9.0f, "fill wrote the wrong values");
+    {
+        /* zlib.crc32(struct.pack("<3f", 1.0, -0.0, 2.5)) == 0x3ee615cd */
+        const float v[3] = {1.0f, -0.0f, 2.5f};
+        const uint32_t crc = hc_crc32_floats(0xFFFFFFFFu, 3, v) ^ 0xFFFFFFFFu;
+        CHECK(crc == 0x3ee615cdu, "crc32 0x%08lx", (unsigned long)crc);
+    }
 }
 
 int main(void)

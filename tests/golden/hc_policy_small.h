@@ -37,9 +37,14 @@
  *
  * Errors: a NaN or +-Inf in ANY observation element returns HC_POLICY_ERR_NONFINITE_INPUT;
  * non-finite logits (overflow of huge but finite inputs) return HC_POLICY_ERR_NONFINITE_LOGITS;
- * a non-finite action returns HC_POLICY_ERR_NONFINITE_ACTION. In every such case the action
- * written is the safe action, the middle of the range, (low + high) / 2, never NaN. The tests
- * look at the float's bits, so they hold under -ffast-math too.
+ * a non-finite action returns HC_POLICY_ERR_NONFINITE_ACTION; a NULL obs returns
+ * HC_POLICY_ERR_NULL. In every such case the action written is the safe action, the middle of
+ * the range, (low + high) / 2, never NaN, so a caller that ignores the code never sends stale
+ * data; only a NULL output pointer leaves nothing written. The tests look at the float's bits,
+ * so they hold under -ffast-math too.
+ *
+ * The caller owns obs (read only, HC_POLICY_OBS_DIM floats) and the output array (written in full);
+ * neither is kept after the call, and the two must not overlap.
  *
  * Observation contract (obs[i] must be this feature):
  *   [0] observations[0]
@@ -50,20 +55,23 @@
  *   [0] action[0]: [-1, 1], safe 0
  *   [1] action[1]: [-1, 1], safe 0
  *
- * Coefficients, one row per (sub-policy k, action), with the shared bias (printed with 6
- * significant digits; the exact values are the arrays below):
+ * Coefficients, one row per (sub-policy k, action [a]), with the shared bias; column [i] is
+ * feature [i] of the observation contract above (printed with 6 significant digits; the exact
+ * values are the arrays below):
  *
- *   k  action    |          bias | observations[0] observations[1] observations[2]
- *   ------------------------------------------------------------------------------
- *   0  action[0] |    -0.0104175 |        0.269445        0.581746       -0.219955
- *   0  action[1] |      0.168215 |        0.726182        0.633757        0.209229
- *   1  action[0] |    -0.0104175 |       -0.964585        0.509097        0.389974
- *   1  action[1] |      0.168215 |        0.889702        0.563984        0.470516
- *   2  action[0] |    -0.0104175 |        -0.16155        0.617973        0.317553
- *   2  action[1] |      0.168215 |         0.58562       -0.550588        0.527951
+ *   k  action |          bias |           [0]           [1]           [2]
+ *   ---------------------------------------------------------------------
+ *   0  [0]    |    -0.0104175 |      0.269445      0.581746     -0.219955
+ *   0  [1]    |      0.168215 |      0.726182      0.633757      0.209229
+ *   1  [0]    |    -0.0104175 |     -0.964585      0.509097      0.389974
+ *   1  [1]    |      0.168215 |      0.889702      0.563984      0.470516
+ *   2  [0]    |    -0.0104175 |      -0.16155      0.617973      0.317553
+ *   2  [1]    |      0.168215 |       0.58562     -0.550588      0.527951
  */
 #ifndef HC_POLICY_H_INCLUDED
 #define HC_POLICY_H_INCLUDED
+
+#include <stdint.h>
 
 #define HC_POLICY_OBS_DIM 3
 #define HC_POLICY_ACT_DIM 2
@@ -80,6 +88,16 @@
 #define HC_POLICY_ERR_NULL (-3)
 #define HC_POLICY_ERR_BAD_SUBPOLICY (-4)
 #define HC_POLICY_ERR_NONFINITE_ACTION (-5)
+
+/* CRC-32 of every constant table (hcexport computed it from the arrays): compare it with
+ * hc_policy_tables_crc32() at start-up, to detect a corrupted flash (a ROM test). */
+#define HC_POLICY_TABLES_CRC32 0x07b1cc58u
+
+/* Placed before every constant table's definition: empty unless the build defines it, say as
+ * __attribute__((section(".hc_tables"))) to put the tables in a section of their own. */
+#ifndef HC_POLICY_RODATA_ATTR
+#define HC_POLICY_RODATA_ATTR
+#endif
 
 #define HC_POLICY_HCEXPORT_VERSION "0.1.0"
 #define HC_POLICY_SOURCE_SHA256 "d464639743053c3d1a005be9165caf36703b639d9c27e6b97c849967a26e73c6"
@@ -105,6 +123,23 @@ int hc_policy_act_subpolicy(int k, const float *obs, float *action);
 /* contrib[a * HC_POLICY_OBS_DIM + i] = coefficients[k][a][i] * obs[i] for the chosen k (zeros on
  * error); returns k or an error. For logging what drove one step. */
 int hc_policy_contributions(const float *obs, float *contrib);
+/* Why one step did what it did: the choice, how close the runner-up came, and each action's sum. */
+typedef struct {
+    int k;                 /* the chosen sub-policy, or a negative error code (as hc_policy_act) */
+    int runner_up;         /* the next best sub-policy (first maximum of the others); -1 if none */
+    float margin;          /* logits[k] - logits[runner_up] >= 0: how far the step is from a switch */
+    float pre[HC_POLICY_ACT_DIM];    /* the pre-tanh sums, bias included, as hc_policy_act computes them */
+    float bias[HC_POLICY_ACT_DIM];   /* the shared bias */
+    float contributions[HC_POLICY_ACT_DIM][HC_POLICY_OBS_DIM]; /* coefficients[k][a][i] * obs[i] */
+    float action[HC_POLICY_ACT_DIM]; /* bit for bit what hc_policy_act writes */
+} hc_policy_explanation;
+
+/* Fills *e for one observation; returns e->k. On an error everything but k and action is zero,
+ * runner_up is -1, and action is the safe action. */
+int hc_policy_explain(const float *obs, hc_policy_explanation *e);
+/* CRC-32 of the constant tables as they are in memory now; equals HC_POLICY_TABLES_CRC32
+ * unless the tables were altered (takes 32 shift rounds per float: call it at start-up). */
+uint32_t hc_policy_tables_crc32(void);
 
 extern const float hc_policy_coefficients[HC_POLICY_NUM_SUBPOLICIES][HC_POLICY_ACT_DIM][HC_POLICY_OBS_DIM];
 extern const float hc_policy_bias[HC_POLICY_ACT_DIM];
@@ -135,7 +170,7 @@ extern const float hc_policy_gate_bias1[3];
 
 /* Exact float32 values, written as hexadecimal literals (sign, significand, power of 2). */
 
-const float hc_policy_coefficients[HC_POLICY_NUM_SUBPOLICIES][HC_POLICY_ACT_DIM][HC_POLICY_OBS_DIM] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_coefficients[HC_POLICY_NUM_SUBPOLICIES][HC_POLICY_ACT_DIM][HC_POLICY_OBS_DIM] = {
     { /* sub-policy 0 */
         { /* action 0 */
             0x1.13e974p-2f, 0x1.29daa2p-1f, -0x1.c277f4p-3f,
@@ -162,30 +197,30 @@ const float hc_policy_coefficients[HC_POLICY_NUM_SUBPOLICIES][HC_POLICY_ACT_DIM]
     },
 };
 
-const float hc_policy_bias[HC_POLICY_ACT_DIM] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_bias[HC_POLICY_ACT_DIM] = {
     -0x1.555ca8p-7f, 0x1.588134p-3f,
 };
 
-const float hc_policy_action_low[HC_POLICY_ACT_DIM] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_action_low[HC_POLICY_ACT_DIM] = {
     -0x1p+0f, -0x1p+0f,
 };
 
-const float hc_policy_action_high[HC_POLICY_ACT_DIM] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_action_high[HC_POLICY_ACT_DIM] = {
     0x1p+0f, 0x1p+0f,
 };
 
 /* Written on every error: (low + high) / 2. */
-const float hc_policy_safe_action[HC_POLICY_ACT_DIM] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_safe_action[HC_POLICY_ACT_DIM] = {
     0.0f, 0.0f,
 };
 
-const char *const hc_policy_feature_names[HC_POLICY_OBS_DIM] = {
+HC_POLICY_RODATA_ATTR const char *const hc_policy_feature_names[HC_POLICY_OBS_DIM] = {
     "observations[0]",
     "observations[1]",
     "observations[2]",
 };
 
-const char *const hc_policy_action_names[HC_POLICY_ACT_DIM] = {
+HC_POLICY_RODATA_ATTR const char *const hc_policy_action_names[HC_POLICY_ACT_DIM] = {
     "action[0]",
     "action[1]",
 };
@@ -194,7 +229,7 @@ const char *const hc_policy_action_names[HC_POLICY_ACT_DIM] = {
  * hc_dense reads it in. */
 
 /* layer 0: 3 -> 4, ReLU */
-const float hc_policy_gate_weight_t0[3 * 4] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t0[3 * 4] = {
     /* input 0 */
     -0x1.8c06e8p-1f, 0x1.1c8a0cp-2f, -0x1.05800cp-2f, -0x1.04b622p-1f,
     /* input 1 */
@@ -203,12 +238,12 @@ const float hc_policy_gate_weight_t0[3 * 4] = {
     -0x1.c1073p-2f, 0x1.276fccp-2f, -0x1.a950a8p-5f, 0x1.b2fba6p-1f,
 };
 
-const float hc_policy_gate_bias0[4] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias0[4] = {
     0x1.ce1a66p-4f, -0x1.c02884p-3f, -0x1.bd65d2p-2f, 0x1.b83a96p-2f,
 };
 
 /* layer 1: 4 -> 3, logits */
-const float hc_policy_gate_weight_t1[4 * 3] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t1[4 * 3] = {
     /* input 0 */
     0x1.0f266p-2f, 0x1.138758p-3f, 0x1.0a799ap-1f,
     /* input 1 */
@@ -219,7 +254,7 @@ const float hc_policy_gate_weight_t1[4 * 3] = {
     0x1.78f864p-1f, 0x1.bbd93ep-2f, 0x1.d72e2ep-3f,
 };
 
-const float hc_policy_gate_bias1[3] = {
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias1[3] = {
     -0x1.4bc01ep-2f, 0x1.5e952ep-4f, 0x1.0aeff8p-2f,
 };
 
@@ -263,7 +298,11 @@ int hc_policy_act(const float *obs, float *action)
 {
     float scratch[2][HC_POLICY_MAX_WIDTH];
     int k;
-    if (obs == NULL || action == NULL) {
+    if (action == NULL) {
+        return HC_POLICY_ERR_NULL;
+    }
+    if (obs == NULL) {
+        hc_copy(HC_POLICY_ACT_DIM, hc_policy_safe_action, action);
         return HC_POLICY_ERR_NULL;
     }
     k = hc_policy_gate(obs, scratch);
@@ -278,7 +317,11 @@ int hc_policy_logits(const float *obs, float *logits)
 {
     float scratch[2][HC_POLICY_MAX_WIDTH];
     int k;
-    if (obs == NULL || logits == NULL) {
+    if (logits == NULL) {
+        return HC_POLICY_ERR_NULL;
+    }
+    if (obs == NULL) {
+        hc_fill(HC_POLICY_NUM_SUBPOLICIES, 0.0f, logits);
         return HC_POLICY_ERR_NULL;
     }
     k = hc_policy_gate(obs, scratch);
@@ -292,7 +335,11 @@ int hc_policy_logits(const float *obs, float *logits)
 
 int hc_policy_act_subpolicy(int k, const float *obs, float *action)
 {
-    if (obs == NULL || action == NULL) {
+    if (action == NULL) {
+        return HC_POLICY_ERR_NULL;
+    }
+    if (obs == NULL) {
+        hc_copy(HC_POLICY_ACT_DIM, hc_policy_safe_action, action);
         return HC_POLICY_ERR_NULL;
     }
     if (k < 0 || k >= HC_POLICY_NUM_SUBPOLICIES) {
@@ -311,7 +358,11 @@ int hc_policy_contributions(const float *obs, float *contrib)
     float scratch[2][HC_POLICY_MAX_WIDTH];
     size_t a;
     int k;
-    if (obs == NULL || contrib == NULL) {
+    if (contrib == NULL) {
+        return HC_POLICY_ERR_NULL;
+    }
+    if (obs == NULL) {
+        hc_fill(HC_POLICY_ACT_DIM * HC_POLICY_OBS_DIM, 0.0f, contrib);
         return HC_POLICY_ERR_NULL;
     }
     k = hc_policy_gate(obs, scratch);
@@ -323,6 +374,59 @@ int hc_policy_contributions(const float *obs, float *contrib)
         hc_mul(HC_POLICY_OBS_DIM, hc_policy_coefficients[k][a], obs, contrib + a * HC_POLICY_OBS_DIM);
     }
     return k;
+}
+
+int hc_policy_explain(const float *obs, hc_policy_explanation *e)
+{
+    float scratch[2][HC_POLICY_MAX_WIDTH];
+    const float *logits = scratch[1];
+    size_t a, j;
+    int k;
+    if (e == NULL) {
+        return HC_POLICY_ERR_NULL;
+    }
+    hc_fill(HC_POLICY_ACT_DIM, 0.0f, e->pre);
+    hc_fill(HC_POLICY_ACT_DIM, 0.0f, e->bias);
+    hc_fill(HC_POLICY_ACT_DIM * HC_POLICY_OBS_DIM, 0.0f, &e->contributions[0][0]);
+    e->runner_up = -1;
+    e->margin = 0.0f;
+    k = (obs == NULL) ? HC_POLICY_ERR_NULL : hc_policy_gate(obs, scratch);
+    e->k = k;
+    if (k < 0) {
+        hc_copy(HC_POLICY_ACT_DIM, hc_policy_safe_action, e->action);
+        return k;
+    }
+    for (j = 0; j < HC_POLICY_NUM_SUBPOLICIES; ++j) {
+        if ((int)j != k && (e->runner_up < 0 || logits[j] > logits[e->runner_up])) {
+            e->runner_up = (int)j;
+        }
+    }
+    if (e->runner_up >= 0) {
+        e->margin = logits[k] - logits[e->runner_up];
+    }
+    for (a = 0; a < HC_POLICY_ACT_DIM; ++a) {
+        e->bias[a] = hc_policy_bias[a];
+        e->pre[a] = hc_dot(HC_POLICY_OBS_DIM, hc_policy_coefficients[k][a], obs) + hc_policy_bias[a];
+        hc_mul(HC_POLICY_OBS_DIM, hc_policy_coefficients[k][a], obs, e->contributions[a]);
+    }
+    e->k = hc_policy_apply(k, obs, e->action);
+    return e->k;
+}
+
+uint32_t hc_policy_tables_crc32(void)
+{
+    uint32_t crc = 0xFFFFFFFFu;
+    crc = hc_crc32_floats(crc, (size_t)HC_POLICY_NUM_SUBPOLICIES * HC_POLICY_ACT_DIM * HC_POLICY_OBS_DIM,
+                          &hc_policy_coefficients[0][0][0]);
+    crc = hc_crc32_floats(crc, HC_POLICY_ACT_DIM, hc_policy_bias);
+    crc = hc_crc32_floats(crc, HC_POLICY_ACT_DIM, hc_policy_action_low);
+    crc = hc_crc32_floats(crc, HC_POLICY_ACT_DIM, hc_policy_action_high);
+    crc = hc_crc32_floats(crc, HC_POLICY_ACT_DIM, hc_policy_safe_action);
+    crc = hc_crc32_floats(crc, (size_t)3 * 4, hc_policy_gate_weight_t0);
+    crc = hc_crc32_floats(crc, 4, hc_policy_gate_bias0);
+    crc = hc_crc32_floats(crc, (size_t)4 * 3, hc_policy_gate_weight_t1);
+    crc = hc_crc32_floats(crc, 3, hc_policy_gate_bias1);
+    return crc ^ 0xFFFFFFFFu;
 }
 
 #endif /* HC_POLICY_IMPLEMENTATION_INCLUDED */

@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import random
 import struct
 import warnings
 import zipfile
@@ -207,7 +208,7 @@ def file_cases(good: Path) -> dict:
         return out
 
     def garbage(out):
-        out.write_bytes(os.urandom(4096))
+        out.write_bytes(b"garbage" + random.Random(0).randbytes(4096))  # seeded; never starts like a pickle
         return out
 
     def legacy_pickle(out):

@@ -17,6 +17,7 @@ copied verbatim. Three rules make the generated file trustworthy:
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -102,10 +103,13 @@ def safe_action(policy: PiecewiseLinearPolicy) -> np.ndarray:
 def _coefficient_table(policy: PiecewiseLinearPolicy, per_block: int = 6) -> list[str]:
     """Comment lines: one row per (sub-policy, action), features as columns, %.6g values.
 
-    Wide observations are split into blocks of ``per_block`` columns, each with its header.
+    Columns are labelled by feature index, [i], and rows by sub-policy and action index, so no
+    name is ever cut short here: the names are listed in full (as comment text) in the header's
+    observation and action contracts. Wide observations are split into blocks of ``per_block``
+    columns, each with its header.
     """
-    headers = [comment_text(f, 16) for f in policy.feature_names]
-    act_labels = [comment_text(a, 16) for a in policy.action_names]
+    headers = [f"[{i}]" for i in range(policy.obs_dim)]
+    act_labels = [f"[{a}]" for a in range(policy.act_dim)]
     label_w = max(len("k  action"), *(len(f"{policy.num_subpolicies - 1}  {a}") for a in act_labels))
     lines: list[str] = []
     for start in range(0, policy.obs_dim, per_block):
@@ -121,6 +125,19 @@ def _coefficient_table(policy: PiecewiseLinearPolicy, per_block: int = 6) -> lis
                 lines.append(row.rstrip())
         lines.append("")
     return lines[:-1]
+
+
+def tables_crc32(policy: PiecewiseLinearPolicy) -> int:
+    """CRC-32 (zlib's) of every constant float table of NAME.h, in the order and layout
+    NAME_tables_crc32() reads them: coefficients [k][a][i], bias, low, high, safe action, then
+    each gate layer's transposed weight [in][out] and bias; float32, little-endian."""
+    arrays = [policy.coefficients, policy.bias, policy.action_low, policy.action_high, safe_action(policy)]
+    for layer in policy.gate:
+        arrays += [layer.weight.T, layer.bias]
+    crc = 0
+    for a in arrays:
+        crc = zlib.crc32(np.ascontiguousarray(a, dtype="<f4").tobytes(), crc)
+    return crc
 
 
 def _context(policy: PiecewiseLinearPolicy, names: CNames) -> dict:
@@ -151,7 +168,7 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames) -> dict:
         "layers": layers, "logits_buffer": f"scratch[{(len(layers) - 1) % 2}]",
         "features": features, "actions": actions, "table": _coefficient_table(policy),
         "coefficients": policy.coefficients.tolist(), "bias": policy.bias.tolist(),
-        "runtime_headers": RUNTIME_HEADERS,
+        "runtime_headers": RUNTIME_HEADERS, "tables_crc32": f"0x{tables_crc32(policy):08x}u",
     }
 
 
