@@ -33,6 +33,13 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(w) for w in text.split(",") if w.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from hcexport.commands import train
 
@@ -55,7 +62,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_compile(args: argparse.Namespace) -> int:
     from hcexport.commands.compile import compile_file
 
-    result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force)
+    result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force,
+                          safe_action=args.safe_action)
     stats = result.manifest["stats"]
     p = result.policy
     print(f"compiled {args.model} -> {result.out_dir}/ ({', '.join(result.files)})")
@@ -110,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="output folder (written atomically)")
     c.add_argument("--name", default="hc_policy", help="C prefix and header name, ^[a-z_][a-z0-9_]{0,30}$")
     c.add_argument("--force", action="store_true", help="replace an existing output folder")
+    c.add_argument("--safe-action", type=_floats, metavar="V,V,...",
+                   help="the action written on every error, one value per action inside its range "
+                        "(default: the middle of the range)")
     c.set_defaults(func=_cmd_compile)
 
     v = sub.add_parser("verify", formatter_class=_HELP,

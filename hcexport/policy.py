@@ -69,6 +69,24 @@ def bounds_problem(low: object, high: object) -> str | None:
     return None
 
 
+def safe_action_problem(safe: object, low: np.ndarray, high: np.ndarray) -> str | None:
+    """Why ``safe`` cannot be the safe action, or None: it must give one finite float32 value per
+    action, each inside [low, high]."""
+    try:
+        v = np.asarray(safe, dtype=np.float64)
+    except (TypeError, ValueError):
+        return f"safe action {safe!r} is not a list of numbers"
+    if v.shape != (len(low),):
+        return f"safe action has {v.size} values; the policy has {len(low)} actions"
+    for i, x in enumerate(v.tolist()):
+        with np.errstate(over="ignore"):
+            if not np.isfinite(x) or not np.isfinite(np.float32(x)):
+                return f"safe action [{i}] is {x!r}, not a finite float32"
+        if not float(low[i]) <= float(np.float32(x)) <= float(high[i]):
+            return f"safe action [{i}] is {x!r}, outside the action's range [{float(low[i])!r}, {float(high[i])!r}]"
+    return None
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     with np.errstate(over="ignore"):  # an overflow becomes Inf, which the finiteness check names
         a = np.array(a, dtype=np.float32, copy=True, order="C")
@@ -214,10 +232,18 @@ class PiecewiseLinearPolicy:
     """sha256 of the checkpoint file this policy came from."""
     provenance: dict = field(default_factory=dict, compare=False)
     """Informational: training config, evaluation returns (not part of the policy)."""
+    chosen_safe_action: np.ndarray | None = field(default=None, compare=False)
+    """float32 [act_dim] written on every error, as chosen at compile time (``--safe-action``);
+    None for the default, the middle of the range. Read it through ``safe_action``."""
 
     def __post_init__(self) -> None:
         for name in ("coefficients", "bias"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
+        if self.chosen_safe_action is not None:
+            problem = safe_action_problem(self.chosen_safe_action, self.task.action_low, self.task.action_high)
+            if problem:
+                raise BadInput(problem)
+            object.__setattr__(self, "chosen_safe_action", _frozen(self.chosen_safe_action))
         object.__setattr__(self, "gate", tuple(self.gate))
         if self.coefficients.ndim != 3:
             raise BadInput(f"coefficients have shape {self.coefficients.shape}, expected [d_G, act_dim, obs_dim]")
@@ -235,6 +261,16 @@ class PiecewiseLinearPolicy:
         arrays += [layer.weight for layer in self.gate] + [layer.bias for layer in self.gate]
         if not all(np.isfinite(x).all() for x in arrays):
             raise BadInput("policy holds a non-finite weight (NaN or Inf)")
+
+    @property
+    def safe_action(self) -> np.ndarray:
+        """The action written on any error: the chosen one, else mid-range (low + high) / 2,
+        computed in float64 (exact for float32 inputs) and rounded once to float32 (0 for
+        dm_control's [-1, 1])."""
+        if self.chosen_safe_action is not None:
+            return self.chosen_safe_action
+        mid = (self.action_low.astype(np.float64) + self.action_high.astype(np.float64)) / 2.0
+        return _frozen(mid)
 
     # the task side, read through
     @property

@@ -338,3 +338,35 @@ def test_flips_on_boundaries_are_explained_only_by_the_bound(tmp_path, policy8):
         fold(s, gf, obs, ref_k, ref_actions, k, actions, 1e-5, own_logits=impl.logits(obs), bound_scale=scale)
         assert s.passed(1e-5) == should_pass, (scale, s.flips_within_bound, s.flips_unexplained)
     assert (k != ref_k).sum() > 0  # the boundary points really are near-ties
+
+
+def test_a_chosen_safe_action_is_written_on_every_error(tmp_path, capsys):
+    model = random_checkpoint(tmp_path / "m.pt", seed=4)
+    assert main(["compile", str(model), "-o", str(tmp_path / "a"), "--safe-action", "0.25"]) == 0
+    m = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert m["safe_action"] == [0.25]
+    assert "[-1, 1], safe 0.25" in (tmp_path / "a" / "hc_policy.h").read_text()
+    from hcexport import trusted
+
+    t = trusted.open_artifact(tmp_path / "a")  # regenerates byte for byte with the chosen action
+    action, k = trusted.make_backend("c", t, tmp_path / "w").act(np.full((1, 5), np.nan, np.float32))
+    assert k[0] == -1 and action[0, 0] == np.float32(0.25)
+    # compiling the artifact again keeps it; the default stays the middle of the range
+    assert main(["compile", str(tmp_path / "a"), "-o", str(tmp_path / "b")]) == 0
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["safe_action"] == [0.25]
+    assert main(["compile", str(model), "-o", str(tmp_path / "c")]) == 0
+    assert json.loads((tmp_path / "c" / "manifest.json").read_text())["safe_action"] == [0.0]
+
+
+@pytest.mark.parametrize("value,message", [("2", "outside the action's range"), ("0,1", "has 2 values"),
+                                           ("nan", "not a finite float32"), ("x", "comma-separated numbers")])
+def test_a_bad_safe_action_is_refused(tmp_path, capsys, value, message):
+    model = random_checkpoint(tmp_path / "m.pt", seed=4)
+    try:
+        rc = main(["compile", str(model), "-o", str(tmp_path / "a"), "--safe-action", value])
+    except SystemExit as e:  # argparse's own refusal of a flag's type
+        rc = e.code
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "a").exists()

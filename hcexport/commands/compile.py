@@ -11,12 +11,16 @@ an error at any point leaves no DIR that looks complete.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from hcexport import trusted
+from hcexport.errors import BadInput
 from hcexport.formats import artifact
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy
@@ -50,9 +54,15 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
 
 
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
-                 force: bool = False) -> CompileResult:
+                 force: bool = False, safe_action: list[float] | None = None) -> CompileResult:
+    """``safe_action``: the action written on every error, one value per action inside its
+    range (default: kept from an artifact source, else the middle of the range)."""
     check_options(target, name)
+    if safe_action is not None and not isinstance(safe_action, (list, tuple)):
+        raise BadInput(f"safe action {safe_action!r} is not a list of numbers")
     # A tampered artifact is refused as a source too; one of another hcexport version is read from
     # its hash-checked arrays, which is how an old artifact is upgraded.
     policy = trusted.open_source(source, other_versions=True).policy
+    if safe_action is not None:
+        policy = dataclasses.replace(policy, chosen_safe_action=np.asarray(safe_action, np.float64))
     return compile_policy(policy, out_dir, target=target, name=name, force=force)

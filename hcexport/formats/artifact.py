@@ -37,7 +37,7 @@ from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats.fsutil import atomic_write_bytes, sha256_file
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
-from hcexport.policy import ACTION_FORMULA, PiecewiseLinearPolicy, TaskContract
+from hcexport.policy import ACTION_FORMULA, PiecewiseLinearPolicy, TaskContract, safe_action_problem
 
 FORMAT = "hcexport-artifact/1"
 _VERSION = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
@@ -48,7 +48,7 @@ REQUIRED_KEYS = ("format", "hcexport_version", "source_sha256", "env", "obs_dim"
                  "num_subpolicies", "observation_keys", "feature_names", "action_names",
                  "action_low", "action_high", "gate", "onnx_opset", "stats", "action_formula",
                  "files")
-OPTIONAL_KEYS = ("c", "provenance")
+OPTIONAL_KEYS = ("c", "provenance", "safe_action")
 
 
 @dataclass(frozen=True)
@@ -132,6 +132,7 @@ def manifest_dict(policy: PiecewiseLinearPolicy, files: dict[str, str], opset: i
         # float32 -> double is exact, and JSON writes doubles with round-trip precision.
         "action_low": [float(v) for v in policy.action_low],
         "action_high": [float(v) for v in policy.action_high],
+        "safe_action": [float(v) for v in policy.safe_action],
         "gate": _gate_entry(policy.gate_hidden),
         "onnx_opset": opset,
         "stats": _stats(policy),
@@ -320,6 +321,20 @@ def _is_int(x: object) -> bool:
     return isinstance(x, int) and not isinstance(x, bool) and x >= 1
 
 
+def _safe_action(m: dict, task: TaskContract, path: Path) -> np.ndarray | None:
+    """The manifest's safe action (float32 values, inside the range), or None when it has none."""
+    if "safe_action" not in m:
+        return None
+    v = m["safe_action"]
+    _expect(isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v),
+            path, "'safe_action' must be a list of numbers")
+    with np.errstate(over="ignore"):
+        _expect(all(float(np.float32(x)) == x for x in v), path, "'safe_action' holds a value that is not a float32")
+    problem = safe_action_problem(v, task.action_low, task.action_high)
+    _expect(problem is None, path, str(problem))
+    return np.asarray(v, np.float32)
+
+
 def load(dir: Path) -> Artifact:
     """Read and check an artifact folder; its policy is bit-for-bit the one that was written."""
     d = Path(dir)
@@ -364,6 +379,7 @@ def load(dir: Path) -> Artifact:
             bias=_load_npy(d / BIAS, files[BIAS], (a,)),
             source_sha256=m["source_sha256"],
             provenance=m.get("provenance") or {},
+            chosen_safe_action=_safe_action(m, task, mp),
         )
     except BadArtifact:
         raise

@@ -94,10 +94,8 @@ def render_template(template: str, **context) -> str:
 
 
 def safe_action(policy: PiecewiseLinearPolicy) -> np.ndarray:
-    """The action written on any error: mid-range (low + high) / 2, computed in float64
-    (exact for float32 inputs) and rounded once to float32. 0 for dm_control's [-1, 1]."""
-    mid = (policy.action_low.astype(np.float64) + policy.action_high.astype(np.float64)) / 2.0
-    return mid.astype(np.float32)
+    """The action written on any error (PiecewiseLinearPolicy.safe_action)."""
+    return policy.safe_action
 
 
 def _coefficient_table(policy: PiecewiseLinearPolicy, per_block: int = 6) -> list[str]:
