@@ -28,6 +28,19 @@
 /* The bit tests below assume IEEE-754 binary32 floats; refuse to build otherwise. */
 typedef char hc_float_must_be_32_bits[(sizeof(float) == sizeof(uint32_t)) ? 1 : -1];
 
+/* C99's restrict; C++ has none, so there it is the compilers' own spelling (or nothing). */
+#ifndef HC_RESTRICT
+#  if !defined(__cplusplus)
+#    define HC_RESTRICT restrict
+#  elif defined(__GNUC__) || defined(__clang__)
+#    define HC_RESTRICT __restrict__
+#  elif defined(_MSC_VER)
+#    define HC_RESTRICT __restrict
+#  else
+#    define HC_RESTRICT
+#  endif
+#endif
+
 #if defined(__GNUC__)
 #define HC_INLINE static inline __attribute__((always_inline))
 #else
@@ -49,7 +62,7 @@ HC_INLINE int hc_is_nonfinite(float x)
 }
 
 /* 1 when any of x[0..n) is NaN or +-Inf. Scans all n elements (no early exit). */
-HC_INLINE int hc_any_nonfinite(size_t n, const float *restrict x)
+HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
 {
     uint32_t bad = 0u;
     size_t i;
@@ -64,8 +77,8 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *restrict x)
  * wt is the layer's weight TRANSPOSED, [in_dim][out_dim] row-major. x and y must not overlap.
  * ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does.
  */
-HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *restrict wt,
-                        const float *restrict b, const float *restrict x, float *restrict y,
+HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wt,
+                        const float *HC_RESTRICT b, const float *HC_RESTRICT x, float *HC_RESTRICT y,
                         int relu)
 {
     size_t i, j;
@@ -74,7 +87,7 @@ HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *restrict wt,
     }
     for (i = 0; i < in_dim; ++i) {
         const float xi = x[i];
-        const float *restrict row = wt + i * out_dim;
+        const float *HC_RESTRICT row = wt + i * out_dim;
         for (j = 0; j < out_dim; ++j) {
             y[j] += row[j] * xi;
         }
@@ -91,7 +104,7 @@ HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *restrict wt,
  * never wins (torch.argmax, numpy.argmax and ONNX ArgMax with select_last_index=0 agree).
  * The caller has checked that x holds no NaN.
  */
-HC_INLINE size_t hc_argmax_first(size_t n, const float *restrict x)
+HC_INLINE size_t hc_argmax_first(size_t n, const float *HC_RESTRICT x)
 {
     size_t best = 0, i;
     float best_value = x[0];
@@ -105,7 +118,7 @@ HC_INLINE size_t hc_argmax_first(size_t n, const float *restrict x)
 }
 
 /* sum_i w[i] * x[i], accumulated in index order from 0.0f. */
-HC_INLINE float hc_dot(size_t n, const float *restrict w, const float *restrict x)
+HC_INLINE float hc_dot(size_t n, const float *HC_RESTRICT w, const float *HC_RESTRICT x)
 {
     float s = 0.0f;
     size_t i;
@@ -122,8 +135,8 @@ HC_INLINE float hc_tanh_action(float pre, float low, float high)
 }
 
 /* out[i] = w[i] * x[i] (the per-feature terms of one dot product). */
-HC_INLINE void hc_mul(size_t n, const float *restrict w, const float *restrict x,
-                      float *restrict out)
+HC_INLINE void hc_mul(size_t n, const float *HC_RESTRICT w, const float *HC_RESTRICT x,
+                      float *HC_RESTRICT out)
 {
     size_t i;
     for (i = 0; i < n; ++i) {
@@ -153,7 +166,7 @@ HC_INLINE uint32_t hc_crc32_floats(uint32_t crc, size_t n, const float *x)
     return crc;
 }
 
-HC_INLINE void hc_copy(size_t n, const float *restrict src, float *restrict dst)
+HC_INLINE void hc_copy(size_t n, const float *HC_RESTRICT src, float *HC_RESTRICT dst)
 {
     size_t i;
     for (i = 0; i < n; ++i) {
@@ -161,7 +174,7 @@ HC_INLINE void hc_copy(size_t n, const float *restrict src, float *restrict dst)
     }
 }
 
-HC_INLINE void hc_fill(size_t n, float value, float *restrict dst)
+HC_INLINE void hc_fill(size_t n, float value, float *HC_RESTRICT dst)
 {
     size_t i;
     for (i = 0; i < n; ++i) {

@@ -30,6 +30,7 @@ fi
 need_apt=()
 if [ "$dev" = 1 ]; then
   command -v gcc >/dev/null || need_apt+=(gcc)
+  command -v g++ >/dev/null || need_apt+=(g++)
   command -v clang >/dev/null || need_apt+=(clang)
   command -v chromium >/dev/null || need_apt+=(chromium)
   command -v arm-none-eabi-gcc >/dev/null || need_apt+=(gcc-arm-none-eabi)

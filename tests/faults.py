@@ -46,21 +46,24 @@ def drop_bias(art: Path) -> None:
 
 
 def alter_c_coefficient_literal(art: Path, header: str = "hc_policy.h", factor: float = 1.01) -> str:
-    """Scale every literal of the first coefficient row of every sub-policy in the C header."""
+    """Scale every literal of the coefficient table in the C header, in both of its spellings
+    (the hexadecimal tables C reads and the decimal ones C++11/14 read)."""
     path = art / header
     text = path.read_text()
-    m = re.search(r"(_coefficients\s*\[[^\]]*\]\s*\[[^\]]*\]\s*\[[^\]]*\]\s*=\s*\{)", text)
-    assert m, "coefficient array not found in the header"
-    start = m.end()
-    end = text.index(";", start)
-    body = text[start:end]
+    found = list(re.finditer(r"(_coefficients\s*\[[^\]]*\]\s*\[[^\]]*\]\s*\[[^\]]*\]\s*=\s*\{)", text))
+    assert found, "coefficient array not found in the header"
 
     def scale(mm: re.Match) -> str:
         v = float.fromhex(mm.group(1)) if mm.group(1).lower().startswith(("0x", "-0x")) else float(mm.group(1))
         return f"{float(np.float32(v * factor + 0.01)).hex()}f"
 
-    new_body = re.sub(r"(-?0x[0-9a-fA-F.]+p[+-]?\d+|-?\d+\.\d*(?:e[+-]?\d+)?)f", scale, body)
-    assert new_body != body
-    path.write_text(text[:start] + new_body + text[end:])
+    for m in reversed(found):  # from the end, so earlier offsets stay valid
+        start = m.end()
+        end = text.index(";", start)
+        body = text[start:end]
+        new_body = re.sub(r"(-?0x[0-9a-fA-F.]+p[+-]?\d+|-?\d+\.\d*(?:e[+-]?\d+)?)f", scale, body)
+        assert new_body != body
+        text = text[:start] + new_body + text[end:]
+    path.write_text(text)
     rehash(art)
     return header

@@ -609,3 +609,56 @@ def test_explain_gives_the_step_and_its_reasons(tmp_path):
             for i in range(n):
                 s = np.float32(s + np.float32(p.coefficients[k, a, i] * x[i]))
             assert f(per_action[3 * a + 2]) == np.float32(s + p.bias[a])
+
+
+# -- C++ ---------------------------------------------------------------------------------------
+
+CXX_MAIN = r"""
+#include <cstdio>
+#include <cstring>
+#define HC_POLICY_IMPLEMENTATION
+#include "hc_policy.h"
+#define HC_POLICY_SELFTEST_IMPLEMENTATION
+#include "hc_policy_selftest.h"
+int main()
+{
+    int first = 0;
+    float obs[HC_POLICY_OBS_DIM], action[HC_POLICY_ACT_DIM];
+    for (int i = 0; i < HC_POLICY_OBS_DIM; ++i) obs[i] = 0.25f * static_cast<float>(i) - 0.5f;
+    const int k = hc_policy_act(obs, action);
+    unsigned int bits = 0;
+    std::memcpy(&bits, &action[0], sizeof bits);
+    std::printf("%d %d %d %08x\n", hc_policy_selftest(&first), hc_policy_tables_crc32() == HC_POLICY_TABLES_CRC32,
+                k, bits);
+    return 0;
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def bundled_c(tmp_path_factory):
+    from hcexport.commands.compile import compile_file
+
+    out = tmp_path_factory.mktemp("cxx") / "art"
+    compile_file(Path(__file__).resolve().parent.parent / "examples" / "cartpole_swingup_hc8.pt", out)
+    return out
+
+
+@pytest.mark.parametrize("std", ["c++11", "c++17"])
+@pytest.mark.parametrize("compiler", ["g++", "clang++"])
+def test_the_header_compiles_as_cplusplus_and_computes_the_same(tmp_path, bundled_c, compiler, std):
+    """C++11 reads the tables as 9-digit decimals, C++17 as hexadecimal literals: the self-test
+    passes, the tables' CRC matches and the action has the C build's bits, either way."""
+    src = tmp_path / "main.cpp"
+    src.write_text(CXX_MAIN)
+    exe = tmp_path / "cxx"
+    proc = subprocess.run([compiler, f"-std={std}", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror",
+                           "-pedantic", "-I", str(bundled_c), str(src), "-o", str(exe)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[:3000]
+    failed, crc_ok, k, bits = run_exe(exe).split()
+    assert (failed, crc_ok) == ("0", "1")
+    c = CPolicy.build(bundled_c, "hc_policy", 5, 1, 8, tmp_path / "c")
+    obs = (0.25 * np.arange(5) - 0.5).astype(np.float32)
+    action, kc = c.act(obs)
+    assert int(k) == int(kc[0]) and int(bits, 16) == int(f32_bits(action)[0, 0])

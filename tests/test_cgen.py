@@ -72,13 +72,21 @@ def literal_value(text: str) -> float:
     return float.fromhex(text) if "0x" in text else float(text)
 
 
-def array_literals(header: str, symbol: str) -> list[str]:
-    """Every float literal in the initializer of ``symbol`` (comments removed)."""
-    m = re.search(rf"^HC_POLICY_RODATA_ATTR const float {re.escape(symbol)}\[[^\n]*\] = \{{\n(.*?)^\}};", header,
+CXX11_GUARD = "#if defined(__cplusplus) && __cplusplus < 201703L"
+DECIMAL_RE = re.compile(r"-?\d+\.\d*(?:e[+-]\d+)?f")
+
+
+def array_literals(header: str, symbol: str, block: str = "hex") -> list[str]:
+    """Every float literal in the initializer of ``symbol`` (comments removed), from the tables
+    C and C++17 read ("hex") or from those C++11/14 read ("dec")."""
+    start = header.index(CXX11_GUARD)
+    middle = header.index("\n#else\n", start)
+    part = header[start:middle] if block == "dec" else header[middle:]
+    m = re.search(rf"^HC_POLICY_RODATA_ATTR const float {re.escape(symbol)}\[[^\n]*\] = \{{\n(.*?)^\}};", part,
                   re.DOTALL | re.MULTILINE)
     assert m, f"no definition of {symbol} in the header"
     body = re.sub(r"/\*.*?\*/", "", m.group(1), flags=re.DOTALL)
-    return LITERAL_RE.findall(body)
+    return (DECIMAL_RE if block == "dec" else LITERAL_RE).findall(body)
 
 
 def policy_arrays(policy: PiecewiseLinearPolicy, name: str = "hc_policy") -> dict[str, np.ndarray]:
@@ -176,6 +184,10 @@ def test_header_literals_hold_the_policy_arrays_exactly():
         assert np.all(got.astype(np.float32).astype(np.float64) == got), f"{symbol}: a literal is not a float32"
         diff = np.flatnonzero(f32_bits(got) != expected.view(np.uint32))
         assert diff.size == 0, f"{symbol}[{diff[0]}]: header {lits[diff[0]]}, policy {expected[diff[0]]!r}"
+        # the C++11/14 tables: decimals that round (to nearest, as a compiler does) to the same bits
+        dec = array_literals(header, symbol, "dec")
+        back = np.array([np.float32(t[:-1]) for t in dec], dtype=np.float32)
+        assert back.size == expected.size and np.array_equal(back.view(np.uint32), expected.view(np.uint32)), symbol
 
 
 @pytest.mark.parametrize("compiler", COMPILERS)

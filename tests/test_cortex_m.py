@@ -95,9 +95,11 @@ def test_emulated_target_matches_host(vectors, tmp_path, cpu):
 
 
 def flip_coefficient_sign(header, k: int, feature: int) -> None:
-    """Negate hc_policy_coefficients[k][0][feature] in a generated header."""
+    """Negate hc_policy_coefficients[k][0][feature] in a generated header (in the hexadecimal
+    tables, the ones C reads; C++11/14 read a decimal copy)."""
     text = header.read_text(encoding="ascii")
-    start = text.index("const float hc_policy_coefficients[")
+    c_tables = text.index("\n#else\n", text.index("#if defined(__cplusplus) && __cplusplus < 201703L"))
+    start = text.index("const float hc_policy_coefficients[", c_tables)
     end = text.index("};", start)
     literals = list(re.finditer(r"-?0x1\.[0-9a-f]*p[-+]\d+f|-?0\.0f", text[start:end]))
     obs_dim = int(re.search(r"#define HC_POLICY_OBS_DIM (\d+)", text).group(1))

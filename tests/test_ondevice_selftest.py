@@ -90,7 +90,7 @@ def test_a_guard_that_reads_only_the_first_element_fails_the_selftest(model, tmp
     compile_file(REPO / "examples" / model, planted)
     runtime = planted / "hc_runtime.h"
     text = runtime.read_text()
-    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*restrict x\)\s*\{)",
+    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*HC_RESTRICT x\)\s*\{)",
                  r"\1 (void)n; return hc_is_nonfinite(x[0]);", text, count=1)
     assert new != text
     runtime.write_text(new)

@@ -67,7 +67,7 @@ def test_a_constructor_in_the_header_is_refused_before_any_build(art, tmp_path):
 def _remove_nan_guard(art):
     p = art / "hc_runtime.h"
     text = p.read_text()
-    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*restrict x\)\s*\{)", r"\1 (void)n; (void)x; return 0;",
+    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*HC_RESTRICT x\)\s*\{)", r"\1 (void)n; (void)x; return 0;",
                  text, count=1)
     assert new != text
     p.write_text(new)

@@ -168,8 +168,89 @@ extern const float hc_policy_gate_bias1[3];
 #include <math.h>
 #include "hc_runtime.h"
 
-/* Exact float32 values, written as hexadecimal literals (sign, significand, power of 2). */
+/* Exact float32 values. C, and C++17 and later, read them as hexadecimal literals (sign,
+ * significand, power of 2), which are exact by definition. C++11 and C++14 have no hexadecimal
+ * float literals: they read the same values as decimals of 9 significant digits, which every
+ * correctly rounding compiler turns into the same bits; hc_policy_tables_crc32() checks that. */
+#if defined(__cplusplus) && __cplusplus < 201703L
+HC_POLICY_RODATA_ATTR const float hc_policy_coefficients[HC_POLICY_NUM_SUBPOLICIES][HC_POLICY_ACT_DIM][HC_POLICY_OBS_DIM] = {
+    { /* sub-policy 0 */
+        { /* action 0 */
+            0.26944524f, 0.581746161f, -0.219955355f,
+        },
+        { /* action 1 */
+            0.726182342f, 0.633757055f, 0.209228575f,
+        },
+    },
+    { /* sub-policy 1 */
+        { /* action 0 */
+            -0.964584589f, 0.509097219f, 0.389974266f,
+        },
+        { /* action 1 */
+            0.88970238f, 0.563984394f, 0.470515758f,
+        },
+    },
+    { /* sub-policy 2 */
+        { /* action 0 */
+            -0.161550209f, 0.617972851f, 0.317552805f,
+        },
+        { /* action 1 */
+            0.585619926f, -0.550588131f, 0.527951181f,
+        },
+    },
+};
 
+HC_POLICY_RODATA_ATTR const float hc_policy_bias[HC_POLICY_ACT_DIM] = {
+    -0.0104175396f, 0.168215185f,
+};
+
+HC_POLICY_RODATA_ATTR const float hc_policy_action_low[HC_POLICY_ACT_DIM] = {
+    -1.0f, -1.0f,
+};
+
+HC_POLICY_RODATA_ATTR const float hc_policy_action_high[HC_POLICY_ACT_DIM] = {
+    1.0f, 1.0f,
+};
+
+/* Written on every error: (low + high) / 2. */
+HC_POLICY_RODATA_ATTR const float hc_policy_safe_action[HC_POLICY_ACT_DIM] = {
+    0.0f, 0.0f,
+};
+
+/* Gate layers, each weight TRANSPOSED to [in][out] (element (i, j) at i * out + j), the order
+ * hc_dense reads it in. */
+
+/* layer 0: 3 -> 4, ReLU */
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t0[3 * 4] = {
+    /* input 0 */
+    -0.773490191f, 0.277870357f, -0.255371273f, -0.509202063f,
+    /* input 1 */
+    -0.0587764569f, -0.623277485f, -0.768121898f, 0.134384632f,
+    /* input 2 */
+    -0.438503981f, 0.288512409f, -0.0519183427f, 0.849576175f,
+};
+
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias0[4] = {
+    0.112818144f, -0.218827277f, -0.434958726f, 0.429910988f,
+};
+
+/* layer 1: 4 -> 3, logits */
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t1[4 * 3] = {
+    /* input 0 */
+    0.264794827f, 0.134535491f, 0.520458996f,
+    /* input 1 */
+    -0.608093321f, 0.408621371f, 0.623521447f,
+    /* input 2 */
+    0.134211361f, -0.791867256f, 0.536108255f,
+    /* input 3 */
+    0.73627007f, 0.433445901f, 0.23006855f,
+};
+
+HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias1[3] = {
+    -0.323975056f, 0.0855914876f, 0.260681033f,
+};
+
+#else
 HC_POLICY_RODATA_ATTR const float hc_policy_coefficients[HC_POLICY_NUM_SUBPOLICIES][HC_POLICY_ACT_DIM][HC_POLICY_OBS_DIM] = {
     { /* sub-policy 0 */
         { /* action 0 */
@@ -214,17 +295,6 @@ HC_POLICY_RODATA_ATTR const float hc_policy_safe_action[HC_POLICY_ACT_DIM] = {
     0.0f, 0.0f,
 };
 
-HC_POLICY_RODATA_ATTR const char *const hc_policy_feature_names[HC_POLICY_OBS_DIM] = {
-    "observations[0]",
-    "observations[1]",
-    "observations[2]",
-};
-
-HC_POLICY_RODATA_ATTR const char *const hc_policy_action_names[HC_POLICY_ACT_DIM] = {
-    "action[0]",
-    "action[1]",
-};
-
 /* Gate layers, each weight TRANSPOSED to [in][out] (element (i, j) at i * out + j), the order
  * hc_dense reads it in. */
 
@@ -256,6 +326,19 @@ HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t1[4 * 3] = {
 
 HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias1[3] = {
     -0x1.4bc01ep-2f, 0x1.5e952ep-4f, 0x1.0aeff8p-2f,
+};
+
+#endif
+
+HC_POLICY_RODATA_ATTR const char *const hc_policy_feature_names[HC_POLICY_OBS_DIM] = {
+    "observations[0]",
+    "observations[1]",
+    "observations[2]",
+};
+
+HC_POLICY_RODATA_ATTR const char *const hc_policy_action_names[HC_POLICY_ACT_DIM] = {
+    "action[0]",
+    "action[1]",
 };
 
 /* The scratch of one call is two buffers of the widest layer, on the caller's stack. */

@@ -208,7 +208,7 @@ def _constructor(e: Env, art: Path) -> None:
 def _nan_guard_removed(e: Env, art: Path) -> None:
     p = art / "hc_runtime.h"
     text = p.read_text()
-    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*restrict x\)\s*\{)", r"\1 (void)n; (void)x; return 0;",
+    new = re.sub(r"(hc_any_nonfinite\(size_t n, const float \*HC_RESTRICT x\)\s*\{)", r"\1 (void)n; (void)x; return 0;",
                  text, count=1)
     assert new != text, "the runtime's finiteness check was not found"
     p.write_text(new)

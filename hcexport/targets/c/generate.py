@@ -50,15 +50,29 @@ def c_float_literal(x: float | np.floating) -> str:
     return f"{mantissa}p{exponent}f"
 
 
-def c_value_literal(x: float | np.floating) -> str:
-    """``c_float_literal``, or NAN, INFINITY, -INFINITY (from <math.h>) for a non-finite value:
-    for test vectors, never for weights."""
+def c_decimal_literal(x: float | np.floating) -> str:
+    """float32(x) as a decimal C literal of 9 significant digits (``0.100000001f``): enough for
+    the value to come back bit for bit from any correctly rounding compiler. For C++11/14, which
+    have no hexadecimal float literals; ``c_float_literal`` is the exact form everywhere else."""
+    with np.errstate(over="ignore"):
+        f = np.float32(x)
+    if not np.isfinite(f):
+        raise BadInput(f"refusing to compile a non-finite weight ({float(f)!r})")
+    text = f"{float(f):.9g}"
+    if not any(c in text for c in ".e"):
+        text += ".0"
+    return text + "f"
+
+
+def c_value_literal(x: float | np.floating, decimal: bool = False) -> str:
+    """``c_float_literal`` (or ``c_decimal_literal``), or NAN, INFINITY, -INFINITY (from
+    <math.h>) for a non-finite value: for test vectors, never for weights."""
     f = np.float32(x)
     if np.isnan(f):
         return "NAN"
     if np.isinf(f):
         return "-INFINITY" if f < 0 else "INFINITY"
-    return c_float_literal(f)
+    return c_decimal_literal(f) if decimal else c_float_literal(f)
 
 
 # -- rendering -----------------------------------------------------------------------------
@@ -166,7 +180,8 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames) -> dict:
         "layers": layers, "logits_buffer": f"scratch[{(len(layers) - 1) % 2}]",
         "features": features, "actions": actions, "table": _coefficient_table(policy),
         "coefficients": policy.coefficients.tolist(), "bias": policy.bias.tolist(),
-        "runtime_headers": RUNTIME_HEADERS, "tables_crc32": f"0x{tables_crc32(policy):08x}u",
+        "runtime_headers": RUNTIME_HEADERS, "hex": c_float_literal, "dec": c_decimal_literal,
+        "tables_crc32": f"0x{tables_crc32(policy):08x}u",
     }
 
 

@@ -66,7 +66,10 @@ def render(policy: PiecewiseLinearPolicy, name: str) -> str:
     return cgen.render_template(
         "selftest.h.j2", name=names.prefix, NAME=names.macro, version=__version__, sha256=policy.source_sha256,
         count=len(obs), margin_factor=f"{MARGIN_FACTOR:g}", min_ratio=f"{min_ratio:.3g}",
-        tolerance=cgen.c_float_literal(np.float32(TOLERANCE)), tolerance_text=f"{TOLERANCE:g}",
-        obs=[[cgen.c_value_literal(x) for x in row] for row in obs], ks=[int(k) for k in ks],
-        actions=[[cgen.c_value_literal(x) for x in row] for row in actions],
+        tolerance=cgen.c_decimal_literal(np.float32(TOLERANCE)), tolerance_text=f"{TOLERANCE:g}",
+        obs={mode: [[cgen.c_value_literal(x, decimal=mode == "dec") for x in row] for row in obs]
+             for mode in ("hex", "dec")},
+        ks=[int(k) for k in ks],
+        actions={mode: [[cgen.c_value_literal(x, decimal=mode == "dec") for x in row] for row in actions]
+                 for mode in ("hex", "dec")},
     )
