@@ -273,3 +273,28 @@ def test_a_code_carrying_pickle_never_reaches_torch(tmp_path, good, monkeypatch,
     with pytest.raises(BadCheckpoint):
         checkpoint.load(bad)
     assert calls == [] and not (tmp_path / "CANARY").exists()
+
+
+def test_a_damaged_zip_is_always_one_line(good):
+    """Seeded fuzz: 1,500 checkpoints with 1 to 4 random bytes changed in the central directory,
+    the end record, the first local header, or anywhere. Every one is refused (or, rarely, passes
+    the zip checks) with a BadCheckpoint, never another exception: each exception class that
+    _check_container turns into "a corrupt zip file" is met here."""
+    import random
+
+    raw = good.read_bytes()
+    first_cd = raw.find(b"PK\x01\x02")
+    rng = random.Random(0)
+    regions = [(first_cd, len(raw) - 22), (len(raw) - 22, len(raw)), (0, 200), (0, len(raw))]
+    refused = 0
+    for trial in range(1500):
+        b = bytearray(raw)
+        lo, hi = regions[trial % 4]
+        for _ in range(rng.randint(1, 4)):
+            b[rng.randrange(lo, hi)] = rng.randrange(256)
+        try:
+            checkpoint._check_container(good, bytes(b))
+        except BadCheckpoint as e:
+            assert "\n" not in str(e)
+            refused += 1
+    assert refused > 1000

@@ -163,7 +163,11 @@ def _check_container(path: Path, data: bytes) -> str:
     may be present.
     """
     buf = io.BytesIO(data)
-    if not zipfile.is_zipfile(buf):
+    try:
+        is_zip = zipfile.is_zipfile(buf)  # itself raises BadZipFile on some end records (multi-disk)
+    except zipfile.BadZipFile as e:
+        raise _fail(path, f"is a corrupt zip file ({_first_line(e)})") from None
+    if not is_zip:
         if data[:1] == b"\x80":
             raise _fail(path, "is a legacy (non-zip) torch file or a raw pickle; re-save it with torch.save")
         raise _fail(path, "is not a torch.save zip file (truncated or not a checkpoint)")
@@ -186,6 +190,10 @@ def _check_container(path: Path, data: bytes) -> str:
                 raise _fail(path, f"unpacks to {total} bytes, over the {MAX_FILE_BYTES}-byte limit")
             if any(i.compress_type != zipfile.ZIP_STORED for i in infos):
                 raise _fail(path, "has compressed entries (torch.save never compresses; possible zip bomb)")
+            # bit 0 encrypted, bit 5 patched data, bit 6 strong encryption: torch.save sets none
+            odd = next((i.filename for i in infos if i.flag_bits & 0x61), None)
+            if odd is not None:
+                raise _fail(path, f"entry {odd[:80]!r} is encrypted or patched; torch.save writes neither")
             prefix = names[0].split("/", 1)[0]
             if any(not n.startswith(prefix + "/") for n in names):
                 raise _fail(path, f"holds entries outside its archive folder {prefix!r}; torch.save writes one folder")
@@ -193,12 +201,16 @@ def _check_container(path: Path, data: bytes) -> str:
             target = f"{prefix}/data.pkl"
             if pickles != [n for n in names if n.casefold() == target.casefold()] or len(pickles) != 1:
                 raise _fail(path, f"holds the pickle entries {pickles[:4]}; expected exactly one, {target!r}")
-            bad = z.testzip()  # every entry's CRC-32, before any of it is used
+            bad = z.testzip()  # every entry's CRC-32 and local header, before any of it is used
             if bad is not None:
-                raise _fail(path, f"entry {bad!r} fails its CRC-32 check (the file is corrupt)")
+                raise _fail(path, f"entry {bad[:80]!r} fails its CRC-32 or local-header check (the file is corrupt)")
     except BadCheckpoint:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError, NotImplementedError) as e:
+    # What zipfile raises on a damaged archive read from memory, each met by tests/test_checkpoint.py's
+    # fuzz: BadZipFile (bad magic or offsets), EOFError (a truncated record), ValueError (including
+    # UnicodeDecodeError: a name that is not UTF-8), NotImplementedError (an unsupported zip feature),
+    # OverflowError (a size field past what Python can seek).
+    except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError, OverflowError) as e:
         raise _fail(path, f"is a corrupt zip file ({_first_line(e)})") from None
     return pickles[0]
 
@@ -308,7 +320,7 @@ def _torch_load(path: Path, data: bytes) -> Any:
     except RecursionError:
         raise _fail(path, "is nested too deeply to load") from None
     except Exception as e:  # truncated zips, bad storages
-        first = _first_line(e)
+        first = _first_line(e).split(". ")[0]  # torch's first sentence; the rest is advice
         if "weights_only" in first:
             first = "unreadable content"
         raise _fail(path, f"could not be read ({type(e).__name__}: {first})") from None

@@ -130,8 +130,10 @@ def _checkpoint_builders() -> dict[str, tuple[Callable[[Env], Path], str]]:
             says.get(name, code))
     zip_says = {"case_collision": "cannot tell apart", "upper_only": r"builtins\.set|__builtin__\.set",
                 "two_pickles": "pickle entries", "outside_folder": "outside its archive folder",
-                "exact_duplicate": "cannot tell apart", "bad_crc": "fails its CRC-32 check",
-                "compressed": "compressed entries", "torchscript": "TorchScript", "empty_zip": "empty zip|not a torch"}
+                "exact_duplicate": "cannot tell apart", "bad_crc": "fails its CRC-32 or local-header check",
+                "compressed": "compressed entries", "torchscript": "TorchScript", "empty_zip": "empty zip|not a torch",
+                "encrypted_entry": "is encrypted or patched", "spans_disks": "unsupported multidisk archive\\)$",
+                "bad_central_directory": "corrupt zip file"}
     for name in zip_says:
         out[f"zip_{name}"] = (
             lambda e, name=name: payloads.zip_cases(e.good_ckpt, e.canary)[name](e.tmp / "bad.pt"), zip_says[name])

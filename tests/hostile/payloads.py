@@ -192,8 +192,26 @@ def zip_cases(good: Path, canary: Path) -> dict:
     def empty_zip(out):
         return write_zip(out, [])
 
+    def patched(out, at: int, value: bytes, marker: bytes = b"PK\x01\x02"):
+        write_zip(out, [("archive/data.pkl", e["archive/data.pkl"]), *rest])
+        raw = bytearray(out.read_bytes())
+        base = raw.find(marker) if marker else len(raw) - 22  # the first central-directory header, or the EOCD
+        raw[base + at:base + at + len(value)] = value
+        out.write_bytes(bytes(raw))
+        return out
+
+    def encrypted_entry(out):  # general-purpose flag bit 0 in the central directory
+        return patched(out, 8, b"\x01\x00")
+
+    def spans_disks(out):  # the end record says disk 1: zipfile.is_zipfile itself raises here
+        return patched(out, 4, b"\x01\x00", marker=b"")
+
+    def bad_central_directory(out):
+        return patched(out, 0, b"PK\x09\x09")
+
     return {f.__name__: f for f in (case_collision, upper_only, two_pickles, outside_folder, exact_duplicate,
-                                    bad_crc, compressed, torchscript, empty_zip)}
+                                    bad_crc, compressed, torchscript, empty_zip, encrypted_entry, spans_disks,
+                                    bad_central_directory)}
 
 
 def file_cases(good: Path) -> dict:

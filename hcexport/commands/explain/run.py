@@ -168,7 +168,8 @@ def coefficients_csv(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes
 
 
 def visible(name: str) -> str:
-    """Control and format characters (newlines, NUL, bidi overrides) shown as [U+XXXX]."""
+    """Control and format characters (newlines, NUL, bidi overrides) shown by code point: a
+    right-to-left override as [U+202E]."""
     return "".join(f"[U+{ord(c):04X}]" if unicodedata.category(c)[0] == "C" or unicodedata.category(c) in ("Zl", "Zp")
                    else c for c in str(name))
 

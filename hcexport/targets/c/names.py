@@ -120,7 +120,8 @@ def _short_repr(value: object) -> str:
 
 
 def _printable(text: str, limit: int = TEXT_LIMIT) -> str:
-    """Printable ASCII only: other characters (and the backslash) become <U+XXXX>.
+    """Printable ASCII only: other characters (and the backslash) become their code point in
+    hex, "é" as <U+00E9>.
 
     Stops before ``limit`` output characters and appends how much was cut, so a 10 kB name
     costs a line, not a page.
