@@ -121,7 +121,7 @@ def _short_repr(value: object) -> str:
 
 def _printable(text: str, limit: int = TEXT_LIMIT) -> str:
     """Printable ASCII only: other characters (and the backslash) become their code point in
-    hex, "é" as <U+00E9>.
+    hex, an e with an acute accent as <U+00E9>.
 
     Stops before ``limit`` output characters and appends how much was cut, so a 10 kB name
     costs a line, not a page.
