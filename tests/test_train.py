@@ -31,3 +31,19 @@ def test_bad_training_arguments_exit_2(tmp_path, capsys):
     assert main(["train", "--subpolicies", "0", "-o", str(tmp_path / "m.pt")]) == 2
     assert main(["train", "-o", str(tmp_path / "nowhere" / "m.pt")]) == 2
     assert not list(tmp_path.iterdir())
+
+
+def test_every_config_field_has_a_validation_rule(monkeypatch):
+    """A field added to TrainConfig without a rule in train._validate fails loudly (planted here)."""
+    import dataclasses
+
+    import pytest
+
+    from hcexport.learn import train as train_module
+    from hcexport.learn.config import TrainConfig
+
+    train_module._validate(TrainConfig())  # the defaults pass
+    Planted = dataclasses.make_dataclass("Planted", [("new_knob", float, 1.0)], bases=(TrainConfig,))
+    monkeypatch.setattr(train_module, "TrainConfig", Planted)
+    with pytest.raises(AssertionError, match="new_knob"):
+        train_module._validate(Planted())

@@ -15,7 +15,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
@@ -157,28 +157,39 @@ class SAC:
 
 
 def _validate(cfg: TrainConfig) -> None:
+    """Every field of TrainConfig has a rule here (a new field without one fails the first
+    check), so no flag reaches the trainer unchecked."""
+    ints = {"subpolicies": (1, checkpoint.MAX_SUBPOLICIES), "steps": (1, None), "seed": (0, envs.MAX_SEED),
+            "batch_size": (1, None), "seed_steps": (0, None), "target_update_every": (1, None),
+            "eval_every": (1, None), "eval_episodes": (1, None), "final_eval_episodes": (1, None),
+            "threads": (1, None)}
+    positive = ("lr", "alpha_lr", "init_alpha", "temperature")  # finite, > 0
+    non_negative = ("lambda_assig", "gate_weight_decay")        # finite, >= 0
+    fractions = ("discount", "critic_tau")                      # in (0, 1]
+    widths = ("gate_hidden", "logstd_hidden", "critic_hidden")
+    ruled = {"env", *ints, *positive, *non_negative, *fractions, *widths}
+    unruled = sorted({f.name for f in fields(TrainConfig)} - ruled)
+    assert not unruled, f"TrainConfig fields without a validation rule: {unruled}"
     envs.resolve(cfg.env)
-    if cfg.subpolicies < 1:
-        raise BadInput(f"--subpolicies is {cfg.subpolicies}, expected >= 1")
-    if cfg.subpolicies > checkpoint.MAX_SUBPOLICIES:
-        raise BadInput(f"--subpolicies is {cfg.subpolicies}, over the limit of {checkpoint.MAX_SUBPOLICIES}")
-    if cfg.steps < 1:
-        raise BadInput(f"--steps is {cfg.steps}, expected >= 1")
-    if any(w < 1 for w in cfg.gate_hidden + cfg.logstd_hidden + cfg.critic_hidden):
-        raise BadInput("every hidden width must be >= 1")
-    if not cfg.temperature > 0 or not np.isfinite(cfg.temperature):
-        raise BadInput(f"--temperature is {cfg.temperature}, expected a finite number > 0")
-    if not 0 <= cfg.seed <= 2**32 - 1:
-        raise BadInput(f"--seed is {cfg.seed}, expected 0 .. {2**32 - 1}")
-    for name in ("batch_size", "eval_every", "eval_episodes", "threads"):
-        if getattr(cfg, name) < 1:
-            raise BadInput(f"--{name.replace('_', '-')} is {getattr(cfg, name)}, expected >= 1")
-    for name in ("lr", "lambda_assig", "gate_weight_decay"):
+
+    def flag(name: str) -> str:
+        return "--" + name.replace("_", "-")
+
+    for name, (low, high) in ints.items():
         v = getattr(cfg, name)
-        if not np.isfinite(v) or v < 0 or (name == "lr" and v == 0):
-            raise BadInput(f"--{name.replace('_', '-')} is {v}, expected a finite number {'> 0' if name == 'lr' else '>= 0'}")
-    if cfg.seed_steps < 0:
-        raise BadInput(f"--seed-steps is {cfg.seed_steps}, expected >= 0")
+        if isinstance(v, bool) or not isinstance(v, int) or v < low or (high is not None and v > high):
+            span = f"{low} .. {high}" if high is not None else f">= {low}"
+            raise BadInput(f"{flag(name)} is {v!r}, expected an integer {span}")
+    for name in (*positive, *non_negative, *fractions):
+        v = getattr(cfg, name)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (
+            v > 0 if name in positive else v >= 0 if name in non_negative else 0 < v <= 1)
+        if not ok:
+            want = "> 0" if name in positive else ">= 0" if name in non_negative else "in (0, 1]"
+            raise BadInput(f"{flag(name)} is {v!r}, expected a finite number {want}")
+    for name in widths:
+        if any(isinstance(w, bool) or w < 1 for w in getattr(cfg, name)):  # empty: a linear network
+            raise BadInput(f"{flag(name)} is {getattr(cfg, name)!r}: every hidden width must be >= 1")
 
 
 def train(cfg: TrainConfig, out: Path, command: str = "",
