@@ -26,18 +26,18 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(w) for w in text.split(",") if w.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+def _numbers(kind: type, what: str) -> Callable[[str], list]:
+    """An argparse type: comma-separated ``kind`` values ("64,64" -> [64, 64])."""
+    def parse(text: str) -> list:
+        try:
+            return [kind(w) for w in text.split(",") if w.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
+    return parse
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(w) for w in text.split(",") if w.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+_ints = _numbers(int, "integers")
+_floats = _numbers(float, "numbers")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

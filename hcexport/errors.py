@@ -4,6 +4,12 @@ Messages are one line and name what was received and what was expected.
 """
 
 
+def short_repr(value: object, limit: int = 40) -> str:
+    """repr(value), cut to ``limit`` characters with "...": how a message names a bad value."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class HcexportError(Exception):
     """Base class. ``exit_code`` is what the command line returns for it."""
 

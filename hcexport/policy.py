@@ -15,6 +15,7 @@ action bounds) with the one validating reader that checkpoints and artifacts sha
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +24,8 @@ import numpy as np
 from hcexport.errors import BadInput
 
 ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
+VERSION_RE = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
+"""An hcexport version as checkpoints and manifests record it (``0.1.0``, ``1.2.0rc1``)."""
 
 
 def text_problem(text: object) -> str | None:

@@ -1,7 +1,7 @@
 """Trust nothing in an artifact: what verify and explain run is regenerated from its arrays.
 
     ARTIFACT/ --artifact.load--> arrays + manifest (hashes, formats, dimensions checked)
-              --compile.render_files(arrays)--> the bytes this hcexport writes for them
+              --targets.render.render_files(arrays)--> the bytes this hcexport writes for them
               == the artifact's bytes, file by file?   no: BadArtifact naming the file (exit 1)
               --> Trusted: the checked bytes, in memory
 

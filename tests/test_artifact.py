@@ -30,10 +30,10 @@ def build(tmp_path: Path, policy=None, extra: dict[str, bytes] | None = None, c=
     d = tmp_path / "art"
     d.mkdir()
     policy = policy or numpy_policy()
-    artifact.write_arrays(policy, d)
-    for name, data in (extra or {}).items():
+    files = {**artifact.array_files(policy), **(extra or {})}
+    files[artifact.MANIFEST] = artifact.manifest_bytes(policy, files, c=c)
+    for name, data in files.items():
         (d / name).write_bytes(data)
-    artifact.write_manifest(policy, d, c=c)
     return d
 
 
@@ -226,17 +226,14 @@ def test_bad_arrays_refused(tmp_path, name, data, match):
         artifact.load(d)
 
 
-def test_write_manifest_hashes_everything_and_is_deterministic(tmp_path):
+def test_the_manifest_hashes_everything_and_is_deterministic(tmp_path):
     p = numpy_policy()
     d = build(tmp_path, p, {"hc_runtime.h": b"r", "hc_policy.c": b"c"})
     m = json.loads((d / "manifest.json").read_text())
     assert m["files"] == {n: hashlib.sha256((d / n).read_bytes()).hexdigest()
                           for n in ("bias.npy", "coefficients.npy", "gate.onnx", "hc_policy.c", "hc_runtime.h")}
     first = {n: (d / n).read_bytes() for n in m["files"]}
-    d2 = tmp_path / "again"
-    d2.mkdir()
-    artifact.write_arrays(p, d2)
-    assert all((d2 / n).read_bytes() == first[n] for n in ("gate.onnx", "coefficients.npy", "bias.npy"))
-    (d2 / "sub").mkdir()
-    with pytest.raises(BadArtifact, match="sub: only regular files"):
-        artifact.write_manifest(p, d2)
+    again = artifact.array_files(p)
+    assert all(again[n] == first[n] for n in ("gate.onnx", "coefficients.npy", "bias.npy"))
+    with pytest.raises(BadArtifact, match="'sub/x' is not a plain file name"):
+        artifact.manifest_bytes(p, {**again, "sub/x": b""})

@@ -230,7 +230,8 @@ def test_the_scan_accepts_what_torch_save_writes(good):
         with zipfile.ZipFile(path) as z:
             checkpoint._scan_pickle(path, z.read("archive/data.pkl"))
         raw_bytes = path.read_bytes()
-        assert checkpoint._check_container(path, raw_bytes) == "archive/data.pkl"
+        with zipfile.ZipFile(path) as z:
+            assert checkpoint._check_container(path, raw_bytes) == z.read("archive/data.pkl")
         assert checkpoint.load(path).sha256 == __import__("hashlib").sha256(raw_bytes).hexdigest()
 
 

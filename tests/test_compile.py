@@ -160,6 +160,12 @@ def _visited_cartpole_observations(ckpt, episodes=10):
                            for s in range(episodes)])
 
 
+def write_arrays(policy, folder) -> None:
+    """gate.onnx, coefficients.npy and bias.npy of ``policy`` into ``folder``."""
+    for name, data in artifact.array_files(policy).items():
+        (folder / name).write_bytes(data)
+
+
 ACTION_TOL = {"torch": 0.0, "onnx": 2.5e-6, "c": 5e-7}
 """Per backend, about twice the worst |delta action| measured where k agrees (onnx 1.31e-6 on the
 (64, 6, 24) random checkpoint, C 2.38e-7): torch is the reference itself; onnx's sub-policy
@@ -227,7 +233,7 @@ def _check(policy, faulty, obs, build_dir, backend="c"):
     if backend == "c":
         impl = CPolicy.for_policy(faulty, build_dir)
     else:
-        artifact.write_arrays(faulty, build_dir)
+        write_arrays(faulty, build_dir)
         impl = OnnxPolicy(build_dir / "gate.onnx", faulty)
     actions, k = impl.act(obs)
     stats = BackendStats()
@@ -296,7 +302,7 @@ def test_exact_ties_pick_the_lowest_index_everywhere(tmp_path, policy8):
     obs = random_observations(5, 2_000)
     assert (NumpyPolicy(tied).act(obs)[1] == 2).all()
     assert (CPolicy.for_policy(tied, tmp_path / "c").act(obs)[1] == 2).all()
-    artifact.write_arrays(tied, tmp_path)
+    write_arrays(tied, tmp_path)
     assert (OnnxPolicy(tmp_path / "gate.onnx", tied).act(obs)[1] == 2).all()
 
 

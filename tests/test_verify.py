@@ -117,16 +117,18 @@ def planted(monkeypatch, model, edit):
     monkeypatch.setattr(verify, "open_artifact", lambda path, ckpt, reference: trusted.from_policy(bad))
 
 
-@pytest.mark.parametrize("backend", ["onnx", "c"])
-def test_a_fault_in_a_visited_subpolicy_fails_with_the_step_and_values(tmp_path, model, monkeypatch, backend):
-    k = first_subpolicy(model)
-
+def negate(k: int):
+    """A policy edit for ``planted``: sub-policy k's coefficients negated."""
     def edit(p):
         c = p.coefficients.copy()
         c[k] = -c[k]
         return {"coefficients": c}
+    return edit
 
-    planted(monkeypatch, model, edit)
+
+@pytest.mark.parametrize("backend", ["onnx", "c"])
+def test_a_fault_in_a_visited_subpolicy_fails_with_the_step_and_values(tmp_path, model, monkeypatch, backend):
+    planted(monkeypatch, model, negate(first_subpolicy(model)))
     rc, r = run_verify(model, None, tmp_path, "--backends", backend)
     assert rc == 1 and not r["passed"]
     f = r["backends"][backend]["first_failure"]
@@ -145,13 +147,7 @@ def test_a_fault_in_a_subpolicy_no_episode_visits_is_caught(tmp_path, model, mon
     unvisited = [j for j in range(8) if j not in r["subpolicies_visited"]]
     assert unvisited, "the test needs a sub-policy that the episodes do not visit"
     j = unvisited[0]
-
-    def edit(p):
-        c = p.coefficients.copy()
-        c[j] = -c[j]
-        return {"coefficients": c}
-
-    planted(monkeypatch, model, edit)
+    planted(monkeypatch, model, negate(j))
     rc, r = run_verify(model, None, tmp_path, "--backends", backend)
     assert rc == 1 and not r["passed"]
     b = r["backends"][backend]

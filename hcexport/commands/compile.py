@@ -24,10 +24,7 @@ from hcexport.errors import BadInput
 from hcexport.formats import artifact
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.targets.render import DEFAULT_NAME, TARGETS, check_options, render_files
-
-__all__ = ["DEFAULT_NAME", "TARGETS", "CompileResult", "compile_file", "compile_policy", "render_files"]
-
+from hcexport.targets.render import DEFAULT_NAME, check_options, render_files
 
 
 @dataclass(frozen=True)

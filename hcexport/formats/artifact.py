@@ -1,4 +1,6 @@
-"""The frozen artifact of ``hcexport compile``: write it, and read it back without trusting it.
+"""The frozen artifact of ``hcexport compile``: its files' bytes, and reading it back without
+trusting it. (hcexport.targets.render.render_files assembles every file in memory from these;
+hcexport.commands.compile writes them.)
 
     DIR/gate.onnx           the gate (hcexport.formats.onnx_gate), self-contained
     DIR/coefficients.npy    float32 [d_G, act_dim, obs_dim], the folded sub-policy maps
@@ -23,7 +25,6 @@ import hashlib
 import io
 import json
 import os
-import re
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,12 +36,10 @@ from google.protobuf.message import DecodeError
 
 from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
-from hcexport.formats.fsutil import atomic_write_bytes, sha256_file
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
-from hcexport.policy import ACTION_FORMULA, PiecewiseLinearPolicy, TaskContract, safe_action_problem
+from hcexport.policy import ACTION_FORMULA, VERSION_RE, PiecewiseLinearPolicy, TaskContract, safe_action_problem
 
 FORMAT = "hcexport-artifact/1"
-_VERSION = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
 MANIFEST = "manifest.json"
 GATE, COEFFICIENTS, BIAS = "gate.onnx", "coefficients.npy", "bias.npy"
 MAX_FILE_BYTES = 256 * 1024 * 1024
@@ -74,13 +73,6 @@ def array_files(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> dict[
     """The bytes of gate.onnx, coefficients.npy and bias.npy."""
     return {GATE: model_bytes(policy, opset), COEFFICIENTS: _npy_bytes(policy.coefficients),
             BIAS: _npy_bytes(policy.bias)}
-
-
-def write_arrays(policy: PiecewiseLinearPolicy, out_dir: Path, opset: int = ONNX_OPSET) -> None:
-    """Write gate.onnx, coefficients.npy and bias.npy into the existing folder ``out_dir``."""
-    out_dir = Path(out_dir)
-    for name, data in array_files(policy, opset).items():
-        atomic_write_bytes(out_dir / name, data)
 
 
 def manifest_bytes(policy: PiecewiseLinearPolicy, files: dict[str, bytes], opset: int = ONNX_OPSET,
@@ -143,27 +135,6 @@ def manifest_dict(policy: PiecewiseLinearPolicy, files: dict[str, str], opset: i
         m["c"] = c
     if policy.provenance:
         m["provenance"] = _jsonable(policy.provenance)
-    return m
-
-
-def write_manifest(policy: PiecewiseLinearPolicy, out_dir: Path, opset: int = ONNX_OPSET,
-                   c: dict | None = None) -> dict:
-    """Hash every file now in ``out_dir`` and write manifest.json last; return the manifest."""
-    out_dir = Path(out_dir)
-    files = {}
-    for p in sorted(out_dir.iterdir()):
-        if p.name == MANIFEST:
-            continue
-        if p.is_symlink() or not p.is_file():
-            raise BadArtifact(f"{p}: only regular files can go into an artifact")
-        _check_name(p.name, out_dir / MANIFEST)
-        files[p.name] = sha256_file(p)
-    for name in (GATE, COEFFICIENTS, BIAS):
-        if name not in files:
-            raise BadArtifact(f"{out_dir / name}: missing; call write_arrays before write_manifest")
-    m = manifest_dict(policy, files, opset, c)
-    data = json.dumps(m, indent=2, allow_nan=False, ensure_ascii=True) + "\n"
-    atomic_write_bytes(out_dir / MANIFEST, data.encode("ascii"))
     return m
 
 
@@ -350,7 +321,7 @@ def load(dir: Path) -> Artifact:
     n, a, k = m["obs_dim"], m["act_dim"], m["num_subpolicies"]
     for key in ("env", "source_sha256", "hcexport_version", "action_formula"):
         _expect(isinstance(m[key], str), mp, f"{key!r} is not a string")
-    _expect(_VERSION.fullmatch(m["hcexport_version"]) is not None, mp,
+    _expect(VERSION_RE.fullmatch(m["hcexport_version"]) is not None, mp,
             f"'hcexport_version' is {m['hcexport_version'][:40]!r}; expected a version string like {__version__!r}")
     _expect(m["action_formula"] == ACTION_FORMULA, mp,
             f"action formula is {m['action_formula']!r}; expected {ACTION_FORMULA!r}")

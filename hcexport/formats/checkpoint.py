@@ -36,10 +36,10 @@ from typing import Any
 import torch
 
 from hcexport import __version__
-from hcexport.errors import BadCheckpoint, BadInput
+from hcexport.errors import BadCheckpoint, BadInput, short_repr
 from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.model import Architecture, HCActor
-from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
+from hcexport.policy import VERSION_RE, DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
 
 FORMAT = "hcexport-checkpoint/1"
 FORMAT_PREFIX = "hcexport-checkpoint/"
@@ -47,7 +47,6 @@ MAX_FILE_BYTES = 256 * 1024 * 1024
 MAX_SUBPOLICIES = 4096
 MAX_DIM = 100_000
 MAX_WIDTH = 16_384
-_VERSION = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
 TOP_KEYS = ("format", "hcexport_version", "architecture", "actor", "task", "training", "evaluation")
 TASK_KEYS = ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high")
 
@@ -154,8 +153,8 @@ def _read_bytes(path: Path) -> bytes:
     return data
 
 
-def _check_container(path: Path, data: bytes) -> str:
-    """Zip-level checks; returns the name of the one pickle that torch will read.
+def _check_container(path: Path, data: bytes) -> bytes:
+    """Zip-level checks; returns the one pickle that torch will read (its bytes).
 
     torch's zip reader (miniz) looks names up without regard to case and takes the archive
     prefix from the first entry, so the scanned pickle must be the one entry whose name is
@@ -204,6 +203,7 @@ def _check_container(path: Path, data: bytes) -> str:
             bad = z.testzip()  # every entry's CRC-32 and local header, before any of it is used
             if bad is not None:
                 raise _fail(path, f"entry {bad[:80]!r} fails its CRC-32 or local-header check (the file is corrupt)")
+            pickle_bytes = z.read(pickles[0])
     except BadCheckpoint:
         raise
     # What zipfile raises on a damaged archive read from memory, each met by tests/test_checkpoint.py's
@@ -212,7 +212,7 @@ def _check_container(path: Path, data: bytes) -> str:
     # OverflowError (a size field past what Python can seek).
     except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError, OverflowError) as e:
         raise _fail(path, f"is a corrupt zip file ({_first_line(e)})") from None
-    return pickles[0]
+    return pickle_bytes
 
 
 def _first_line(e: BaseException, limit: int = 200) -> str:
@@ -338,7 +338,7 @@ def _check_plain(path: Path, value: Any, where: str) -> None:
         if isinstance(v, dict):
             for k, x in v.items():
                 if not isinstance(k, str) or text_problem(k):
-                    raise _fail(path, f"{where} has a key {_short(k)} that is not text")
+                    raise _fail(path, f"{where} has a key {short_repr(k)} that is not text")
                 todo.append((x, depth + 1))
         elif isinstance(v, (list, tuple)):
             todo.extend((x, depth + 1) for x in v)
@@ -347,11 +347,6 @@ def _check_plain(path: Path, value: Any, where: str) -> None:
                 raise _fail(path, f"{where} holds a string that {text_problem(v)}")
         elif not (v is None or isinstance(v, (bool, int, float))):
             raise _fail(path, f"{where} holds a {type(v).__name__}; expected plain data")
-
-
-def _short(value: object, limit: int = 40) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _require_keys(path: Path, d: Any, keys: tuple[str, ...], where: str) -> None:
@@ -438,9 +433,7 @@ def load(path: str | Path) -> Checkpoint:
     """Read and validate a checkpoint; every problem is one BadCheckpoint line."""
     path = Path(path)
     raw = _read_bytes(path)
-    member = _check_container(path, raw)
-    with zipfile.ZipFile(io.BytesIO(raw)) as z:
-        _scan_pickle(path, z.read(member))
+    _scan_pickle(path, _check_container(path, raw))
     data = _torch_load(path, raw)
     if not isinstance(data, dict):
         raise _fail(path, f"holds a {type(data).__name__}, expected an hcexport checkpoint dict")
@@ -460,8 +453,8 @@ def load(path: str | Path) -> Checkpoint:
             raise _fail(path, f"{name} must be a dict")
         _check_plain(path, data[name], name)
     version = data["hcexport_version"]
-    if not isinstance(version, str) or not _VERSION.fullmatch(version):
-        raise _fail(path, f"hcexport_version is {_short(version)}, expected a version string like {__version__!r}")
+    if not isinstance(version, str) or not VERSION_RE.fullmatch(version):
+        raise _fail(path, f"hcexport_version is {short_repr(version)}, expected a version string like {__version__!r}")
     return Checkpoint(
         path=path,
         sha256=hashlib.sha256(raw).hexdigest(),

@@ -214,7 +214,7 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
         gate_hidden=tuple(cfg.gate_hidden), logstd_hidden=tuple(cfg.logstd_hidden),
         temperature=cfg.temperature,
     )
-    task = spec.contract
+    task = spec
     agent = SAC(cfg, arch)
     replay = Replay(cfg.steps, arch.obs_dim, arch.act_dim)
     env = envs.load(cfg.env, seed=cfg.seed)

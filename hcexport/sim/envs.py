@@ -38,45 +38,16 @@ TASKS: dict[str, tuple[str, str]] = {
 NEEDS_GL = {"quadruped_escape"}
 
 
-@dataclass(frozen=True)
-class TaskSpec:
+@dataclass(frozen=True, eq=False)
+class TaskSpec(TaskContract):
     """What dm_control says of a task: its contract (hcexport.policy.TaskContract: keys, names,
-    bounds) and the size of each observation array."""
+    bounds), and the size of each observation array."""
 
-    contract: TaskContract
-    observation_sizes: tuple[int, ...]
+    observation_sizes: tuple[int, ...] = ()
 
     @property
     def name(self) -> str:
-        return self.contract.env
-
-    @property
-    def observation_keys(self) -> tuple[str, ...]:
-        return self.contract.observation_keys
-
-    @property
-    def feature_names(self) -> tuple[str, ...]:
-        return self.contract.feature_names
-
-    @property
-    def action_names(self) -> tuple[str, ...]:
-        return self.contract.action_names
-
-    @property
-    def action_low(self) -> np.ndarray:
-        return self.contract.action_low
-
-    @property
-    def action_high(self) -> np.ndarray:
-        return self.contract.action_high
-
-    @property
-    def obs_dim(self) -> int:
-        return self.contract.obs_dim
-
-    @property
-    def act_dim(self) -> int:
-        return self.contract.act_dim
+        return self.env
 
 
 def resolve(name: str) -> tuple[str, str]:
@@ -152,9 +123,8 @@ def spec(name: str) -> TaskSpec:
     action_spec = env.action_spec()
     low = np.broadcast_to(action_spec.minimum, action_spec.shape).astype(float)
     high = np.broadcast_to(action_spec.maximum, action_spec.shape).astype(float)
-    contract = TaskContract(env=name, observation_keys=keys, feature_names=tuple(features), action_names=actions,
-                            action_low=low, action_high=high)
-    return TaskSpec(contract=contract, observation_sizes=sizes)
+    return TaskSpec(env=name, observation_keys=keys, feature_names=tuple(features), action_names=actions,
+                    action_low=low, action_high=high, observation_sizes=sizes)
 
 
 def check_contract(env: str, obs_dim: int, act_dim: int, observation_keys: tuple[str, ...] | list[str],

@@ -36,12 +36,7 @@ def write_plots(env: str, episodes: dict[str, list[Episode]], out_dir: Path, act
         ax.set_ylim(-0.5, d_g - 0.5)
         ax.set_title(f"{name}: return {ep.ret:.1f}", fontsize=9, loc="left")
     axes[-1, 0].set_xlabel("step (closed loop, same task seed)")
-    fig.suptitle(f"{env}, episode {episode}: chosen sub-policy per step")
-    fig.tight_layout()
-    path = out_dir / "subpolicy_sequence.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
+    written.append(_save(fig, f"{env}, episode {episode}: chosen sub-policy per step", out_dir / "subpolicy_sequence.png"))
 
     # Actions over time: torch's and the backend's, each in its own closed-loop episode.
     act_dim = ref.actions.shape[1]
@@ -54,10 +49,15 @@ def write_plots(env: str, episodes: dict[str, list[Episode]], out_dir: Path, act
         ax.set_ylabel(action_names[a] if a < len(action_names) else f"action[{a}]", fontsize=8)
     axes[0, 0].legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("step")
-    fig.suptitle(f"{env}, episode {episode}: actions")
+    written.append(_save(fig, f"{env}, episode {episode}: actions", out_dir / "actions.png"))
+    return written
+
+
+def _save(fig, title: str, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(title)
     fig.tight_layout()
-    path = out_dir / "actions.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    written.append(path)
-    return written
+    return path

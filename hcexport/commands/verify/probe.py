@@ -73,11 +73,17 @@ def bisect(policy: PiecewiseLinearPolicy, a: np.ndarray, b: np.ndarray, iteratio
     return (a + lo[:, None] * (b - a)).astype(np.float32)
 
 
-def boundary_pairs(policy: PiecewiseLinearPolicy, x: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Up to ``n`` boundary points bisected between random pairs of ``x`` that choose differently."""
+def choices(policy: PiecewiseLinearPolicy, x: np.ndarray) -> np.ndarray:
+    """The float64 reference's sub-policy for every row of x (empty for no rows)."""
+    return gate_forward(policy, x).reference_k if len(x) else np.zeros(0, np.int64)
+
+
+def boundary_pairs(policy: PiecewiseLinearPolicy, x: np.ndarray, k: np.ndarray, n: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Up to ``n`` boundary points bisected between random pairs of ``x`` (whose choices are ``k``)
+    that choose differently."""
     if policy.num_subpolicies < 2 or len(x) < 2:
         return np.zeros((0, policy.obs_dim), np.float32)
-    k = gate_forward(policy, x).reference_k
     i, j = rng.integers(0, len(x), (2, 8 * n))
     keep = k[i] != k[j]
     i, j = i[keep][:n], j[keep][:n]
@@ -145,8 +151,10 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0) ->
     half = RANDOM // 2
     random = np.concatenate([low + rng.random((half, n)) * (high - low),
                              rng.standard_normal((RANDOM - half, n)) * 2.0]).astype(np.float32)
-    boundary = boundary_pairs(policy, random.astype(np.float64), BOUNDARY, rng)
-    seen = set(gate_forward(policy, random).reference_k.tolist()) | set(gate_forward(policy, boundary).reference_k.tolist())
+    k_random = choices(policy, random)
+    boundary = boundary_pairs(policy, random.astype(np.float64), k_random, BOUNDARY, rng)
+    k_boundary = choices(policy, boundary)
+    seen = set(k_random.tolist()) | set(k_boundary.tolist())
     found: list[np.ndarray] = []
     for k in range(policy.num_subpolicies):
         if k in seen:
@@ -158,8 +166,8 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0) ->
             found += [pts, bisect(policy, pts[differ], starts[differ])]
     searched = np.concatenate(found) if found else np.zeros((0, n), np.float32)
     sets = {"random": random, "boundary": boundary, "searched": searched}
-    chosen = {name: sorted({int(v) for v in gate_forward(policy, x).reference_k}) if len(x) else []
-              for name, x in sets.items()}
+    chosen = {name: sorted({int(v) for v in ks})
+              for name, ks in (("random", k_random), ("boundary", k_boundary), ("searched", choices(policy, searched)))}
     reached = set().union(*chosen.values())
     return Probes(sets, low.astype(np.float32), high.astype(np.float32), chosen,
                   [k for k in range(policy.num_subpolicies) if k not in reached])

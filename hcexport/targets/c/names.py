@@ -14,7 +14,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from hcexport.errors import BadInput
+from hcexport.errors import BadInput, short_repr
 
 TEXT_LIMIT = 64
 """Longest name text written into a comment or string (longer text is cut, with a marker)."""
@@ -44,10 +44,6 @@ _NAME_RE = re.compile(r"[a-z_][a-z0-9_]{0,30}")
 
 RUNTIME_HEADERS = ("hc_runtime.h",)
 """The hand-written headers copied next to every NAME.h."""
-
-
-def runtime_header_names() -> tuple[str, ...]:
-    return RUNTIME_HEADERS
 
 
 @dataclass(frozen=True)
@@ -100,23 +96,18 @@ def check_name(name: str) -> str:
     (a NAME.h beside them would shadow them).
     """
     if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
-        raise BadInput(f"C name {_short_repr(name)} is not valid: expected 1-31 characters of "
+        raise BadInput(f"C name {short_repr(name)} is not valid: expected 1-31 characters of "
                        "a-z, 0-9 and _, not starting with a digit (for example hc_policy)")
     if name in C_KEYWORDS:
         raise BadInput(f"C name {name!r} is a C keyword; choose another (for example hc_policy)")
     if name.startswith("_"):
         raise BadInput(f"C name {name!r} starts with an underscore; such names (and their "
                        "upper-case macros) are reserved in C; choose another (for example hc_policy)")
-    if name in runtime_header_names() or f"{name}.h" in runtime_header_names():
+    if f"{name}.h" in RUNTIME_HEADERS:
         raise BadInput(f"C name {name!r} is the name of the runtime header; choose another")
     if name in _STD_HEADERS:
         raise BadInput(f"C name {name!r} would shadow the standard header <{name}.h>; choose another")
     return name
-
-
-def _short_repr(value: object) -> str:
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _printable(text: str, limit: int = TEXT_LIMIT) -> str:
