@@ -276,13 +276,17 @@ def test_a_code_carrying_pickle_never_reaches_torch(tmp_path, good, monkeypatch,
     assert calls == [] and not (tmp_path / "CANARY").exists()
 
 
-def test_a_damaged_zip_is_always_one_line(good):
+def test_a_damaged_zip_is_always_one_line(good, monkeypatch):
     """Seeded fuzz: 1,500 checkpoints with 1 to 4 random bytes changed in the central directory,
     the end record, the first local header, or anywhere. Every one is refused (or, rarely, passes
-    the zip checks) with a BadCheckpoint, never another exception: each exception class that
-    _check_container turns into "a corrupt zip file" is met here."""
+    the zip checks) with a BadCheckpoint, never another exception. Of the exception classes that
+    _check_container turns into "a corrupt zip file", this run meets four; OverflowError (1 in
+    6,000 fuzzed files) is met by the corpus case checkpoint-file_zip64_offset_overflow."""
     import random
 
+    met = set()
+    real = checkpoint._first_line
+    monkeypatch.setattr(checkpoint, "_first_line", lambda e, limit=200: (met.add(type(e).__name__), real(e, limit))[1])
     raw = good.read_bytes()
     first_cd = raw.find(b"PK\x01\x02")
     rng = random.Random(0)
@@ -299,3 +303,4 @@ def test_a_damaged_zip_is_always_one_line(good):
             assert "\n" not in str(e)
             refused += 1
     assert refused > 1000
+    assert {"BadZipFile", "EOFError", "UnicodeDecodeError", "NotImplementedError"} <= met, met

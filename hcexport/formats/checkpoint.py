@@ -206,10 +206,11 @@ def _check_container(path: Path, data: bytes) -> bytes:
             pickle_bytes = z.read(pickles[0])
     except BadCheckpoint:
         raise
-    # What zipfile raises on a damaged archive read from memory, each met by tests/test_checkpoint.py's
-    # fuzz: BadZipFile (bad magic or offsets), EOFError (a truncated record), ValueError (including
-    # UnicodeDecodeError: a name that is not UTF-8), NotImplementedError (an unsupported zip feature),
-    # OverflowError (a size field past what Python can seek).
+    # What zipfile raises on a damaged archive read from memory, each met by a test: BadZipFile (bad
+    # magic or offsets), EOFError (a truncated record), ValueError (including UnicodeDecodeError: a
+    # name that is not UTF-8), NotImplementedError (a local header asking for an unsupported
+    # feature) in tests/test_checkpoint.py's fuzz; OverflowError (a zip64 offset past what Python
+    # can seek) in the corpus case checkpoint-file_zip64_offset_overflow.
     except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError, OverflowError) as e:
         raise _fail(path, f"is a corrupt zip file ({_first_line(e)})") from None
     return pickle_bytes

@@ -138,7 +138,8 @@ def _checkpoint_builders() -> dict[str, tuple[Callable[[Env], Path], str]]:
         out[f"zip_{name}"] = (
             lambda e, name=name: payloads.zip_cases(e.good_ckpt, e.canary)[name](e.tmp / "bad.pt"), zip_says[name])
     file_says = {"empty": "is empty", "truncated": "not a torch.save zip|corrupt", "garbage": "not a torch.save zip",
-                 "legacy_pickle": "legacy", "zip_tail_only": "empty zip|corrupt|not a torch"}
+                 "legacy_pickle": "legacy", "zip_tail_only": "empty zip|corrupt|not a torch",
+                 "zip64_offset_overflow": r"corrupt zip file \(Python int too large"}
     for name in file_says:
         out[f"file_{name}"] = (
             lambda e, name=name: payloads.file_cases(e.good_ckpt)[name](e.tmp / "bad.pt"), file_says[name])

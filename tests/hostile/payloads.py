@@ -237,7 +237,17 @@ def file_cases(good: Path) -> dict:
         out.write_bytes(b"PK\x05\x06" + b"\0" * 18)
         return out
 
-    return {f.__name__: f for f in (empty, truncated, garbage, legacy_pickle, zip_tail_only)}
+    def zip64_offset_overflow(out):
+        """torch.save writes a zip64 end record; the top byte of its 8-byte "start of the central
+        directory" set high makes zipfile seek past what Python can (OverflowError)."""
+        at = raw.rfind(b"PK\x06\x06")
+        assert at > 0, "no zip64 end record in the checkpoint"
+        b = bytearray(raw)
+        b[at + 55] = 0xE8
+        out.write_bytes(bytes(b))
+        return out
+
+    return {f.__name__: f for f in (empty, truncated, garbage, legacy_pickle, zip_tail_only, zip64_offset_overflow)}
 
 
 # ----------------------------------------------------------------------------- schema
