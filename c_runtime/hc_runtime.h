@@ -8,8 +8,12 @@
  *   - C99, no allocation, no I/O, no global state: each kernel works on the caller's buffers.
  *   - Sizes are parameters, but the generated code passes compile-time constants, so after
  *     inlining every loop bound is a constant (no data-dependent loop).
- *   - float32 arithmetic only (float literals carry an f suffix, tanhf not tanh), so nothing is
- *     silently promoted to double.
+ *   - float32 arithmetic only (float literals carry an f suffix), so nothing is silently
+ *     promoted to double. tanh is this file's own hc_tanhf (no libm, no errno); the C library's
+ *     tanhf, never tanh, is called only by hc_tanh_action_libm, for builds that ask for it.
+ *   - Multiply-adds are never fused where it would change bits: hc_tanhf guards itself against
+ *     contraction and -ffast-math (hc_keep); the other kernels need -ffp-contract=off, which
+ *     hcexport passes, because GCC in its GNU modes fuses across statements by default.
  *   - No sum is reordered. hc_dense runs in "axpy" order: y = b, then for each input i,
  *     y += W^T[i] * x[i]. Each output is still accumulated in input order (the same rounding as
  *     a sequential dot product), but the inner loop runs over independent outputs, so compilers
@@ -128,8 +132,190 @@ HC_INLINE float hc_dot(size_t n, const float *HC_RESTRICT w, const float *HC_RES
     return s;
 }
 
-/* The action map low + (tanh(pre) + 1) / 2 * (high - low), in this order, in float32. */
+/*
+ * hc_keep(v) is v, but the compiler may assume nothing about how v was computed: an empty asm
+ * statement takes v in a register and gives it back, and emits no instruction. hc_tanhf passes
+ * every operation's result through it, so that no compiler can
+ *   - fuse a product with the sum that uses it. ISO C allows that only inside one expression
+ *     (and hc_tanhf writes each operation as its own statement), but GCC in its GNU modes
+ *     (-std=gnu99, gnu11, ... and no -std: its default is -ffp-contract=fast) and any compiler
+ *     given -ffp-contract=fast fuse ACROSS statements, on every core with an FMA (x86 with -mfma,
+ *     Cortex-M4F/M7, AArch64). Tried, and not enough: #pragma STDC FP_CONTRACT OFF (GCC
+ *     ignores it, and warns under -Wall), clang's #pragma clang fp contract(off) (ignored under
+ *     -ffp-contract=fast) and GCC's optimize("fp-contract=off") attribute (lost once an
+ *     always_inline function is inlined). The asm holds in all those builds;
+ *   - reassociate or cancel terms under -ffast-math / -Ofast, which would turn the compensated
+ *     sums below (the error term of a + b is b - ((a + b) - a)) into 0.
+ * tests/test_tanh.py builds hc_tanhf with gcc, clang, g++ and clang++ at -O0 to -O3, in ISO and
+ * GNU modes, with -ffp-contract=fast -mfma and with -Ofast, and for Cortex-M4F in GNU mode (VFMA)
+ * and Cortex-M0, and compares the bits. A compiler without GNU inline asm gets no barrier: there
+ * the bits are hc_tanhf's only if it does not contract across statements or reassociate (ISO C
+ * does neither; with GCC-like options, -ffp-contract=off and no -ffast-math). The other kernels
+ * in this file are not guarded: their bits need -ffp-contract=off whatever the compiler.
+ */
+HC_INLINE float hc_keep(float v)
+{
+#if defined(__GNUC__) && (defined(__SSE_MATH__) || defined(__x86_64__))
+    __asm__("" : "+x"(v));
+#elif defined(__GNUC__) && defined(__aarch64__)
+    __asm__("" : "+w"(v));
+#elif defined(__GNUC__) && defined(__arm__) && defined(__ARM_FP)
+    __asm__("" : "+t"(v));  /* a VFP register */
+#elif defined(__GNUC__) && defined(__arm__)
+    __asm__("" : "+r"(v));  /* soft float: a core register */
+#elif defined(__GNUC__)
+    __asm__("" : "+m"(v));  /* other targets: through memory */
+#endif
+    return v;
+}
+
+/* The float whose bits are u (the inverse of hc_float_bits). */
+HC_INLINE float hc_bits_float(uint32_t u)
+{
+    union { float f; uint32_t u; } v;
+    v.u = u;
+    return v.f;
+}
+
+/*
+ * tanh in float32 arithmetic only: no libm, no errno, no table, no loop, and the same bits from
+ * every compiler and core (see hc_keep). hc_tanhf(-x) is -hc_tanhf(x), bit for bit.
+ *
+ * Accuracy, over all 2^32 inputs (benchmarks/tanh_error.py, against a correctly rounded
+ * reference): never more than 1 ulp from the correctly rounded float, and at most 0.615 ulp
+ * from the exact tanh (at x = 0.520979941). 464,794 inputs are 1 ulp off: 0.18% of those with
+ * 2^-12 <= |x| < 9.01, where the arithmetic happens, and none outside.
+ *
+ * With a = |x|:
+ *   - a < 2^-12: tanh(a) = a - a^3/3 rounds to a (so subnormals and +-0 come back as they are).
+ *   - a >= 0x1.205968p+3 (9.01091385) and +-Inf: 1. This is the first float whose tanh rounds
+ *     to 1 (1 - tanh(a) <= 2^-25, half an ulp below 1).
+ *   - NaN: returned quiet (bit 22 set), with its sign and payload.
+ *   - a < 0.3: tanh(a) = a + a * s * Q(s), s = a^2, with Q a degree-4 fit of (tanh(a)/a - 1)/s.
+ *     The tail a*s*Q is under 3% of a, so its rounding errors reach the result 30 times smaller.
+ *   - otherwise tanh(a) = 1 - q, q = 2 / (e^2a + 1), with q kept to about 2^-30 relative:
+ *       2a = k ln2 + rh + rl, k = round(2a / ln2): ln2 in two parts (Cody-Waite), rh exact;
+ *       e^(rh + rl) - 1 = rh + tau, tau from a degree-5 fit of (e^r - 1 - r) / r^2;
+ *       D = e^2a + 1 = 2^k + 1 + 2^k rh + 2^k tau, as an unevaluated sum Dh + Dl (two Fast2Sum);
+ *       q0 = 2/Dh rounded to a multiple of 2^-12, so that 1 - q0 and q0 times each 12-bit half
+ *       of Dh are exact, and 2 - q0 D with them; q = q0 + (2 - q0 D) / D;
+ *       tanh(a) = (1 - q0) - (2 - q0 D) / D, rounded once, at the end.
+ * Where floats are in hardware, both forms are evaluated for every input and one is selected, so
+ * that the same instructions run whatever x is (on a Cortex-M4F, 109 a call for every
+ * 2^-12 <= |x| < 9.01, 103 below, 111 above: benchmarks/tanh_cortex_m.py). Where floats are
+ * emulated in software (__SOFTFP__: Cortex-M0, M3), whose routines take data-dependent time
+ * anyway, both forms would cost 27% more in the exponential range and 4 times as much in the
+ * polynomial one, so only the one needed is evaluated (and none for |x| < 2^-12 or >= 9.01):
+ * the same operations, the same bits. Cortex-M0: 1,260 to 1,280 instructions a call for
+ * 2^-12 <= |x| < 0.3, 4,330 to 4,790 up to 9.01, 24 to 34 outside; newlib's tanhf takes 3,060
+ * to 4,350, and 19 for large |x|. -DHC_TANHF_BOTH_FORMS=0 or 1 chooses either way.
+ */
+#ifndef HC_TANHF_BOTH_FORMS
+#  if defined(__SOFTFP__)
+#    define HC_TANHF_BOTH_FORMS 0
+#  else
+#    define HC_TANHF_BOTH_FORMS 1
+#  endif
+#endif
+
+HC_INLINE float hc_tanhf(float x)
+{
+    const uint32_t bits = hc_float_bits(x);
+    const uint32_t abs_bits = bits & 0x7fffffffu;
+    const int tiny = abs_bits < 0x39800000u;  /* a < 2^-12 */
+    const int one = abs_bits >= 0x41102cb4u;  /* a >= 0x1.205968p+3, +-Inf and NaN */
+    const int settled = tiny | one;           /* the result needs no arithmetic */
+    const float a = settled ? 0.0f : hc_bits_float(abs_bits);  /* 0: a stand-in */
+    const int use_small = a < 0.3f;
+    float small = 0.0f, large = 0.0f;
+    uint32_t out;
+    if (HC_TANHF_BOTH_FORMS || (use_small && !settled)) {
+        const float s = hc_keep(a * a);
+        float p, tail;
+        p = hc_keep(s * -0.00810066052f);
+        p = hc_keep(p + 0.0218105558f);
+        p = hc_keep(s * p);
+        p = hc_keep(p + -0.0539663769f);
+        p = hc_keep(s * p);
+        p = hc_keep(p + 0.13333331f);
+        p = hc_keep(s * p);
+        p = hc_keep(p + -0.333333343f);  /* Q(s) */
+        tail = hc_keep(s * p);
+        tail = hc_keep(a * tail);
+        small = hc_keep(a + tail);
+    }
+    if (HC_TANHF_BOTH_FORMS || (!use_small && !settled)) {
+        const float y = hc_keep(a + a);
+        float z, kf, rh, rl, h, p, pt, tau, scale, A, B, C, Sh, Sl, Dh, Dl, qf, q0, D12, D12l, pr,
+              rho, num, corr;
+        int k;
+        z = hc_keep(y * 1.44269502f);         /* 1/ln2 */
+        z = hc_keep(z + 0.5f);
+        k = (int)z;                            /* 0 <= k <= 26 */
+        kf = (float)k;
+        rh = hc_keep(kf * 0.693145752f);      /* ln2's first 15 bits: exact */
+        rh = hc_keep(y - rh);                  /* exact, |rh| <= ln2/2 */
+        rl = hc_keep(kf * -1.42860677e-6f);   /* -k (ln2 - 0.693145752) */
+        h = hc_keep(rh * rh);
+        p = hc_keep(rh * 0.000198909882f);
+        p = hc_keep(p + 0.00139336474f);
+        p = hc_keep(rh * p);
+        p = hc_keep(p + 0.00833331048f);
+        p = hc_keep(rh * p);
+        p = hc_keep(p + 0.0416664667f);
+        p = hc_keep(rh * p);
+        p = hc_keep(p + 0.166666672f);
+        p = hc_keep(rh * p);
+        p = hc_keep(p + 0.5f);                 /* (e^rh - 1 - rh) / rh^2 */
+        pt = hc_keep(h * p);
+        tau = hc_keep(rh + pt);                /* e^rh - 1 */
+        tau = hc_keep(rl * tau);
+        tau = hc_keep(rl + tau);               /* e^rh (e^rl - 1), to first order */
+        tau = hc_keep(pt + tau);               /* e^(rh + rl) - 1 = rh + tau */
+        scale = hc_bits_float((uint32_t)(k + 127) << 23);  /* 2^k */
+        A = hc_keep(scale + 1.0f);             /* exact for k <= 23; beyond, 1 is below q's ulp */
+        B = hc_keep(scale * rh);               /* exact */
+        C = hc_keep(scale * tau);              /* exact */
+        Sh = hc_keep(A + B);                   /* Fast2Sum, |A| >= |B| */
+        Sl = hc_keep(Sh - A);
+        Sl = hc_keep(B - Sl);
+        Dh = hc_keep(Sh + C);                  /* Fast2Sum, |Sh| >= |C| */
+        Dl = hc_keep(Dh - Sh);
+        Dl = hc_keep(C - Dl);
+        Dl = hc_keep(Sl + Dl);                 /* D = Dh + Dl */
+        qf = hc_keep(2.0f / Dh);
+        q0 = hc_keep(qf + 2048.0f);            /* rounds qf to a multiple of 2^-12, the ulp of 2048 */
+        q0 = hc_keep(q0 - 2048.0f);
+        D12 = hc_bits_float(hc_float_bits(Dh) & 0xfffff000u);  /* Dh's first 12 bits */
+        D12l = hc_keep(Dh - D12);              /* and the other 12 */
+        pr = hc_keep(q0 * D12);                /* exact: 12 x 12 bits */
+        rho = hc_keep(2.0f - pr);              /* exact while q >= 2^-11; below, far under an ulp */
+        pr = hc_keep(q0 * D12l);               /* exact */
+        num = hc_keep(rho - pr);
+        pr = hc_keep(q0 * Dl);
+        num = hc_keep(num - pr);               /* 2 - q0 D */
+        qf = hc_keep(qf * 0.5f);               /* 1/Dh */
+        corr = hc_keep(num * qf);              /* q - q0 */
+        large = hc_keep(1.0f - q0);            /* exact: q0 is a multiple of 2^-12 in [0, 1] */
+        large = hc_keep(large - corr);
+    }
+    out = hc_float_bits(use_small ? small : large);
+    out = tiny ? abs_bits : (one ? 0x3f800000u : out);
+    out = out | (bits & 0x80000000u);
+    return hc_bits_float((abs_bits > 0x7f800000u) ? (bits | 0x00400000u) : out);
+}
+
+/*
+ * The action map low + (tanh(pre) + 1) / 2 * (high - low), in this order, in float32, with
+ * hc_tanhf. hc_tanh_action_libm is the same with the C library's tanhf, whose bits depend on the
+ * C library (and newlib's keeps errno in impure_data, 1 KiB of .data on a Cortex-M).
+ */
 HC_INLINE float hc_tanh_action(float pre, float low, float high)
+{
+    return low + (hc_tanhf(pre) + 1.0f) / 2.0f * (high - low);
+}
+
+HC_INLINE float hc_tanh_action_libm(float pre, float low, float high)
 {
     return low + (tanhf(pre) + 1.0f) / 2.0f * (high - low);
 }
