@@ -368,4 +368,32 @@ HC_INLINE void hc_fill(size_t n, float value, float *HC_RESTRICT dst)
     }
 }
 
+/*
+ * How many of x[0..n) lie outside [lo[i], hi[i]]: !(lo <= x && x <= hi), so a NaN counts as
+ * outside. Scans all n elements (no early exit).
+ */
+HC_INLINE size_t hc_count_outside(size_t n, const float *HC_RESTRICT x, const float *HC_RESTRICT lo,
+                                  const float *HC_RESTRICT hi)
+{
+    size_t count = 0u, i;
+    for (i = 0; i < n; ++i) {
+        count += (size_t)!(lo[i] <= x[i] && x[i] <= hi[i]);
+    }
+    return count;
+}
+
+/* The first i with x[i] outside [lo[i], hi[i]] (as hc_count_outside), or -1 if none; n < INT_MAX. */
+HC_INLINE int hc_first_outside(size_t n, const float *HC_RESTRICT x, const float *HC_RESTRICT lo,
+                               const float *HC_RESTRICT hi)
+{
+    int first = -1;
+    size_t i;
+    for (i = n; i > 0; --i) {
+        if (!(lo[i - 1] <= x[i - 1] && x[i - 1] <= hi[i - 1])) {
+            first = (int)(i - 1);
+        }
+    }
+    return first;
+}
+
 #endif /* HC_RUNTIME_H */

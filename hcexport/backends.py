@@ -6,9 +6,12 @@
 
 Every backend picks the first maximal logit and applies the same action formula,
 low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low) (hcexport.policy), with
-low and high from the checkpoint or manifest. Observations are float32 for all of them. The
-compiled C is hcexport.targets.c.build.CPolicy, which has the same methods; the one factory
-that builds any of them from checked files is hcexport.trusted.make_backend.
+low and high from the checkpoint or manifest. With the range guard on, act answers a finite
+observation outside the training ranges with the safe action and ERR_OUT_OF_RANGE
+(PiecewiseLinearPolicy.guard), as the compiled C does; torch, the trained actor, has no guard.
+Observations are float32 for all of them. The compiled C is hcexport.targets.c.build.CPolicy,
+which has the same methods; the one factory that builds any of them from checked files is
+hcexport.trusted.make_backend.
 """
 
 from __future__ import annotations
@@ -49,7 +52,8 @@ class NumpyPolicy:
         return reference.act_subpolicy(self.policy, k, x), np.broadcast_to(np.asarray(k, np.int64), (len(x),)).copy()
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return reference.act(self.policy, obs)
+        actions, k = reference.act(self.policy, obs)
+        return self.policy.guard(obs, actions, k)
 
 
 class TorchPolicy:
@@ -122,7 +126,7 @@ class OnnxPolicy:
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = as_batch(obs, self.policy.obs_dim)
         _, k = self._run(x)
-        return self.act_subpolicy(k, x)[0], k.astype(np.int64)
+        return self.policy.guard(x, self.act_subpolicy(k, x)[0], k.astype(np.int64))
 
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x = as_batch(obs, self.policy.obs_dim)

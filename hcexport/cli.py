@@ -60,10 +60,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_compile(args: argparse.Namespace) -> int:
-    from hcexport.commands.compile import compile_file
+    from hcexport.commands.compile import compile_file, contract_lines
 
     result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force,
-                          safe_action=args.safe_action)
+                          safe_action=args.safe_action, ranges_from_episodes=args.ranges_from_episodes,
+                          range_guard=args.range_guard, tanh=args.tanh)
     stats = result.manifest["stats"]
     p = result.policy
     print(f"compiled {args.model} -> {result.out_dir}/ ({', '.join(result.files)})")
@@ -71,6 +72,10 @@ def _cmd_compile(args: argparse.Namespace) -> int:
           f"gate {list(p.gate_hidden)}")
     print(f"  MACs per step {stats['macs_per_step']}, weight bytes {stats['weight_bytes']}, "
           f"scratch bytes {stats['scratch_bytes']}")
+    for line in contract_lines(p):
+        print("  " + line)
+    for notice in result.notices:
+        print(f"note: {notice}")
     return 0
 
 
@@ -121,6 +126,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--safe-action", type=_floats, metavar="V,V,...",
                    help="the action written on every error, one value per action inside its range "
                         "(default: the middle of the range)")
+    c.add_argument("--ranges-from-episodes", type=int, metavar="N",
+                   help="measure the training ranges from N episodes of the controller in its task (half of them "
+                        "with action noise), replacing any the checkpoint recorded")
+    c.add_argument("--range-guard", choices=["off", "safe"],
+                   help="safe: NAME_act answers an observation outside the training ranges with the safe action "
+                        "and NAME_ERR_OUT_OF_RANGE (needs ranges; default: off, or kept from an artifact)")
+    c.add_argument("--tanh", choices=["builtin", "libm"], default="builtin",
+                   help="builtin: hc_runtime.h's float32 tanh (no libm, no errno, the same bits on every core); "
+                        "libm: the C library's tanhf")
     c.set_defaults(func=_cmd_compile)
 
     v = sub.add_parser("verify", formatter_class=_HELP,

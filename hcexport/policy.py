@@ -22,8 +22,12 @@ from typing import Any
 import numpy as np
 
 from hcexport.errors import BadInput
+from hcexport.sensors import FeatureRanges, SensorContract
 
 ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
+ERR_OUT_OF_RANGE = -6
+"""What NAME_act returns (NAME_ERR_OUT_OF_RANGE), with the safe action, for a finite observation
+outside the training ranges when the range guard is on; every backend returns it as k."""
 VERSION_RE = re.compile(r"[0-9]+(\.[0-9]+){0,3}([a-z0-9.+-]{0,32})")
 """An hcexport version as checkpoints and manifests record it (``0.1.0``, ``1.2.0rc1``)."""
 
@@ -238,6 +242,14 @@ class PiecewiseLinearPolicy:
     chosen_safe_action: np.ndarray | None = field(default=None, compare=False)
     """float32 [act_dim] written on every error, as chosen at compile time (``--safe-action``);
     None for the default, the middle of the range. Read it through ``safe_action``."""
+    sensors: SensorContract | None = field(default=None, compare=False)
+    """Units, meanings and sources of every feature and action, and the control period
+    (hcexport.sensors); None when the task is not one hcexport can derive it for."""
+    ranges: FeatureRanges | None = field(default=None, compare=False)
+    """The range of the observations it was trained on (or ran in); None when not recorded."""
+    range_guard: bool = field(default=False, compare=False)
+    """Whether the deployed controller refuses an observation outside ``ranges`` (the safe
+    action, error NAME_ERR_OUT_OF_RANGE) rather than extrapolating."""
 
     def __post_init__(self) -> None:
         for name in ("coefficients", "bias"):
@@ -264,6 +276,44 @@ class PiecewiseLinearPolicy:
         arrays += [layer.weight for layer in self.gate] + [layer.bias for layer in self.gate]
         if not all(np.isfinite(x).all() for x in arrays):
             raise BadInput("policy holds a non-finite weight (NaN or Inf)")
+        if self.sensors is not None and (len(self.sensors.features), len(self.sensors.actions)) != (n, a):
+            raise BadInput(f"the sensor contract describes {len(self.sensors.features)} features and "
+                           f"{len(self.sensors.actions)} actions; the policy has {n} and {a}")
+        if self.ranges is not None and self.ranges.size != n:
+            raise BadInput(f"the training ranges cover {self.ranges.size} features; the policy has {n}")
+        if not isinstance(self.range_guard, bool):
+            raise BadInput(f"range_guard is {self.range_guard!r}, expected True or False")
+        if self.range_guard:
+            self.need_ranges("the range guard (--range-guard safe)")
+
+    def need_ranges(self, what: str) -> FeatureRanges:
+        """The training ranges, or a one-line refusal naming ``what`` needs them."""
+        if self.ranges is None:
+            raise BadInput(f"{what} needs the training ranges, and this policy has none; compile with "
+                           "--ranges-from-episodes N to measure them")
+        return self.ranges
+
+    def out_of_range(self, obs: np.ndarray) -> np.ndarray:
+        """bool [N]: whether any feature of each float32 observation lies outside [min, max] of
+        the training ranges, a NaN included (``not min <= x <= max``, as the C tests it)."""
+        r = self.need_ranges("the out-of-range test")
+        x = as_batch(obs, self.obs_dim)
+        with np.errstate(invalid="ignore"):
+            inside = (x >= r.min) & (x <= r.max)
+        return np.asarray(~inside.all(axis=1))
+
+    def guard(self, obs: np.ndarray, actions: np.ndarray, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions, k) as the deployed controller returns them: with the range guard on, every
+        finite observation outside the training ranges gets the safe action and ERR_OUT_OF_RANGE
+        (a non-finite one keeps its own error). Unchanged with the guard off."""
+        if not self.range_guard:
+            return actions, k
+        x = as_batch(obs, self.obs_dim)
+        refused = self.out_of_range(x) & np.isfinite(x).all(axis=1) & (np.asarray(k) >= 0)
+        actions, k = np.array(actions, copy=True), np.array(k, copy=True)
+        actions[refused] = self.safe_action
+        k[refused] = ERR_OUT_OF_RANGE
+        return actions, k
 
     @property
     def safe_action(self) -> np.ndarray:
@@ -332,7 +382,8 @@ class PiecewiseLinearPolicy:
     @property
     def weight_bytes(self) -> int:
         """float32 bytes of every constant the deployed controller holds."""
-        return 4 * (self.gate_parameter_count + self.coefficients.size + self.bias.size + 2 * self.act_dim)
+        ranges = 0 if self.ranges is None else 2 * self.obs_dim  # the features' min and max
+        return 4 * (self.gate_parameter_count + self.coefficients.size + self.bias.size + 2 * self.act_dim + ranges)
 
     @property
     def scratch_bytes(self) -> int:

@@ -55,9 +55,10 @@ class Trusted:
     """The artifact folder it was read from; None when generated in this process."""
 
 
-def from_policy(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME) -> Trusted:
+def from_policy(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
+                tanh: str = "builtin") -> Trusted:
     """The artifact of ``policy`` generated in memory (what verify runs without --artifact)."""
-    return Trusted(policy, render_files(policy, target, name), name if target == "c" else None, None)
+    return Trusted(policy, render_files(policy, target, name, tanh=tanh), name if target == "c" else None, None)
 
 
 def _c_name(art: artifact.Artifact) -> str | None:
@@ -98,9 +99,12 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
                        "checks an artifact by regenerating it and so reads only its own; recompile it with "
                        f"`hcexport compile {art.path} -o NEW` or check it with hcexport {version}")
     name = _c_name(art)
+    tanh = art.manifest["c"].get("tanh") if name else "builtin"
+    if tanh not in cgen.TANH:
+        raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.tanh' is {str(tanh)[:20]!r}; expected one of {list(cgen.TANH)}")
     try:
         expected = render_files(art.policy, "c" if name else "onnx", name or DEFAULT_NAME,
-                                opset=art.manifest["onnx_opset"])
+                                opset=art.manifest["onnx_opset"], tanh=tanh)
     except BadInput as e:
         raise BadArtifact(f"{art.path}: its arrays cannot be compiled again ({e})") from None
     got = art.files

@@ -47,7 +47,8 @@ def test_the_sizes_the_readme_quotes_are_counted_by_hand():
     assert (p.obs_dim, p.gate_hidden, p.num_subpolicies, p.act_dim) == (5, (64, 64), 8, 1)
     macs = 5 * 64 + 64 * 64 + 64 * 8 + 1 * 5  # three gate layers, then one sub-policy's 1 x 5 product
     gate_params = (5 * 64 + 64) + (64 * 64 + 64) + (64 * 8 + 8)
-    weight_bytes = 4 * (gate_params + 8 * 1 * 5 + 1 + 2 * 1)  # + coefficients, bias, low and high
-    assert (macs, weight_bytes, 2 * 4 * 64) == (4933, 20428, 512)
+    # + coefficients, bias, low and high, and the training ranges' min and max of each feature
+    weight_bytes = 4 * (gate_params + 8 * 1 * 5 + 1 + 2 * 1 + 2 * 5)
+    assert (macs, weight_bytes, 2 * 4 * 64) == (4933, 20468, 512)
     assert (p.macs_per_step, p.weight_bytes, p.scratch_bytes) == (macs, weight_bytes, 512)
     assert 4 * gate_params == 20256  # "[64, 64], 20,256 B of float32" in the README's table

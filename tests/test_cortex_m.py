@@ -98,7 +98,8 @@ def flip_coefficient_sign(header, k: int, feature: int) -> None:
     """Negate hc_policy_coefficients[k][0][feature] in a generated header (in the hexadecimal
     tables, the ones C reads; C++11/14 read a decimal copy)."""
     text = header.read_text(encoding="ascii")
-    c_tables = text.index("\n#else\n", text.index("#if defined(__cplusplus) && __cplusplus < 201703L"))
+    implementation = text.index("#ifdef HC_POLICY_IMPLEMENTATION")
+    c_tables = text.index("\n#else\n", text.index("#if defined(__cplusplus) && __cplusplus < 201703L", implementation))
     start = text.index("const float hc_policy_coefficients[", c_tables)
     end = text.index("};", start)
     literals = list(re.finditer(r"-?0x1\.[0-9a-f]*p[-+]\d+f|-?0\.0f", text[start:end]))
@@ -138,3 +139,46 @@ def test_shipped_selftest_header_passes_on_target(vectors, tmp_path, cpu):
     rc, out = emulate(cpu, elf)
     m = ONDEVICE.search(out)
     assert m and (int(m.group(1)), int(m.group(2)), rc) == (0, -1, 0), out
+
+
+def ram_bytes(elf) -> int:
+    """.data + .bss of a linked firmware (arm-none-eabi-size -A)."""
+    out = subprocess.run([tool("arm-none-eabi-size"), "-A", str(elf)], capture_output=True, text=True, check=True).stdout
+    return sum(int(m.group(1)) for m in re.finditer(r"^\.(?:data|bss)\s+(\d+)", out, re.M))
+
+
+def test_linked_m4f_firmware_takes_no_ram_with_the_builtin_tanh(vectors, tmp_path):
+    """ondevice_main.c has no variables of its own, so the linked firmware's .data + .bss is the
+    controller's and the C library's: 0 with hc_tanhf; with --tanh libm, newlib's tanhf pulls in
+    errno's impure_data (1,072 B here), which shows the measurement can see it."""
+    art, vec, _ = vectors
+    libm = tmp_path / "libm"
+    compile_file(MODEL, libm, tanh="libm")
+    sizes = {}
+    for name, folder in (("builtin", art), ("libm", libm)):
+        elf = tmp_path / f"{name}.elf"
+        build("cortex-m4f", folder, vec, elf, extra=["-Os"], main="ondevice_main.c")
+        rc, out = emulate("cortex-m4f", elf)
+        assert rc == 0 and "ondevice: 0 failed" in out, out
+        sizes[name] = ram_bytes(elf)
+        symbols = subprocess.run([tool("arm-none-eabi-nm"), str(elf)], capture_output=True, text=True).stdout
+        assert ("__errno" in symbols) == (name == "libm")
+    assert sizes["builtin"] == 0 and sizes["libm"] > 0, sizes
+
+
+STACK = re.compile(r"stack: act (\d+), explain (\d+), selftest (\d+), out_of_range (-?\d+)")
+
+
+@pytest.mark.parametrize("cpu", ["cortex-m4f", "cortex-m0"])
+def test_stack_painting_measures_each_call(vectors, tmp_path, cpu):
+    """stack_main.c paints the stack and reports each call's peak (benchmarks/bench_cortex_m.py
+    prints them for both tanh choices and -Os/-O2); here only that the figures are real: act
+    holds the two 256-byte scratch buffers, explain and the self-test go deeper."""
+    art, vec, _ = vectors
+    elf = tmp_path / "stack.elf"
+    build(cpu, art, vec, elf, main="stack_main.c")
+    rc, out = emulate(cpu, elf)
+    m = STACK.search(out)
+    assert rc == 0 and m, out
+    act, explain, selftest, oor = map(int, m.groups())
+    assert 512 < act <= explain < selftest and 0 < oor < 128

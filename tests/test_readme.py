@@ -27,6 +27,7 @@ def test_the_readme_c_program_builds_and_runs(tmp_path):
     r = subprocess.run(["sh", "-c", build[0]], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, (build[0], r.stdout, r.stderr)
     assert re.fullmatch(r"sub-policy [0-7], action\[0\] = -?\d+\.\d+\n", r.stdout), r.stdout
-    # the build line uses nothing but a C compiler, the artifact folder and libm
+    # the build line uses nothing but a C compiler and the artifact folder: the built-in tanh
+    # needs no libm
     words = shlex.split(build[0].split("&&")[0])
-    assert words[0] == "cc" and "-lm" in words and "out/cartpole" in words
+    assert words[0] == "cc" and "-lm" not in words and "out/cartpole" in words

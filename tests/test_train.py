@@ -18,6 +18,12 @@ def test_short_training_run_writes_a_loadable_checkpoint(tmp_path):
     assert ckpt.training["seed"] == 1 and ckpt.training["steps"] == 400
     assert len(ckpt.evaluation["returns"]) == 10  # the final evaluation: task seeds 0-9
     assert ckpt.task.feature_names[0] == "cart_position"
+    # the ranges of the 400 transitions' observations (each one and the one after it)
+    r = ckpt.ranges
+    assert r is not None and r.source == "replay" and r.count == 800 and r.size == 5
+    assert (r.min <= r.p0_1).all() and (r.p0_1 <= r.p99_9).all() and (r.p99_9 <= r.max).all()
+    assert -1.0 <= r.min[1] < r.max[1] <= 1.0 and r.min[3] < 0.0 < r.max[3]  # pole cos; cart velocity
+    assert checkpoint.RANGES_KEY not in checkpoint.to_policy(ckpt).provenance["training"]
     rows = [json.loads(line) for line in (tmp_path / "m.train.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [200, 400]
     assert all(sum(r["subpolicy_usage"]) == 1000 * len(r["returns"]) for r in rows)

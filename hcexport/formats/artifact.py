@@ -38,6 +38,7 @@ from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
 from hcexport.policy import ACTION_FORMULA, VERSION_RE, PiecewiseLinearPolicy, TaskContract, safe_action_problem
+from hcexport.sensors import FeatureRanges, SensorContract
 
 FORMAT = "hcexport-artifact/1"
 MANIFEST = "manifest.json"
@@ -47,7 +48,10 @@ REQUIRED_KEYS = ("format", "hcexport_version", "source_sha256", "env", "obs_dim"
                  "num_subpolicies", "observation_keys", "feature_names", "action_names",
                  "action_low", "action_high", "gate", "onnx_opset", "stats", "action_formula",
                  "files")
-OPTIONAL_KEYS = ("c", "provenance", "safe_action")
+OPTIONAL_KEYS = ("c", "provenance", "safe_action", "sensor_contract", "observation_ranges", "range_guard")
+RANGE_GUARDS = ("off", "safe")
+"""--range-guard: "safe" makes NAME_act answer an observation outside the training ranges with
+the safe action and NAME_ERR_OUT_OF_RANGE."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +129,9 @@ def manifest_dict(policy: PiecewiseLinearPolicy, files: dict[str, str], opset: i
         "action_low": [float(v) for v in policy.action_low],
         "action_high": [float(v) for v in policy.action_high],
         "safe_action": [float(v) for v in policy.safe_action],
+        "sensor_contract": None if policy.sensors is None else policy.sensors.to_dict(),
+        "observation_ranges": None if policy.ranges is None else policy.ranges.to_dict(),
+        "range_guard": RANGE_GUARDS[policy.range_guard],
         "gate": _gate_entry(policy.gate_hidden),
         "onnx_opset": opset,
         "stats": _stats(policy),
@@ -306,6 +313,20 @@ def _safe_action(m: dict, task: TaskContract, path: Path) -> np.ndarray | None:
     return np.asarray(v, np.float32)
 
 
+def _contract(m: dict, n: int, a: int, path: Path) -> tuple[SensorContract | None, FeatureRanges | None, bool]:
+    """The manifest's sensor contract, ranges and range guard (each absent or null: none, off)."""
+    try:
+        sensors = m.get("sensor_contract")
+        sensors = None if sensors is None else SensorContract.read(sensors, "sensor_contract", n, a)
+        ranges = m.get("observation_ranges")
+        ranges = None if ranges is None else FeatureRanges.read(ranges, "observation_ranges", n, exact_float32=True)
+    except BadInput as e:
+        raise BadArtifact(f"{path}: {e}") from None
+    guard = m.get("range_guard", "off")
+    _expect(guard in RANGE_GUARDS, path, f"'range_guard' is {str(guard)[:20]!r}; expected one of {list(RANGE_GUARDS)}")
+    return sensors, ranges, guard == "safe"
+
+
 def load(dir: Path) -> Artifact:
     """Read and check an artifact folder; its policy is bit-for-bit the one that was written."""
     d = Path(dir)
@@ -342,6 +363,7 @@ def load(dir: Path) -> Artifact:
         task = TaskContract.read(m, "", n, a, exact_float32=True)
     except BadInput as e:
         raise BadArtifact(f"{mp}: {e}") from None
+    sensors, ranges, guard = _contract(m, n, a, mp)
     try:
         policy = PiecewiseLinearPolicy(
             task=task,
@@ -351,6 +373,9 @@ def load(dir: Path) -> Artifact:
             source_sha256=m["source_sha256"],
             provenance=m.get("provenance") or {},
             chosen_safe_action=_safe_action(m, task, mp),
+            sensors=sensors,
+            ranges=ranges,
+            range_guard=guard,
         )
     except BadArtifact:
         raise

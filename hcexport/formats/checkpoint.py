@@ -40,6 +40,7 @@ from hcexport.errors import BadCheckpoint, BadInput, short_repr
 from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.model import Architecture, HCActor
 from hcexport.policy import VERSION_RE, DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
+from hcexport.sensors import FeatureRanges
 
 FORMAT = "hcexport-checkpoint/1"
 FORMAT_PREFIX = "hcexport-checkpoint/"
@@ -49,6 +50,10 @@ MAX_DIM = 100_000
 MAX_WIDTH = 16_384
 TOP_KEYS = ("format", "hcexport_version", "architecture", "actor", "task", "training", "evaluation")
 TASK_KEYS = ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high")
+RANGES_KEY = "observation_ranges"
+"""training.observation_ranges: the FeatureRanges of the observations trained on (hcexport.sensors).
+It sits inside ``training``, which holds any plain data, so a reader that predates it still
+loads the checkpoint; this reader checks it whenever it is there."""
 
 # The only globals a tensor-and-dict checkpoint needs in its pickle.
 _ALLOWED_GLOBALS = {
@@ -78,6 +83,8 @@ class Checkpoint:
     training: dict[str, Any]
     evaluation: dict[str, Any]
     hcexport_version: str
+    ranges: FeatureRanges | None = None
+    """training.observation_ranges, checked; None when the checkpoint has none."""
 
 
 def expected_actor_shapes(arch: Architecture) -> dict[str, tuple[int, ...]]:
@@ -456,6 +463,12 @@ def load(path: str | Path) -> Checkpoint:
     version = data["hcexport_version"]
     if not isinstance(version, str) or not VERSION_RE.fullmatch(version):
         raise _fail(path, f"hcexport_version is {short_repr(version)}, expected a version string like {__version__!r}")
+    ranges = None
+    if RANGES_KEY in data["training"]:
+        try:
+            ranges = FeatureRanges.read(data["training"][RANGES_KEY], f"training.{RANGES_KEY}", arch.obs_dim)
+        except BadInput as e:
+            raise _fail(path, str(e)) from None
     return Checkpoint(
         path=path,
         sha256=hashlib.sha256(raw).hexdigest(),
@@ -465,7 +478,25 @@ def load(path: str | Path) -> Checkpoint:
         training=data["training"],
         evaluation=data["evaluation"],
         hcexport_version=version,
+        ranges=ranges,
     )
+
+
+def with_ranges(path: str | Path, ranges: FeatureRanges, out: str | Path) -> None:
+    """Write ``out``: the checkpoint at ``path`` (loaded and checked first) with
+    training.observation_ranges set to ``ranges``; every other key as it was. For checkpoints
+    written before the trainer recorded ranges (scripts/record_ranges.py)."""
+    ckpt = load(path)
+    if ranges.size != ckpt.arch.obs_dim:
+        raise BadInput(f"the ranges cover {ranges.size} features; {Path(path).name} reads {ckpt.arch.obs_dim}")
+    raw = _read_bytes(Path(path))
+    payload = _torch_load(Path(path), raw)  # the bytes load() scanned and checked, read again unchanged
+    if hashlib.sha256(raw).hexdigest() != ckpt.sha256:
+        raise _fail(Path(path), "changed while it was being read")
+    payload["training"] = {**payload["training"], RANGES_KEY: ranges.to_dict()}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(Path(out), buf.getvalue())
 
 
 def build_actor(ckpt: Checkpoint) -> HCActor:
@@ -490,6 +521,7 @@ def to_policy(ckpt: Checkpoint) -> PiecewiseLinearPolicy:
         coefficients=coefficients.numpy(),
         bias=bias.numpy(),
         source_sha256=ckpt.sha256,
-        provenance={"training": ckpt.training, "evaluation": ckpt.evaluation,
-                    "checkpoint_hcexport_version": ckpt.hcexport_version},
+        provenance={"training": {k: v for k, v in ckpt.training.items() if k != RANGES_KEY},
+                    "evaluation": ckpt.evaluation, "checkpoint_hcexport_version": ckpt.hcexport_version},
+        ranges=ckpt.ranges,
     )

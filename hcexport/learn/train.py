@@ -37,6 +37,7 @@ from hcexport.model import (
     orthogonal_init,
 )
 from hcexport.policy import scale_action
+from hcexport.sensors import FeatureRanges
 from hcexport.sim import envs
 
 
@@ -229,6 +230,9 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
 
     def save(returns: list[float], seeds: list[int], step: int) -> None:
         training = {"config": asdict(cfg), "seed": cfg.seed, "steps": step, "command": command}
+        if replay.size:  # every observation trained on: each transition's, and the one after it
+            seen = np.concatenate([replay.obs[:replay.size], replay.next_obs[:replay.size]])
+            training[checkpoint.RANGES_KEY] = FeatureRanges.measure(seen, "replay").to_dict()
         evaluation = {"returns": [float(r) for r in returns], "seeds": seeds}
         checkpoint.save(out, agent.actor.state_dict(), arch, task, training, evaluation)
 

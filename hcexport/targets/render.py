@@ -22,24 +22,26 @@ TARGETS = ("onnx", "c")
 DEFAULT_NAME = "hc_policy"
 
 
-def check_options(target: str, name: str) -> None:
+def check_options(target: str, name: str, tanh: str = "builtin") -> None:
     if target not in TARGETS:
         raise BadInput(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
     if target == "c":
         CNames(name)
+        cgen.check_tanh(tanh)
 
 
 def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
-                 opset: int = ONNX_OPSET) -> dict[str, bytes]:
-    """Every file of the artifact, {file name: bytes}, manifest.json included."""
-    check_options(target, name)
+                 opset: int = ONNX_OPSET, tanh: str = "builtin") -> dict[str, bytes]:
+    """Every file of the artifact, {file name: bytes}, manifest.json included. ``tanh``: the C's
+    tanh (targets.c.generate.TANH), recorded in the manifest's "c" object."""
+    check_options(target, name, tanh)
     files = artifact.array_files(policy, opset)
     c_info = None
     if target == "c":
         names = CNames(name)
-        for file_name, text in cgen.render(policy, name).items():
+        for file_name, text in cgen.render(policy, name, tanh).items():
             files[file_name] = text.encode("ascii")
         files[names.selftest_header] = ondevice.render(policy, name).encode("ascii")
-        c_info = names.manifest_entry()
+        c_info = {**names.manifest_entry(), "tanh": tanh}
     files[artifact.MANIFEST] = artifact.manifest_bytes(policy, files, opset, c_info)
     return files

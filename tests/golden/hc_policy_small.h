@@ -33,7 +33,8 @@
  *   k      = first maximal logit: a later equal logit never wins (strict >), the rule of
  *            torch.argmax, numpy.argmax and ONNX ArgMax with select_last_index=0
  *   pre[a] = sum_i coefficients[k][a][i] * obs[i]  (in feature order)  + bias[a]
- *   action = low + (tanhf(pre) + 1) / 2 * (high - low)
+ *   action = low + (tanh(pre) + 1) / 2 * (high - low)
+ *            with hc_tanhf (hc_runtime.h: float32, no libm, no errno, the same bits everywhere)
  *
  * Errors: a NaN or +-Inf in ANY observation element returns HC_POLICY_ERR_NONFINITE_INPUT;
  * non-finite logits (overflow of huge but finite inputs) return HC_POLICY_ERR_NONFINITE_LOGITS;
@@ -46,14 +47,20 @@
  * The caller owns obs (read only, HC_POLICY_OBS_DIM floats) and the output array (written in full);
  * neither is kept after the call, and the two must not overlap.
  *
- * Observation contract (obs[i] must be this feature):
- *   [0] observations[0]
- *   [1] observations[1]
- *   [2] observations[2]
+ * Control period: unknown, and so are the units and sources below: hcexport derives
+ * them from the MuJoCo model of the dm_control tasks it offers, observed as they observe them.
  *
- * Actions, range [low, high] and safe action:
- *   [0] action[0]: [-1, 1], safe 0
- *   [1] action[1]: [-1, 1], safe 0
+ * Observation contract (obs[i] must be this feature, in this unit; "unknown" where the unit
+ * could not be derived from the physics, never a guess):
+ *   [0] observations[0]  [unknown]
+ *   [1] observations[1]  [unknown]
+ *   [2] observations[2]  [unknown]
+ *
+ * Training ranges: not recorded for this policy (compile with --ranges-from-episodes N).
+ *
+ * Actions, range [low, high] and safe action, and what each drives:
+ *   [0] action[0]: [-1, 1], safe 0  [unknown]
+ *   [1] action[1]: [-1, 1], safe 0  [unknown]
  *
  * Coefficients, one row per (sub-policy k, action [a]), with the shared bias; column [i] is
  * feature [i] of the observation contract above (printed with 6 significant digits; the exact
@@ -88,6 +95,10 @@
 #define HC_POLICY_ERR_NULL (-3)
 #define HC_POLICY_ERR_BAD_SUBPOLICY (-4)
 #define HC_POLICY_ERR_NONFINITE_ACTION (-5)
+#define HC_POLICY_ERR_OUT_OF_RANGE (-6)   /* only with the range guard on (HC_POLICY_RANGE_GUARD 1) */
+#define HC_POLICY_RANGE_GUARD 0
+#define HC_POLICY_HAS_RANGES 0
+#define HC_POLICY_HAS_SENSOR_CONTRACT 0
 
 /* CRC-32 of every constant table (hcexport computed it from the arrays): compare it with
  * hc_policy_tables_crc32() at start-up, to detect a corrupted flash (a ROM test). */

@@ -156,6 +156,10 @@ def _checkpoint_builders() -> dict[str, tuple[Callable[[Env], Path], str]]:
         "names_wrong_count": "has 2 entries, expected 5", "tensor_in_evaluation": "holds a Tensor",
         "non_text_key": "key 3 that is not text", "bool_dimension": "expected an integer",
         "negative_temperature": "expected > 0", "deep_training": "nested more than 64 deep",
+        "ranges_min_above_max": r"range of feature \[0\] has min 2\.0 > max 1\.0",
+        "ranges_nan": r"observation_ranges\.max\[0\] is nan, expected a finite number",
+        "ranges_unknown_source": "range source is 'guessed'", "ranges_wrong_count": "must be a list of 5 numbers",
+        "ranges_above_float32": r"range max\[0\] is 1e\+39, not a finite float32",
     }
     for name in schema_says:
         out[f"schema_{name}"] = (
@@ -507,6 +511,15 @@ def flag_cases() -> list[Case]:
          "not a finite float32"),
         ("compile-safe-action-text", lambda e: [*compile_argv(e, e.ckpt()), "--safe-action", "zero"],
          "comma-separated numbers"),
+        ("compile-range-guard-without-ranges", lambda e: [*compile_argv(e, e.ckpt()), "--range-guard", "safe"],
+         r"--range-guard safe needs the training ranges, and this policy has none"),
+        ("compile-range-guard-unknown", lambda e: [*compile_argv(e, e.ckpt()), "--range-guard", "clip"],
+         "invalid choice"),
+        ("compile-ranges-from-episodes-0", lambda e: [*compile_argv(e, e.ckpt()), "--ranges-from-episodes", "0"],
+         "--ranges-from-episodes is 0"),
+        ("compile-ranges-from-episodes-text", lambda e: [*compile_argv(e, e.ckpt()), "--ranges-from-episodes", "x"],
+         "invalid int value"),
+        ("compile-tanh-unknown", lambda e: [*compile_argv(e, e.ckpt()), "--tanh", "fast"], "invalid choice"),
         ("train-seed-negative", tr("--seed", "-1"), "--seed is -1"),
         ("train-steps-0", tr("--steps", "0"), "--steps is 0"),
         ("train-subpolicies-0", tr("--subpolicies", "0"), "--subpolicies is 0"),

@@ -342,6 +342,28 @@ def schema_cases(good: Path) -> dict:
     def negative_temperature(d):
         d["architecture"]["temperature"] = -1.0
 
+    def ranges(d, **changes):
+        n = len(d["task"]["feature_names"])
+        r = {"source": "replay", "count": 10, "seed": None, "min": [-1.0] * n, "max": [1.0] * n,
+             "p0_1": [-0.5] * n, "p99_9": [0.5] * n}
+        r.update(changes)
+        d["training"]["observation_ranges"] = r
+
+    def ranges_min_above_max(d):
+        ranges(d, min=[2.0] * 5, p0_1=[2.0] * 5, p99_9=[2.0] * 5)
+
+    def ranges_nan(d):
+        ranges(d, max=[float("nan")] * 5)
+
+    def ranges_unknown_source(d):
+        ranges(d, source="guessed")
+
+    def ranges_wrong_count(d):
+        ranges(d, min=[-1.0] * 4)
+
+    def ranges_above_float32(d):
+        ranges(d, max=[1e39] * 5)
+
     def deep_training(out):
         """training.config nested 5,000 lists deep, pickled by hand (no recursion)."""
         d = load_raw(good)
@@ -359,7 +381,8 @@ def schema_cases(good: Path) -> dict:
     fns = [unknown_format, not_hcexport, missing_key, extra_key, zero_subpolicies, huge_subpolicies, nan_weight,
            inf_bias, float64_tensor, int_tensor, wrong_shape, bounds_1e39, bounds_width_overflows, bounds_reversed,
            bounds_nan, lone_surrogate_name, version_is_a_dict, env_not_text, names_wrong_count, tensor_in_evaluation,
-           non_text_key, bool_dimension, negative_temperature]
+           non_text_key, bool_dimension, negative_temperature, ranges_min_above_max, ranges_nan, ranges_unknown_source,
+           ranges_wrong_count, ranges_above_float32]
     out = {f.__name__: edit(f) for f in fns}
     out["deep_training"] = deep_training
     return out

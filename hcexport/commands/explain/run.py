@@ -32,6 +32,7 @@ from matplotlib.colors import to_hex
 
 from hcexport import __version__, resources, trusted
 from hcexport.backends import Policy
+from hcexport.commands.compile import sensor_contract
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats.fsutil import atomic_dir
@@ -254,8 +255,33 @@ def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: P
         title=f"HC policy card: {_short(visible(p.env), 60)}", provenance=_provenance(src, env, backend, use, seed, max_steps),
         features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],
         rows=rows, subs=[dict(s, color=colors[s["index"]]) for s in use["subpolicies"]], use=use, images=images,
-        threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide)
+        threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide, contract=contract_rows(p))
     return html.encode("utf-8")
+
+
+def contract_rows(p: PiecewiseLinearPolicy) -> dict[str, Any]:
+    """The card's sensor contract (a checkpoint's derived from its task, as compile does): one
+    row per feature and per action, and the timing."""
+    s, r = p.sensors or sensor_contract(p), p.ranges
+    features = []
+    for i, name in enumerate(p.feature_names):
+        f = s.features[i] if s is not None else None
+        features.append({
+            "index": i, "name": visible(name), "unit": f.unit if f else "unknown", "source": f.source if f else "unknown",
+            "meaning": f.meaning if f else "unknown",
+            "range": (f"[{float(r.min[i]):.4g}, {float(r.max[i]):.4g}]" if r is not None else "not recorded"),
+            "percentiles": (f"[{float(r.p0_1[i]):.4g}, {float(r.p99_9[i]):.4g}]" if r is not None else ""),
+        })
+    actions = [{"index": i, "name": visible(name), "low": f"{float(p.action_low[i]):g}", "high": f"{float(p.action_high[i]):g}",
+                "unit": s.actions[i].unit if s else "unknown", "drives": s.actions[i].drives if s else "unknown"}
+               for i, name in enumerate(p.action_names)]
+    timing = (f"{s.control_period_s:g} s per control step ({s.physics_steps_per_control} physics step(s) of "
+              f"{s.physics_timestep_s:g} s); derived from {s.derived_from}" if s is not None else
+              "unknown: hcexport derives the contract only for the dm_control tasks it offers")
+    ranges = (f"{r.count} observations, source {r.source}" + (f", task seeds from {r.seed}" if r.seed is not None else "")
+              if r is not None else "not recorded (compile with --ranges-from-episodes N)")
+    return {"features": features, "actions": actions, "timing": timing, "ranges": ranges,
+            "guard": "safe" if p.range_guard else "off"}
 
 
 # ----------------------------------------------------------------------------- entry point

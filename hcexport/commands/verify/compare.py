@@ -36,12 +36,16 @@ class BackendStats:
 
     action_mismatches: int = 0
     """Steps where k agrees but an action element differs by more than allowed."""
+    guard_refusals: int = 0
+    """Steps outside the training ranges, which a range-guarded controller must refuse."""
+    guard_mismatches: int = 0
+    """Of those, steps where the backend did not return ERR_OUT_OF_RANGE with the safe action."""
 
     def passed(self, action_tol: float | None = None) -> bool:
         """No unexplained flip, no action outside its tolerance, no non-finite action, and the
         tie rule held. (``action_tol`` is accepted for older callers; fold applied it.)"""
         return (self.flips_unexplained == 0 and self.action_mismatches == 0
-                and self.nonfinite_actions == 0 and self.argmax_mismatches == 0)
+                and self.nonfinite_actions == 0 and self.argmax_mismatches == 0 and self.guard_mismatches == 0)
 
     def to_json(self, open_loop_only: bool = False) -> dict[str, Any]:
         """The JSON report; ``open_loop_only`` leaves out the closed-loop fields (probe sets)."""
@@ -56,6 +60,8 @@ class BackendStats:
             "flips_unexplained": self.flips_unexplained,
             "nonfinite_actions": self.nonfinite_actions,
             "action_mismatches": self.action_mismatches,
+            "guard_refusals": self.guard_refusals,
+            "guard_mismatches": self.guard_mismatches,
             "argmax_mismatches": self.argmax_mismatches,
             "max_abs_logit_diff": self.max_abs_logit_diff,
             "max_flip_bound": self.max_flip_bound,
@@ -134,4 +140,28 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
             "reference_subpolicy": int(ref_k[t]), "backend_subpolicy": int(k[t]),
             "margin": float(gf.margin()[t]), "bound": bound_scale * float(gf.flip_bound()[t]),
             "first_differing_action": _first_diff(ref_actions[t], actions[t]),
+        }
+
+
+def fold_guarded(stats: BackendStats, refused: np.ndarray, obs: np.ndarray, k: np.ndarray, actions: np.ndarray,
+                 safe_action: np.ndarray, code: int, where: dict[str, Any] | None = None) -> None:
+    """Count the rows a range-guarded controller must refuse (``refused``): each must come back
+    as ``code`` with the safe action, bit for bit (the guard is an exact float32 comparison,
+    the same in every backend, so there is no rounding to allow for)."""
+    refused = np.asarray(refused, bool)
+    k = np.asarray(k, np.int64)
+    acts = np.asarray(actions, np.float32)
+    stats.steps += int(refused.sum())
+    stats.guard_refusals += int(refused.sum())
+    safe = np.asarray(safe_action, np.float32)
+    wrong = refused & ((k != code) | ~(acts.view(np.uint32) == safe.view(np.uint32)).all(axis=1))
+    stats.guard_mismatches += int(wrong.sum())
+    if stats.first_failure is None and wrong.any():
+        t = int(np.argmax(wrong))
+        stats.first_failure = {
+            **(where or {}), "step": t,
+            "reason": f"outside the training ranges, but not refused with code {code} and the safe action",
+            "observation": [float(v) for v in obs[t]], "reference_subpolicy": code, "backend_subpolicy": int(k[t]),
+            "margin": float("nan"), "bound": float("nan"),
+            "first_differing_action": _first_diff(safe.astype(np.float64), acts[t].astype(np.float64)),
         }

@@ -43,6 +43,12 @@ def _checks(report: dict[str, Any]) -> list[str]:
     lines = [("artifact: compiled in memory from the checkpoint" if ac["compiled_in_memory"] else
               f"artifact: its {len(ac['files'])} files are what hcexport {__version__} generates from its arrays, "
               "byte for byte, and every tensor equals the checkpoint's bit for bit")]
+    lines.append(f"sensor contract: {ac['sensor_contract']}; training ranges: {ac['training_ranges']}; "
+                 f"range guard {ac['range_guard']}")
+    guarded = {k: v for k, v in b.items() if v["guard_refusals"] or v["probe"]["guard_refusals"]}
+    lines += [f"  {k}: refused {v['guard_refusals'] + v['probe']['guard_refusals']} observations outside the ranges "
+              f"({v['guard_mismatches'] + v['probe']['guard_mismatches']} not refused as NAME_ERR_OUT_OF_RANGE with "
+              "the safe action)" for k, v in guarded.items()]
     st = report["selftest"]
     if st:
         lines.append(f"self-test {st['header']} ({st['compiler']} {' '.join(st['flags'])}, run in a subprocess): "

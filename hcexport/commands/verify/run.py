@@ -28,6 +28,7 @@ rule), and no non-finite action.
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from collections.abc import Callable
@@ -39,14 +40,16 @@ import numpy as np
 
 from hcexport import trusted
 from hcexport.backends import Policy, TorchPolicy
-from hcexport.commands.verify.compare import BackendStats, fold
+from hcexport.commands.compile import sensor_contract
+from hcexport.commands.verify.compare import BackendStats, fold, fold_guarded
 from hcexport.commands.verify.probe import Probes, probes
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
-from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.policy import ERR_OUT_OF_RANGE, PiecewiseLinearPolicy
 from hcexport.reference import action_bound, gate_forward
 from hcexport.resources import examples_dir
 from hcexport.sim import envs
+from hcexport.sim import ranges as measured_ranges
 from hcexport.sim.envs import check_seeds
 from hcexport.sim.rollout import Episode, rollout, single
 
@@ -82,17 +85,67 @@ def _check_model_matches(ckpt: checkpoint.Checkpoint, env: str) -> None:
 
 
 def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: PiecewiseLinearPolicy) -> trusted.Trusted:
-    """The artifact to check, trusted only after it regenerates byte for byte (hcexport.trusted)
-    and its tensors equal the checkpoint's bit for bit; without ``path``, the reference
-    compiled in memory."""
+    """The artifact to check, trusted only after it regenerates byte for byte (hcexport.trusted),
+    and its tensors equal the checkpoint's bit for bit (then ``check_contract``); without
+    ``path``, the reference compiled in memory with the task's contract."""
     if path is None:
-        return trusted.from_policy(reference, "c")
+        return trusted.from_policy(dataclasses.replace(reference, sensors=sensor_contract(reference)), "c")
     art = trusted.open_artifact(Path(path))
     diffs = artifact.differences(reference, art.policy)
     if diffs:
         more = f" ({len(diffs) - 1} more difference{'s' * (len(diffs) > 2)})" if len(diffs) > 1 else ""
         raise VerificationFailed(f"{Path(path)} is not the policy of {ckpt.path.name}: {diffs[0]}{more}")
     return art
+
+
+def check_contract(path: Path, reference: PiecewiseLinearPolicy, deployed: PiecewiseLinearPolicy) -> str:
+    """The artifact's sensor contract must be the one derived from the task now, and its ranges
+    the checkpoint's, or (source "episodes:N") what measuring them again gives, bit for bit.
+    Returns how the ranges were checked; raises VerificationFailed naming the first difference."""
+    derived = sensor_contract(reference)
+    got = deployed.sensors
+    if (got is None) != (derived is None):
+        raise VerificationFailed(f"{path}: holds {'no' if got is None else 'a'} sensor contract; the task gives "
+                                 f"{'none' if derived is None else 'one'}")
+    if got is not None and derived is not None and got != derived:
+        what = next((f"feature [{i}] ({f.source!r}, {f.unit!r}), expected ({d.source!r}, {d.unit!r})"
+                     for i, (f, d) in enumerate(zip(got.features, derived.features)) if f != d),
+                    next((f"action [{i}]" for i, (a, d) in enumerate(zip(got.actions, derived.actions)) if a != d),
+                         "the control period or its derivation"))
+        raise VerificationFailed(f"{path}: its sensor contract differs from the one derived from {reference.env}'s "
+                                 f"MuJoCo model: {what}")
+    r = deployed.ranges
+    if r is None:
+        return "none"
+    if reference.ranges is not None and r.source == reference.ranges.source:
+        if not r.identical(reference.ranges):
+            raise VerificationFailed(f"{path}: its training ranges ({r.source}) differ from the checkpoint's")
+        return f"equal to the checkpoint's ({r.source})"
+    if not r.source.startswith("episodes:") or r.seed is None:
+        raise VerificationFailed(f"{path}: its training ranges come from {r.source!r}, which the checkpoint does "
+                                 "not hold and which cannot be measured again")
+    again = measured_ranges.measure(reference, int(r.source.split(":")[1]), seed=r.seed)
+    if not r.identical(again):
+        raise VerificationFailed(f"{path}: its training ranges ({r.source}, seed {r.seed}) differ from what "
+                                 "measuring them again gives")
+    return f"measured again ({r.source}, seed {r.seed}): identical"
+
+
+def compare_act(stats: BackendStats, deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy,
+                x: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray, backend: Policy, opts: VerifyOptions,
+                where: dict[str, Any]) -> None:
+    """Compare ``backend.act`` with torch's on the observations ``x``. With the deployed
+    controller's range guard on, the observations outside its ranges must be refused
+    (fold_guarded) and the others agree with torch (fold)."""
+    actions, k = backend.act(x)
+    logits = backend.logits(x)
+    refused = deployed.out_of_range(x) if deployed.range_guard else np.zeros(len(x), bool)
+    if refused.any():
+        fold_guarded(stats, refused, x, k, actions, deployed.safe_action, ERR_OUT_OF_RANGE, where)
+    keep = ~refused
+    fold(stats, gate_forward(reference, x[keep]), x[keep], ref_k[keep], ref_actions[keep], k[keep], actions[keep],
+         opts.action_tol, where, own_logits=logits[keep], bound_scale=opts.bound_scale,
+         action_bound=action_bound(reference, x[keep], ref_k[keep]))
 
 
 def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path) -> dict[str, Policy]:
@@ -131,17 +184,14 @@ def check_options(opts: VerifyOptions) -> None:
         raise BadInput(f"--max-steps is {opts.max_steps!r}, expected an integer >= 1")
 
 
-def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, reference: PiecewiseLinearPolicy,
-           torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions) -> None:
+def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: PiecewiseLinearPolicy,
+           reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions) -> None:
     """Compare ``backend`` with torch on every probe set, then with each sub-policy forced."""
     for set_name, x in pr.sets.items():
         if not len(x):
             continue
         ref_actions, ref_k = torch_policy.act(x)
-        actions, k = backend.act(x)
-        fold(stats, gate_forward(reference, x), x, ref_k, ref_actions, k, actions, opts.action_tol,
-             {"probe_set": set_name}, own_logits=backend.logits(x), bound_scale=opts.bound_scale,
-             action_bound=action_bound(reference, x, ref_k))
+        compare_act(stats, deployed, reference, x, ref_k, ref_actions, backend, opts, {"probe_set": set_name})
     x = pr.forced
     gf = gate_forward(reference, x)
     for j in range(reference.num_subpolicies):
@@ -180,6 +230,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
 
     with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp:
         art = open_artifact(opts.artifact, ckpt, reference)
+        ranges_check = check_contract(opts.artifact or Path("the compiled policy"), reference, art.policy)
         lap("artifact_check")
         others = _backends(tuple(opts.backends), art, Path(tmp))
         lap("build")
@@ -193,12 +244,9 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             ref = rollout(opts.env, seed, single(torch_policy), keys, opts.max_steps)
             ref_returns.append(ref.ret)
             episodes["torch"].append(ref)
-            gf = gate_forward(reference, ref.obs)
-            for name, backend in others.items():
-                actions, k = backend.act(ref.obs)  # one batched call per episode
-                fold(stats[name], gf, ref.obs, ref.k, ref.actions, k, actions, opts.action_tol, {"episode": e},
-                     own_logits=backend.logits(ref.obs), bound_scale=opts.bound_scale,
-                     action_bound=action_bound(reference, ref.obs, ref.k))
+            for name, backend in others.items():  # one batched call per episode
+                compare_act(stats[name], art.policy, reference, ref.obs, ref.k, ref.actions, backend, opts,
+                            {"episode": e})
                 own = rollout(opts.env, seed, single(backend), keys, opts.max_steps)
                 episodes.setdefault(name, []).append(own)
                 stats[name].returns.append(own.ret)
@@ -212,7 +260,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         probe_stats = {name: BackendStats() for name in others}
         forced_stats = {name: BackendStats() for name in others}
         for name, backend in others.items():
-            _probe(probe_stats[name], forced_stats[name], pr, reference, torch_policy, backend, opts)
+            _probe(probe_stats[name], forced_stats[name], pr, art.policy, reference, torch_policy, backend, opts)
         lap("probes")
     visited = sorted({int(k) for ep in episodes["torch"] for k in ep.k})
     chosen = sorted(set(visited).union(*pr.chosen.values()))
@@ -234,6 +282,10 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             "regenerated_identical": True,
             "tensors_equal_checkpoint": True,
             "compiled_in_memory": opts.artifact is None,
+            "sensor_contract": ("none (not a task hcexport derives one for)" if art.policy.sensors is None
+                                else f"derived from {art.policy.sensors.derived_from}: identical"),
+            "training_ranges": ranges_check,
+            "range_guard": "safe" if art.policy.range_guard else "off",
         },
         "selftest": selftest,
         "episodes": opts.episodes,

@@ -17,6 +17,7 @@ copied verbatim. Three rules make the generated file trustworthy:
 
 from __future__ import annotations
 
+import textwrap
 import zlib
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import numpy as np
 from hcexport import __version__, resources
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.sensors import MAX_TEXT
 from hcexport.targets.c.names import RUNTIME_HEADERS, CNames, c_identifiers, c_string, comment_text
 
 # -- exact literals ------------------------------------------------------------------------
@@ -139,20 +141,28 @@ def _coefficient_table(policy: PiecewiseLinearPolicy, per_block: int = 6) -> lis
     return lines[:-1]
 
 
+TANH = ("builtin", "libm")
+"""--tanh: hc_runtime.h's own float32 tanh (the default: no errno, no libm, the same bits
+everywhere), or the C library's tanhf."""
+
+
 def tables_crc32(policy: PiecewiseLinearPolicy) -> int:
     """CRC-32 (zlib's) of every constant float table of NAME.h, in the order and layout
     NAME_tables_crc32() reads them: coefficients [k][a][i], bias, low, high, safe action, then
-    each gate layer's transposed weight [in][out] and bias; float32, little-endian."""
+    each gate layer's transposed weight [in][out] and bias, then (when there are ranges) the
+    features' min and max; float32, little-endian."""
     arrays = [policy.coefficients, policy.bias, policy.action_low, policy.action_high, safe_action(policy)]
     for layer in policy.gate:
         arrays += [layer.weight.T, layer.bias]
+    if policy.ranges is not None:
+        arrays += [policy.ranges.min, policy.ranges.max]
     crc = 0
     for a in arrays:
         crc = zlib.crc32(np.ascontiguousarray(a, dtype="<f4").tobytes(), crc)
     return crc
 
 
-def _context(policy: PiecewiseLinearPolicy, names: CNames) -> dict:
+def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
     layers = []
     for index, layer in enumerate(policy.gate):
         last = index == len(policy.gate) - 1
@@ -165,11 +175,26 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames) -> dict:
         })
     max_width = max(layer.out_dim for layer in policy.gate)
     assert policy.scratch_bytes == 2 * 4 * max_width
-    features = [{"index": i, "name": n, "ident": ident}
-                for i, (n, ident) in enumerate(zip(policy.feature_names, c_identifiers(policy.feature_names)))]
+    sensors, ranges = policy.sensors, policy.ranges
+    features = []
+    for i, (n, ident) in enumerate(zip(policy.feature_names, _feature_identifiers(policy.feature_names))):
+        f = {"index": i, "name": n, "ident": ident, "unit": "unknown", "source": ["unknown"], "meaning": ["unknown"],
+             "range": None}
+        if sensors is not None:
+            info = sensors.features[i]
+            f.update(unit=_comment_lines(info.unit)[0], source=_comment_lines(info.source),
+                     meaning=_comment_lines(info.meaning))
+        if ranges is not None:
+            f["range"] = {"min": ranges.min[i], "max": ranges.max[i], "p0_1": ranges.p0_1[i], "p99_9": ranges.p99_9[i]}
+        features.append(f)
     low, high, safe = policy.action_low, policy.action_high, safe_action(policy)
-    actions = [{"index": i, "name": n, "ident": ident, "low": low[i], "high": high[i], "safe": safe[i]}
-               for i, (n, ident) in enumerate(zip(policy.action_names, c_identifiers(policy.action_names)))]
+    actions = []
+    for i, (n, ident) in enumerate(zip(policy.action_names, c_identifiers(policy.action_names))):
+        a = {"index": i, "name": n, "ident": ident, "low": low[i], "high": high[i], "safe": safe[i],
+             "unit": "unknown", "drives": ["unknown"]}
+        if sensors is not None:
+            a.update(unit=_comment_lines(sensors.actions[i].unit)[0], drives=_comment_lines(sensors.actions[i].drives))
+        actions.append(a)
     return {
         "name": names.prefix, "NAME": names.macro, "version": __version__, "sha256": policy.source_sha256,
         "env": policy.env, "observation_keys": policy.observation_keys,
@@ -182,16 +207,44 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames) -> dict:
         "coefficients": policy.coefficients.tolist(), "bias": policy.bias.tolist(),
         "runtime_headers": RUNTIME_HEADERS, "hex": c_float_literal, "dec": c_decimal_literal,
         "tables_crc32": f"0x{tables_crc32(policy):08x}u",
+        "sensors": sensors, "ranges": ranges, "range_guard": policy.range_guard,
+        "derived_from": None if sensors is None else _comment_lines(sensors.derived_from, 200)[0],
+        "range_source": None if ranges is None else _comment_lines(ranges.source)[0],
+        "control_period": None if sensors is None else repr(float(sensors.control_period_s)),
+        "control_period_literal": None if sensors is None else repr(float(sensors.control_period_s)) + "f",
+        "physics_timestep": None if sensors is None else repr(float(sensors.physics_timestep_s)),
+        "tanh_action": f"hc_tanh_action{'' if tanh == 'builtin' else '_libm'}", "tanh": tanh,
     }
 
 
-def render(policy: PiecewiseLinearPolicy, name: str = "hc_policy") -> dict[str, str]:
+def _comment_lines(text: str, width: int = 84) -> list[str]:
+    """Contract text (hcexport.sensors: printable ASCII, at most 400 characters) wrapped into
+    comment lines, each made comment-safe and none cut short."""
+    return [comment_text(line, limit=MAX_TEXT) for line in textwrap.wrap(text, width)] or [""]
+
+
+def _feature_identifiers(names: tuple[str, ...]) -> list[str]:
+    """c_identifiers, with any X that would clash with another feature's X_MIN or X_MAX (the
+    range macros) given its index too."""
+    idents = c_identifiers(names)
+    taken = {f"{x}_{bound}" for x in idents for bound in ("MIN", "MAX")}
+    return [f"{x}_{i}" if x in taken else x for i, x in enumerate(idents)]
+
+
+def check_tanh(tanh: str) -> str:
+    if tanh not in TANH:
+        raise BadInput(f"--tanh is {tanh!r}; expected one of {', '.join(TANH)}")
+    return tanh
+
+
+def render(policy: PiecewiseLinearPolicy, name: str = "hc_policy", tanh: str = "builtin") -> dict[str, str]:
     """Every file of the C target, name -> text: NAME.h and the runtime header(s)."""
     names = CNames(name)
+    check_tanh(tanh)
     if min(policy.obs_dim, policy.act_dim, policy.num_subpolicies) < 1:
         raise BadInput("cannot compile a policy with an empty dimension "
                        f"(obs_dim={policy.obs_dim}, act_dim={policy.act_dim}, d_G={policy.num_subpolicies})")
-    files = {names.header: render_template("policy.h.j2", **_context(policy, names))}
+    files = {names.header: render_template("policy.h.j2", **_context(policy, names, tanh))}
     for header in RUNTIME_HEADERS:
         files[header] = (c_runtime_dir() / header).read_text(encoding="ascii")
     return files
@@ -203,13 +256,13 @@ def render_batch_shim(name: str) -> str:
     return render_template("batch_shim.c.j2", name=names.prefix, NAME=names.macro)
 
 
-def write_c(policy: PiecewiseLinearPolicy, out_dir: Path, name: str = "hc_policy") -> list[Path]:
+def write_c(policy: PiecewiseLinearPolicy, out_dir: Path, name: str = "hc_policy", tanh: str = "builtin") -> list[Path]:
     """Write the C target into an existing folder (the caller's staging folder)."""
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         raise BadInput(f"output folder {out_dir} does not exist")
     written = []
-    for file_name, text in render(policy, name).items():
+    for file_name, text in render(policy, name, tanh).items():
         path = out_dir / file_name
         path.write_text(text, encoding="ascii", newline="\n")
         written.append(path)

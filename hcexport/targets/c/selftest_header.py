@@ -5,7 +5,9 @@ any particular build, and only observations whose top-2 logit margin is at least
 times the certified rounding bound (hcexport.reference) are kept, so every correct float32 build
 must choose the same sub-policy. The observations are seeded and drawn per feature around the
 policy's own scale; the last two hold +Inf (middle element) and NaN (last element) and expect
-the error code and the safe action.
+the error code and the safe action. With the range guard on, half the candidates are drawn
+inside the training ranges, and the others, mostly outside them, expect NAME_ERR_OUT_OF_RANGE
+and the safe action (PiecewiseLinearPolicy.guard).
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) ->
     """
     rng = np.random.default_rng(seed)
     candidates = (rng.standard_normal((64 * count, policy.obs_dim)) * 2.0).astype(np.float32)
+    if policy.range_guard:
+        r = policy.need_ranges("the range guard")
+        inside = rng.uniform(r.min.astype(np.float64), r.max.astype(np.float64), (32 * count, policy.obs_dim))
+        candidates[::2] = np.clip(inside.astype(np.float32), r.min, r.max)
     gf = gate_forward(policy, candidates)
     ratio = gf.margin() / np.maximum(gf.flip_bound(), 1e-300)
     keep = ratio >= MARGIN_FACTOR
@@ -49,7 +55,7 @@ def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) ->
             if pool and len(picked) < regular:
                 picked.append(int(pool.pop(0)))
     obs = candidates[picked]
-    actions, ks = act(policy, obs)
+    actions, ks = policy.guard(obs, *act(policy, obs))
     # +Inf in the middle element, NaN in the last: a guard that tests only obs[0] fails both.
     bad = np.zeros((NONFINITE, policy.obs_dim), np.float32)
     bad[0, policy.obs_dim // 2] = np.inf
