@@ -28,6 +28,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
+STARTUP = REPO / "c_runtime" / "firmware" / "startup.c"
 CPUS = {
     "cortex-m4f": ("mps2-an386", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),
     "cortex-m0": ("microbit", ["-mcpu=cortex-m0", "-mthumb"]),
@@ -37,7 +38,7 @@ CPUS = {
 def link(cpu: str, opt: str, art: Path, main: str, elf: Path) -> None:
     cmd = ["arm-none-eabi-gcc", *CPUS[cpu][1], "-std=c99", opt, "-ffp-contract=off", "-ffunction-sections",
            "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"), "-Wl,--gc-sections", "-I", str(art),
-           str(FIRMWARE / "startup.c"), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
+           str(STARTUP), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
+STARTUP = REPO / "c_runtime" / "firmware" / "startup.c"
 # cpu -> (QEMU machine, compiler flags), as tests/test_cortex_m.py builds them.
 TARGETS = {
     "cortex-m0": ("microbit", ["-mcpu=cortex-m0", "-mthumb"]),
@@ -63,7 +64,7 @@ def measure(cpu: str, folder: Path, repeat: int) -> tuple[float, dict[int, tuple
     subprocess.run(["arm-none-eabi-gcc", *flags, "-std=c99", "-O2", "-ffp-contract=off", "-DHC_TANH_COUNT",
                     f"-DHC_TANH_REPEAT={repeat}", "-ffunction-sections", "-fdata-sections", "-nostartfiles", "-T",
                     str(FIRMWARE / "link.ld"), "-Wl,--gc-sections", "-I", str(REPO / "c_runtime"), "-I", str(folder),
-                    str(FIRMWARE / "startup.c"), str(FIRMWARE / "tanh_main.c"), "-lm", "-lc", "-lgcc", "-o", str(elf)],
+                    str(STARTUP), str(FIRMWARE / "tanh_main.c"), "-lm", "-lc", "-lgcc", "-o", str(elf)],
                    check=True)
     proc = subprocess.run(["qemu-system-arm", "-M", machine, "-nodefaults", "-display", "none", "-monitor", "none",
                            "-serial", "null", "-semihosting-config", "enable=on,target=native", "-icount", "shift=0",

@@ -2,7 +2,7 @@
 what the host build of the same header returns: the same k and the same action bits (or, for a
 newlib-vs-glibc tanhf ulp, an action within cortex_m_vectors.action_tolerance).
 
-c_runtime/tests/cortex_m/ holds the firmware (start-up, linker script, self-test main); it
+c_runtime/tests/cortex_m/ holds the test firmware (linker script, mains), c_runtime/firmware/ the start-up; it
 talks to the host through semihosting, so no UART model is needed. qemu-system-arm and
 arm-none-eabi-gcc come from Debian's qemu-system-arm and gcc-arm-none-eabi (with
 libnewlib-arm-none-eabi for libm), installed by scripts/setup.sh --dev.
@@ -22,6 +22,7 @@ from hcexport.commands.compile import compile_file
 from conftest import REPO, WARNINGS
 
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
+STARTUP = REPO / "c_runtime" / "firmware" / "startup.c"
 MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
 # cpu -> (QEMU machine, compiler flags). All three boards have code at 0 and RAM at 0x20000000.
 TARGETS = {
@@ -61,7 +62,7 @@ def build(cpu: str, art, vec, elf, extra=(), main: str = "selftest_main.c") -> N
     cmd = [gcc, *TARGETS[cpu][1], "-std=c99", "-O2", "-ffp-contract=off", *WARNINGS, *extra,
            "-ffunction-sections", "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"),
            "-Wl,--gc-sections", "-I", str(art), "-I", str(vec),
-           str(FIRMWARE / "startup.c"), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
+           str(STARTUP), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
 

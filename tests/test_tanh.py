@@ -20,7 +20,7 @@ from pathlib import Path
 import mpmath
 import numpy as np
 import pytest
-from test_cortex_m import FIRMWARE, TARGETS, emulate, tool
+from test_cortex_m import FIRMWARE, STARTUP, TARGETS, emulate, tool
 
 from conftest import REPO, WARNINGS
 
@@ -372,7 +372,7 @@ def build_firmware(cpu: str, flags: list[str], elf: Path, header_dir: Path = RUN
                    vectors: Path | None = None) -> None:
     cmd = [tool("arm-none-eabi-gcc"), *TARGETS[cpu][1], "-O2", *WARNINGS, *flags, "-ffunction-sections",
            "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"), "-Wl,--gc-sections", "-I",
-           str(header_dir), *(["-I", str(vectors)] if vectors else []), str(FIRMWARE / "startup.c"),
+           str(header_dir), *(["-I", str(vectors)] if vectors else []), str(STARTUP),
            str(FIRMWARE / "tanh_main.c"), "-lm", "-lc", "-lgcc", "-o", str(elf)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[:3000]
