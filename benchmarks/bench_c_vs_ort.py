@@ -5,7 +5,8 @@
 Times one NAME_act step (gate, argmax, one |A| x n product, tanh) of the C header built at
 plain -O2 (no -march, no -ffast-math) by a small C timing loop, against onnxruntime's
 session.run on gate.onnx alone at batch 1 (one thread), on the same visited observations.
-Prints ns per step and the ratio, plus the code and data size of the controller's object file.
+Prints ns per step and the ratio, the same C with --tanh libm (the baseline of the built-in
+tanh), plus the code and data size of the controller's object file.
 """
 
 from __future__ import annotations
@@ -143,9 +144,14 @@ def main() -> None:
         print(f"model {args.model.name}: obs {pol.obs_dim}, act {pol.act_dim}, d_G {pol.num_subpolicies}, "
               f"gate {list(pol.gate_hidden)}, {pol.macs_per_step} MACs/step, {len(obs)} visited observations")
         print(f"host compiler: {compiler_version(HOST_CC)}")
+        libm = work / "libm"
+        compile_file(args.model, libm, target="c", tanh="libm")
         c_o2 = time_c(art, obs, ["-O2", "-std=c99"], work)
+        c_libm = time_c(libm, obs, ["-O2", "-std=c99"], work)
         ort_ns = time_ort(art, obs)
         print(f"C  hc_policy_act, gcc -O2 (no -march, no -ffast-math): {c_o2:9.1f} ns/step")
+        print(f"C  the same with --tanh libm (glibc's tanhf):         {c_libm:9.1f} ns/step "
+              f"(built-in / libm: {c_o2 / c_libm:.2f}x)")
         c_native = time_c(art, obs, ["-O3", "-march=native", "-std=c99"], work)
         print(f"C  hc_policy_act, gcc -O3 -march=native (for reference): {c_native:7.1f} ns/step")
         print(f"onnxruntime session.run(gate.onnx), batch 1, 1 thread: {ort_ns:9.1f} ns/step")
