@@ -3,24 +3,28 @@
     .venv/bin/python benchmarks/bench_cortex_m.py [--model examples/cartpole_swingup_hc8.pt]
 
 For the built-in tanh (the default) and `--tanh libm`, on Cortex-M4F (qemu mps2-an386) and
-Cortex-M0 (qemu microbit), at -Os and -O2 (arm-none-eabi-gcc, newlib), it links two firmwares
-with the repository's bare-metal start-up (c_runtime/tests/cortex_m):
+Cortex-M0 (qemu microbit), at -Os and -O2 (arm-none-eabi-gcc, newlib), everything built and run
+as the product builds and runs firmware (hcexport.targets.firmware: the board's flags, the
+strict warnings, c_runtime/firmware/startup.c, the board's memory map, qemu with a time limit):
 
-* ondevice_main.c, which runs hc_policy_selftest() and has no variables of its own: its
-  .data + .bss is what the controller and the C library it pulls in take from RAM, and its
-  .text + .rodata the flash (start-up and semihosting included, about 200 B);
-* stack_main.c, which paints the stack and reports the peak of hc_policy_act, _explain,
-  _selftest and _out_of_range, each called through a function pointer.
+* ondevice_main.c (c_runtime/tests/cortex_m), which runs hc_policy_selftest() and has no
+  variables of its own: its .data + .bss is what the controller and the C library it pulls in
+  take from RAM, and its .text + .rodata the flash (start-up and semihosting included, about
+  200 B);
+* stack_main.c, which paints the stack (hc_measure.c's hc_stack_peak) and reports the peak of
+  hc_policy_act, _explain, _selftest and _out_of_range, each called through a function pointer;
+* the firmware project of `hcexport firmware ART --board B --opt O --run` (newlib-nano): the
+  controller's flash and RAM (the firmware less its baseline, the same main.c without the
+  controller) and the emulated instructions (QEMU -icount, not cycles) of each step over the
+  1,000 observations drawn inside the training ranges.
 
-Prints one table, and the built-in tanh against the baseline, --tanh libm. (Emulated
-instructions per step are measured by tests/test_cortex_m.py and benchmarks/tanh_cortex_m.py.)
+Prints two tables, and the built-in tanh against the baseline, --tanh libm.
 """
 
 from __future__ import annotations
 
 import argparse
 import re
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -28,57 +32,55 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
-STARTUP = REPO / "c_runtime" / "firmware" / "startup.c"
-CPUS = {
-    "cortex-m4f": ("mps2-an386", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),
-    "cortex-m0": ("microbit", ["-mcpu=cortex-m0", "-mthumb"]),
-}
-
-
-def link(cpu: str, opt: str, art: Path, main: str, elf: Path) -> None:
-    cmd = ["arm-none-eabi-gcc", *CPUS[cpu][1], "-std=c99", opt, "-ffp-contract=off", "-ffunction-sections",
-           "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"), "-Wl,--gc-sections", "-I", str(art),
-           str(STARTUP), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
-
-
-def sections(elf: Path) -> dict[str, int]:
-    out = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], check=True, capture_output=True, text=True).stdout
-    sizes = {m.group(1): int(m.group(2)) for m in re.finditer(r"^\.(\w+)\s+(\d+)", out, re.M)}
-    return {"flash": sizes.get("text", 0) + sizes.get("ARM", 0), "ram": sizes.get("data", 0) + sizes.get("bss", 0)}
-
-
-def emulate(cpu: str, elf: Path) -> str:
-    """What the firmware printed through semihosting (QEMU writes it on stderr)."""
-    cmd = ["qemu-system-arm", "-M", CPUS[cpu][0], "-nodefaults", "-display", "none", "-monitor", "none", "-serial",
-           "null", "-semihosting-config", "enable=on,target=native", "-kernel", str(elf)]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120).stderr
+PRODUCT_FIRMWARE = REPO / "c_runtime" / "firmware"
+BOARDS = {"cortex-m4f": "mps2-an386", "cortex-m0": "microbit"}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=REPO / "examples" / "cartpole_swingup_hc8.pt")
     args = ap.parse_args()
+    from hcexport import trusted
     from hcexport.commands.compile import compile_file
+    from hcexport.commands.firmware import run_project
+    from hcexport.targets.firmware import build
+    from hcexport.targets.firmware.boards import board
+    from hcexport.targets.firmware.project import Project
 
-    rows = []
+    def sections(elf: Path) -> dict[str, int]:
+        sizes = {s: n for s, (n, _) in build.section_sizes(elf).items()}
+        return {"flash": sizes.get(".text", 0) + sizes.get(".ARM.exidx", 0),
+                "ram": sizes.get(".data", 0) + sizes.get(".bss", 0)}
+
+    rows, project_rows = [], []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for tanh in ("builtin", "libm"):
             art = work / tanh
             compile_file(args.model, art, tanh=tanh)
-            for cpu in CPUS:
+            checked = trusted.open_artifact(art)
+            for cpu, name in BOARDS.items():
+                b = board(name)
                 for opt in ("-Os", "-O2"):
-                    elf = work / f"{tanh}-{cpu}{opt}.elf"
-                    link(cpu, opt, art, "ondevice_main.c", elf)
+                    elf = build.build_elf(b, [FIRMWARE / "ondevice_main.c"], [art], work / f"{tanh}-{cpu}{opt}.elf",
+                                          opt)
                     size = sections(elf)
-                    ok = "ondevice: 0 failed" in emulate(cpu, elf)
-                    stack_elf = work / f"stack-{tanh}-{cpu}{opt}.elf"
-                    link(cpu, opt, art, "stack_main.c", stack_elf)
+                    ok = "ondevice: 0 failed" in build.run_qemu(b, elf, 120, icount=False)[1]
+                    stack_elf = build.build_elf(b, [FIRMWARE / "stack_main.c", PRODUCT_FIRMWARE / "hc_measure.c"],
+                                                [art, PRODUCT_FIRMWARE], work / f"stack-{tanh}-{cpu}{opt}.elf", opt,
+                                                b.timer_defines)
                     m = re.search(r"stack: act (\d+), explain (\d+), selftest (\d+), out_of_range (-?\d+)",
-                                  emulate(cpu, stack_elf))
+                                  build.run_qemu(b, stack_elf, 120, icount=False)[1])
                     assert m, f"no stack line from {stack_elf.name}"
                     rows.append((tanh, cpu, opt, size["flash"], size["ram"], *map(int, m.groups()), ok))
+                    folder = work / f"project-{tanh}-{cpu}{opt}"
+                    folder.mkdir()
+                    for file_name, data in Project(checked.policy, checked.files, "hc_policy", b, opt).files().items():
+                        (folder / file_name).write_bytes(data)
+                    r = run_project(folder, b, "hc_policy", timeout_s=300)
+                    steps = r["steps"]["in_range"]
+                    project_rows.append((tanh, cpu, opt, r["flash"]["controller"], r["ram"]["controller"],
+                                         r["stack_bytes"], steps["min"], steps["median"], steps["max"], r["pass"]))
     print(f"{'tanh':8} {'cpu':11} {'opt':4} {'flash B':>8} {'RAM B':>6} {'stack: act':>11} {'explain':>8} "
           f"{'selftest':>9} {'out_of_range':>13}  self-test")
     for tanh, cpu, opt, flash, ram, act, explain, selftest, oor, ok in rows:
@@ -90,6 +92,15 @@ def main() -> None:
             b = base[(r[1], r[2])]
             print(f"builtin vs libm, {r[1]} {r[2]}: flash {r[3] - b[3]:+,} B, RAM {r[4] - b[4]:+,} B, "
                   f"act stack {r[5] - b[5]:+,} B")
+    print()
+    print("hcexport firmware --run (newlib-nano): the controller's flash and RAM (firmware minus baseline), the peak "
+          "stack of one step, emulated instructions (QEMU -icount, not cycles) per step over 1,000 in-range "
+          "observations")
+    print(f"{'tanh':8} {'cpu':11} {'opt':4} {'flash B':>8} {'RAM B':>6} {'stack B':>8} {'min':>9} {'median':>9} "
+          f"{'max':>9}  board")
+    for tanh, cpu, opt, flash, ram, stack, lo, med, hi, ok in project_rows:
+        print(f"{tanh:8} {cpu:11} {opt:4} {flash:>8,} {ram:>6,} {stack:>8,} {lo:>9,} {med:>9,} {hi:>9,}  "
+              f"{'pass' if ok else 'FAIL'}")
 
 
 if __name__ == "__main__":

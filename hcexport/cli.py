@@ -98,6 +98,25 @@ def _cmd_explain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_firmware(args: argparse.Namespace) -> int:
+    from hcexport.commands import firmware
+
+    return firmware.run(firmware.FirmwareOptions(
+        artifact=args.artifact, board=args.board, output=args.output, opt=args.opt, run=args.run, json=args.json,
+        force=args.force, timeout_s=args.timeout, command="hcexport " + shlex.join(args.argv)))
+
+
+def _opt_values_attached(argv: list[str]) -> list[str]:
+    """``firmware --opt -O2`` as ``--opt=-O2``: argparse would read -O2 as an unknown flag."""
+    out: list[str] = []
+    for a in argv:
+        if out and out[-1] == "--opt" and a.startswith("-O") and "firmware" in argv:
+            out[-1] = f"--opt={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog="hcexport", description="Train, compile, verify and explain HyperCombinator controllers.")
@@ -167,6 +186,22 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--force", action="store_true", help="replace an existing output folder")
     x.set_defaults(func=_cmd_explain)
 
+    from hcexport.targets.firmware.boards import BOARDS
+
+    fw = sub.add_parser("firmware", formatter_class=_HELP,
+                        help="a make project running the controller on an emulated Cortex-M board; --run measures it")
+    fw.add_argument("artifact", type=Path, help="compiled artifact folder (hcexport compile MODEL --target c -o DIR)")
+    fw.add_argument("--board", required=True,  # checked by the library, which lists the boards
+                    help=f"qemu-system-arm board: {', '.join(f'{n} ({b.core})' for n, b in BOARDS.items())}")
+    fw.add_argument("-o", "--output", type=Path, required=True, help="project folder to write (atomically)")
+    fw.add_argument("--opt", default="-Os", help="arm-none-eabi-gcc optimisation: -O0, -O1, -O2, -O3, -Os, -Oz, -Og")
+    fw.add_argument("--run", action="store_true",
+                    help="build with make, run under qemu-system-arm -icount shift=0 and print the figures")
+    fw.add_argument("--json", type=Path, help="with --run: write the figures here")
+    fw.add_argument("--timeout", type=float, default=120.0, help="with --run: seconds the board may run")
+    fw.add_argument("--force", action="store_true", help="replace an existing output folder")
+    fw.set_defaults(func=_cmd_firmware)
+
     e = sub.add_parser("evaluate", formatter_class=_HELP,
                        help="deterministic returns of a checkpoint in its task")
     e.add_argument("model", help="checkpoint .pt")
@@ -178,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = _opt_values_attached(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -2,34 +2,41 @@
 what the host build of the same header returns: the same k and the same action bits (or, for a
 newlib-vs-glibc tanhf ulp, an action within cortex_m_vectors.action_tolerance).
 
-c_runtime/tests/cortex_m/ holds the test firmware (linker script, mains), c_runtime/firmware/ the start-up; it
-talks to the host through semihosting, so no UART model is needed. qemu-system-arm and
-arm-none-eabi-gcc come from Debian's qemu-system-arm and gcc-arm-none-eabi (with
-libnewlib-arm-none-eabi for libm), installed by scripts/setup.sh --dev.
+The firmware is built and run as the product builds and runs it (hcexport.targets.firmware:
+the board's flags, the strict warnings, c_runtime/firmware/startup.c and hc_measure.c, the memory
+map of templates/firmware/link.ld.j2, qemu-system-arm with a time limit); where the product's
+own firmware project (``hcexport firmware``) does what a test needs, the test runs that project.
+c_runtime/tests/cortex_m/ holds only the test mains that compare with the host (selftest_main.c)
+or measure more than the product (stack_main.c). The firmware talks to the host through
+semihosting, so no UART model is needed. qemu-system-arm and arm-none-eabi-gcc come from
+Debian's qemu-system-arm and gcc-arm-none-eabi (with libnewlib-arm-none-eabi for libm),
+installed by scripts/setup.sh --dev.
 """
 
 from __future__ import annotations
 
 import re
 import shutil
-import subprocess
 
 import cortex_m_vectors as selftest
 import pytest
 
+from hcexport import trusted
 from hcexport.commands.compile import compile_file
+from hcexport.commands.firmware import run_project
+from hcexport.targets.firmware import build as fw
+from hcexport.targets.firmware.boards import BOARDS
+from hcexport.targets.firmware.project import Project
 
-from conftest import REPO, WARNINGS
+from conftest import REPO
 
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
-STARTUP = REPO / "c_runtime" / "firmware" / "startup.c"
+PRODUCT_FIRMWARE = REPO / "c_runtime" / "firmware"
+STARTUP = PRODUCT_FIRMWARE / "startup.c"
 MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
-# cpu -> (QEMU machine, compiler flags). All three boards have code at 0 and RAM at 0x20000000.
-TARGETS = {
-    "cortex-m4f": ("mps2-an386", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),
-    "cortex-m3": ("mps2-an385", ["-mcpu=cortex-m3", "-mthumb"]),
-    "cortex-m0": ("microbit", ["-mcpu=cortex-m0", "-mthumb"]),
-}
+# cpu -> (QEMU machine, compiler flags): the product's boards (hcexport.targets.firmware.boards).
+TARGETS = {cpu: (machine, list(BOARDS[machine].cflags))
+           for cpu, machine in (("cortex-m4f", "mps2-an386"), ("cortex-m3", "mps2-an385"), ("cortex-m0", "microbit"))}
 M4F_INSNS_PER_CALL = 35_600
 """Emulated Cortex-M4F instructions per hc_policy_act of the bundled cartpole, averaged over the 202
 vectors (8 of them non-finite, which return early), as the README quotes it."""
@@ -58,21 +65,20 @@ def vectors(tmp_path_factory):
 
 
 def build(cpu: str, art, vec, elf, extra=(), main: str = "selftest_main.c") -> None:
-    gcc = tool("arm-none-eabi-gcc")
-    cmd = [gcc, *TARGETS[cpu][1], "-std=c99", "-O2", "-ffp-contract=off", *WARNINGS, *extra,
-           "-ffunction-sections", "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"),
-           "-Wl,--gc-sections", "-I", str(art), "-I", str(vec),
-           str(STARTUP), str(FIRMWARE / main), "-lm", "-lc", "-lgcc", "-o", str(elf)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
+    """A test main with the product's build (targets.firmware.build.build_elf: the board's flags,
+    the strict warnings, startup.c, the board's memory map), -O2 unless ``extra`` says otherwise,
+    and hc_measure.c (with the board's timer flags) for the mains that use it."""
+    board = BOARDS[TARGETS[cpu][0]]
+    sources = [FIRMWARE / main]
+    if "hc_measure.h" in (FIRMWARE / main).read_text():
+        sources.append(PRODUCT_FIRMWARE / "hc_measure.c")
+    fw.build_elf(board, sources, [art, vec, PRODUCT_FIRMWARE], elf, "-O2", (*board.timer_defines, *extra))
 
 
 def emulate(cpu: str, elf, extra=()) -> tuple[int, str]:
-    """(exit status, semihosting output): QEMU prints semihosting text on stderr."""
-    cmd = [tool("qemu-system-arm"), "-M", TARGETS[cpu][0], "-nodefaults", "-display", "none", "-monitor", "none",
-           "-serial", "null", "-semihosting-config", "enable=on,target=native", *extra, "-kernel", str(elf)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=20)
-    return proc.returncode, proc.stdout + proc.stderr
+    """(exit status, semihosting output) of targets.firmware.build.run_qemu; ``extra`` may ask
+    for "-icount", "shift=0" (the only qemu flag the tests add)."""
+    return fw.run_qemu(BOARDS[TARGETS[cpu][0]], elf, timeout_s=20, icount="-icount" in extra)
 
 
 @pytest.mark.parametrize("cpu", TARGETS)
@@ -128,43 +134,41 @@ def test_planted_coefficient_fault_is_caught_on_target(vectors, tmp_path):
     assert out.count("mismatch: vector") >= failed
 
 
-ONDEVICE = re.compile(r"ondevice: (\d+) failed, first (-?\d+)")
+def product_project(art, folder, cpu: str, opt: str = "-Os") -> dict:
+    """The firmware project ``hcexport firmware ART --board B --run`` writes and runs, from the
+    checked artifact (hcexport.commands.firmware.run_project): its report."""
+    t = trusted.open_artifact(art)
+    folder.mkdir()
+    for name, data in Project(t.policy, t.files, t.c_name, BOARDS[TARGETS[cpu][0]], opt).files().items():
+        (folder / name).write_bytes(data)
+    return run_project(folder, BOARDS[TARGETS[cpu][0]], t.c_name, timeout_s=60)
 
 
 @pytest.mark.parametrize("cpu", ["cortex-m4f", "cortex-m0"])
 def test_shipped_selftest_header_passes_on_target(vectors, tmp_path, cpu):
-    """hc_policy_selftest.h from the artifact, run on the target as firmware would at start-up."""
-    art, vec, _ = vectors
-    elf = tmp_path / f"ondevice-{cpu}.elf"
-    build(cpu, art, vec, elf, main="ondevice_main.c")
-    rc, out = emulate(cpu, elf)
-    m = ONDEVICE.search(out)
-    assert m and (int(m.group(1)), int(m.group(2)), rc) == (0, -1, 0), out
-
-
-def ram_bytes(elf) -> int:
-    """.data + .bss of a linked firmware (arm-none-eabi-size -A)."""
-    out = subprocess.run([tool("arm-none-eabi-size"), "-A", str(elf)], capture_output=True, text=True, check=True).stdout
-    return sum(int(m.group(1)) for m in re.finditer(r"^\.(?:data|bss)\s+(\d+)", out, re.M))
+    """hc_policy_selftest.h from the artifact, run on the target at start-up by the product's
+    firmware (templates/firmware/main.c.j2), with the tables' CRC-32 checked."""
+    art, _, _ = vectors
+    report = product_project(art, tmp_path / "project", cpu)
+    assert report["selftest"] == {"failed": 0, "vectors": 32, "first_failure": None}, report
+    assert report["crc32"]["match"] and report["qemu_exit_status"] == 0 and report["pass"], report
 
 
 def test_linked_m4f_firmware_takes_no_ram_with_the_builtin_tanh(vectors, tmp_path):
-    """ondevice_main.c has no variables of its own, so the linked firmware's .data + .bss is the
-    controller's and the C library's: 0 with hc_tanhf; with --tanh libm, newlib's tanhf pulls in
-    errno's impure_data (1,072 B here), which shows the measurement can see it."""
-    art, vec, _ = vectors
+    """The product firmware's RAM less its baseline's (the same main.c without the controller)
+    is the controller's and what it pulls from the C library: 0 with hc_tanhf; with --tanh libm,
+    newlib's tanhf pulls in errno's impure data, which shows the measurement can see it."""
+    art, _, _ = vectors
     libm = tmp_path / "libm"
     compile_file(MODEL, libm, tanh="libm")
-    sizes = {}
+    ram = {}
     for name, folder in (("builtin", art), ("libm", libm)):
-        elf = tmp_path / f"{name}.elf"
-        build("cortex-m4f", folder, vec, elf, extra=["-Os"], main="ondevice_main.c")
-        rc, out = emulate("cortex-m4f", elf)
-        assert rc == 0 and "ondevice: 0 failed" in out, out
-        sizes[name] = ram_bytes(elf)
-        symbols = subprocess.run([tool("arm-none-eabi-nm"), str(elf)], capture_output=True, text=True).stdout
+        report = product_project(folder, tmp_path / f"{name}-project", "cortex-m4f")
+        assert report["pass"], report
+        ram[name] = report["ram"]["controller"]
+        symbols = fw.symbol_sizes(tmp_path / f"{name}-project" / "firmware.elf")
         assert ("__errno" in symbols) == (name == "libm")
-    assert sizes["builtin"] == 0 and sizes["libm"] > 0, sizes
+    assert ram["builtin"] == 0 and ram["libm"] > 0, ram
 
 
 STACK = re.compile(r"stack: act (\d+), explain (\d+), selftest (\d+), out_of_range (-?\d+)")
@@ -172,9 +176,10 @@ STACK = re.compile(r"stack: act (\d+), explain (\d+), selftest (\d+), out_of_ran
 
 @pytest.mark.parametrize("cpu", ["cortex-m4f", "cortex-m0"])
 def test_stack_painting_measures_each_call(vectors, tmp_path, cpu):
-    """stack_main.c paints the stack and reports each call's peak (benchmarks/bench_cortex_m.py
-    prints them for both tanh choices and -Os/-O2); here only that the figures are real: act
-    holds the two 256-byte scratch buffers, explain and the self-test go deeper."""
+    """stack_main.c paints the stack with the product's hc_stack_peak and reports each call's
+    peak (benchmarks/bench_cortex_m.py prints them for both tanh choices and -Os/-O2); here only
+    that the figures are real: act holds the two 256-byte scratch buffers, explain and the
+    self-test go deeper."""
     art, vec, _ = vectors
     elf = tmp_path / "stack.elf"
     build(cpu, art, vec, elf, main="stack_main.c")

@@ -1,5 +1,5 @@
 /*
- * startup.c - bare-metal start-up and semihosting for the QEMU Cortex-M self-test.
+ * startup.c - bare-metal start-up and semihosting for firmware on QEMU's Cortex-M boards.
  *
  * No newlib start-up files and no newlib I/O: the vector table, the reset handler
  * (.data copy, .bss clear, FPU enable on FPU builds) and two semihosting calls
@@ -15,7 +15,7 @@
 #define ADP_STOPPED_RUN_TIME_ERROR 0x20023u    /* any other reason: QEMU exits 1 */
 
 int main(void);
-void hc_write(const char *text);  /* also declared in selftest_main.c */
+void hc_write(const char *text);  /* also declared in hc_measure.h and the test mains */
 void hc_exit(int failed);
 void hc_reset_handler(void);
 void hc_fault_handler(void);
@@ -46,7 +46,7 @@ void hc_exit(int failed)
 
 void hc_fault_handler(void)
 {
-    hc_write("selftest: FAULT (unexpected exception)\n");
+    hc_write("firmware: FAULT (unexpected exception)\n");
     hc_exit(1);
 }
 

@@ -462,6 +462,9 @@ def flag_cases() -> list[Case]:
     def tr(*extra):
         return lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "t.pt"), "--quiet", *extra]
 
+    def fw(*extra):
+        return lambda e: ["firmware", str(e.art()), "-o", str(e.out), *extra]
+
     seed = r"must lie in 0 \.\. 4294967295|invalid int"
     rows = [
         ("verify-seed-negative", v("--seed", "-5"), seed),
@@ -481,6 +484,9 @@ def flag_cases() -> list[Case]:
         ("verify-backends-empty", v("--backends", ""), "nothing to compare"),
         ("verify-backends-torch-only", v("--backends", "torch"), "nothing to compare"),
         ("verify-backends-unknown", v("--backends", "torch,tflite"), "unknown backend 'tflite'"),
+        ("verify-backends-pil-unknown-board", v("--backends", "torch,pil:nope"),
+         r"backend 'pil:nope': unknown board 'nope'; boards: mps2-an385, mps2-an386, mps2-an500, microbit$"),
+        ("verify-backends-pil-no-board", v("--backends", "torch,pil:"), r"unknown board ''; boards: mps2-an385"),
         ("verify-env-unknown", lambda e: ["verify", "--env", "cartpole_swing", "--model", ck(e)], "cartpole_swing"),
         ("verify-env-mismatch", lambda e: ["verify", "--env", "walker_walk", "--model", ck(e)], "trained on"),
         ("verify-no-bundled", lambda e: ["verify", "--env", "acrobot_swingup"], "no bundled controller"),
@@ -543,6 +549,20 @@ def flag_cases() -> list[Case]:
          "cartpol_swingup"),
         ("train-output-folder-missing", lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "no" / "t.pt")],
          "does not exist"),
+        ("firmware-board-unknown", fw("--board", "nope"),
+         r"unknown board 'nope'; boards: mps2-an385, mps2-an386, mps2-an500, microbit$"),
+        ("firmware-board-missing", lambda e: ["firmware", str(e.art()), "-o", str(e.out)], "--board"),
+        ("firmware-opt-unknown", fw("--board", "microbit", "--opt", "-O9"), r"--opt is '-O9'; expected one of"),
+        ("firmware-opt-text", fw("--board", "microbit", "--opt=fast"), r"--opt is 'fast'"),
+        ("firmware-json-without-run", fw("--board", "microbit", "--json", "r.json"), "--json needs --run"),
+        ("firmware-json-folder-missing", lambda e: [*fw("--board", "microbit", "--run")(e), "--json",
+                                                    str(e.tmp / "no" / "r.json")], "does not exist"),
+        ("firmware-timeout-0", fw("--board", "microbit", "--run", "--timeout", "0"), "--timeout is 0.0"),
+        ("firmware-timeout-nan", fw("--board", "microbit", "--run", "--timeout", "nan"), "--timeout is nan"),
+        ("firmware-into-its-artifact", lambda e: ["firmware", str(e.art()), "--board", "microbit", "-o",
+                                                  str(e.tmp / "art" / "fw")], "overlap"),
+        ("firmware-of-a-checkpoint", lambda e: ["firmware", ck(e), "--board", "microbit", "-o", str(e.out)],
+         "expected an artifact folder"),
         ("no-command", lambda e: ["frobnicate"], "invalid choice"),
     ]
     return [Case(f"flag-{name}", build, 2, says) for name, build, says in rows]

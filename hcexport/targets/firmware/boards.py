@@ -25,10 +25,32 @@ class Board:
     fpu: bool
     """A hardware single-precision FPU (hard-float ABI)."""
     systick_hz: int | None
-    """SysTick's clock, if the emulated board drives it (MPS2: the 25 MHz system clock)."""
+    """SysTick's clock, if the board has one (MPS2: the 25 MHz system clock; the nRF51's
+    Cortex-M0 has no SysTick, though QEMU 7.2 models one at 16 MHz)."""
+    timer: str = "systick"
+    """The timer the firmware project times a step with: "systick", or "nrf51-timer0" (TIMER0,
+    32 bits, prescaler 0: 16 MHz)."""
+    timer_hz: int = 25_000_000
+    """That timer's clock. Under qemu -icount shift=0 (1 instruction = 1 ns) one tick is
+    1e9 / timer_hz emulated instructions: 40 on MPS2, 62.5 on the micro:bit."""
 
     FLASH_ORIGIN = 0x00000000
     RAM_ORIGIN = 0x20000000
+
+    @property
+    def insns_per_tick(self) -> float:
+        """Emulated instructions (QEMU -icount shift=0) per tick of ``timer``."""
+        return 1e9 / self.timer_hz
+
+    @property
+    def timer_name(self) -> str:
+        return {"systick": "SysTick", "nrf51-timer0": "nRF51 TIMER0"}[self.timer]
+
+    @property
+    def timer_defines(self) -> tuple[str, ...]:
+        """The compiler flags that select ``timer`` in c_runtime/firmware/hc_measure.c."""
+        macro = {"systick": "HC_TIMER_SYSTICK", "nrf51-timer0": "HC_TIMER_NRF51_TIMER0"}[self.timer]
+        return (f"-D{macro}", f"-DHC_TIMER_HZ={self.timer_hz}")
 
 
 BOARDS: dict[str, Board] = {
@@ -41,7 +63,7 @@ BOARDS: dict[str, Board] = {
                                                      "-mfpu=fpv5-d16"), 4 * 1024 * 1024, 4 * 1024 * 1024,
                         True, 25_000_000),
     "microbit": Board("microbit", "cortex-m0", ("-mcpu=cortex-m0", "-mthumb", "-mfloat-abi=soft"),
-                      256 * 1024, 16 * 1024, False, None),
+                      256 * 1024, 16 * 1024, False, None, "nrf51-timer0", 16_000_000),
 }
 
 

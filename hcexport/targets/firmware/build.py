@@ -2,6 +2,8 @@
 
     build_elf(board, [main.c], [header dirs], out.elf)  ->  out.elf    (arm-none-eabi-gcc, newlib)
     run_qemu(board, elf, timeout_s)                      ->  (exit status, semihosting text)
+    make(project dir)                                    ->  a firmware project's ELFs (its Makefile)
+    section_sizes(elf), symbol_sizes(elf)                ->  arm-none-eabi-size -A, arm-none-eabi-nm
 
 The start-up (vector table, reset handler, FPU enable, semihosting write and exit) is
 c_runtime/firmware/startup.c; the memory map is templates/firmware/link.ld.j2 rendered for the
@@ -24,13 +26,17 @@ from hcexport.targets.c.generate import render_template
 from hcexport.targets.firmware.boards import Board
 
 TOOLS = {"arm-none-eabi-gcc": "gcc-arm-none-eabi (and libnewlib-arm-none-eabi)",
-         "arm-none-eabi-size": "binutils-arm-none-eabi", "qemu-system-arm": "qemu-system-arm"}
+         "arm-none-eabi-size": "binutils-arm-none-eabi", "arm-none-eabi-nm": "binutils-arm-none-eabi",
+         "qemu-system-arm": "qemu-system-arm", "make": "make"}
 """Each tool and the Debian package that provides it."""
 STRICT_FLAGS = ("-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow",
                 "-Wvla", "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual")
 """The project's strict warning list (as the host C is built in the tests)."""
-BASE_FLAGS = ("-std=c99", "-ffp-contract=off", "-ffunction-sections", "-fdata-sections", "-nostartfiles")
+C_FLAGS = ("-std=c99", "-ffp-contract=off", "-ffunction-sections", "-fdata-sections")
+BASE_FLAGS = (*C_FLAGS, "-nostartfiles")
 LINK_FLAGS = ("-Wl,--gc-sections",)
+NANO_SPECS = "--specs=nano.specs"
+"""newlib-nano: what a firmware project (hcexport firmware) links; build_elf links full newlib."""
 LIBS = ("-lm", "-lc", "-lgcc")
 
 
@@ -72,12 +78,17 @@ def build_elf(board: Board, sources: list[Path], include_dirs: list[Path], out: 
     return out
 
 
-def qemu_command(board: Board, elf: Path, icount: bool = True) -> list[str]:
-    """-icount shift=0: one emulated instruction per ns of virtual time, so a timer counts
-    instructions (not cycles), deterministically."""
-    return [tool("qemu-system-arm"), "-M", board.name, "-nodefaults", "-display", "none", "-monitor", "none",
+def qemu_args(board: Board, icount: bool = True) -> list[str]:
+    """qemu-system-arm's arguments before -kernel. -icount shift=0: one emulated instruction
+    per ns of virtual time, so a timer counts instructions (not cycles), deterministically.
+    (The MPS2 boards' Ethernet model warns that it has no peer; nothing else is connected.)"""
+    return ["-M", board.name, "-nodefaults", "-display", "none", "-monitor", "none",
             "-serial", "null", "-semihosting-config", "enable=on,target=native",
-            *(["-icount", "shift=0"] if icount else []), "-kernel", str(elf)]
+            *(["-icount", "shift=0"] if icount else [])]
+
+
+def qemu_command(board: Board, elf: Path, icount: bool = True) -> list[str]:
+    return [tool("qemu-system-arm"), *qemu_args(board, icount), "-kernel", str(elf)]
 
 
 def run_qemu(board: Board, elf: Path, timeout_s: float = 60.0, icount: bool = True) -> tuple[int, str]:
@@ -92,3 +103,48 @@ def run_qemu(board: Board, elf: Path, timeout_s: float = 60.0, icount: bool = Tr
         proc.communicate()
         raise CompileError(f"{board.name} did not finish within {timeout_s:g} s; qemu was stopped") from None
     return proc.returncode, out + err
+
+
+def make(project: Path, timeout_s: float = 300.0) -> None:
+    """Run ``make`` in a firmware project (hcexport firmware): its own Makefile, so what is
+    built is what the project's README says. A failure is one CompileError line."""
+    for name in ("make", "arm-none-eabi-gcc"):
+        tool(name)
+    try:
+        proc = subprocess.run([tool("make"), "-C", str(project)], capture_output=True, text=True, timeout=timeout_s,
+                              stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        raise CompileError(f"make in {project} ran over {timeout_s:g} s") from None
+    if proc.returncode != 0:
+        lines = (proc.stderr or proc.stdout).splitlines()
+        first = next((line for line in lines if "error" in line.lower()), lines[0] if lines else "")
+        raise CompileError(f"make failed in {project}: {first.strip()[:300]}")
+
+
+NON_ALLOC = (".comment", ".ARM.attributes", ".debug", ".stab", ".gnu.attributes")
+"""Sections of an ELF that are not loaded (arm-none-eabi-size -A lists them at address 0)."""
+
+
+def section_sizes(elf: Path) -> dict[str, tuple[int, int]]:
+    """{section: (bytes, address)} of the loaded sections of ``elf`` (arm-none-eabi-size -A)."""
+    out = subprocess.run([tool("arm-none-eabi-size"), "-A", str(elf)], capture_output=True, text=True, check=True,
+                         timeout=60).stdout
+    found = {}
+    for line in out.splitlines():
+        words = line.split()
+        if len(words) == 3 and words[0].startswith(".") and words[1].isdigit() and words[2].isdigit():
+            if not words[0].startswith(NON_ALLOC):
+                found[words[0]] = (int(words[1]), int(words[2]))
+    return found
+
+
+def symbol_sizes(elf: Path) -> dict[str, int]:
+    """{symbol: bytes} of every sized symbol of ``elf`` (arm-none-eabi-nm --size-sort -S)."""
+    out = subprocess.run([tool("arm-none-eabi-nm"), "--size-sort", "-S", str(elf)], capture_output=True, text=True,
+                         check=True, timeout=60).stdout
+    sizes: dict[str, int] = {}
+    for line in out.splitlines():
+        words = line.split()
+        if len(words) == 4:
+            sizes[words[3]] = sizes.get(words[3], 0) + int(words[1], 16)
+    return sizes
