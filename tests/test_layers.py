@@ -14,6 +14,7 @@ LAYERS = [
     ("base", ["hcexport", "hcexport.errors", "hcexport.resources", "hcexport.data"]),
     ("description", ["hcexport.sensors", "hcexport.policy"]),
     ("reference", ["hcexport.reference"]),
+    ("quant", ["hcexport.quant"]),
     ("torch model", ["hcexport.model"]),
     ("formats", ["hcexport.formats"]),
     ("targets", ["hcexport.targets"]),

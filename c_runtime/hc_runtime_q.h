@@ -1,0 +1,275 @@
+/*
+ * hc_runtime_q.h - the integer arithmetic of an hcexport int8 controller (hand-written).
+ *
+ * A generated NAME.h (templates/policy_q.h.j2) holds the integer tables and thin glue; every
+ * loop is here. hcexport/quant/scheme.py is the numpy reference of each function, bit for bit,
+ * and documents the scheme; tests/test_quant.py compares the two.
+ *
+ * Rules:
+ *   - C99, no allocation, no I/O, no global state; sizes are parameters, constants after
+ *     inlining.
+ *   - The kernels (everything above "The edges") use integers only: no float, no double, no
+ *     call into a soft-float routine on a core without an FPU. Integer arithmetic is exact, so
+ *     every compiler and flag set (-ffast-math included) gives the same bits.
+ *   - No undefined behaviour: no signed overflow (the ranges in scheme.py prove it), no
+ *     shift of a negative number. An arithmetic right shift of a negative x is written
+ *     ~(~x >> e) (~x >= 0), which is floor(x / 2^e) for two's complement int32_t/int64_t,
+ *     the only representation <stdint.h> allows for them; bit masks are taken on the
+ *     unsigned conversion, which C defines modulo 2^32 (2^64).
+ *   - The edges (the float <-> integer conversions of NAME_act, at the end) are the only float
+ *     code. They test non-finite input on the bits and keep every product from being fused
+ *     with a sum (hc_q_keep), so they give numpy's bits under -ffast-math too.
+ */
+#ifndef HC_RUNTIME_Q_H
+#define HC_RUNTIME_Q_H
+
+#include <stdint.h>
+#include <stddef.h>
+
+#if defined(__GNUC__)
+#define HC_Q_INLINE static inline __attribute__((always_inline))
+#else
+#define HC_Q_INLINE static inline
+#endif
+
+#define HC_Q_ACT_MAX 32767          /* hidden activations: int16 in [0, 32767] */
+#define HC_Q_TANH_IN_FRAC 20        /* tanh's argument: Q20 */
+#define HC_Q_TANH_STEP_BITS 14      /* table entries 2^14 apart in Q20: 64 per unit */
+#define HC_Q_TANH_LIMIT 8           /* tabulated on [0, 8] */
+#define HC_Q_TANH_ENTRIES 513       /* HC_Q_TANH_LIMIT * 64 + 1 */
+#define HC_Q_OBS_MAX 32767          /* the edge saturates obs_q to [-32767, 32767] */
+
+/* floor(x / 2^e) for 0 <= e <= 31, without shifting a negative number. */
+HC_Q_INLINE int32_t hc_q_asr(int32_t x, int e)
+{
+    return x >= 0 ? (int32_t)(x >> e) : (int32_t)~((int32_t)~x >> e);
+}
+
+HC_Q_INLINE int64_t hc_q_asr64(int64_t x, int e)
+{
+    return x >= 0 ? (int64_t)(x >> e) : (int64_t)~((int64_t)~x >> e);
+}
+
+/*
+ * gemmlowp's SaturatingRoundingDoublingHighMul: the high 32 bits of 2 a b, rounded to
+ * nearest (ties away from zero); INT32_MAX for a = b = INT32_MIN, the one overflow.
+ *     (a b + (a b >= 0 ? 2^30 : 1 - 2^30)) / 2^31, C's truncating division, in int64
+ */
+HC_Q_INLINE int32_t hc_q_srdhm(int32_t a, int32_t b)
+{
+    const int64_t ab = (int64_t)a * (int64_t)b;
+    const int64_t nudge = ab >= 0 ? ((int64_t)1 << 30) : (int64_t)1 - ((int64_t)1 << 30);
+    const int64_t sum = ab + nudge;  /* |ab| <= 2^62: no overflow */
+    /* sum / 2^31 truncated toward zero, on the magnitude (no shift of a negative number) */
+    const int64_t high = sum >= 0 ? (sum >> 31) : -((-sum) >> 31);
+    if (a == b && a == INT32_MIN) {
+        return INT32_MAX;
+    }
+    return (int32_t)high;
+}
+
+/*
+ * gemmlowp's RoundingDivideByPOT: x / 2^e rounded to nearest, ties away from zero, 0 <= e <= 31.
+ *     mask = 2^e - 1, remainder = x & mask, threshold = (mask >> 1) + (x < 0)
+ *     result = (x >> e) + (remainder > threshold)
+ */
+HC_Q_INLINE int32_t hc_q_rdbp(int32_t x, int e)
+{
+    const uint32_t mask = e > 0 ? 0xffffffffu >> (32 - e) : 0u;
+    const uint32_t remainder = (uint32_t)x & mask;
+    const uint32_t threshold = (mask >> 1) + (x < 0 ? 1u : 0u);
+    return hc_q_asr(x, e) + (remainder > threshold ? 1 : 0);
+}
+
+/* The same on int64, 0 <= e <= 62 (the sub-policy accumulator). */
+HC_Q_INLINE int64_t hc_q_rdbp64(int64_t x, int e)
+{
+    const uint64_t mask = ((uint64_t)1 << e) - 1u;
+    const uint64_t remainder = (uint64_t)x & mask;
+    const uint64_t threshold = (mask >> 1) + (x < 0 ? 1u : 0u);
+    return hc_q_asr64(x, e) + (remainder > threshold ? 1 : 0);
+}
+
+/* TFLite Micro's / CMSIS-NN's requantisation with a right shift: RDBP(SRDHM(acc, m), shift). */
+HC_Q_INLINE int32_t hc_q_requantize(int32_t acc, int32_t multiplier, int shift)
+{
+    return hc_q_rdbp(hc_q_srdhm(acc, multiplier), shift);
+}
+
+/* sum_i w[i] * x[i] + bias: int8 weights, int16 inputs, int32 accumulator. No partial sum
+ * can overflow, whatever the order: each is bounded by |bias| + n * 127 * 32768 <= 2^31 - 1
+ * (scheme.bias_limit). Four products per round (fewer loop instructions on a Cortex-M0). */
+HC_Q_INLINE int32_t hc_q_dot(size_t n, const int8_t *w, const int16_t *x, int32_t bias)
+{
+    int32_t acc = bias;
+    size_t i = 0;
+    for (; i + 4u <= n; i += 4u) {
+        acc += (int32_t)w[i] * (int32_t)x[i] + (int32_t)w[i + 1u] * (int32_t)x[i + 1u]
+             + (int32_t)w[i + 2u] * (int32_t)x[i + 2u] + (int32_t)w[i + 3u] * (int32_t)x[i + 3u];
+    }
+    for (; i < n; ++i) {
+        acc += (int32_t)w[i] * (int32_t)x[i];
+    }
+    return acc;
+}
+
+/*
+ * A hidden gate layer: y[j] = clamp(requantize(b[j] + sum_i w[j * in + i] x[i], m[j],
+ * shift[j * shift_stride]), 0, 32767): ReLU and int16 saturation in one clamp. w is the
+ * layer's weight [out][in] row-major; shift_stride 0 means one shift for every channel.
+ */
+HC_Q_INLINE void hc_q_dense_relu(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
+                                 const int32_t *m, const int8_t *shift, size_t shift_stride,
+                                 const int16_t *x, int16_t *y)
+{
+    size_t j;
+    for (j = 0; j < out_dim; ++j) {
+        int32_t r = hc_q_requantize(hc_q_dot(in_dim, w + j * in_dim, x, b[j]), m[j], shift[j * shift_stride]);
+        r = r < 0 ? 0 : r;
+        r = r > HC_Q_ACT_MAX ? HC_Q_ACT_MAX : r;
+        y[j] = (int16_t)r;
+    }
+}
+
+/* The last gate layer: int32 logits on one common scale, no clamp (|result| <= |acc|). */
+HC_Q_INLINE void hc_q_dense_logits(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
+                                   const int32_t *m, const int8_t *shift, size_t shift_stride,
+                                   const int16_t *x, int32_t *logits)
+{
+    size_t j;
+    for (j = 0; j < out_dim; ++j) {
+        logits[j] = hc_q_requantize(hc_q_dot(in_dim, w + j * in_dim, x, b[j]), m[j], shift[j * shift_stride]);
+    }
+}
+
+/* Index of the FIRST maximal logit (strict '>': a later equal logit never wins), n >= 1. */
+HC_Q_INLINE size_t hc_q_argmax_first(size_t n, const int32_t *v)
+{
+    size_t best = 0, i;
+    for (i = 1; i < n; ++i) {
+        if (v[i] > v[best]) {
+            best = i;
+        }
+    }
+    return best;
+}
+
+/*
+ * tanh in Q15 of u in Q20: 513-entry table T (T[i] = tanh(i / 64) in Q15, T[512] = tanh(8)),
+ * linear interpolation rounded half up, odd by construction, 32767 for |u| >= 8.
+ */
+HC_Q_INLINE int16_t hc_q_tanh(int32_t u, const int16_t *table)
+{
+    const int32_t m = u < 0 ? -u : u;  /* |u| <= 8 * 2^20: no overflow */
+    int32_t t;
+    if (m >= (HC_Q_TANH_LIMIT << HC_Q_TANH_IN_FRAC)) {
+        t = 32767;
+    } else {
+        const int32_t i = m >> HC_Q_TANH_STEP_BITS;
+        const int32_t f = m & ((1 << HC_Q_TANH_STEP_BITS) - 1);
+        const int32_t lo = table[i];
+        const int32_t d = (int32_t)table[i + 1] - lo;  /* 0 .. 512 */
+        t = lo + ((d * f + (1 << (HC_Q_TANH_STEP_BITS - 1))) >> HC_Q_TANH_STEP_BITS);
+    }
+    return (int16_t)(u < 0 ? -t : t);
+}
+
+/*
+ * One sub-policy: for each action a,
+ *     acc = bias[a] + sum_i coef[a * n + i] * obs_q[i]          (int64; no overflow, scheme.py)
+ *     u   = clamp(RDBP64(acc, pre_shift), -8 * 2^20, 8 * 2^20)   (Q20)
+ *     action_q[a] = hc_q_tanh(u)                                  (Q15)
+ * coef is the sub-policy's [act_dim][obs_dim] block, pre_shift = P - 20.
+ */
+HC_Q_INLINE void hc_q_subpolicy(size_t obs_dim, size_t act_dim, const int32_t *coef, const int64_t *bias,
+                                int pre_shift, const int16_t *obs_q, const int16_t *table, int16_t *action_q)
+{
+    const int64_t limit = (int64_t)HC_Q_TANH_LIMIT << HC_Q_TANH_IN_FRAC;
+    size_t a, i;
+    for (a = 0; a < act_dim; ++a) {
+        int64_t acc = bias[a];
+        int64_t u;
+        for (i = 0; i < obs_dim; ++i) {
+            acc += (int64_t)coef[a * obs_dim + i] * (int64_t)obs_q[i];
+        }
+        u = hc_q_rdbp64(acc, pre_shift);
+        u = u < -limit ? -limit : u;
+        u = u > limit ? limit : u;
+        action_q[a] = hc_q_tanh((int32_t)u, table);
+    }
+}
+
+HC_Q_INLINE void hc_q_copy16(size_t n, const int16_t *src, int16_t *dst)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = src[i];
+    }
+}
+
+/* ---- The edges: the only float code, used by NAME_act alone ------------------------------- */
+
+/* v, but the compiler may assume nothing about how it was made: an empty asm takes it in a
+ * register and gives it back (no instruction), so no product is fused with the sum that
+ * follows it, under -ffp-contract=fast or -ffast-math (as hc_keep in hc_runtime.h). */
+HC_Q_INLINE float hc_q_keep(float v)
+{
+#if defined(__GNUC__) && (defined(__SSE_MATH__) || defined(__x86_64__))
+    __asm__("" : "+x"(v));
+#elif defined(__GNUC__) && defined(__aarch64__)
+    __asm__("" : "+w"(v));
+#elif defined(__GNUC__) && defined(__arm__) && defined(__ARM_FP)
+    __asm__("" : "+t"(v));
+#elif defined(__GNUC__) && defined(__arm__)
+    __asm__("" : "+r"(v));
+#elif defined(__GNUC__)
+    __asm__("" : "+m"(v));
+#endif
+    return v;
+}
+
+/* 1 when any of x[0..n) is NaN or +-Inf, tested on the bits (works under -ffast-math). */
+HC_Q_INLINE int hc_q_any_nonfinite(size_t n, const float *x)
+{
+    uint32_t bad = 0u;
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        union { float f; uint32_t u; } v;
+        v.f = x[i];
+        bad |= (uint32_t)((v.u & 0x7f800000u) == 0x7f800000u);
+    }
+    return bad != 0u;
+}
+
+/*
+ * round(x * scale) saturated to [-32767, 32767], half away from zero, for a finite x and a
+ * power-of-two scale (so the product is exact): t = trunc(y); y - t is exact for |y| < 2^15.
+ */
+HC_Q_INLINE int16_t hc_q_from_float(float x, float scale)
+{
+    const float y = hc_q_keep(x * scale);
+    int32_t t;
+    float r;
+    if (y >= 32767.0f) {
+        return (int16_t)HC_Q_OBS_MAX;
+    }
+    if (y <= -32767.0f) {
+        return (int16_t)-HC_Q_OBS_MAX;
+    }
+    t = (int32_t)y;
+    r = hc_q_keep(y - (float)t);
+    if (r >= 0.5f) {
+        t += 1;
+    } else if (r <= -0.5f) {
+        t -= 1;
+    }
+    return (int16_t)t;
+}
+
+/* mid + scale * q in float32: the product rounded, then the sum (never fused). */
+HC_Q_INLINE float hc_q_to_float(int16_t q, float mid, float scale)
+{
+    return mid + hc_q_keep(scale * (float)q);
+}
+
+#endif /* HC_RUNTIME_Q_H */

@@ -1,0 +1,418 @@
+"""The integer controller: every operation of one step, in numpy integers, as the C does it.
+
+A ``QuantizedPolicy`` (made by hcexport.quant.calibrate) holds only integers for the step, plus
+float64 scales that say what the integers mean (for the bounds and the edges, never for the
+arithmetic). ``act_q`` is the reference that c_runtime/hc_runtime_q.h reproduces bit for bit:
+every intermediate is held in int64 numpy arrays whose values are those of the C's int32 or
+int64 variables (the ranges below prove that the C never overflows).
+
+The step, for one observation, with n features, widths d_0 = n, d_1, ..., d_L = d_G:
+
+1. Observation (int16, per feature i, power-of-two scale s_i = 2^-f_i):
+       x_i = s_i * obs_q[i]   (NAME_act_q takes any int16; the edge gives [-32767, 32767])
+   The edge (``quantize_obs``, NAME_act) computes y = float32(obs[i]) * 2^f_i, exact in float32
+   (a power of two), saturates it to [-32767, 32767] and rounds half away from zero.
+
+2. Gate layer l = 0 .. L-1 (int8 weights W_q [d_{l+1}, d_l], int32 bias b_q):
+       acc_j = b_q[j] + sum_i W_q[j, i] * h_q[i]                     (int32)
+   with h_q = obs_q for l = 0, else the int16 activations of layer l - 1. Proof of no
+   overflow: |W_q| <= 127, |h_q| <= 32768 (any int16) and calibration keeps
+   |b_q[j]| <= 2^31 - 1 - d_l * 127 * 32768 (``bias_limit``; it refuses a layer where that
+   is impossible, d_l > 515), so |acc_j| <= 2^31 - 1.
+
+   Requantisation, exactly TFLite Micro's / CMSIS-NN's MultiplyByQuantizedMultiplier with a
+   right shift (gemmlowp's two primitives):
+       r_j = RoundingDivideByPOT(SaturatingRoundingDoublingHighMul(acc_j, M_j), shift_j)
+   with M_j an int32 in (0, 2^31) (Q31: the real multiplier is M_j 2^-31 2^-shift_j < 1) and
+   0 <= shift_j <= 31 (one shift for all of a layer's channels where calibration can):
+       SRDHM(a, b) = (a * b + (a * b >= 0 ? 2^30 : 1 - 2^30)) / 2^31, division truncating
+                     toward zero, in int64; INT32_MAX for a = b = INT32_MIN
+       RDBP(x, e)  = (x >> e) + ((x & (2^e - 1)) > ((2^e - 1) >> 1) + (x < 0) ? 1 : 0),
+                     ">>" rounding toward minus infinity (round half away from zero overall)
+   Hidden layers (ReLU): h_q[j] = min(max(r_j, 0), 32767) (int16, zero point 0: ReLU and
+   saturation in one clamp). The last layer: logits_q[j] = r_j (int32, no clamp; |r_j| <=
+   |acc_j|, since M_j 2^-31 2^-shift_j < 1).
+
+3. The choice: k = the first j with logits_q[j] maximal (strict >: a later equal logit never
+   wins). Calibration puts every logit on one common scale (one real value per unit), so the
+   integers are comparable.
+
+4. Sub-policy k (int32 coefficients C_q [d_G, |A|, n], int64 bias B_q [|A|], P fractional
+   bits, the real coefficient being C_q 2^-P / s_i):
+       acc_a = B_q[a] + sum_i C_q[k, a, i] * obs_q[i]                 (int64)
+   Proof of no overflow: calibration keeps |C_q| <= 2^31 - 1 and |B_q| <= 2^62, and refuses
+   n >= 2^16, so |acc_a| <= 2^62 + n (2^31 - 1) 32768 < 2^62 + 2^62 = 2^63.
+       u_a = clamp(RDBP64(acc_a, P - 20), -8 * 2^20, 8 * 2^20)       (int32, Q20: pre-activation)
+   (P >= 20; RDBP64 is RDBP on int64 with 0 <= e <= 62.)
+
+5. tanh in Q15, from a table of 513 int16 entries T[i] = min(round(tanh(i / 64) 2^15), 32767)
+   (64 per unit on [0, 8]) with linear interpolation, odd by construction:
+       m = |u_a|; if m >= 8 * 2^20: t = 32767, else
+       i = m >> 14, f = m & (2^14 - 1), t = T[i] + (((T[i+1] - T[i]) * f + 2^13) >> 14)
+       action_q[a] = u_a < 0 ? -t : t                                (int16, in [-32767, 32767])
+   (T[i+1] - T[i] lies in [0, 512], so the product stays below 2^24.)
+
+6. The action (``dequantize_action``, NAME_act): action[a] = mid[a] + scale[a] * action_q[a]
+   in float32 (the product rounded once, then the sum), mid = float32((low + high) / 2) and
+   scale = float32((high - low) / 2 * 2^-15): low + (tanh(pre) + 1) / 2 * (high - low) with
+   tanh(pre) ~ action_q 2^-15.
+
+Errors (as the float header where they apply): a non-finite observation element (NAME_act
+only) gives k = ERR_NONFINITE_INPUT and the safe action; NAME_act_q has no error but NULL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hcexport.errors import BadInput
+
+PRECISIONS = ("int8",)
+"""Precisions the integer target offers (int8 weights; activations int16)."""
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+OBS_Q_MAX = 32767
+"""The edge gives obs_q in [-OBS_Q_MAX, OBS_Q_MAX] (symmetric); NAME_act_q takes any int16."""
+IN_Q_ABS = 32768
+"""The largest |input| of any gate layer (int16), as the overflow proofs use it."""
+ACT_Q_MAX = 32767
+"""Hidden activations lie in [0, ACT_Q_MAX] (int16, after ReLU)."""
+WEIGHT_Q_MAX = 127
+"""Weights lie in [-127, 127] (int8, symmetric)."""
+TANH_IN_FRAC = 20
+"""u, tanh's argument, is Q20 (int32)."""
+TANH_STEP_BITS = 14
+"""Table entries are 2^14 units of u apart: 64 per unit of the pre-activation."""
+TANH_LIMIT = 8
+"""tanh is tabulated on [0, 8]; beyond, t = 32767 (tanh(8) = 1 - 2.3e-7)."""
+TANH_ENTRIES = TANH_LIMIT * (1 << (TANH_IN_FRAC - TANH_STEP_BITS)) + 1
+ACTION_FRAC = 15
+"""action_q is tanh(pre) in Q15."""
+ERR_NONFINITE_INPUT = -1
+ERR_NULL = -3
+
+
+def bias_limit(in_dim: int) -> int:
+    """The largest |int32 bias| of a layer with ``in_dim`` int16 inputs that keeps its
+    accumulator inside int32 for every input: 2^31 - 1 - in_dim * 127 * 32768 (negative when
+    no bias fits: in_dim > 515)."""
+    return INT32_MAX - in_dim * WEIGHT_Q_MAX * IN_Q_ABS
+
+
+def tanh_table() -> np.ndarray:
+    """int16 [513]: T[i] = min(round(tanh(i / 64) * 2^15), 32767), i = 0 .. 512."""
+    x = np.arange(TANH_ENTRIES, dtype=np.float64) / (1 << (TANH_IN_FRAC - TANH_STEP_BITS))
+    return np.minimum(np.round(np.tanh(x) * (1 << ACTION_FRAC)), ACT_Q_MAX).astype(np.int16)
+
+
+def _frozen(a: np.ndarray, dtype: type) -> np.ndarray:
+    out: np.ndarray = np.array(a, dtype=dtype, copy=True, order="C")
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class QuantLayer:
+    """One gate layer in integers, and the scales that say what its integers mean."""
+
+    weight: np.ndarray
+    """int8 [out, in]"""
+    bias: np.ndarray
+    """int32 [out], in accumulator units"""
+    multiplier: np.ndarray
+    """int32 [out], Q31 in (0, 2^31): [2^30, 2^31) with a shift of its own, at least 2^16 with a
+    shared one"""
+    shift: np.ndarray
+    """int8 [out], the right shift, 0 .. 31 (often one value for every channel: see
+    ``shift_count``)"""
+    relu: bool
+    """Hidden layer: clamp to [0, 32767] (int16). Last layer: int32 logits, no clamp."""
+    acc_scale: np.ndarray
+    """float64 [out]: the real value of one accumulator unit of output j."""
+    out_scale: np.ndarray
+    """float64 [out]: the real value of one output unit, acc_scale / (M 2^-31 2^-shift)."""
+
+    def __post_init__(self) -> None:
+        for name, dtype in (("weight", np.int8), ("bias", np.int32), ("multiplier", np.int32), ("shift", np.int8),
+                            ("acc_scale", np.float64), ("out_scale", np.float64)):
+            object.__setattr__(self, name, _frozen(getattr(self, name), dtype))
+        out, inp = self.weight.shape
+        for name in ("bias", "multiplier", "shift", "acc_scale", "out_scale"):
+            if getattr(self, name).shape != (out,):
+                raise BadInput(f"quantised layer {name} has shape {getattr(self, name).shape}, expected ({out},)")
+        if (self.weight == -128).any():
+            raise BadInput("quantised weights must lie in [-127, 127]")
+        if not ((self.multiplier >= 0).all() and (self.shift >= 0).all() and (self.shift <= 31).all()):
+            raise BadInput("requantisation multipliers must be >= 0 and shifts in [0, 31]")
+        if abs(self.bias.astype(np.int64)).max(initial=0) > bias_limit(inp):
+            raise BadInput(f"a quantised bias of a {inp}-input layer leaves no room in the int32 accumulator")
+
+    @property
+    def in_dim(self) -> int:
+        return int(self.weight.shape[1])
+
+    @property
+    def shift_count(self) -> int:
+        """Shifts the C stores: one when every channel shares it, else one per channel."""
+        return 1 if (self.shift == self.shift[0]).all() else self.out_dim
+
+    @property
+    def out_dim(self) -> int:
+        return int(self.weight.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class QuantizedPolicy:
+    """Everything NAME_act_q needs, as integers, and the scales of its boundaries."""
+
+    precision: str
+    obs_shift: np.ndarray
+    """int32 [n]: f_i, obs_q[i] = round(obs[i] * 2^f_i), real x_i = obs_q[i] * 2^-f_i."""
+    layers: tuple[QuantLayer, ...]
+    coefficients: np.ndarray
+    """int32 [d_G, |A|, n]: C_q[k, a, i] = round(coefficients[k, a, i] * 2^-f_i * 2^P)."""
+    bias: np.ndarray
+    """int64 [|A|]: B_q[a] = round(bias[a] * 2^P)."""
+    pre_frac: int
+    """P: the sub-policy accumulator is Q(P)."""
+    tanh: np.ndarray
+    """int16 [513]: tanh_table()."""
+    action_mid: np.ndarray
+    """float32 [|A|]: (low + high) / 2."""
+    action_scale: np.ndarray
+    """float32 [|A|]: (high - low) / 2 * 2^-15, the real value of one unit of action_q."""
+    safe_action: np.ndarray
+    """float32 [|A|]: written by NAME_act on every error (the float policy's safe action)."""
+    safe_action_q: np.ndarray
+    """int16 [|A|]: written by NAME_act_q on every error: round((safe - mid) / scale)."""
+    source_sha256: str = ""
+    calibration: dict = field(default_factory=dict, compare=False)
+    """Informational: what calibration chose and measured (hcexport.quant.calibrate)."""
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise BadInput(f"precision {self.precision!r} is not offered; offered: {', '.join(PRECISIONS)}")
+        for name, dtype in (("obs_shift", np.int32), ("coefficients", np.int32), ("bias", np.int64),
+                            ("tanh", np.int16), ("action_mid", np.float32), ("action_scale", np.float32),
+                            ("safe_action", np.float32), ("safe_action_q", np.int16)):
+            object.__setattr__(self, name, _frozen(getattr(self, name), dtype))
+        object.__setattr__(self, "layers", tuple(self.layers))
+        d, a, n = self.coefficients.shape
+        if not self.layers or self.layers[0].in_dim != n or self.layers[-1].out_dim != d:
+            raise BadInput("quantised gate sizes do not match the coefficient tensor")
+        for prev, nxt in zip(self.layers[:-1], self.layers[1:]):
+            if prev.out_dim != nxt.in_dim or not prev.relu:
+                raise BadInput("quantised gate layers do not chain")
+        if self.layers[-1].relu:
+            raise BadInput("the last quantised layer gives the logits: no ReLU")
+        if self.obs_shift.shape != (n,) or self.tanh.shape != (TANH_ENTRIES,):
+            raise BadInput("quantised observation shifts or tanh table have the wrong shape")
+        if not TANH_IN_FRAC <= self.pre_frac <= 62 or n >= 2**16:
+            raise BadInput(f"sub-policy fraction bits {self.pre_frac} outside [{TANH_IN_FRAC}, 62]")
+        if (abs(self.bias) > 2**62).any() or (self.coefficients == INT32_MIN).any():
+            raise BadInput("quantised sub-policy constants exceed their proven ranges")
+        for name in ("bias", "action_mid", "action_scale", "safe_action", "safe_action_q"):
+            if getattr(self, name).shape != (a,):
+                raise BadInput(f"quantised {name} has the wrong shape")
+        diffs = np.diff(self.tanh.astype(np.int64))
+        if self.tanh[0] != 0 or (diffs < 0).any() or (diffs > 512).any():
+            raise BadInput("the tanh table must start at 0 and rise by 0..512 per entry")
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.coefficients.shape[2])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.coefficients.shape[1])
+
+    @property
+    def num_subpolicies(self) -> int:
+        return int(self.coefficients.shape[0])
+
+    @property
+    def obs_scale(self) -> np.ndarray:
+        """float64 [n]: the real value of one unit of obs_q[i], 2^-f_i."""
+        return np.ldexp(1.0, -self.obs_shift.astype(np.int64))
+
+    @property
+    def logit_scale(self) -> float:
+        """The real value of one unit of every integer logit (one common scale)."""
+        return float(self.layers[-1].out_scale[0])
+
+    def gate_bytes(self) -> dict[str, int]:
+        """Bytes of the gate's constants as the C stores them (a layer whose channels share one
+        shift stores it once)."""
+        return {"weights": sum(layer.weight.size for layer in self.layers),
+                "biases": 4 * sum(layer.bias.size for layer in self.layers),
+                "multipliers": 4 * sum(layer.multiplier.size for layer in self.layers),
+                "shifts": sum(layer.shift_count for layer in self.layers)}
+
+
+# -- gemmlowp's primitives, on int64 arrays holding int32 (or int64) values ------------------
+
+def _trunc_div_pow2(x: np.ndarray, e: int) -> np.ndarray:
+    """x / 2^e rounded toward zero (C's integer division), x int64 with |x| < 2^63."""
+    return np.where(x >= 0, x >> e, -((-x) >> e))
+
+
+def saturating_rounding_doubling_high_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """gemmlowp's SaturatingRoundingDoublingHighMul for int32 a and b (held in int64)."""
+    a = np.asarray(a, np.int64)
+    b = np.asarray(b, np.int64)
+    ab = a * b  # |ab| <= 2^62: exact in int64
+    nudge = np.where(ab >= 0, np.int64(1 << 30), np.int64(1 - (1 << 30)))
+    high = _trunc_div_pow2(ab + nudge, 31)
+    return np.where((a == b) & (a == INT32_MIN), np.int64(INT32_MAX), high)
+
+
+def rounding_divide_by_pot(x: np.ndarray, exponent: np.ndarray | int) -> np.ndarray:
+    """gemmlowp's RoundingDivideByPOT: x / 2^e rounded to nearest, ties away from zero
+    (int32 x, 0 <= e <= 31; also used for int64 x with 0 <= e <= 62)."""
+    x = np.asarray(x, np.int64)
+    e = np.asarray(exponent, np.int64)
+    mask = (np.int64(1) << e) - 1
+    remainder = x & mask  # two's complement: x mod 2^e, as C's (uint32_t)x & mask
+    threshold = (mask >> 1) + (x < 0).astype(np.int64)
+    return (x >> e) + (remainder > threshold).astype(np.int64)
+
+
+def requantize(acc: np.ndarray, multiplier: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """RDBP(SRDHM(acc, M), shift), per output channel (the last axis)."""
+    return rounding_divide_by_pot(saturating_rounding_doubling_high_mul(acc, multiplier), shift)
+
+
+# -- the step ----------------------------------------------------------------------------------
+
+def _as_obs_q(qp: QuantizedPolicy, obs_q: np.ndarray) -> np.ndarray:
+    q = np.asarray(obs_q)
+    if q.ndim == 1:
+        q = q[None]
+    if q.ndim != 2 or q.shape[1] != qp.obs_dim or not np.issubdtype(q.dtype, np.integer):
+        raise BadInput(f"obs_q has shape {q.shape} and dtype {q.dtype}, expected integer [N, {qp.obs_dim}]")
+    if (q < -IN_Q_ABS).any() or (q > IN_Q_ABS - 1).any():
+        raise BadInput("obs_q holds values outside int16")
+    return q.astype(np.int64)
+
+
+def gate_q(qp: QuantizedPolicy, obs_q: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """(every hidden layer's int16 activations, the int32 logits), all as int64 arrays."""
+    h = _as_obs_q(qp, obs_q)
+    hidden = []
+    for layer in qp.layers:
+        acc = h @ layer.weight.astype(np.int64).T + layer.bias.astype(np.int64)
+        r = requantize(acc, layer.multiplier.astype(np.int64), layer.shift.astype(np.int64))
+        if layer.relu:
+            h = np.clip(r, 0, ACT_Q_MAX)
+            hidden.append(h)
+        else:
+            h = r
+    return hidden, h
+
+
+def argmax_first(logits_q: np.ndarray) -> np.ndarray:
+    """int64 [N]: the first index of the maximal integer logit (numpy's argmax is first-max)."""
+    return np.argmax(np.asarray(logits_q, np.int64), axis=1).astype(np.int64)
+
+
+def tanh_q15(qp: QuantizedPolicy, u: np.ndarray) -> np.ndarray:
+    """tanh of Q20 arguments (clamped to [-8, 8]) in Q15, by the table and interpolation."""
+    u = np.asarray(u, np.int64)
+    m = np.abs(u)
+    inside = m < TANH_LIMIT << TANH_IN_FRAC
+    mc = np.where(inside, m, 0)
+    i = mc >> TANH_STEP_BITS
+    f = mc & ((1 << TANH_STEP_BITS) - 1)
+    table = qp.tanh.astype(np.int64)
+    lo = table[i]
+    hi = table[np.minimum(i + 1, TANH_ENTRIES - 1)]
+    t = lo + (((hi - lo) * f + (1 << (TANH_STEP_BITS - 1))) >> TANH_STEP_BITS)
+    t = np.where(inside, t, ACT_Q_MAX)
+    return np.where(u < 0, -t, t)
+
+
+def pre_q(qp: QuantizedPolicy, k: np.ndarray, obs_q: np.ndarray) -> np.ndarray:
+    """int64 [N, |A|]: the Q20 pre-activations u of sub-policy k[i] (after the clamp)."""
+    q = _as_obs_q(qp, obs_q)
+    c = qp.coefficients.astype(np.int64)[np.asarray(k, np.int64)]  # [N, A, n]
+    acc = np.einsum("ban,bn->ba", c, q) + qp.bias.astype(np.int64)  # |.| < 2^63, see the proof
+    u = rounding_divide_by_pot(acc, qp.pre_frac - TANH_IN_FRAC)
+    limit = TANH_LIMIT << TANH_IN_FRAC
+    return np.clip(u, -limit, limit)
+
+
+def act_subpolicy_q(qp: QuantizedPolicy, k: np.ndarray | int, obs_q: np.ndarray) -> np.ndarray:
+    """int16 [N, |A|]: the integer action of sub-policy k (one k, or one per row)."""
+    q = _as_obs_q(qp, obs_q)
+    kk = np.broadcast_to(np.asarray(k, np.int64), (len(q),))
+    if (kk < 0).any() or (kk >= qp.num_subpolicies).any():
+        raise BadInput(f"sub-policy index outside [0, {qp.num_subpolicies})")
+    return tanh_q15(qp, pre_q(qp, kk, q)).astype(np.int16)
+
+
+def act_q(qp: QuantizedPolicy, obs_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(action_q int16 [N, |A|], k int64 [N]): NAME_act_q, bit for bit."""
+    q = _as_obs_q(qp, obs_q)
+    _, logits = gate_q(qp, q)
+    k = argmax_first(logits)
+    return act_subpolicy_q(qp, k, q), k
+
+
+# -- the edges (float32) ---------------------------------------------------------------------
+
+def quantize_obs(qp: QuantizedPolicy, obs: np.ndarray) -> np.ndarray:
+    """int16 [N, n]: float32 observations on the integer grid, as NAME_act converts them:
+    y = obs * 2^f (exact), saturated to [-32767, 32767], rounded half away from zero.
+    A NaN becomes 0 here (NAME_act refuses it before converting; see ``act``)."""
+    return quantize(qp.obs_shift, obs)
+
+
+def quantize(obs_shift: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """``quantize_obs`` for the shifts f_i alone (calibration uses it before a policy exists)."""
+    f = np.asarray(obs_shift, np.int32)
+    x = np.asarray(obs, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None]
+    if x.ndim != 2 or x.shape[1] != len(f):
+        raise BadInput(f"obs has shape {x.shape}, expected [N, {len(f)}]")
+    inv = np.ldexp(np.float32(1.0), f).astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        y = x * inv  # a power of two: exact (an overflow is +-Inf, saturated below)
+        y = np.where(np.isnan(y), np.float32(0.0), y)
+    lim = np.float32(OBS_Q_MAX)
+    y = np.clip(y, -lim, lim)
+    t = np.trunc(y)
+    r = y - t  # exact: |y| < 2^15
+    t = t + (r >= np.float32(0.5)) - (r <= np.float32(-0.5))
+    return t.astype(np.int16)
+
+
+def dequantize_action(qp: QuantizedPolicy, action_q: np.ndarray) -> np.ndarray:
+    """float32 [N, |A|]: mid + scale * action_q in float32 (the product rounded, then the sum)."""
+    q = np.asarray(action_q).astype(np.float32)
+    prod = (qp.action_scale * q).astype(np.float32)
+    return (qp.action_mid + prod).astype(np.float32)
+
+
+def nonfinite_rows(obs: np.ndarray) -> np.ndarray:
+    """bool [N]: rows holding a NaN or +-Inf (NAME_act tests the float's bits, as here)."""
+    x = np.asarray(obs, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None]
+    bits = x.view(np.uint32)
+    return ((bits & 0x7F800000) == 0x7F800000).any(axis=1)
+
+
+def act(qp: QuantizedPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(action float32 [N, |A|], k int64 [N]): NAME_act, bit for bit: the edges in float32,
+    the step in integers. A non-finite row gets the safe action and ERR_NONFINITE_INPUT."""
+    x = np.asarray(obs, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None]
+    bad = nonfinite_rows(x)
+    action_q, k = act_q(qp, quantize_obs(qp, x))
+    action = dequantize_action(qp, action_q)
+    action[bad] = qp.safe_action
+    k = np.where(bad, np.int64(ERR_NONFINITE_INPUT), k)
+    return action, k
