@@ -22,7 +22,7 @@ For each bundled controller (examples/cartpole_swingup_hc8.pt, examples/walker_w
   each NAME_act_q call over the visited observations (c_runtime/tests/quant/quant_main.c
   -DHC_Q_COUNT, at -Os and -O2, called through a volatile function pointer), converted to
   instructions by a block of 65,536 nops, beside the float32 header's NAME_act on the same
-  observations.
+  observations (and the int8 header's NAME_act, whose edges run in soft float).
 
 Targets (issue 12): cartpole >= 99.5 % visited agreement and return >= 850; walker >= 95 % of
 the float return; cartpole's gate <= 6 KiB and its whole .rodata <= 8 KiB; an M0 step <= 1/10 of
@@ -70,11 +70,13 @@ def rodata_bytes(compiler: list[str], art: Path, work: Path, tag: str) -> int:
 
 
 def m0_count(art: Path, vec: Path, work: Path, opt: str, float_step: bool) -> dict[str, float]:
+    """Instructions per step on the emulated M0: NAME_act_q, or NAME_act on float observations
+    (``float_step``) of the header in ``art``."""
     from hcexport.targets.firmware.boards import board
     from hcexport.targets.firmware.build import build_elf, run_qemu
     extra = ("-DHC_Q_COUNT",) + (("-DHC_Q_FLOAT",) if float_step else ())
     elf = build_elf(board("microbit"), [REPO / "c_runtime" / "tests" / "quant" / "quant_main.c"], [art, vec],
-                    work / f"count-{'float' if float_step else 'int'}{opt}.elf", opt=opt, extra=extra)
+                    work / f"count-{art.name}-{'act' if float_step else 'act_q'}{opt}.elf", opt=opt, extra=extra)
     rc, out = run_qemu(board("microbit"), elf, timeout_s=600)
     cal = re.search(r"calibration: 65536 nops (\d+) ticks", out)
     m = re.search(r"count: (\d+) calls, min (\d+), max (\d+), total (\d+) ticks", out)
@@ -180,13 +182,15 @@ def bench(name: str, run_m0: bool, work: Path, seeds: int = 10) -> dict:
         (vec / "quant_vectors.h").write_text(vectors_header(qp, scheme.quantize_obs(qp, obs), obs), encoding="ascii")
         for opt in ("-Os", "-O2"):
             qi = m0_count(art, vec, work, opt, False)
+            qe = m0_count(art, vec, work, opt, True)
             qf = m0_count(float_art, vec, work, opt, True)
             spread = (qi["max"] - qi["min"]) / qi["min"]
             print(f"Cortex-M0 (microbit, {qi['per_tick']:.2f} instructions per SysTick tick), {opt}, {qi['n']} visited "
                   f"observations: int8 act_q min {qi['min']:.0f} max {qi['max']:.0f} mean {qi['mean']:.0f} "
                   f"instructions (max/min - 1 = {100 * spread:.2f} %); float32 act min {qf['min']:.0f} max "
                   f"{qf['max']:.0f} mean {qf['mean']:.0f}; int8/float32 mean {qi['mean'] / qf['mean']:.4f}, "
-                  f"int8 max / float32 min {qi['max'] / qf['min']:.4f}")
+                  f"int8 max / float32 min {qi['max'] / qf['min']:.4f}; int8 act (float edges, soft-float) mean "
+                  f"{qe['mean']:.0f}")
             result[f"m0{opt}"] = (qi, qf, spread)
     print(f"({name}: {time.time() - t0:.0f} s)")
     return result

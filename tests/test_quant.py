@@ -564,3 +564,30 @@ def test_bad_input_is_refused_in_one_line(policy, episodes):
         cal._layer_scales(np.ones((4, 600)), np.zeros(4), 1)
     with pytest.raises(BadInput, match="obs_q holds values outside int16"):
         scheme.act_q(cal.build(policy, episodes["calibration"][:50]), np.full((1, policy.obs_dim), 40000))
+
+
+@pytest.mark.parametrize("shape", [dict(gate_hidden=(), num_subpolicies=4), dict(gate_hidden=(16, 32, 8)),
+                                   dict(gate_hidden=(8,), num_subpolicies=1)], ids=["no-hidden", "3-hidden", "d_G=1"])
+def test_other_shapes_and_bounds_match_bit_for_bit(tmp_path, shape):
+    """Gates without a hidden layer and with three, a single sub-policy, 3 features and 2
+    actions with bounds [0, 10] and [-3, 0.5] (a non-zero offset, a scale that is no power of
+    two): the C is still numpy's, and the bound still explains every flip."""
+    from hcexport.sensors import FeatureRanges
+
+    from factories import random_checkpoint, random_observations, with_task
+    path = random_checkpoint(tmp_path / "m.pt", obs_dim=3, act_dim=2, **{"num_subpolicies": 8, **shape})
+    pol = checkpoint.to_policy(checkpoint.load(path))
+    pol = with_task(pol, action_low=np.array([0.0, -3.0]), action_high=np.array([10.0, 0.5]))
+    obs = random_observations(3, 3000, seed=3)
+    pol = dataclasses.replace(pol, ranges=FeatureRanges.measure(obs, "episodes:1", seed=0))
+    qp = cal.calibrate(pol, obs[:1000])
+    art = write_art(qp, tmp_path / "art", pol)
+    exe = compile_host("gcc", "-O2 -ffast-math", art, HOST, tmp_path / "host")
+    rng = np.random.default_rng(0)
+    obs_q = np.concatenate([scheme.quantize_obs(qp, obs), rng.integers(-32768, 32768, (500, 3)).astype(np.int16)])
+    assert differences_q(qp, obs_q, run_q(exe, qp, obs_q)) == []
+    floats = np.concatenate([obs, special_rows(qp)])
+    assert differences_f(qp, floats, run_f(exe, qp, floats)) == []
+    rep = cal.report(pol, qp, {"random": obs[1000:]})
+    assert rep.unexplained == 0 and rep.sets[0].violations == 0
+    assert rep.sets[0].agreement > 0.9 and rep.sets[0].max_action_error < 1e-3 * 5.0  # half of [0, 10]

@@ -69,11 +69,13 @@ also counts logits with |z_q - z| > E, which must be 0.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from hcexport import reference
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy, as_batch
 from hcexport.quant import scheme
@@ -340,8 +342,7 @@ def calibrate(policy: PiecewiseLinearPolicy, observations: np.ndarray, seed: int
     qp = best[1]
     info = {"rounding": qp.calibration["rounding"], "observations": int(len(obs)), "random_draws": RANDOM_DRAWS,
             "seed": seed, "agreement": scores}
-    object.__setattr__(qp, "calibration", info)
-    return qp
+    return dataclasses.replace(qp, calibration=info)
 
 
 # -- the bound and the report ----------------------------------------------------------------
@@ -479,8 +480,6 @@ class QuantReport:
 def report(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy, sets: dict[str, np.ndarray]) -> QuantReport:
     """Agreement with the float64 reference, the margins, and every flip against the bound, on
     each named set of finite float32 observations (say "visited", "random", "boundary")."""
-    from hcexport import reference
-
     out = []
     for name, obs in sets.items():
         x = as_batch(obs, policy.obs_dim)

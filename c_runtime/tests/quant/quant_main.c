@@ -14,8 +14,9 @@
  *   -DHC_Q_EDGES     also hc_policy_act on hc_qv_obs_f (float observations): k and the float
  *                    action bits must be hc_qv_k_f and hc_qv_action_f. Its firmware does hold
  *                    soft-float routines: the positive control of that check.
- *   -DHC_Q_COUNT     SysTick ticks of each hc_policy_act_q call (of hc_policy_act, float
- *                    observations, with -DHC_Q_FLOAT, for the float header) and of 65,536 nops:
+ *   -DHC_Q_COUNT     SysTick ticks of each hc_policy_act_q call (with -DHC_Q_FLOAT: of each
+ *                    hc_policy_act call on the float observations, which builds with the float
+ *                    header of `hcexport compile` as well as with this one) and of 65,536 nops:
  *                        calibration: 65536 nops T ticks
  *                        count: N calls, min A, max B, total C ticks
  *                    Under QEMU's -icount shift=0, ticks count instructions.
