@@ -36,9 +36,12 @@ from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy, compiler_command, run_compiler
 from hcexport.targets.c.names import CNames
+from hcexport.targets.firmware import boards, pil
 from hcexport.targets.render import DEFAULT_NAME, render_files
 
 BACKENDS = ("torch", "numpy", "onnx", "c")
+"""The plain backend names; make_backend also takes "pil:BOARD" (any board of
+hcexport.targets.firmware.boards.BOARDS)."""
 SELFTEST_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
 SELFTEST_TIMEOUT_S = 60
 
@@ -137,8 +140,9 @@ def write_c(trusted: Trusted, workdir: Path) -> Path:
 
 def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Policy:
     """The one backend factory: torch (needs the checkpoint ``ckpt``), the numpy float64
-    reference, onnxruntime on the checked gate.onnx bytes, or the checked C built in a
-    private folder under ``workdir``."""
+    reference, onnxruntime on the checked gate.onnx bytes, the checked C built in a private
+    folder under ``workdir``, or "pil:BOARD": that C built for an emulated board and run there
+    (hcexport.targets.firmware.pil; close() it to end qemu)."""
     if name == "torch":
         if ckpt is None:
             raise BadInput(f"{trusted.source}: an artifact holds no torch actor; use --backend onnx or c")
@@ -152,7 +156,14 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
         p = trusted.policy
         assert trusted.c_name is not None
         return CPolicy.build(c_dir, trusted.c_name, p.obs_dim, p.act_dim, p.num_subpolicies, c_dir / "build")
-    raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
+    if name.startswith(pil.PREFIX):
+        board = boards.board(pil.pil_board(name))
+        c_dir = write_c(trusted, Path(workdir))
+        p = trusted.policy
+        assert trusted.c_name is not None
+        return pil.PilPolicy.build(board, c_dir, trusted.c_name, p.obs_dim, p.act_dim, p.num_subpolicies,
+                                   c_dir / "pil")
+    raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)} or {pil.PREFIX}BOARD")
 
 
 def run_selftest(trusted: Trusted, workdir: Path, compiler: str | None = None) -> dict:

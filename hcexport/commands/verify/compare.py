@@ -165,3 +165,49 @@ def fold_guarded(stats: BackendStats, refused: np.ndarray, obs: np.ndarray, k: n
             "margin": float("nan"), "bound": float("nan"),
             "first_differing_action": _first_diff(safe.astype(np.float64), acts[t].astype(np.float64)),
         }
+
+
+@dataclass
+class BitIdentity:
+    """A PIL backend against the host C built from the same checked header: on every step the
+    same k and the same action bits (and, where both computed them, the same logit bits)."""
+
+    steps: int = 0
+    identical: int = 0
+    by_phase: dict[str, list[int]] = field(default_factory=dict)
+    """Phase ("open_loop", "closed_loop", "probes", "forced") -> [identical, steps]."""
+    first_difference: dict[str, Any] | None = None
+
+    def fold(self, phase: str, where: dict[str, Any], obs: np.ndarray, host_k: np.ndarray,
+             host_actions: np.ndarray, k: np.ndarray, actions: np.ndarray,
+             host_logits: np.ndarray | None = None, logits: np.ndarray | None = None) -> None:
+        bits = np.asarray(actions, np.float32).view(np.uint32)
+        host_bits = np.asarray(host_actions, np.float32).view(np.uint32)
+        same = (np.asarray(k) == np.asarray(host_k)) & (bits == host_bits).all(axis=1)
+        if host_logits is not None and logits is not None:
+            same &= (np.asarray(logits, np.float32).view(np.uint32)
+                     == np.asarray(host_logits, np.float32).view(np.uint32)).all(axis=1)
+        n, ok = len(same), int(same.sum())
+        self.steps += n
+        self.identical += ok
+        counts = self.by_phase.setdefault(phase, [0, 0])
+        counts[0] += ok
+        counts[1] += n
+        if self.first_difference is None and not same.all():
+            t = int(np.argmin(same))
+            i = int(np.argmax(bits[t] != host_bits[t])) if (bits[t] != host_bits[t]).any() else 0
+            self.first_difference = {
+                **where, "phase": phase, "step": t, "observation": [float(v) for v in obs[t]],
+                "host_c_subpolicy": int(host_k[t]), "backend_subpolicy": int(k[t]), "action_index": i,
+                "host_c_action": float(np.asarray(host_actions, np.float32)[t, i]),
+                "backend_action": float(np.asarray(actions, np.float32)[t, i]),
+                "host_c_bits": f"{int(host_bits[t, i]):#010x}", "backend_bits": f"{int(bits[t, i]):#010x}"}
+
+    @property
+    def passed(self) -> bool:
+        return self.identical == self.steps
+
+    def to_json(self) -> dict[str, Any]:
+        return {"steps": self.steps, "identical": self.identical,
+                "by_phase": {p: {"identical": c[0], "steps": c[1]} for p, c in self.by_phase.items()},
+                "first_difference": self.first_difference}

@@ -22,9 +22,16 @@ def _table(report: dict[str, Any]):
     caption = ("closed loop: each backend drives its own episode; a divergence after the states have drifted "
                "apart is chaos, not a policy difference")
     t = Table(title=title, caption=caption)
+    pil = any("pil" in b for b in report["backends"].values())
     for col in ("backend", "steps", "same sub-policy", "flips in bound", "flips unexplained",
-                "max |delta action|", "closed-loop return", "first divergence"):
-        t.add_column(col, justify="right" if col != "backend" else "left")
+                "max |delta action|", "closed-loop return", "first divergence",
+                *(["emulated instructions/step min/med/max"] if pil else [])):
+        if col == "backend":
+            t.add_column(col, justify="left", no_wrap=True)
+        elif col.startswith("emulated"):
+            t.add_column(col, justify="right", no_wrap=True, min_width=17)
+        else:
+            t.add_column(col, justify="right")
     for name, b in report["backends"].items():
         div = [d for d in b["first_divergence"] if d]
         first = (f"ep {b['first_divergence'].index(div[0])} step {div[0]['step']} (margin {div[0]['margin']:.2g}, "
@@ -32,8 +39,45 @@ def _table(report: dict[str, Any]):
         ok = b["passed"]
         t.add_row(f"[{'green' if ok else 'red'}]{name}[/]", str(b["steps"]), f"{100 * b['subpolicy_agreement']:.3f}%",
                   str(b["flips_within_bound"]), str(b["flips_unexplained"]), f"{b['max_abs_action_diff']:.2e}",
-                  _mean_std(b["returns"]), first)
+                  _mean_std(b["returns"]), first, *([_instructions(b, short=True)] if pil else []))
     return t
+
+
+def _count(n: float) -> str:
+    """3 significant digits with k or M: 32,280 -> 32.3k."""
+    for scale, unit in ((1e6, "M"), (1e3, "k")):
+        if n >= scale:
+            return f"{n / scale:.3g}{unit}"
+    return f"{n:.0f}"
+
+
+def _instructions(b: dict[str, Any], short: bool = False) -> str:
+    if "pil" not in b or not b["pil"]["instructions_per_step"]["steps"]:
+        return "-"
+    i = b["pil"]["instructions_per_step"]
+    if short:
+        return "/".join(_count(i[k]) for k in ("min", "median", "max"))
+    return f"{i['min']:,} / {i['median']:,.0f} / {i['max']:,}"
+
+
+def _pil_lines(name: str, p: dict[str, Any]) -> list[str]:
+    """A PIL backend's bit-identity, tables CRC, instruction counts and wall time."""
+    bi = p["bit_identity"]
+    ph = {k: v for k, v in bi["by_phase"].items()}
+    ep = [ph[k] for k in ("open_loop", "closed_loop") if k in ph]
+    n, same = sum(v["steps"] for v in ep), sum(v["identical"] for v in ep)
+    parts = [f"{v['identical']} of {v['steps']} {k.replace('_', ' ')}" for k, v in ph.items()]
+    crc = p["tables_crc32"]
+    i = p["instructions_per_step"]
+    w = p["wall"]
+    required = "" if bi["required"] else f" (not required with --tanh {bi['tanh']}: the C libraries' tanhf may differ)"
+    return [f"{name}: {same} of {n} episode steps bit-identical to the host C built from the same header "
+            f"({'; '.join(parts)}){required}",
+            f"  {name} ({p['core']}, {p['transport']}): tables CRC-32 {crc['computed']} "
+            + ("as generated" if crc["ok"] else f"[red]differs from the header's {crc['expected']}[/]")
+            + f"; emulated instructions per step {_instructions({'pil': p})} over {i['steps']} steps "
+            f"(QEMU -icount, resolution {i['resolution']:g}); wall {w['exchange_us_per_frame']} µs per frame "
+            f"over {w['frames']} frames, qemu start {w['qemu_start_s']:.2f} s, firmware build {w['firmware_build_s']:.2f} s"]
 
 
 def _checks(report: dict[str, Any]) -> list[str]:
@@ -53,6 +97,9 @@ def _checks(report: dict[str, Any]) -> list[str]:
     if st:
         lines.append(f"self-test {st['header']} ({st['compiler']} {' '.join(st['flags'])}, run in a subprocess): "
                      f"{st['failed']} of {st['vectors']} vectors failed")
+    for k, v in b.items():
+        if "pil" in v:
+            lines += _pil_lines(k, v["pil"])
     cov = report["coverage"]
     counts = cov["probes"]["counts"]
     lines.append(f"probe observations: {counts['random']} random, {counts['boundary']} on sub-policy boundaries "

@@ -19,16 +19,26 @@ random, on sub-policy boundaries, and found by search for sub-policies that none
 chose), and every sub-policy is forced through act_subpolicy, so a fault in a sub-policy that
 no episode visits is still caught.
 
+Processor-in-the-loop ("pil:BOARD", hcexport.targets.firmware.pil): the controller runs on an
+emulated board, one frame per step, open and closed loop alike. Beside the columns of every
+backend, its report holds the emulated instructions per step (min / median / max over the
+episodes' act calls), the tables CRC the firmware computed at start-up, its wall time, and its
+bit-identity to the host C built from the same checked header: the same k, action bits (and in
+open loop and on the probes, logit bits) on every episode step, probe and forced sub-policy.
+
 Verdict: pass iff the artifact is what hcexport generates from the checkpoint's tensors, the
 self-test passes, and on the episodes and the probes: no unexplained flip, |delta action| <=
 action_tol plus the certified rounding of the sub-policy stage (hcexport.reference.action_bound,
 which grows with |obs|) wherever k agrees, k the first maximum of the backend's own logits (the tie
-rule), and no non-finite action.
+rule), and no non-finite action; and every PIL backend bit-identical to the host C, with its
+tables CRC as generated.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import json
 import tempfile
 import time
 from collections.abc import Callable
@@ -41,7 +51,7 @@ import numpy as np
 from hcexport import trusted
 from hcexport.backends import Policy, TorchPolicy
 from hcexport.commands.compile import sensor_contract
-from hcexport.commands.verify.compare import BackendStats, fold, fold_guarded
+from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
 from hcexport.commands.verify.probe import Probes, probes
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
@@ -52,6 +62,9 @@ from hcexport.sim import envs
 from hcexport.sim import ranges as measured_ranges
 from hcexport.sim.envs import check_seeds
 from hcexport.sim.rollout import Episode, rollout, single
+from hcexport.targets.firmware import boards, pil
+from hcexport.targets.firmware import build as firmware_build
+from hcexport.targets.firmware.pil import PilPolicy
 
 BUNDLED = {"cartpole_swingup": "cartpole_swingup_hc8.pt", "walker_walk": "walker_walk_hc8.pt"}
 BACKENDS = trusted.BACKENDS
@@ -133,10 +146,11 @@ def check_contract(path: Path, reference: PiecewiseLinearPolicy, deployed: Piece
 
 def compare_act(stats: BackendStats, deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy,
                 x: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray, backend: Policy, opts: VerifyOptions,
-                where: dict[str, Any]) -> None:
+                where: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compare ``backend.act`` with torch's on the observations ``x``. With the deployed
     controller's range guard on, the observations outside its ranges must be refused
-    (fold_guarded) and the others agree with torch (fold)."""
+    (fold_guarded) and the others agree with torch (fold). Returns the backend's (actions, k,
+    logits)."""
     actions, k = backend.act(x)
     logits = backend.logits(x)
     refused = deployed.out_of_range(x) if deployed.range_guard else np.zeros(len(x), bool)
@@ -146,10 +160,57 @@ def compare_act(stats: BackendStats, deployed: PiecewiseLinearPolicy, reference:
     fold(stats, gate_forward(reference, x[keep]), x[keep], ref_k[keep], ref_actions[keep], k[keep], actions[keep],
          opts.action_tol, where, own_logits=logits[keep], bound_scale=opts.bound_scale,
          action_bound=action_bound(reference, x[keep], ref_k[keep]))
+    return actions, k, logits
 
 
-def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path) -> dict[str, Policy]:
-    return {name: trusted.make_backend(name, art, workdir) for name in names if name != "torch"}
+def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path,
+              stack: contextlib.ExitStack) -> dict[str, Policy]:
+    """Every backend but torch; each PIL board is closed by ``stack`` (no qemu outlives the run)."""
+    made: dict[str, Policy] = {}
+    for name in names:
+        if name != "torch" and name not in made:
+            made[name] = backend = trusted.make_backend(name, art, workdir)
+            if isinstance(backend, PilPolicy):
+                stack.callback(backend.close)
+    return made
+
+
+def check_identical(identity: BitIdentity, backend: PilPolicy, phase: str, where: dict[str, Any], x: np.ndarray,
+                    actions: np.ndarray, k: np.ndarray, logits: np.ndarray | None = None) -> None:
+    """Fold a PIL backend's answers on ``x`` against the host C built from the same header."""
+    host_actions, host_k = backend.host.act(x)
+    identity.fold(phase, where, x, host_k, host_actions, k, actions,
+                  host_logits=backend.host.logits(x) if logits is not None else None, logits=logits)
+
+
+def c_tanh(art: trusted.Trusted) -> str:
+    """The artifact's tanh ("builtin": hc_tanhf, the same bits everywhere; "libm": the C library's)."""
+    c = json.loads(art.files[artifact.MANIFEST]).get("c") if artifact.MANIFEST in art.files else None
+    return str(c.get("tanh", "builtin")) if isinstance(c, dict) else "builtin"
+
+
+def pil_report(backend: PilPolicy, identity: BitIdentity, instructions: list[int], tanh: str) -> dict[str, Any]:
+    """The PIL figures of one backend: board, tables CRC, instructions per step, bit-identity (required
+    with the built-in tanh; with --tanh libm newlib's tanhf may differ from the host's by an ulp),
+    wall time."""
+    h = backend.hello
+    ins = np.asarray(instructions, np.int64)
+    wall = backend.timing.to_json()
+    return {
+        "board": backend.board.name, "core": backend.board.core, "transport": pil.TRANSPORT,
+        "protocol": pil.PROTOCOL, "opt": pil.OPT,
+        "tables_crc32": {"computed": f"{h.tables_crc32:#010x}", "expected": f"{h.tables_crc32_expected:#010x}",
+                         "ok": backend.tables_crc_ok},
+        "instructions_per_step": {
+            "what": "emulated instructions of one hc_policy_act (QEMU -icount shift=0, counted by SysTick), "
+                    "over the episodes' open- and closed-loop steps",
+            "steps": int(len(ins)), "min": int(ins.min()) if len(ins) else None,
+            "median": float(np.median(ins)) if len(ins) else None, "max": int(ins.max()) if len(ins) else None,
+            "resolution": round(h.instructions_per_tick, 3)},
+        "bit_identity": {"passed": identity.passed or tanh != "builtin", "required": tanh == "builtin",
+                         "tanh": tanh, **identity.to_json()},
+        "wall": wall,
+    }
 
 
 def first_divergence(ref: Episode, other: Episode, reference: PiecewiseLinearPolicy) -> dict[str, Any] | None:
@@ -172,9 +233,18 @@ def first_divergence(ref: Episode, other: Episode, reference: PiecewiseLinearPol
 
 def check_options(opts: VerifyOptions) -> None:
     check_seeds(opts.seed, opts.episodes)
-    unknown = [b for b in opts.backends if b not in BACKENDS]
+    unknown = [b for b in opts.backends if b not in BACKENDS and not b.startswith(pil.PREFIX)]
     if unknown:
-        raise BadInput(f"unknown backend {unknown[0]!r}; expected some of {', '.join(BACKENDS)}")
+        raise BadInput(f"unknown backend {unknown[0]!r}; expected some of {', '.join(BACKENDS)}, "
+                       f"{pil.PREFIX}BOARD")
+    for b in opts.backends:
+        if b.startswith(pil.PREFIX):
+            try:
+                boards.board(pil.pil_board(b))
+            except BadInput as e:
+                raise BadInput(f"backend {b!r}: {e}") from None
+            firmware_build.tool("arm-none-eabi-gcc")
+            firmware_build.tool("qemu-system-arm")
     if not [b for b in opts.backends if b != "torch"]:
         raise BadInput("nothing to compare: torch is the reference; give at least one of numpy, onnx, c in --backends")
     if not 0 <= opts.action_tol < np.inf or not 0 <= opts.bound_scale < np.inf:
@@ -185,13 +255,18 @@ def check_options(opts: VerifyOptions) -> None:
 
 
 def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: PiecewiseLinearPolicy,
-           reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions) -> None:
-    """Compare ``backend`` with torch on every probe set, then with each sub-policy forced."""
+           reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions,
+           identity: BitIdentity | None = None) -> None:
+    """Compare ``backend`` with torch on every probe set, then with each sub-policy forced (and a
+    PIL backend with the host C, into ``identity``)."""
     for set_name, x in pr.sets.items():
         if not len(x):
             continue
         ref_actions, ref_k = torch_policy.act(x)
-        compare_act(stats, deployed, reference, x, ref_k, ref_actions, backend, opts, {"probe_set": set_name})
+        where: dict[str, Any] = {"probe_set": set_name}
+        actions, k, logits = compare_act(stats, deployed, reference, x, ref_k, ref_actions, backend, opts, where)
+        if identity is not None and isinstance(backend, PilPolicy):
+            check_identical(identity, backend, "probes", where, x, actions, k, logits)
     x = pr.forced
     gf = gate_forward(reference, x)
     for j in range(reference.num_subpolicies):
@@ -199,6 +274,9 @@ def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: Piec
         actions, k = backend.act_subpolicy(j, x)
         fold(forced, gf, x, ref_k, ref_actions, k, actions, opts.action_tol, {"forced_subpolicy": j},
              action_bound=action_bound(reference, x, ref_k))
+        if identity is not None and isinstance(backend, PilPolicy):
+            host_actions, host_k = backend.host.act_subpolicy(j, x)
+            identity.fold("forced", {"forced_subpolicy": j}, x, host_k, host_actions, k, actions)
 
 
 @dataclass
@@ -228,11 +306,13 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         seconds[name] = round(now - clock, 3)
         clock = now
 
-    with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp, contextlib.ExitStack() as boards_open:
         art = open_artifact(opts.artifact, ckpt, reference)
         ranges_check = check_contract(opts.artifact or Path("the compiled policy"), reference, art.policy)
         lap("artifact_check")
-        others = _backends(tuple(opts.backends), art, Path(tmp))
+        others = _backends(tuple(opts.backends), art, Path(tmp), boards_open)
+        pils = {name: b for name, b in others.items() if isinstance(b, PilPolicy)}
+        identity = {name: BitIdentity() for name in pils}
         lap("build")
         selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
         lap("selftest")
@@ -245,9 +325,13 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             ref_returns.append(ref.ret)
             episodes["torch"].append(ref)
             for name, backend in others.items():  # one batched call per episode
-                compare_act(stats[name], art.policy, reference, ref.obs, ref.k, ref.actions, backend, opts,
-                            {"episode": e})
+                actions, k, logits = compare_act(stats[name], art.policy, reference, ref.obs, ref.k, ref.actions,
+                                                 backend, opts, {"episode": e})
                 own = rollout(opts.env, seed, single(backend), keys, opts.max_steps)
+                if isinstance(backend, PilPolicy):
+                    check_identical(identity[name], backend, "open_loop", {"episode": e}, ref.obs, actions, k, logits)
+                    check_identical(identity[name], backend, "closed_loop", {"episode": e}, own.obs,
+                                    own.actions.astype(np.float32), own.k)
                 episodes.setdefault(name, []).append(own)
                 stats[name].returns.append(own.ret)
                 stats[name].nonfinite_actions += int((~np.isfinite(own.actions).all(axis=1)).sum())
@@ -255,13 +339,16 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             if progress:
                 progress(e + 1, opts.episodes)
         lap("episodes")
+        instructions = {name: list(b.step_instructions) for name, b in pils.items()}
         visited_obs = np.concatenate([ep.obs for ep in episodes["torch"]])
         pr = probes(reference, visited_obs, seed=opts.seed)
         probe_stats = {name: BackendStats() for name in others}
         forced_stats = {name: BackendStats() for name in others}
         for name, backend in others.items():
-            _probe(probe_stats[name], forced_stats[name], pr, art.policy, reference, torch_policy, backend, opts)
+            _probe(probe_stats[name], forced_stats[name], pr, art.policy, reference, torch_policy, backend, opts,
+                   identity.get(name))
         lap("probes")
+        pil_reports = {name: pil_report(b, identity[name], instructions[name], c_tanh(art)) for name, b in pils.items()}
     visited = sorted({int(k) for ep in episodes["torch"] for k in ep.k})
     chosen = sorted(set(visited).union(*pr.chosen.values()))
     backends = {}
@@ -270,6 +357,10 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             and forced_stats[name].passed(opts.action_tol)
         backends[name] = {"passed": ok, **s.to_json(), "probe": probe_stats[name].to_json(open_loop_only=True),
                           "forced": forced_stats[name].to_json(open_loop_only=True)}
+        if name in pil_reports:
+            p = pil_reports[name]
+            backends[name]["pil"] = p
+            backends[name]["passed"] = ok and p["bit_identity"]["passed"] and p["tables_crc32"]["ok"]
     selftest_ok = selftest is None or selftest["failed"] == 0
     report = {
         "passed": all(b["passed"] for b in backends.values()) and selftest_ok,
@@ -327,6 +418,12 @@ def failure_summary(report: dict[str, Any]) -> str:
         return (f"{st['header']} failed {st['failed']} of {st['vectors']} vectors (first: vector "
                 f"{st['first_failure']})")
     for name, b in report["backends"].items():
+        if "pil" in b and not b["pil"]["bit_identity"]["passed"]:
+            return pil_summary(name, b["pil"])
+        if "pil" in b and not b["pil"]["tables_crc32"]["ok"]:
+            c = b["pil"]["tables_crc32"]
+            return (f"{name}: the firmware's tables CRC-32 is {c['computed']}, the header's "
+                    f"{c['expected']}: its tables are not the ones generated")
         f = b["first_failure"] or b["probe"]["first_failure"] or b["forced"]["first_failure"]
         if f:
             d = f["first_differing_action"]
@@ -337,3 +434,18 @@ def failure_summary(report: dict[str, Any]) -> str:
         if b["nonfinite_actions"]:
             return f"{name} produced {b['nonfinite_actions']} non-finite action(s) in closed loop"
     return "passed"
+
+
+def pil_summary(name: str, p: dict[str, Any]) -> str:
+    """One line naming the first step where a PIL backend differs from the host C."""
+    bi = p["bit_identity"]
+    d = bi["first_difference"]
+    where = ({"open_loop": "open loop", "closed_loop": "closed loop"}.get(d["phase"], d["phase"]) + " " +
+             _where(d)) if "episode" in d else _where(d)
+    crc = p["tables_crc32"]
+    bad = bi["steps"] - bi["identical"]
+    return (f"{name} is not bit-identical to the host C built from the same header on {bad} of {bi['steps']} calls "
+            f"(episode steps, probes, forced sub-policies); first at {where}: sub-policy host C "
+            f"{d['host_c_subpolicy']} vs {name} {d['backend_subpolicy']}, action[{d['action_index']}] host C "
+            f"{d['host_c_action']:.9g} ({d['host_c_bits']}) vs {name} {d['backend_action']:.9g} ({d['backend_bits']})"
+            + ("" if crc["ok"] else f"; its tables CRC-32 is {crc['computed']}, the header's {crc['expected']}"))

@@ -1,0 +1,408 @@
+"""Processor-in-the-loop: the compiled controller on an emulated board, as a backend.
+
+    checked C folder --build_elf(c_runtime/firmware/pil_main.c)--> pil.elf --qemu-system-arm (once)-->
+    PilPolicy.act(obs [N, obs_dim]): one observation frame out, one answer frame back, per row, in order
+
+The firmware (c_runtime/firmware/pil_main.c, which documents the frames) reads frames from QEMU's
+standard input and writes its answers to QEMU's standard output through semihosting
+(SYS_OPEN ":tt", SYS_READ, SYS_WRITE): one trap per frame, the same on every board. A frame is a
+magic word, its type and length, a sequence number, the payload (float32 bits, little-endian)
+and a CRC-32. The answer to an action frame carries k, the action and the SysTick ticks that
+hc_policy_act took, which the hello frame's calibration loop turns into emulated instructions
+(QEMU -icount shift=0: one instruction per virtual nanosecond).
+
+act, logits and act_subpolicy all run on the board (frame types 'A', 'L', 'S'), so verify's
+tie-rule check sees the MCU's own logits and its forced sub-policies are the MCU's. ``host`` is
+the host C built from the same checked header, for verify's bit-identity figure.
+
+A board that does not answer within ``timeout_s`` is killed with its whole process group
+(BoardError, one line, exit 1); close() (or the context manager, or atexit as a fallback) ends
+qemu.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import select
+import shutil
+import signal
+import struct
+import subprocess
+import tempfile
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hcexport import resources
+from hcexport.errors import BadInput, HcexportError
+from hcexport.policy import as_batch
+from hcexport.targets.c.build import CPolicy
+from hcexport.targets.c.names import CNames
+from hcexport.targets.firmware import build
+from hcexport.targets.firmware.boards import Board
+
+PREFIX = "pil:"
+TRANSPORT = "semihosting SYS_READ/SYS_WRITE on \":tt\""
+PROTOCOL = 1
+MAGIC = 0x4C504348
+"""The bytes "HCPL"."""
+_HEADER = struct.Struct("<IHHI")  # magic, type, payload length, sequence number
+_CRC = struct.Struct("<I")
+_MAGIC_BYTES = _CRC.pack(MAGIC)
+MAX_PAYLOAD = 4096
+FAULTS = {1: "bad magic word (frame sync lost)", 2: "unknown frame type", 3: "wrong length for its type",
+          4: "checksum mismatch (the frame was corrupted on the way)", 5: "out-of-order sequence number"}
+"""The firmware's error frame faults (PIL_BAD_* in pil_main.c)."""
+ANSWER_TIMEOUT_S = 30.0
+"""How long a board may take to answer one frame (the hello frame included) before it counts
+as stalled: a Cortex-M0 step takes a few milliseconds of wall time."""
+OPT = "-Os"
+
+HEADER_HOOK: Callable[[Path], None] | None = None
+"""Tests only: called with the firmware's private copy of the C folder before it is built, to
+plant a fault (an altered literal) that the host C, built from the checked copy, does not have."""
+
+
+class BoardError(HcexportError):
+    """The emulated board failed: no answer within the limit, an error frame, a bad answer or an
+    exit (exit 1)."""
+
+
+def pil_board(backend: str) -> str:
+    """The board of a "pil:BOARD" backend name."""
+    return backend[len(PREFIX):]
+
+
+def firmware_main() -> Path:
+    return resources.c_runtime_dir() / "firmware" / "pil_main.c"
+
+
+def encode_frame(kind: str, seq: int, payload: bytes = b"") -> bytes:
+    """One frame: magic, type, length, seq, payload, CRC-32 of all before it."""
+    head = _HEADER.pack(MAGIC, ord(kind), len(payload), seq) + payload
+    return head + _CRC.pack(zlib.crc32(head))
+
+
+@dataclass(frozen=True)
+class Frame:
+    kind: str
+    seq: int
+    payload: bytes
+
+
+def decode_frame(buf: bytes | bytearray) -> tuple[Frame | None, int, bytes]:
+    """(the first frame in ``buf`` or None if it is incomplete, the bytes it used, any bytes before
+    its magic word). Raises ValueError for a frame that is complete but damaged."""
+    start = buf.find(_MAGIC_BYTES)
+    if start < 0:
+        keep = max(0, len(buf) - 3)  # a magic word may be arriving
+        return None, keep, bytes(buf[:keep])
+    if len(buf) - start < _HEADER.size:
+        return None, start, bytes(buf[:start])
+    _, kind, length, seq = _HEADER.unpack_from(buf, start)
+    if length > MAX_PAYLOAD:
+        raise ValueError(f"a frame of length {length} (at most {MAX_PAYLOAD})")
+    end = start + _HEADER.size + length + _CRC.size
+    if len(buf) < end:
+        return None, start, bytes(buf[:start])
+    body = bytes(buf[start:end - _CRC.size])
+    (crc,) = _CRC.unpack_from(buf, end - _CRC.size)
+    if crc != zlib.crc32(body):
+        raise ValueError(f"checksum mismatch in frame {seq} (got {crc:#010x}, computed {zlib.crc32(body):#010x})")
+    return Frame(chr(kind), seq, body[_HEADER.size:]), end, bytes(buf[:start])
+
+
+@dataclass
+class Hello:
+    protocol: int
+    obs_dim: int
+    act_dim: int
+    num_subpolicies: int
+    tables_crc32: int
+    """hc_policy_tables_crc32() on the board: the tables as they are in its flash."""
+    tables_crc32_expected: int
+    """HC_POLICY_TABLES_CRC32, as generated."""
+    calibration_instructions: int
+    calibration_ticks: int
+
+    @property
+    def systick_hz(self) -> int:
+        """SysTick's clock, to the nearest kHz: ticks per nanosecond of the calibration loop, each of
+        whose instructions takes one virtual nanosecond under -icount shift=0."""
+        return round(1e6 * self.calibration_ticks / self.calibration_instructions) * 1000
+
+    @property
+    def instructions_per_tick(self) -> float:
+        return 1e9 / self.systick_hz
+
+
+@dataclass
+class Timing:
+    """Where PIL's wall time goes (seconds)."""
+
+    firmware_build_s: float = 0.0
+    host_build_s: float = 0.0
+    qemu_start_s: float = 0.0
+    """From starting qemu to its hello frame (boot, tables CRC, calibration)."""
+    frames: int = 0
+    exchange_s: float = 0.0
+    """Sum over frames of encode, write, wait for the answer and decode."""
+    per_kind: dict[str, int] = field(default_factory=dict)
+    seconds_by_kind: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"firmware_build_s": round(self.firmware_build_s, 3), "host_build_s": round(self.host_build_s, 3),
+                "qemu_start_s": round(self.qemu_start_s, 3), "frames": self.frames,
+                "exchange_s": round(self.exchange_s, 3),
+                "exchange_us_per_frame": round(1e6 * self.exchange_s / self.frames, 1) if self.frames else None,
+                "frames_by_type": dict(self.per_kind),
+                "us_per_frame_by_type": {k: round(1e6 * self.seconds_by_kind[k] / n, 1)
+                                         for k, n in self.per_kind.items()}}
+
+
+class PilPolicy:
+    """The compiled controller running on an emulated board, one frame per observation.
+
+    Methods as hcexport.targets.c.build.CPolicy: act, logits, act_subpolicy take float32
+    observations [N, obs_dim] and return k as int64 [N]. Each act call's emulated instructions
+    are appended to ``step_instructions``.
+    """
+
+    def __init__(self, board: Board, elf: Path, host: CPolicy, obs_dim: int, act_dim: int, num_subpolicies: int,
+                 workdir: Path, timeout_s: float | None = None, timing: Timing | None = None,
+                 icount: bool = True) -> None:
+        """Start qemu on ``elf`` and read its hello frame; ``timeout_s`` defaults to ANSWER_TIMEOUT_S.
+        ``icount=False`` (benchmarks only) emulates faster, but SysTick then runs on host time: no
+        instruction counts are recorded."""
+        self.icount = icount
+        self.board, self.elf, self.host = board, Path(elf), host
+        self.name = f"{PREFIX}{board.name}"
+        self.obs_dim, self.act_dim, self.num_subpolicies = int(obs_dim), int(act_dim), int(num_subpolicies)
+        self.timeout_s = float(ANSWER_TIMEOUT_S if timeout_s is None else timeout_s)
+        self.timing = timing or Timing()
+        self.step_instructions: list[int] = []
+        self._seq = 0
+        self._buf = bytearray()
+        self._stray = b""
+        self._stderr = tempfile.TemporaryFile(dir=workdir)  # what qemu says, for the error message
+        started = time.perf_counter()
+        self._proc: subprocess.Popen | None = subprocess.Popen(
+            build.qemu_command(board, self.elf, icount=icount), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=self._stderr, bufsize=0, start_new_session=True)
+        atexit.register(self.close)
+        self.hello = self._read_hello()
+        self.timing.qemu_start_s = time.perf_counter() - started
+
+    @classmethod
+    def build(cls, board: Board, c_dir: Path, c_name: str, obs_dim: int, act_dim: int, num_subpolicies: int,
+              workdir: Path, opt: str = OPT, timeout_s: float | None = None) -> PilPolicy:
+        """Build the host C from ``c_dir`` (the checked C), the firmware from a private copy of it,
+        and start the board."""
+        timing = Timing()
+        workdir = Path(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        build.tool("qemu-system-arm")
+        t = time.perf_counter()
+        host = CPolicy.build(c_dir, c_name, obs_dim, act_dim, num_subpolicies, workdir / "host")
+        timing.host_build_s = time.perf_counter() - t
+        t = time.perf_counter()
+        fw_dir = workdir / "firmware"
+        fw_dir.mkdir(exist_ok=True)
+        for header in Path(c_dir).glob("*.h"):
+            shutil.copyfile(header, fw_dir / header.name)
+        if HEADER_HOOK is not None:
+            HEADER_HOOK(fw_dir)
+        names = CNames(c_name)
+        defines = (f"-DHC_PIL_NAME={names.prefix}", f"-DHC_PIL_MACRO={names.macro}",
+                   f'-DHC_PIL_HEADER="{names.header}"', f"-D{names.macro}_IMPLEMENTATION")
+        elf = build.build_elf(board, [firmware_main()], [fw_dir], workdir / f"pil-{board.name}.elf", opt=opt,
+                              extra=defines)
+        timing.firmware_build_s = time.perf_counter() - t
+        return cls(board, elf, host, obs_dim, act_dim, num_subpolicies, workdir, timeout_s=timeout_s, timing=timing)
+
+    # -- the frame exchange -------------------------------------------------------------------
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def _kill(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        atexit.unregister(self.close)
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+        for pipe in (proc.stdin, proc.stdout):
+            if pipe is not None:
+                pipe.close()
+
+    def _qemu_said(self) -> str:
+        if self._stderr.closed:
+            return ""
+        self._stderr.seek(0)
+        lines = [ln.strip() for ln in self._stderr.read().decode("ascii", "replace").splitlines()
+                 if ln.strip() and "has no peer" not in ln]
+        text = (self._stray.decode("ascii", "replace").strip().splitlines() or [""])[-1]
+        said = lines[-1] if lines else text
+        return f": {said[:200]}" if said else ""
+
+    def _fail(self, message: str) -> BoardError:
+        """Stop qemu (its whole process group) and return the one-line error to raise."""
+        proc = self._proc
+        status = proc.poll() if proc is not None else None
+        self._kill()
+        if status is not None:
+            message += f" (qemu exited with status {status}{self._qemu_said()})"
+        return BoardError(f"{self.name}: {message}")
+
+    def _send(self, frame: bytes) -> None:
+        if self._proc is None or self._proc.stdin is None:
+            raise BoardError(f"{self.name}: the board was closed")
+        try:
+            os.write(self._proc.stdin.fileno(), frame)
+        except (BrokenPipeError, OSError):
+            raise self._fail("qemu stopped reading frames") from None
+
+    def _receive(self, seq: int) -> Frame:
+        """The next frame from the board, which must answer frame ``seq``."""
+        assert self._proc is not None and self._proc.stdout is not None
+        fd = self._proc.stdout.fileno()
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                frame, used, stray = decode_frame(self._buf)
+            except ValueError as e:
+                raise self._fail(f"a damaged answer to frame {seq}: {e}") from None
+            if stray:
+                self._stray = (self._stray + stray)[-400:]
+            del self._buf[:used]
+            if frame is not None:
+                break
+            left = deadline - time.monotonic()
+            ready = select.select([fd], [], [], max(left, 0.0))[0] if left > 0 else []
+            if not ready:
+                raise self._fail(f"no answer to frame {seq} within {self.timeout_s:g} s; qemu was stopped")
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                self._proc.wait()
+                raise self._fail(f"qemu exited before answering frame {seq}")
+            self._buf += chunk
+        if frame.kind == "E":
+            fault, got, expected = struct.unpack("<III", frame.payload[:12].ljust(12, b"\0"))
+            raise self._fail(f"the board answered frame {seq} with an error: {FAULTS.get(fault, f'fault {fault}')} "
+                             f"(it read sequence number {got}, expected {expected})")
+        if frame.seq != seq:
+            raise self._fail(f"an answer numbered {frame.seq} to frame {seq}")
+        return frame
+
+    def _read_hello(self) -> Hello:
+        frame = self._receive(0)
+        if frame.kind != "H" or len(frame.payload) != 32:
+            raise self._fail(f"its first frame is {frame.kind!r} of {len(frame.payload)} bytes, not a hello")
+        hello = Hello(*struct.unpack("<8I", frame.payload))
+        dims = (hello.obs_dim, hello.act_dim, hello.num_subpolicies)
+        if hello.protocol != PROTOCOL or dims != (self.obs_dim, self.act_dim, self.num_subpolicies):
+            raise self._fail(f"the firmware speaks protocol {hello.protocol} for (obs_dim, act_dim, d_G) = {dims}; "
+                             f"expected {PROTOCOL} for {(self.obs_dim, self.act_dim, self.num_subpolicies)}")
+        if not self.icount:
+            return hello
+        if hello.systick_hz <= 0:
+            raise self._fail(f"its SysTick does not count ({hello.calibration_ticks} ticks in the calibration)")
+        expected = self.board.systick_hz
+        if expected and hello.systick_hz != expected:
+            raise self._fail(f"its SysTick counts at {hello.systick_hz} Hz under -icount shift=0, not {expected} Hz")
+        return hello
+
+    def exchange(self, kind: str, payload: bytes = b"") -> Frame:
+        """Send one frame and return the board's answer to it."""
+        t = time.perf_counter()
+        self._seq += 1
+        frame = self.exchange_bytes(encode_frame(kind, self._seq, payload), self._seq)
+        if frame.kind != kind.lower():
+            raise self._fail(f"an answer of type {frame.kind!r} to a frame of type {kind!r}")
+        dt = time.perf_counter() - t
+        self.timing.frames += 1
+        self.timing.exchange_s += dt
+        self.timing.per_kind[kind] = self.timing.per_kind.get(kind, 0) + 1
+        self.timing.seconds_by_kind[kind] = self.timing.seconds_by_kind.get(kind, 0.0) + dt
+        return frame
+
+    def exchange_bytes(self, frame: bytes, seq: int) -> Frame:
+        """Send ``frame`` as it is (the tests send damaged ones) and return the answer to ``seq``."""
+        self._send(frame)
+        return self._receive(seq)
+
+    def _answers(self, kind: str, x: np.ndarray, width: int, ks: np.ndarray | None = None,
+                 record: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = np.empty((len(x), width), np.float32)
+        codes = np.empty(len(x), np.int64)
+        ticks = np.empty(len(x), np.int64)
+        expected = 8 + 4 * width
+        for i, row in enumerate(x):
+            payload = row.astype("<f4").tobytes()
+            if ks is not None:
+                payload = struct.pack("<i", int(ks[i])) + payload
+            frame = self.exchange(kind, payload)
+            if len(frame.payload) != expected:
+                raise self._fail(f"an answer of {len(frame.payload)} bytes, expected {expected}")
+            codes[i], ticks[i] = struct.unpack_from("<iI", frame.payload)
+            out[i] = np.frombuffer(frame.payload, "<f4", width, 8)
+        if record and self.icount:
+            ipt = self.hello.instructions_per_tick
+            self.step_instructions += [int(round(t * ipt)) for t in ticks]
+        return out, codes, ticks
+
+    def ping(self) -> float:
+        """Wall seconds of one empty frame and its answer: the cost of the exchange alone."""
+        t = time.perf_counter()
+        self.exchange("P")
+        return time.perf_counter() - t
+
+    # -- the Policy interface ---------------------------------------------------------------
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions float32 [N, act_dim], k int64 [N]), one frame per observation, in order."""
+        actions, k, _ = self._answers("A", as_batch(obs, self.obs_dim), self.act_dim, record=True)
+        return actions, k
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        return self._answers("L", as_batch(obs, self.obs_dim), self.num_subpolicies)[0]
+
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = as_batch(obs, self.obs_dim)
+        kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),))
+        if np.any((kk < np.iinfo(np.int32).min) | (kk > np.iinfo(np.int32).max)):
+            raise BadInput(f"sub-policy index out of range, expected 0..{self.num_subpolicies - 1}")
+        actions, codes, _ = self._answers("S", x, self.act_dim, ks=kk)
+        return actions, codes
+
+    @property
+    def tables_crc_ok(self) -> bool:
+        return self.hello.tables_crc32 == self.hello.tables_crc32_expected
+
+    def close(self) -> None:
+        """Ask the firmware to stop; kill qemu's process group if it does not within a second."""
+        if self._proc is not None:
+            try:
+                self._seq += 1
+                self._send(encode_frame("Q", self._seq))
+                self._proc.wait(timeout=1.0)
+            except (BoardError, subprocess.TimeoutExpired):
+                pass
+            self._kill()
+        self._stderr.close()
+
+    def __enter__(self) -> PilPolicy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
