@@ -14,8 +14,9 @@ board from the same ELF, 2,000 steps split the wall time of one act frame into
 * the emulated step: act frame minus ping, with -icount shift=0 (as verify runs it) and without
   (what counting instructions costs);
 
-and prints the bit-identity figure and the emulated instructions per step. The baseline is
-verify with `torch,c` on the same episodes: what the run costs without the board.
+then times the same observations as one batch (WINDOW frames in flight, as verify's open loop
+sends an episode). It prints the bit-identity figure and the emulated instructions per step.
+The baseline is verify with `torch,c` on the same episodes: what the run costs without the board.
 """
 
 from __future__ import annotations
@@ -62,15 +63,20 @@ def split(art: Path, board: str, steps: int, workdir: Path) -> dict[str, float]:
                     t = time.perf_counter()
                     fresh.act(row[None])
                     acts.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                fresh.act(obs)
+                batch = (time.perf_counter() - t) / len(obs)
                 tag = "icount" if icount else "no_icount"
                 out[f"ping_{tag}"] = float(np.median(pings))
                 out[f"act_{tag}"] = float(np.median(acts))
+                out[f"batch_{tag}"] = batch
     return out
 
 
 def main() -> None:
     from hcexport.commands.compile import compile_file
     from hcexport.commands.verify.run import default_model
+    from hcexport.targets.firmware.pil import WINDOW
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--boards", default="mps2-an386,microbit")
@@ -112,9 +118,11 @@ def main() -> None:
                   f"host C build {w['host_build_s']:.2f} s; the rest of verify {t - w['exchange_s']:.1f} s")
             s = split(art, board, args.split_steps, Path(tmp) / f"split-{board}")
             io, step = s["ping_icount"], s["act_icount"] - s["ping_icount"]
-            print(f"  one act frame, median of {args.split_steps}: {1e6 * s['act_icount']:.0f} µs = frame I/O (ping) "
-                  f"{1e6 * io:.0f} µs + emulated step {1e6 * step:.0f} µs; without -icount the emulated step takes "
-                  f"{1e6 * (s['act_no_icount'] - s['ping_no_icount']):.0f} µs (but counts no instructions)")
+            print(f"  one act frame alone (closed loop), median of {args.split_steps}: {1e6 * s['act_icount']:.0f} µs = "
+                  f"frame I/O (ping) {1e6 * io:.0f} µs + emulated step {1e6 * step:.0f} µs; in a batch ({WINDOW} in "
+                  f"flight, open loop) {1e6 * s['batch_icount']:.0f} µs a frame; without -icount "
+                  f"{1e6 * (s['act_no_icount'] - s['ping_no_icount']):.0f} µs emulated step, "
+                  f"{1e6 * s['batch_no_icount']:.0f} µs a frame in a batch (but no instruction counts)")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,12 @@ and a CRC-32. The answer to an action frame carries k, the action and the SysTic
 hc_policy_act took, which the hello frame's calibration loop turns into emulated instructions
 (QEMU -icount shift=0: one instruction per virtual nanosecond).
 
+A batch (verify's open loop: an episode's observations; the probes) keeps up to WINDOW frames in
+flight, still one frame per row and answered in order; the closed loop sends one observation
+and waits for its action. In this 2-core VM a pipe round trip between the host and qemu takes
+5-15 us when the scheduler keeps both on one core and 80-130 us when it wakes one on the other:
+the window hides that from batches.
+
 act, logits and act_subpolicy all run on the board (frame types 'A', 'L', 'S'), so verify's
 tie-rule check sees the MCU's own logits and its forced sub-policies are the MCU's. ``host`` is
 the host C built from the same checked header, for verify's bit-identity figure.
@@ -62,6 +68,10 @@ ANSWER_TIMEOUT_S = 30.0
 """How long a board may take to answer one frame (the hello frame included) before it counts
 as stalled: a Cortex-M0 step takes a few milliseconds of wall time."""
 OPT = "-Os"
+WINDOW = 16
+"""Frames a batch keeps in flight: 16 frames of 4 * (obs_dim + 5) bytes at most one way and
+4 * (max(act_dim, d_G) + 6) the other, far below a pipe's 64 KiB, so neither side ever blocks
+writing while the other waits for it."""
 
 HEADER_HOOK: Callable[[Path], None] | None = None
 """Tests only: called with the firmware's private copy of the C folder before it is built, to
@@ -329,11 +339,7 @@ class PilPolicy:
         frame = self.exchange_bytes(encode_frame(kind, self._seq, payload), self._seq)
         if frame.kind != kind.lower():
             raise self._fail(f"an answer of type {frame.kind!r} to a frame of type {kind!r}")
-        dt = time.perf_counter() - t
-        self.timing.frames += 1
-        self.timing.exchange_s += dt
-        self.timing.per_kind[kind] = self.timing.per_kind.get(kind, 0) + 1
-        self.timing.seconds_by_kind[kind] = self.timing.seconds_by_kind.get(kind, 0.0) + dt
+        self._count(kind, 1, time.perf_counter() - t)
         return frame
 
     def exchange_bytes(self, frame: bytes, seq: int) -> Frame:
@@ -343,23 +349,44 @@ class PilPolicy:
 
     def _answers(self, kind: str, x: np.ndarray, width: int, ks: np.ndarray | None = None,
                  record: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.empty((len(x), width), np.float32)
-        codes = np.empty(len(x), np.int64)
-        ticks = np.empty(len(x), np.int64)
+        """One frame per row of ``x``, in order, up to WINDOW of them in flight: the board reads the
+        next frame while the host decodes the last answer, and a batch does not wait out one
+        pipe round trip per row (the firmware still answers each frame before it reads the next)."""
+        n = len(x)
+        out = np.empty((n, width), np.float32)
+        codes = np.empty(n, np.int64)
+        ticks = np.empty(n, np.int64)
         expected = 8 + 4 * width
-        for i, row in enumerate(x):
-            payload = row.astype("<f4").tobytes()
-            if ks is not None:
-                payload = struct.pack("<i", int(ks[i])) + payload
-            frame = self.exchange(kind, payload)
+        rows = np.ascontiguousarray(x, "<f4")
+        first = self._seq + 1
+        self._seq += n
+        t = time.perf_counter()
+        sent = 0
+        for i in range(n):
+            while sent < n and sent - i < WINDOW:
+                payload = rows[sent].tobytes()
+                if ks is not None:
+                    payload = struct.pack("<i", int(ks[sent])) + payload
+                self._send(encode_frame(kind, first + sent, payload))
+                sent += 1
+            frame = self._receive(first + i)
+            if frame.kind != kind.lower():
+                raise self._fail(f"an answer of type {frame.kind!r} to a frame of type {kind!r}")
             if len(frame.payload) != expected:
                 raise self._fail(f"an answer of {len(frame.payload)} bytes, expected {expected}")
             codes[i], ticks[i] = struct.unpack_from("<iI", frame.payload)
             out[i] = np.frombuffer(frame.payload, "<f4", width, 8)
+        self._count(kind, n, time.perf_counter() - t)
         if record and self.icount:
             ipt = self.hello.instructions_per_tick
-            self.step_instructions += [int(round(t * ipt)) for t in ticks]
+            self.step_instructions += [int(round(v * ipt)) for v in ticks]
         return out, codes, ticks
+
+    def _count(self, kind: str, frames: int, seconds: float) -> None:
+        self.timing.frames += frames
+        self.timing.exchange_s += seconds
+        self.timing.per_kind[kind] = self.timing.per_kind.get(kind, 0) + frames
+        self.timing.seconds_by_kind[kind] = self.timing.seconds_by_kind.get(kind, 0.0) + seconds
 
     def ping(self) -> float:
         """Wall seconds of one empty frame and its answer: the cost of the exchange alone."""
