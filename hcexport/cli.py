@@ -163,7 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--artifact", type=Path, help="compiled artifact folder to check (default: compile MODEL)")
     v.add_argument("--episodes", type=int, default=10, help="episodes, on task seeds SEED, SEED + 1, ...")
     v.add_argument("--seed", type=int, default=0, help="first task seed")
-    v.add_argument("--backends", default="torch,onnx,c", help="comma-separated: torch,numpy,onnx,c")
+    v.add_argument("--backends", default="torch,onnx,c",
+                   help="comma-separated: torch,numpy,onnx,c, and pil:BOARD (the C on an emulated board, "
+                        "processor-in-the-loop: mps2-an385, mps2-an386, mps2-an500, microbit)")
     v.add_argument("--action-tol", type=float, default=1e-5, help="max |delta action| where k agrees")
     v.add_argument("--bound-scale", type=float, default=1.0,
                    help="multiply the certified rounding bound that explains a sub-policy flip (1: as certified)")
