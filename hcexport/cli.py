@@ -16,6 +16,7 @@ from typing import NoReturn
 from hcexport import __version__
 from hcexport.errors import HcexportError
 from hcexport.learn.config import TrainConfig, field_docs
+from hcexport.targets.firmware.boards import BOARDS
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
 """Every command's --help shows each flag's default."""
@@ -165,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, default=0, help="first task seed")
     v.add_argument("--backends", default="torch,onnx,c",
                    help="comma-separated: torch,numpy,onnx,c, and pil:BOARD (the C on an emulated board, "
-                        "processor-in-the-loop: mps2-an385, mps2-an386, mps2-an500, microbit)")
+                        f"processor-in-the-loop: {', '.join(BOARDS)})")
     v.add_argument("--action-tol", type=float, default=1e-5, help="max |delta action| where k agrees")
     v.add_argument("--bound-scale", type=float, default=1.0,
                    help="multiply the certified rounding bound that explains a sub-policy flip (1: as certified)")
@@ -188,7 +189,6 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--force", action="store_true", help="replace an existing output folder")
     x.set_defaults(func=_cmd_explain)
 
-    from hcexport.targets.firmware.boards import BOARDS
 
     fw = sub.add_parser("firmware", formatter_class=_HELP,
                         help="a make project running the controller on an emulated Cortex-M board; --run measures it")
