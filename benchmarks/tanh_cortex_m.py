@@ -26,6 +26,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 FIRMWARE = REPO / "c_runtime" / "tests" / "cortex_m"
 STARTUP = REPO / "c_runtime" / "firmware" / "startup.c"
+sys.path.insert(0, str(REPO))
+
+from hcexport.targets.firmware.boards import board  # noqa: E402  (after the path)
+from hcexport.targets.firmware.build import link_script  # noqa: E402
+
 # cpu -> (QEMU machine, compiler flags), as tests/test_cortex_m.py builds them.
 TARGETS = {
     "cortex-m0": ("microbit", ["-mcpu=cortex-m0", "-mthumb"]),
@@ -61,9 +66,11 @@ def measure(cpu: str, folder: Path, repeat: int) -> tuple[float, dict[int, tuple
     """(instructions per tick, {input: (hc_tanhf, tanhf) instructions per call})."""
     machine, flags = TARGETS[cpu]
     elf = folder / f"count-{cpu}.elf"
+    link_ld = folder / f"count-{cpu}.ld"  # the product's memory map for the board
+    link_ld.write_text(link_script(board(machine)), encoding="ascii")
     subprocess.run(["arm-none-eabi-gcc", *flags, "-std=c99", "-O2", "-ffp-contract=off", "-DHC_TANH_COUNT",
                     f"-DHC_TANH_REPEAT={repeat}", "-ffunction-sections", "-fdata-sections", "-nostartfiles", "-T",
-                    str(FIRMWARE / "link.ld"), "-Wl,--gc-sections", "-I", str(REPO / "c_runtime"), "-I", str(folder),
+                    str(link_ld), "-Wl,--gc-sections", "-I", str(REPO / "c_runtime"), "-I", str(folder),
                     str(STARTUP), str(FIRMWARE / "tanh_main.c"), "-lm", "-lc", "-lgcc", "-o", str(elf)],
                    check=True)
     proc = subprocess.run(["qemu-system-arm", "-M", machine, "-nodefaults", "-display", "none", "-monitor", "none",

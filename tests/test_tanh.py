@@ -22,6 +22,9 @@ import numpy as np
 import pytest
 from test_cortex_m import FIRMWARE, STARTUP, TARGETS, emulate, tool
 
+from hcexport.targets.firmware.boards import board
+from hcexport.targets.firmware.build import link_script
+
 from conftest import REPO, WARNINGS
 
 RUNTIME = REPO / "c_runtime"
@@ -370,8 +373,10 @@ def write_vectors(path: Path, inputs: np.ndarray, want: np.ndarray) -> None:
 
 def build_firmware(cpu: str, flags: list[str], elf: Path, header_dir: Path = RUNTIME,
                    vectors: Path | None = None) -> None:
+    link_ld = elf.with_suffix(".ld")  # the product's memory map for the board
+    link_ld.write_text(link_script(board(TARGETS[cpu][0])), encoding="ascii")
     cmd = [tool("arm-none-eabi-gcc"), *TARGETS[cpu][1], "-O2", *WARNINGS, *flags, "-ffunction-sections",
-           "-fdata-sections", "-nostartfiles", "-T", str(FIRMWARE / "link.ld"), "-Wl,--gc-sections", "-I",
+           "-fdata-sections", "-nostartfiles", "-T", str(link_ld), "-Wl,--gc-sections", "-I",
            str(header_dir), *(["-I", str(vectors)] if vectors else []), str(STARTUP),
            str(FIRMWARE / "tanh_main.c"), "-lm", "-lc", "-lgcc", "-o", str(elf)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
