@@ -1,4 +1,5 @@
-"""One Policy interface over torch, a numpy float64 reference, onnxruntime and compiled C.
+"""One Policy interface over torch, a numpy float64 reference, onnxruntime and compiled C (and,
+for --precision int8, the numpy integer reference and the fixed-point C).
 
     act(obs)               -> (action [N, |A|], k [N])   batched; a 1-D observation is a batch of one
     logits(obs)            -> [N, d_G]
@@ -23,6 +24,10 @@ import numpy as np
 
 from hcexport import reference
 from hcexport.policy import PiecewiseLinearPolicy, as_batch, deployed_action, pre_activation
+from hcexport.quant import scheme
+from hcexport.quant.scheme import QuantizedPolicy
+
+ERR_BAD_SUBPOLICY = -4
 
 
 class Policy(Protocol):
@@ -134,3 +139,42 @@ class OnnxPolicy:
         p = self.policy
         action = deployed_action(pre_activation(p.coefficients, p.bias, kk, x), p.action_low, p.action_high)
         return action.astype(np.float32), kk
+
+
+class QuantNumpyPolicy:
+    """The integer controller's numpy reference (hcexport.quant.scheme), which the fixed-point C
+    matches bit for bit: ``act`` is NAME_act (float32 edges, integer step); ``logits`` the
+    integer logits times the one logit scale; ``act_subpolicy`` NAME_act_subpolicy_q on the
+    quantised observation, its action converted at the edge (a non-finite row: the safe action
+    and ERR_NONFINITE_INPUT; a sub-policy outside [0, d_G): the safe action and -4)."""
+
+    name = "numpy-int8"
+
+    def __init__(self, qp: QuantizedPolicy) -> None:
+        self.qp = qp
+
+    def logits_q(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(int32 logits [N, d_G] (zeros for a non-finite row), k or ERR_NONFINITE_INPUT)."""
+        x = as_batch(obs, self.qp.obs_dim)
+        bad = scheme.nonfinite_rows(x)
+        _, logits = scheme.gate_q(self.qp, scheme.quantize_obs(self.qp, x))
+        logits = np.where(bad[:, None], 0, logits)
+        k = np.where(bad, np.int64(scheme.ERR_NONFINITE_INPUT), scheme.argmax_first(logits))
+        return logits.astype(np.int32), k
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        return self.logits_q(obs)[0].astype(np.float64) * self.qp.logit_scale
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return scheme.act(self.qp, as_batch(obs, self.qp.obs_dim))
+
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = as_batch(obs, self.qp.obs_dim)
+        kk = np.broadcast_to(np.asarray(k, np.int64), (len(x),)).copy()
+        bad = scheme.nonfinite_rows(x)
+        outside = (kk < 0) | (kk >= self.qp.num_subpolicies)
+        action_q = scheme.act_subpolicy_q(self.qp, np.where(outside, 0, kk), scheme.quantize_obs(self.qp, x))
+        action = scheme.dequantize_action(self.qp, action_q)
+        action[bad | outside] = self.qp.safe_action
+        code = np.where(bad, np.int64(scheme.ERR_NONFINITE_INPUT), np.where(outside, np.int64(ERR_BAD_SUBPOLICY), kk))
+        return action, code

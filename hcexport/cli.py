@@ -65,7 +65,7 @@ def _cmd_compile(args: argparse.Namespace) -> int:
 
     result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force,
                           safe_action=args.safe_action, ranges_from_episodes=args.ranges_from_episodes,
-                          range_guard=args.range_guard, tanh=args.tanh)
+                          range_guard=args.range_guard, tanh=args.tanh, precision=args.precision)
     stats = result.manifest["stats"]
     p = result.policy
     print(f"compiled {args.model} -> {result.out_dir}/ ({', '.join(result.files)})")
@@ -75,6 +75,15 @@ def _cmd_compile(args: argparse.Namespace) -> int:
           f"scratch bytes {stats['scratch_bytes']}")
     for line in contract_lines(p):
         print("  " + line)
+    if result.quant is not None:
+        cal = result.quant.calibration
+        print(f"  precision {result.quant.precision}: calibrated on the visited states of task seeds "
+              f"{cal['episode_seeds'][0]}-{cal['episode_seeds'][-1]} and the training ranges (rounding "
+              f"{cal['rounding']!r}); gate {sum(result.quant.gate_bytes().values())} bytes")
+        print("  agreement with the float policy (held out), every flip against the quantisation bound:")
+        for line in result.quant_lines:
+            if not line.startswith(" "):  # the per-set summaries; each flip is in calibrate.report
+                print("    " + line)
     for notice in result.notices:
         print(f"note: {notice}")
     return 0
@@ -155,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--tanh", choices=["builtin", "libm"], default="builtin",
                    help="builtin: hc_runtime.h's float32 tanh (no libm, no errno, the same bits on every core); "
                         "libm: the C library's tanhf")
+    c.add_argument("--precision", default="float32",  # checked by the library: one line, exit 2
+                   help="float32, or int8: the fixed-point C (int8 gate, int16 activations, no float in "
+                        "NAME_act_q), calibrated on the training ranges and episodes on task seeds 1000-1004")
     c.set_defaults(func=_cmd_compile)
 
     v = sub.add_parser("verify", formatter_class=_HELP,
@@ -166,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, default=0, help="first task seed")
     v.add_argument("--backends", default="torch,onnx,c",
                    help="comma-separated: torch,numpy,onnx,c, and pil:BOARD (the C on an emulated board, "
-                        f"processor-in-the-loop: {', '.join(BOARDS)})")
+                        f"processor-in-the-loop: {', '.join(BOARDS)}); for an int8 artifact torch,c-int8,numpy-int8 "
+                        "(the fixed-point C and its numpy reference, required bit-identical)")
     v.add_argument("--action-tol", type=float, default=1e-5, help="max |delta action| where k agrees")
     v.add_argument("--bound-scale", type=float, default=1.0,
                    help="multiply the certified rounding bound that explains a sub-policy flip (1: as certified)")

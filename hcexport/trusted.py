@@ -29,17 +29,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hcexport import __version__
-from hcexport.backends import NumpyPolicy, OnnxPolicy, Policy, TorchPolicy
+from hcexport.backends import NumpyPolicy, OnnxPolicy, Policy, QuantNumpyPolicy, TorchPolicy
 from hcexport.errors import BadArtifact, BadInput, CompileError
 from hcexport.formats import artifact, checkpoint
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.quant.scheme import QuantizedPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy, compiler_command, run_compiler
 from hcexport.targets.c.names import CNames
+from hcexport.targets.c_fixed.build import QuantCPolicy
 from hcexport.targets.firmware import boards, pil
 from hcexport.targets.render import DEFAULT_NAME, render_files
 
-BACKENDS = ("torch", "numpy", "onnx", "c")
+BACKENDS = ("torch", "numpy", "onnx", "c", "c-int8", "numpy-int8")
 """The plain backend names; make_backend also takes "pil:BOARD" (any board of
 hcexport.targets.firmware.boards.BOARDS)."""
 SELFTEST_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
@@ -56,12 +58,15 @@ class Trusted:
     """The C prefix (NAME), or None for an artifact compiled with --target onnx."""
     source: Path | None
     """The artifact folder it was read from; None when generated in this process."""
+    quant: QuantizedPolicy | None = None
+    """A --precision int8 artifact's integer controller (its NAME.h is the fixed-point header)."""
 
 
 def from_policy(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
-                tanh: str = "builtin") -> Trusted:
+                tanh: str = "builtin", quant: QuantizedPolicy | None = None) -> Trusted:
     """The artifact of ``policy`` generated in memory (what verify runs without --artifact)."""
-    return Trusted(policy, render_files(policy, target, name, tanh=tanh), name if target == "c" else None, None)
+    return Trusted(policy, render_files(policy, target, name, tanh=tanh, quant=quant),
+                   name if target == "c" else None, None, quant)
 
 
 def _c_name(art: artifact.Artifact) -> str | None:
@@ -102,12 +107,14 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
                        "checks an artifact by regenerating it and so reads only its own; recompile it with "
                        f"`hcexport compile {art.path} -o NEW` or check it with hcexport {version}")
     name = _c_name(art)
-    tanh = art.manifest["c"].get("tanh") if name else "builtin"
+    tanh = art.manifest["c"].get("tanh") if name and art.quant is None else "builtin"
+    if name is None and art.quant is not None:
+        raise BadArtifact(f"{art.path / artifact.MANIFEST}: an int8 artifact must name its C ('c')")
     if tanh not in cgen.TANH:
         raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.tanh' is {str(tanh)[:20]!r}; expected one of {list(cgen.TANH)}")
     try:
         expected = render_files(art.policy, "c" if name else "onnx", name or DEFAULT_NAME,
-                                opset=art.manifest["onnx_opset"], tanh=tanh)
+                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=art.quant)
     except BadInput as e:
         raise BadArtifact(f"{art.path}: its arrays cannot be compiled again ({e})") from None
     got = art.files
@@ -121,7 +128,7 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
             raise BadArtifact(f"{art.path / file_name}: differs from what hcexport {__version__} generates from "
                               f"the artifact's arrays (first at {_where(expected[file_name], got[file_name])}); "
                               "the artifact was changed after compile; nothing of it was built or loaded")
-    return Trusted(art.policy, dict(got), name, art.path)
+    return Trusted(art.policy, dict(got), name, art.path, art.quant)
 
 
 def write_c(trusted: Trusted, workdir: Path) -> Path:
@@ -151,6 +158,20 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
         return NumpyPolicy(trusted.policy)
     if name == "onnx":
         return OnnxPolicy(trusted.files[artifact.GATE], trusted.policy)
+    if name in ("numpy-int8", "c-int8"):
+        qp = trusted.quant
+        if qp is None:
+            raise BadInput(f"backend {name!r} runs the int8 controller; {trusted.source or 'the policy'} is float32: "
+                           "compile it with --precision int8")
+        if name == "numpy-int8":
+            return QuantNumpyPolicy(qp)
+        c_dir = write_c(trusted, Path(workdir))
+        assert trusted.c_name is not None
+        return QuantCPolicy.build(c_dir, trusted.c_name, qp.obs_dim, qp.act_dim, qp.num_subpolicies, qp.logit_scale,
+                                  c_dir / "build")
+    if trusted.quant is not None and (name == "c" or name.startswith(pil.PREFIX)):
+        raise BadInput(f"{trusted.source or 'the policy'} is an int8 artifact: its C is the fixed-point header; "
+                       "use backend c-int8 (or numpy-int8)")
     if name == "c":
         c_dir = write_c(trusted, Path(workdir))
         p = trusted.policy
@@ -169,6 +190,8 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
 def run_selftest(trusted: Trusted, workdir: Path, compiler: str | None = None) -> dict:
     """Build NAME_selftest.h (from the checked bytes) into an executable and run it in a
     subprocess. Returns {"header", "compiler", "flags", "vectors", "failed", "first_failure"}."""
+    if trusted.quant is not None:
+        raise BadInput("an int8 artifact has no float self-test header; verify checks its C against numpy-int8")
     c_dir = write_c(trusted, Path(workdir))
     assert trusted.c_name is not None
     names = CNames(trusted.c_name)

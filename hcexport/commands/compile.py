@@ -12,6 +12,14 @@ A checkpoint's policy gets its sensor contract derived from the task's MuJoCo mo
 (hcexport.sim.contract: offline, no episodes) and its training ranges from the checkpoint;
 ``ranges_from_episodes`` measures them instead (hcexport.sim.ranges). An artifact source keeps
 the contract and ranges its manifest holds.
+
+``--precision int8`` (``calibrate_policy``) calibrates the integer controller
+(hcexport.quant.calibrate) on the training ranges and the visited states of deterministic float
+episodes on task seeds 1000-1004 (CALIBRATION_SEEDS, which verify runs again), then reports its
+agreement with the float policy on held-out sets: the visited states of the float controller's
+episodes on task seeds 0-4, 4,000 uniform draws inside the training ranges (seed 1) and 1,000
+points bisected onto sub-policy boundaries between those draws, every flip against the
+quantisation bound. That summary is written into NAME.h's comment and the manifest.
 """
 
 from __future__ import annotations
@@ -25,15 +33,27 @@ from pathlib import Path
 import numpy as np
 
 from hcexport import trusted
+from hcexport.backends import NumpyPolicy
+from hcexport.commands.verify.probe import boundary_pairs
 from hcexport.errors import BadInput
 from hcexport.formats import artifact
 from hcexport.formats.artifact import RANGE_GUARDS
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.quant import calibrate as qcal
+from hcexport.quant.scheme import QuantizedPolicy
 from hcexport.sensors import SensorContract
 from hcexport.sim import contract, envs
 from hcexport.sim import ranges as measured_ranges
+from hcexport.sim.rollout import rollout, single
 from hcexport.targets.render import DEFAULT_NAME, check_options, render_files
+
+PRECISIONS = artifact.PRECISIONS
+CALIBRATION_SEEDS = tuple(range(1000, 1005))
+"""Task seeds of the deterministic float episodes whose visited states calibration uses."""
+REPORT_SEEDS = tuple(range(5))
+"""Task seeds of the held-out episodes compile's agreement report uses."""
+REPORT_RANDOM, REPORT_BOUNDARY, REPORT_SEED = 4000, 1000, 1
 
 
 @dataclass(frozen=True)
@@ -44,14 +64,68 @@ class CompileResult:
     files: tuple[str, ...]
     notices: tuple[str, ...] = ()
     """One line each: what the artifact lacks and how to get it (no contract, no ranges)."""
+    quant: QuantizedPolicy | None = None
+    quant_lines: tuple[str, ...] = ()
+    """--precision int8: the agreement report (calibrate.QuantReport.lines)."""
+
+
+def check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise BadInput(f"--precision {str(precision)[:20]!r} is not offered; expected one of {', '.join(PRECISIONS)}")
+
+
+def visited_states(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...]) -> np.ndarray:
+    """float32 [N, n]: the observations of the float controller's deterministic episodes."""
+    act = single(NumpyPolicy(policy))
+    return np.concatenate([rollout(policy.env, s, act, policy.observation_keys).obs for s in seeds])
+
+
+def calibrate_policy(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...] = CALIBRATION_SEEDS) -> QuantizedPolicy:
+    """The integer controller of ``policy`` (hcexport.quant.calibrate.calibrate on the training ranges
+    and the visited states of the episodes on task ``seeds``): deterministic, so verify runs it
+    again and requires the same integers."""
+    policy.need_ranges("--precision int8 (calibration)")
+    if policy.env not in envs.TASKS:
+        raise BadInput(f"--precision int8 calibrates on episodes of the task, and {policy.env[:40]!r} is not a task "
+                       "hcexport offers")
+    qp = qcal.calibrate(policy, visited_states(policy, seeds))
+    return dataclasses.replace(qp, calibration={**qp.calibration, "episode_seeds": list(seeds)})
+
+
+def quant_report(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy) -> qcal.QuantReport:
+    """Agreement with the float policy on held-out visited, random-in-range and boundary sets."""
+    r = policy.need_ranges("the int8 report")
+    rng = np.random.default_rng(REPORT_SEED)
+    lo, hi = r.min.astype(np.float64), r.max.astype(np.float64)
+    random = (lo + rng.random((REPORT_RANDOM, policy.obs_dim)) * (hi - lo)).astype(np.float32)
+    k_random = qcal.float_forward(policy, random)[1][-1].argmax(axis=1)
+    boundary = boundary_pairs(policy, random.astype(np.float64), k_random, REPORT_BOUNDARY, rng)
+    return qcal.report(policy, qp, {"visited": visited_states(policy, REPORT_SEEDS), "random": random,
+                                    "boundary": boundary})
+
+
+def report_record(rep: qcal.QuantReport, command: str) -> dict:
+    """The report's summary as the manifest and NAME.h's comment keep it."""
+    seeds = f"task seeds {REPORT_SEEDS[0]}-{REPORT_SEEDS[-1]}"
+    what = {"visited": f"visited states of the float controller, {seeds}, held out",
+            "random": f"uniform in the training ranges, seed {REPORT_SEED}", "boundary": "on sub-policy boundaries"}
+    out: dict = {}
+    for s in rep.sets:
+        out[f"agreement_{s.name}"] = (f"{100 * s.agreement:.2f}% same k as float of {s.count} "
+                                      f"({what.get(s.name, s.name)}); flips {s.flips}, explained by the bound "
+                                      f"{s.flips - s.unexplained}; max action error {s.max_action_error:.3g}")
+    out["measured_by"] = command
+    return out
 
 
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
                    name: str = DEFAULT_NAME, force: bool = False, tanh: str = "builtin",
-                   notices: tuple[str, ...] = ()) -> CompileResult:
+                   notices: tuple[str, ...] = (), quant: QuantizedPolicy | None = None,
+                   quant_lines: tuple[str, ...] = ()) -> CompileResult:
     check_options(target, name, tanh)
     out_dir = Path(out_dir)
-    files = render_files(policy, target, name, tanh=tanh)  # before the staging folder: an error leaves nothing
+    # before the staging folder: an error leaves nothing
+    files = render_files(policy, target, name, tanh=tanh, quant=quant)
     with atomic_dir(out_dir, force=force) as stage:
         for file_name in sorted(files, key=lambda f: f == artifact.MANIFEST):  # manifest last
             with open(stage / file_name, "xb") as f:
@@ -60,7 +134,7 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
                 os.fsync(f.fileno())
     manifest = json.loads(files[artifact.MANIFEST])
     return CompileResult(out_dir=out_dir, policy=policy, manifest=manifest, files=tuple(sorted(files)),
-                         notices=notices)
+                         notices=notices, quant=quant, quant_lines=quant_lines)
 
 
 def sensor_contract(policy: PiecewiseLinearPolicy) -> SensorContract | None:
@@ -78,14 +152,18 @@ def sensor_contract(policy: PiecewiseLinearPolicy) -> SensorContract | None:
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False, safe_action: list[float] | None = None,
                  ranges_from_episodes: int | None = None, range_guard: str | None = None,
-                 tanh: str = "builtin") -> CompileResult:
+                 tanh: str = "builtin", precision: str = "float32") -> CompileResult:
     """``safe_action``: the action written on every error, one value per action inside its
     range (default: kept from an artifact source, else the middle of the range).
     ``ranges_from_episodes``: measure the training ranges from that many episodes (task seeds
     0 ..), replacing any the source holds. ``range_guard``: "safe" makes NAME_act refuse an
     observation outside them (default: kept from an artifact source, else "off"). ``tanh``:
-    "builtin" (hc_runtime.h's) or "libm"."""
+    "builtin" (hc_runtime.h's) or "libm". ``precision``: "float32", or "int8" (the fixed-point C,
+    calibrated here: needs the training ranges and --target c)."""
     check_options(target, name, tanh)
+    check_precision(precision)
+    if precision != "float32" and target != "c":
+        raise BadInput(f"--precision {precision} is a C target: use --target c")
     if safe_action is not None and not isinstance(safe_action, (list, tuple)):
         raise BadInput(f"safe action {safe_action!r} is not a list of numbers")
     if range_guard is not None and range_guard not in RANGE_GUARDS:
@@ -110,7 +188,18 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
         if range_guard == "safe":
             policy.need_ranges("--range-guard safe")
         policy = dataclasses.replace(policy, range_guard=range_guard == "safe")
-    return compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices))
+    quant: QuantizedPolicy | None = None
+    lines: tuple[str, ...] = ()
+    if precision != "float32":
+        if policy.range_guard:
+            raise BadInput("--range-guard safe is not offered with --precision int8 yet (its header has no guard)")
+        quant = calibrate_policy(policy)
+        rep = quant_report(policy, quant)
+        command = f"hcexport compile {Path(source).name} --target c --precision {precision}"
+        quant = dataclasses.replace(quant, calibration={**quant.calibration, **report_record(rep, command)})
+        lines = tuple(rep.lines())
+    return compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices),
+                          quant=quant, quant_lines=lines)
 
 
 def contract_lines(policy: PiecewiseLinearPolicy) -> list[str]:

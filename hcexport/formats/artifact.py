@@ -38,6 +38,8 @@ from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
 from hcexport.policy import ACTION_FORMULA, VERSION_RE, PiecewiseLinearPolicy, TaskContract, safe_action_problem
+from hcexport.quant import scheme
+from hcexport.quant.scheme import QuantizedPolicy, QuantLayer
 from hcexport.sensors import FeatureRanges, SensorContract
 
 FORMAT = "hcexport-artifact/1"
@@ -48,7 +50,15 @@ REQUIRED_KEYS = ("format", "hcexport_version", "source_sha256", "env", "obs_dim"
                  "num_subpolicies", "observation_keys", "feature_names", "action_names",
                  "action_low", "action_high", "gate", "onnx_opset", "stats", "action_formula",
                  "files")
-OPTIONAL_KEYS = ("c", "provenance", "safe_action", "sensor_contract", "observation_ranges", "range_guard")
+OPTIONAL_KEYS = ("c", "provenance", "safe_action", "sensor_contract", "observation_ranges", "range_guard",
+                 "precision", "quant")
+QUANT = "quant.json"
+"""--precision int8: the integer controller's tensors (hcexport.quant.scheme.QuantizedPolicy), exact
+integers and the float64 / float32 scales as JSON numbers with round-trip precision."""
+QUANT_FORMAT = "hcexport-quant/1"
+PRECISIONS = ("float32",) + scheme.PRECISIONS
+"""The manifest's "precision": absent or "float32" is the float artifact; "int8" adds quant.json
+and its C is the fixed-point header (hcexport.targets.c_fixed)."""
 RANGE_GUARDS = ("off", "safe")
 """--range-guard: "safe" makes NAME_act answer an observation outside the training ranges with
 the safe action and NAME_ERR_OUT_OF_RANGE."""
@@ -62,6 +72,8 @@ class Artifact:
     files: dict[str, bytes] = field(default_factory=dict, repr=False, compare=False)
     """The bytes of every file, manifest.json included, exactly as they were checked: use
     these, never the folder, after ``load`` returned."""
+    quant: QuantizedPolicy | None = None
+    """The integer controller of a --precision int8 artifact (quant.json), else None."""
 
 
 # ----------------------------------------------------------------------------- writing
@@ -79,13 +91,44 @@ def array_files(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> dict[
             BIAS: _npy_bytes(policy.bias)}
 
 
+def quant_bytes(qp: QuantizedPolicy) -> bytes:
+    """quant.json: every tensor of the integer controller (its calibration record is the
+    manifest's, not this file's)."""
+    def ints(a: np.ndarray) -> list:
+        return np.asarray(a).astype(np.int64).tolist()
+
+    def floats(a: np.ndarray) -> list:
+        return np.asarray(a).astype(np.float64).tolist()  # float32 -> double exact; JSON round-trips doubles
+
+    d = {
+        "format": QUANT_FORMAT, "precision": qp.precision, "obs_shift": ints(qp.obs_shift),
+        "layers": [{"weight": ints(q.weight), "bias": ints(q.bias), "multiplier": ints(q.multiplier),
+                    "shift": ints(q.shift), "relu": q.relu, "acc_scale": floats(q.acc_scale),
+                    "out_scale": floats(q.out_scale)} for q in qp.layers],
+        "coefficients": ints(qp.coefficients), "bias": ints(qp.bias), "pre_frac": qp.pre_frac,
+        "tanh": ints(qp.tanh), "action_mid": floats(qp.action_mid), "action_scale": floats(qp.action_scale),
+        "safe_action": floats(qp.safe_action), "safe_action_q": ints(qp.safe_action_q),
+    }
+    return (json.dumps(d, separators=(",", ":"), allow_nan=False, ensure_ascii=True) + "\n").encode("ascii")
+
+
+def quant_entry(qp: QuantizedPolicy) -> dict:
+    """The manifest's "quant" object: what the integers mean and how calibration chose them."""
+    return {"file": QUANT, "pre_frac": qp.pre_frac, "logit_scale": qp.logit_scale,
+            "calibration": _jsonable(qp.calibration)}
+
+
 def manifest_bytes(policy: PiecewiseLinearPolicy, files: dict[str, bytes], opset: int = ONNX_OPSET,
-                   c: dict | None = None) -> bytes:
-    """manifest.json for ``policy`` and the other files' bytes ({file name: bytes})."""
+                   c: dict | None = None, quant: QuantizedPolicy | None = None) -> bytes:
+    """manifest.json for ``policy`` and the other files' bytes ({file name: bytes}); ``quant``:
+    the integer controller of a --precision int8 artifact."""
     hashes = {name: hashlib.sha256(data).hexdigest() for name, data in files.items() if name != MANIFEST}
     for name in hashes:
         _check_name(name, Path(MANIFEST))
     m = manifest_dict(policy, hashes, opset, c)
+    if quant is not None:
+        m["precision"] = quant.precision
+        m["quant"] = quant_entry(quant)
     return (json.dumps(m, indent=2, allow_nan=False, ensure_ascii=True) + "\n").encode("ascii")
 
 
@@ -383,7 +426,123 @@ def load(dir: Path) -> Artifact:
         raise BadArtifact(f"{d}: {e}") from None
     _expect(m["stats"] == _stats(policy), mp,
             f"'stats' is {m['stats']!r}; the arrays give {_stats(policy)!r}")
-    return Artifact(path=d, manifest=m, policy=policy, files={**files, MANIFEST: raw})
+    quant = _precision(m, files, policy, d)
+    return Artifact(path=d, manifest=m, policy=policy, files={**files, MANIFEST: raw}, quant=quant)
+
+
+_INT_RANGES: dict[Any, tuple[int, int]] = {np.int8: (-128, 127), np.int16: (-32768, 32767), np.int32: (-(2**31), 2**31 - 1),
+               np.int64: (-(2**63), 2**63 - 1)}
+
+
+def _q_ints(v: Any, dtype: Any, ndim: int, where: str) -> np.ndarray:
+    """A JSON array of integers (nested ``ndim`` deep, rectangular) inside ``dtype``'s range."""
+    def flat(x: Any, depth: int) -> list:
+        if depth == 0:
+            if not isinstance(x, int) or isinstance(x, bool):
+                raise BadArtifact(f"{where}: holds {str(x)[:20]!r}; expected integers")
+            return [x]
+        if not isinstance(x, list):
+            raise BadArtifact(f"{where}: is not a {ndim}-deep array of integers")
+        return [y for e in x for y in flat(e, depth - 1)]
+    values = flat(v, ndim)
+    lo, hi = _INT_RANGES[dtype]
+    if any(not lo <= x <= hi for x in values):
+        raise BadArtifact(f"{where}: holds a value outside {np.dtype(dtype).name}")
+    try:
+        a: np.ndarray = np.array(v, dtype=dtype)
+    except ValueError:
+        raise BadArtifact(f"{where}: is not rectangular") from None
+    if a.ndim != ndim or a.size != len(values):
+        raise BadArtifact(f"{where}: is not rectangular")
+    return a
+
+
+def _q_floats(v: Any, where: str, float32: bool) -> np.ndarray:
+    if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        raise BadArtifact(f"{where}: is not an array of numbers")
+    a = np.array(v, np.float64)
+    if not np.isfinite(a).all():
+        raise BadArtifact(f"{where}: holds a non-finite number")
+    if float32:
+        with np.errstate(over="ignore"):
+            if not (a.astype(np.float32).astype(np.float64) == a).all():
+                raise BadArtifact(f"{where}: holds a value that is not a float32")
+        return a.astype(np.float32)
+    return a
+
+
+def read_quant(data: bytes, entry: Any, policy: PiecewiseLinearPolicy, where: Path) -> QuantizedPolicy:
+    """quant.json's bytes and the manifest's "quant" object, checked (types, ranges, shapes, and
+    the scheme's own proofs in QuantizedPolicy): the integer controller. Any fault: BadArtifact."""
+    mp = where / MANIFEST
+    qpath = where / QUANT
+    _expect(isinstance(entry, dict) and set(entry) == {"file", "pre_frac", "logit_scale", "calibration"}, mp,
+            "'quant' must be an object of file, pre_frac, logit_scale and calibration")
+    _expect(entry["file"] == QUANT, mp, f"'quant.file' is {str(entry['file'])[:40]!r}; expected {QUANT!r}")
+    _expect(isinstance(entry["calibration"], dict), mp, "'quant.calibration' is not an object")
+    try:
+        d = json.loads(data.decode("ascii"), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise BadArtifact(f"{qpath}: is not ASCII JSON ({str(e)[:80]})") from None
+    keys = {"format", "precision", "obs_shift", "layers", "coefficients", "bias", "pre_frac", "tanh",
+            "action_mid", "action_scale", "safe_action", "safe_action_q"}
+    _expect(isinstance(d, dict) and set(d) == keys, qpath, f"must be an object of exactly {sorted(keys)}")
+    _expect(d["format"] == QUANT_FORMAT, qpath, f"format is {str(d['format'])[:40]!r}; expected {QUANT_FORMAT!r}")
+    _expect(isinstance(d["layers"], list) and len(d["layers"]) == len(policy.gate), qpath,
+            f"'layers' must list {len(policy.gate)} layers, as gate.onnx has")
+    pre_frac = d["pre_frac"]
+    _expect(isinstance(pre_frac, int) and not isinstance(pre_frac, bool), qpath, "'pre_frac' is not an integer")
+    layer_keys = {"weight", "bias", "multiplier", "shift", "relu", "acc_scale", "out_scale"}
+    try:
+        layers = []
+        for i, ld in enumerate(d["layers"]):
+            w = f"{qpath}: layers[{i}]"
+            _expect(isinstance(ld, dict) and set(ld) == layer_keys and isinstance(ld["relu"], bool), qpath,
+                    f"layers[{i}] must be an object of exactly {sorted(layer_keys)}")
+            layers.append(QuantLayer(
+                weight=_q_ints(ld["weight"], np.int8, 2, f"{w}.weight"), bias=_q_ints(ld["bias"], np.int32, 1, f"{w}.bias"),
+                multiplier=_q_ints(ld["multiplier"], np.int32, 1, f"{w}.multiplier"),
+                shift=_q_ints(ld["shift"], np.int8, 1, f"{w}.shift"), relu=ld["relu"],
+                acc_scale=_q_floats(ld["acc_scale"], f"{w}.acc_scale", False),
+                out_scale=_q_floats(ld["out_scale"], f"{w}.out_scale", False)))
+        qp = QuantizedPolicy(
+            precision=d["precision"] if isinstance(d["precision"], str) else "?",
+            obs_shift=_q_ints(d["obs_shift"], np.int32, 1, f"{qpath}: obs_shift"), layers=tuple(layers),
+            coefficients=_q_ints(d["coefficients"], np.int32, 3, f"{qpath}: coefficients"),
+            bias=_q_ints(d["bias"], np.int64, 1, f"{qpath}: bias"), pre_frac=pre_frac,
+            tanh=_q_ints(d["tanh"], np.int16, 1, f"{qpath}: tanh"),
+            action_mid=_q_floats(d["action_mid"], f"{qpath}: action_mid", True),
+            action_scale=_q_floats(d["action_scale"], f"{qpath}: action_scale", True),
+            safe_action=_q_floats(d["safe_action"], f"{qpath}: safe_action", True),
+            safe_action_q=_q_ints(d["safe_action_q"], np.int16, 1, f"{qpath}: safe_action_q"),
+            source_sha256=policy.source_sha256, calibration=entry["calibration"])
+    except BadInput as e:
+        raise BadArtifact(f"{qpath}: {e}") from None
+    if (qp.obs_dim, qp.act_dim, qp.num_subpolicies) != (policy.obs_dim, policy.act_dim, policy.num_subpolicies) \
+            or [q.out_dim for q in qp.layers] != [g.out_dim for g in policy.gate]:
+        raise BadArtifact(f"{qpath}: its dimensions are not those of gate.onnx and coefficients.npy")
+    _expect(np.array_equal(qp.tanh, scheme.tanh_table()), qpath, "the tanh table is not the scheme's")
+    _expect(qp.safe_action.tobytes() == policy.safe_action.tobytes(), qpath,
+            "'safe_action' is not the manifest's safe action")
+    _expect(entry["pre_frac"] == qp.pre_frac and entry["logit_scale"] == qp.logit_scale, mp,
+            "'quant.pre_frac' or 'quant.logit_scale' is not quant.json's")
+    if not (np.isfinite(qp.logit_scale) and all((q.acc_scale > 0).all() and (q.out_scale > 0).all()
+                                                 for q in qp.layers)):
+        raise BadArtifact(f"{qpath}: a scale is not positive")
+    return qp
+
+
+def _precision(m: dict, files: dict[str, bytes], policy: PiecewiseLinearPolicy, d: Path) -> QuantizedPolicy | None:
+    mp = d / MANIFEST
+    precision = m.get("precision", "float32")
+    _expect(precision in PRECISIONS, mp, f"'precision' is {str(precision)[:20]!r}; expected one of {list(PRECISIONS)}")
+    if precision == "float32":
+        _expect("quant" not in m and QUANT not in files, mp, "a float32 artifact holds no 'quant' and no quant.json")
+        return None
+    _expect("quant" in m and QUANT in files, mp, f"a {precision} artifact must list 'quant' and {QUANT}")
+    qp = read_quant(files[QUANT], m["quant"], policy, d)
+    _expect(qp.precision == precision, mp, f"'precision' is {precision!r}; quant.json says {qp.precision!r}")
+    return qp
 
 
 # ----------------------------------------------------------------------------- comparing

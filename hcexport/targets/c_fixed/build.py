@@ -1,0 +1,119 @@
+"""Build the fixed-point NAME.h into a shared library and call it in batches through ctypes:
+the ``c-int8`` backend.
+
+    DIR/NAME.h + hc_runtime_q.h + templates/batch_shim_q.c.j2 --cc -O2 -shared--> libNAME-q-<hash>.so
+
+Built with targets.c.build's flags (``-std=c99 -O2 -fPIC -shared -ffp-contract=off``) and never
+with -ffast-math: the integer step has no float to reorder, but a shared object linked with
+crtfastmath would switch denormals off for the whole Python process. Builds with -ffast-math
+belong in separate executables. The library's name carries a hash of its sources, compiler and
+flags, so a changed header is a new path for dlopen.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+
+from hcexport.errors import BadInput, CompileError
+from hcexport.policy import as_batch
+from hcexport.targets.c.build import BASE_FLAGS, compiler_command, run_compiler
+from hcexport.targets.c.generate import render_template
+from hcexport.targets.c.names import CNames
+from hcexport.targets.c_fixed.generate import RUNTIME_HEADER
+
+SHIM_TEMPLATE = "batch_shim_q.c.j2"
+
+_F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
+_I32 = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
+
+
+def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str | None = None) -> Path:
+    names = CNames(name)
+    c_dir, build_dir = Path(c_dir).resolve(), Path(build_dir)
+    header = c_dir / names.header
+    if not header.is_file() or not (c_dir / RUNTIME_HEADER).is_file():
+        raise BadInput(f"no fixed-point header {header} beside {RUNTIME_HEADER}; compile with --precision int8")
+    cmd = compiler_command(compiler)
+    shim = render_template(SHIM_TEMPLATE, name=names.prefix, NAME=names.macro)
+    digest = hashlib.sha256()
+    for part in [shim, header.read_text(encoding="ascii", errors="replace"),
+                 (c_dir / RUNTIME_HEADER).read_text(encoding="ascii", errors="replace"), *cmd, *BASE_FLAGS]:
+        digest.update(part.encode() + b"\0")
+    tag = "q-" + digest.hexdigest()[:16]
+    build_dir.mkdir(parents=True, exist_ok=True)
+    so_path = build_dir / names.shared_library(tag)
+    if so_path.is_file():
+        return so_path
+    shim_path = build_dir / names.batch_shim(tag)
+    shim_path.write_text(shim, encoding="ascii")
+    tmp = build_dir / f".{names.shared_library(tag)}.{os.getpid()}"
+    run_compiler([*cmd, *BASE_FLAGS, "-I", str(c_dir), str(shim_path), "-o", str(tmp)])
+    os.replace(tmp, so_path)
+    return so_path
+
+
+class QuantCPolicy:
+    """The fixed-point C, batched. ``act`` is NAME_act; ``logits_q`` NAME_logits_q (int32) and
+    ``logits`` those times the one logit scale; ``act_subpolicy`` NAME_act_subpolicy_q with the
+    edges (k codes as NAME.h: -1 non-finite input, -4 bad sub-policy, with the safe action)."""
+
+    name = "c-int8"
+
+    def __init__(self, so_path: Path, c_name: str, obs_dim: int, act_dim: int, num_subpolicies: int,
+                 logit_scale: float) -> None:
+        self.so_path, self.c_name, self.logit_scale = Path(so_path), c_name, float(logit_scale)
+        self.obs_dim, self.act_dim, self.num_subpolicies = int(obs_dim), int(act_dim), int(num_subpolicies)
+        try:
+            lib = ctypes.CDLL(str(self.so_path))
+        except OSError as e:
+            raise CompileError(f"cannot load {self.so_path}: {e}") from None
+        dims = (ctypes.c_long * 4)()
+        lib.hcx_dims.argtypes = [ctypes.c_long * 4]
+        lib.hcx_dims.restype = None
+        lib.hcx_dims(dims)
+        if tuple(dims[:3]) != (self.obs_dim, self.act_dim, self.num_subpolicies):
+            raise BadInput(f"{self.so_path.name} was built for (obs_dim, act_dim, d_G) = {tuple(dims[:3])}")
+        n = ctypes.c_long
+        for fn, args in (("hcx_act_batch", [_F32, n, _F32, _I32]), ("hcx_logits_q_batch", [_F32, n, _I32, _I32]),
+                         ("hcx_act_subpolicy_batch", [_I32, _F32, n, _F32, _I32])):
+            getattr(lib, fn).argtypes = args
+            getattr(lib, fn).restype = None
+        self._lib = lib
+
+    @classmethod
+    def build(cls, c_dir: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int, logit_scale: float,
+              build_dir: Path, compiler: str | None = None) -> QuantCPolicy:
+        so = build_shared_library(c_dir, name, build_dir, compiler=compiler)
+        return cls(so, name, obs_dim, act_dim, num_subpolicies, logit_scale)
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = as_batch(obs, self.obs_dim)
+        actions = np.empty((len(x), self.act_dim), np.float32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_act_batch(x, len(x), actions, ks)
+        return actions, ks.astype(np.int64)
+
+    def logits_q(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = as_batch(obs, self.obs_dim)
+        logits = np.empty((len(x), self.num_subpolicies), np.int32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_logits_q_batch(x, len(x), logits, ks)
+        return logits, ks.astype(np.int64)
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        return self.logits_q(obs)[0].astype(np.float64) * self.logit_scale
+
+    def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = as_batch(obs, self.obs_dim)
+        kk = np.ascontiguousarray(np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)))
+        if np.any((kk < np.iinfo(np.int32).min) | (kk > np.iinfo(np.int32).max)):
+            raise BadInput(f"sub-policy index out of range, expected 0..{self.num_subpolicies - 1}")
+        actions = np.empty((len(x), self.act_dim), np.float32)
+        ks = np.empty(len(x), np.int32)
+        self._lib.hcx_act_subpolicy_batch(kk.astype(np.int32), x, len(x), actions, ks)
+        return actions, ks.astype(np.int64)

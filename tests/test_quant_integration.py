@@ -1,0 +1,145 @@
+"""compile --precision int8 end to end: the artifact (quant.json and the fixed-point NAME.h), its
+byte-for-byte regeneration, the numpy-int8 and c-int8 backends, and verify on them."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hcexport import trusted
+from hcexport.cli import main
+from hcexport.errors import BadArtifact
+from hcexport.formats import artifact
+from hcexport.targets.render import render_files
+
+from conftest import REPO
+
+MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
+
+
+@pytest.fixture(scope="module")
+def int8_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("int8") / "art"
+    assert main(["compile", str(MODEL), "--target", "c", "--precision", "int8", "-o", str(out)]) == 0
+    return out
+
+
+def _rehash(d: Path) -> None:
+    """Make the manifest list the files' present hashes (a consistent forgery)."""
+    m = json.loads((d / artifact.MANIFEST).read_text())
+    m["files"] = {n: hashlib.sha256((d / n).read_bytes()).hexdigest() for n in m["files"]}
+    (d / artifact.MANIFEST).write_text(json.dumps(m, indent=2) + "\n")
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_compile_int8_writes_an_artifact_that_regenerates(int8_dir, capsys):
+    t = trusted.open_artifact(int8_dir)  # every file regenerated and compared byte for byte
+    assert t.quant is not None and t.c_name == "hc_policy"
+    assert sorted(t.files) == ["bias.npy", "coefficients.npy", "gate.onnx", "hc_policy.h", "hc_runtime_q.h",
+                               "manifest.json", "quant.json"]
+    m = json.loads(t.files[artifact.MANIFEST])
+    assert m["precision"] == "int8" and m["quant"]["calibration"]["episode_seeds"] == [1000, 1001, 1002, 1003, 1004]
+    header = t.files["hc_policy.h"].decode()
+    assert '#define HC_POLICY_PRECISION "int8"' in header
+    assert "agreement_visited: " in header and "measured_by: hcexport compile cartpole_swingup_hc8.pt" in header
+    visited = m["quant"]["calibration"]["agreement_visited"]
+    assert float(visited.split("%")[0]) >= 99.5, visited
+    for name in ("visited", "random", "boundary"):
+        rec = m["quant"]["calibration"][f"agreement_{name}"]
+        flips, explained = (int(x) for x in
+                            (rec.split("flips ")[1].split(",")[0], rec.split("explained by the bound ")[1].split(";")[0]))
+        assert flips == explained, rec
+
+
+def test_c_int8_and_numpy_int8_are_bit_identical(int8_dir, tmp_path):
+    t = trusted.open_artifact(int8_dir)
+    c = trusted.make_backend("c-int8", t, tmp_path)
+    n = trusted.make_backend("numpy-int8", t, tmp_path)
+    rng = np.random.default_rng(3)
+    x = (rng.standard_normal((5000, 5)) * 4).astype(np.float32)
+    x[0, 1], x[1, 3], x[2, 0] = np.nan, np.inf, 1e30
+    for (a1, k1), (a2, k2) in [(c.act(x), n.act(x))] + [(c.act_subpolicy(j, x), n.act_subpolicy(j, x))
+                                                      for j in (-1, 0, 3, 7, 8)]:
+        assert np.array_equal(k1, k2) and np.array_equal(a1.view(np.uint32), a2.view(np.uint32))
+    assert all(np.array_equal(p, q) for p, q in zip(c.logits_q(x), n.logits_q(x)))
+    assert c.act(x)[1][0] == -1 and c.act_subpolicy(8, x[3:4])[1][0] == -4
+
+
+def test_int8_backends_refuse_a_float_artifact(tmp_path, capsys):
+    out = tmp_path / "f32"
+    assert main(["compile", str(MODEL), "-o", str(out)]) == 0
+    with pytest.raises(Exception, match="is float32: compile it with --precision int8"):
+        trusted.make_backend("c-int8", trusted.open_artifact(out), tmp_path)
+
+
+def test_a_changed_quant_file_is_refused(int8_dir, tmp_path):
+    d = _copy(int8_dir, tmp_path / "a")
+    q = json.loads((d / artifact.QUANT).read_text())
+    q["layers"][0]["weight"][0][0] = q["layers"][0]["weight"][0][0] + (1 if q["layers"][0]["weight"][0][0] < 127 else -1)
+    (d / artifact.QUANT).write_text(json.dumps(q, separators=(",", ":")) + "\n")
+    _rehash(d)
+    with pytest.raises(BadArtifact, match="differs from what hcexport"):
+        trusted.open_artifact(d)  # the header generated from it is not the one shipped
+    assert main(["verify", "--env", "cartpole_swingup", "--artifact", str(d), "--episodes", "1",
+                 "--max-steps", "5", "--backends", "torch,c-int8,numpy-int8", "--quiet"]) == 1
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda q: q["layers"][0]["weight"][0].__setitem__(0, 300), "outside int8"),
+    (lambda q: q["layers"][1].__setitem__("bias", q["layers"][1]["bias"][:-1]), "bias has shape"),
+    (lambda q: q.__setitem__("tanh", [0] * 513), "rise by 0..512|tanh table"),
+    (lambda q: q.__setitem__("pre_frac", 3), "fraction bits"),
+    (lambda q: q["action_mid"].__setitem__(0, 0.1), "not a float32"),
+    (lambda q: q.__setitem__("extra", 1), "exactly"),
+])
+def test_bad_quant_values_are_refused(int8_dir, tmp_path, change, message):
+    d = _copy(int8_dir, tmp_path / "a")
+    q = json.loads((d / artifact.QUANT).read_text())
+    change(q)
+    (d / artifact.QUANT).write_text(json.dumps(q) + "\n")
+    _rehash(d)
+    with pytest.raises(BadArtifact, match=message):
+        artifact.load(d)
+
+
+def test_bad_precision_in_the_manifest_is_refused(int8_dir, tmp_path):
+    d = _copy(int8_dir, tmp_path / "a")
+    m = json.loads((d / artifact.MANIFEST).read_text())
+    m["precision"] = "int4"
+    (d / artifact.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(BadArtifact, match="'precision' is 'int4'"):
+        artifact.load(d)
+    m["precision"] = "float32"
+    (d / artifact.MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(BadArtifact, match="holds no 'quant'"):
+        artifact.load(d)
+
+
+@pytest.mark.parametrize("precision", ["int16", "int4", "float16"])
+def test_other_precisions_are_refused_in_one_line(tmp_path, capsys, precision):
+    assert main(["compile", str(MODEL), "--precision", precision, "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not offered; expected one of float32, int8" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_int8_without_ranges_is_refused(tmp_path, capsys):
+    from factories import random_checkpoint
+    assert main(["compile", str(random_checkpoint(tmp_path / "m.pt")), "--precision", "int8",
+                 "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs the training ranges" in err[0]
+
+
+def test_render_files_is_the_one_definition(int8_dir):
+    t = trusted.open_artifact(int8_dir)
+    assert render_files(t.policy, "c", "hc_policy", quant=t.quant) == t.files
