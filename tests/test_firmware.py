@@ -122,6 +122,14 @@ def test_run_on_the_board_passes_and_reports_its_figures(art, tmp_path, capfd, b
         assert steps["in_range"]["max"] - steps["in_range"]["min"] <= 0.01 * steps["in_range"]["median"]
     readme = (out / "README.md").read_text()
     assert "## Measured" in readme and f"{steps['in_range']['median']:,}" in readme
+    # the measured figures as macros, beside the untouched hc_policy.h
+    device = (out / "hc_policy_device.h").read_text()
+    macros = dict(re.findall(r"#define HC_POLICY_DEVICE_(\w+) (\S+)", device))
+    assert macros["BOARD"] == f'"{board}"' and int(macros["STACK_BYTES"]) == r["stack_bytes"]
+    assert int(macros["FLASH_BYTES"]) == r["flash"]["controller"] and int(macros["RAM_BYTES"]) == 0
+    assert [int(macros[f"STEP_INSNS_{q}"]) for q in ("MIN", "MEDIAN", "MAX")] == \
+        [steps["in_range"][q] for q in ("min", "median", "max")]
+    assert (out / "hc_policy.h").read_bytes() == (art / "hc_policy.h").read_bytes()
 
 
 def test_a_header_altered_in_the_project_fails_on_the_board(art, tmp_path, capfd):

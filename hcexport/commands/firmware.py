@@ -201,6 +201,7 @@ def write_project(opts: FirmwareOptions) -> tuple[Path, dict | None]:
                            "command": opts.command})
             readme = proj.files(figure_rows(report), report["toolchain"], report["qemu"])["README.md"]
             (stage / "README.md").write_bytes(readme)
+            (stage / proj.device_header).write_bytes(proj.device_text(report).encode("ascii"))
     return out, report
 
 

@@ -113,6 +113,24 @@ class Project:
                 "opt": self.opt, "vectors_label": label, "vectors_source": _text(source), "rows": obs.tolist(),
                 "n": len(obs)}
 
+    @property
+    def device_header(self) -> str:
+        return f"{self.name}_device.h"
+
+    def device_text(self, report: dict) -> str:
+        """NAME_device.h: the figures of a --run report as macros, for the firmware to include."""
+        steps = report["steps"]
+        key = next((k for k in steps if k not in ("overhead", "selftest", "all")), None)
+        chosen = steps.get(key) or {"n": 0, "min": 0, "median": 0, "max": 0}
+        return render_template(
+            "firmware/device.h.j2", name=self.name, NAME=self.names.macro, board=self.board, opt=self.opt,
+            command=_text(self.command or f"hcexport firmware ARTIFACT --board {self.board.name} --run"),
+            toolchain=_text(report["toolchain"]), qemu_version=_text(report["qemu"]), timer=self.board.timer_name,
+            insns_per_tick=f"{self.board.insns_per_tick:g}", flash=report["flash"]["controller"],
+            ram=report["ram"]["controller"], stack=report["stack_bytes"], steps=chosen,
+            steps_what="drawn inside the training ranges" if key == "in_range" else "drawn at random (no ranges)",
+            selftest_failed=report["selftest"]["failed"])
+
     def files(self, figures: list[tuple[str, str]] | None = None, toolchain: str = "",
               qemu_version: str = "") -> dict[str, bytes]:
         """{file name: bytes} of the whole project; ``figures`` (what, figure) go into the README."""
