@@ -3,6 +3,7 @@ byte-for-byte regeneration, the numpy-int8 and c-int8 backends, and verify on th
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -143,3 +144,59 @@ def test_int8_without_ranges_is_refused(tmp_path, capsys):
 def test_render_files_is_the_one_definition(int8_dir):
     t = trusted.open_artifact(int8_dir)
     assert render_files(t.policy, "c", "hc_policy", quant=t.quant) == t.files
+
+
+VERIFY = ["verify", "--env", "cartpole_swingup", "--episodes", "1", "--max-steps", "200",
+          "--backends", "torch,c-int8,numpy-int8", "--quiet"]
+
+
+def test_verify_int8_passes_with_identical_bits(int8_dir, tmp_path):
+    out = tmp_path / "v.json"
+    assert main([*VERIFY, "--artifact", str(int8_dir), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["passed"] and r["artifact_check"]["precision"] == "int8"
+    assert r["artifact_check"]["recalibration"]["tensors_identical"]
+    bi = r["backends"]["c-int8"]["bit_identity"]
+    assert bi["passed"] and bi["identical"] == bi["steps"] > 0
+    assert set(bi["by_phase"]) == {"open_loop", "closed_loop", "probes", "forced"}
+    assert bi["by_phase"]["open_loop"] == {"identical": 200, "steps": 200}
+    for name in ("c-int8", "numpy-int8"):
+        b = r["backends"][name]
+        assert b["flips_unexplained"] == 0 and b["quant"]["bound_violations"] == 0
+        assert b["probe"]["flips_unexplained"] == 0 and b["forced"]["action_mismatches"] == 0
+
+
+def test_verify_int8_catches_a_consistent_forgery_by_calibrating_again(int8_dir, tmp_path, capsys):
+    """Weights changed, quant.json, NAME.h and the manifest all regenerated from them: only
+    calibrating again from the checkpoint can tell."""
+    t = trusted.open_artifact(int8_dir)
+    layer = t.quant.layers[1]
+    w = layer.weight.copy()
+    w[0, 0] = w[0, 0] + (1 if w[0, 0] < 127 else -1)
+    forged = dataclasses.replace(t.quant, layers=(t.quant.layers[0], dataclasses.replace(layer, weight=w),
+                                                  *t.quant.layers[2:]))
+    d = tmp_path / "forged"
+    d.mkdir()
+    for name, data in render_files(t.policy, "c", "hc_policy", quant=forged).items():
+        (d / name).write_bytes(data)
+    trusted.open_artifact(d)  # regenerates: consistent
+    capsys.readouterr()
+    assert main([*VERIFY, "--artifact", str(d)]) == 1
+    err = capsys.readouterr()
+    assert "gate layer 1 weight differs (first at [0, 0]" in err.out + err.err
+
+
+def test_verify_int8_fails_when_numpy_int8_and_the_c_disagree(int8_dir, monkeypatch, capsys):
+    from hcexport.quant import scheme
+    real = scheme.act
+
+    def planted(qp, obs):  # one weight of layer 0 off by one, in the numpy reference only
+        layer = qp.layers[0]
+        w = layer.weight.copy()
+        w[3, 1] = w[3, 1] + (1 if w[3, 1] < 127 else -1)
+        return real(dataclasses.replace(qp, layers=(dataclasses.replace(layer, weight=w), *qp.layers[1:])), obs)
+
+    monkeypatch.setattr(scheme, "act", planted)
+    assert main([*VERIFY, "--artifact", str(int8_dir)]) == 1
+    out = capsys.readouterr()
+    assert "c-int8 is not bit-identical to numpy-int8" in out.out + out.err

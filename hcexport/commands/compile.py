@@ -80,7 +80,8 @@ def visited_states(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...]) -> np.
     return np.concatenate([rollout(policy.env, s, act, policy.observation_keys).obs for s in seeds])
 
 
-def calibrate_policy(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...] = CALIBRATION_SEEDS) -> QuantizedPolicy:
+def calibrate_policy(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...] = CALIBRATION_SEEDS,
+                     draw_seed: int = 0) -> QuantizedPolicy:
     """The integer controller of ``policy`` (hcexport.quant.calibrate.calibrate on the training ranges
     and the visited states of the episodes on task ``seeds``): deterministic, so verify runs it
     again and requires the same integers."""
@@ -88,7 +89,7 @@ def calibrate_policy(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...] = CAL
     if policy.env not in envs.TASKS:
         raise BadInput(f"--precision int8 calibrates on episodes of the task, and {policy.env[:40]!r} is not a task "
                        "hcexport offers")
-    qp = qcal.calibrate(policy, visited_states(policy, seeds))
+    qp = qcal.calibrate(policy, visited_states(policy, seeds), seed=draw_seed)
     return dataclasses.replace(qp, calibration={**qp.calibration, "episode_seeds": list(seeds)})
 
 

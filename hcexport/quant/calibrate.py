@@ -70,6 +70,7 @@ also counts logits with |z_q - z| > E, which must be 0.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -511,3 +512,50 @@ def _flip_bound(c: Comparison) -> np.ndarray:
     others = c.bound.copy()
     others[rows, c.k] = -np.inf
     return top + others.max(axis=1)
+
+
+# -- the action bound ------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=1)
+def tanh_error() -> float:
+    """max over every Q20 argument u in [0, 8 * 2^20] of |tanh_q15(u) 2^-15 - tanh(u 2^-20)|,
+    computed exhaustively (8,388,609 points; the table is odd, so this covers negative u)."""
+    u = np.arange((scheme.TANH_LIMIT << scheme.TANH_IN_FRAC) + 1, dtype=np.int64)
+    q = scheme.tanh_q15(_TABLE_ONLY, u)  # type: ignore[arg-type]
+    t = q.astype(np.float64) * 2.0**-scheme.ACTION_FRAC
+    return float(np.abs(t - np.tanh(u.astype(np.float64) * 2.0**-scheme.TANH_IN_FRAC)).max())
+
+
+@dataclass(frozen=True)
+class _Table:
+    tanh: np.ndarray
+
+
+_TABLE_ONLY = _Table(scheme.tanh_table())  # tanh_q15 reads only .tanh
+
+
+def action_error_bound(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy, obs: np.ndarray,
+                       k: np.ndarray | int) -> np.ndarray:
+    """float64 [N, |A|]: |scheme's action of sub-policy k - the float64 action of sub-policy k|
+    is at most this, for finite float32 observations. With u the integer pre-activation (Q20,
+    after the clamp to [-8, 8]) and p the float64 one:
+
+        |tanh_q(u) - tanh(p)| <= |tanh_q(u) - tanh(u 2^-20)| + |tanh(u 2^-20) - tanh(clip(p, -8, 8))|
+                                 + |tanh(clip(p, -8, 8)) - tanh(p)|
+                              <= tanh_error() + |u 2^-20 - clip(p, -8, 8)| + (1 - tanh(8))
+
+    (tanh is 1-Lipschitz; the middle term is computed exactly per row, so it holds the
+    rounding of the observation, of the coefficients and of u together), times the half range
+    (high - low) / 2; plus 2^-21 (|mid| + 2 half range) for the float32 edge (mid, the scale,
+    the product and the sum, each rounded once)."""
+    x = as_batch(obs, policy.obs_dim)
+    kk = np.broadcast_to(np.asarray(k, np.int64), (len(x),))
+    u = scheme.pre_q(qp, kk, scheme.quantize_obs(qp, x)).astype(np.float64) * 2.0**-scheme.TANH_IN_FRAC
+    c = policy.coefficients.astype(np.float64)[kk]
+    p = np.einsum("ban,bn->ba", c, x.astype(np.float64)) + policy.bias.astype(np.float64)
+    lim = float(scheme.TANH_LIMIT)
+    d = np.abs(u - np.clip(p, -lim, lim))
+    half = (policy.action_high.astype(np.float64) - policy.action_low.astype(np.float64)) / 2.0
+    mid = np.abs(qp.action_mid.astype(np.float64))
+    edge = 2.0**-21 * (mid + 2.0 * half)
+    return half * (d + tanh_error() + (1.0 - math.tanh(lim))) + edge

@@ -49,25 +49,29 @@ from typing import Any
 import numpy as np
 
 from hcexport import trusted
-from hcexport.backends import Policy, TorchPolicy
-from hcexport.commands.compile import sensor_contract
+from hcexport.backends import Policy, QuantNumpyPolicy, TorchPolicy
+from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy, sensor_contract
 from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
 from hcexport.commands.verify.probe import Probes, probes
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
 from hcexport.policy import ERR_OUT_OF_RANGE, PiecewiseLinearPolicy
-from hcexport.reference import action_bound, gate_forward
+from hcexport.quant import calibrate as qcal
+from hcexport.quant.scheme import QuantizedPolicy
+from hcexport.reference import GateForward, action_bound, gate_forward
 from hcexport.resources import examples_dir
 from hcexport.sim import envs
 from hcexport.sim import ranges as measured_ranges
 from hcexport.sim.envs import check_seeds
 from hcexport.sim.rollout import Episode, rollout, single
+from hcexport.targets.c_fixed.build import QuantCPolicy
 from hcexport.targets.firmware import boards, pil
 from hcexport.targets.firmware import build as firmware_build
 from hcexport.targets.firmware.pil import PilPolicy
 
 BUNDLED = {"cartpole_swingup": "cartpole_swingup_hc8.pt", "walker_walk": "walker_walk_hc8.pt"}
 BACKENDS = trusted.BACKENDS
+INT8_BACKENDS = ("c-int8", "numpy-int8")
 @dataclass
 class VerifyOptions:
     env: str
@@ -97,12 +101,15 @@ def _check_model_matches(ckpt: checkpoint.Checkpoint, env: str) -> None:
                         what=f"checkpoint {ckpt.path.name}")
 
 
-def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: PiecewiseLinearPolicy) -> trusted.Trusted:
+def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: PiecewiseLinearPolicy,
+                  int8: bool = False) -> trusted.Trusted:
     """The artifact to check, trusted only after it regenerates byte for byte (hcexport.trusted),
     and its tensors equal the checkpoint's bit for bit (then ``check_contract``); without
-    ``path``, the reference compiled in memory with the task's contract."""
+    ``path``, the reference compiled in memory with the task's contract (``int8``: calibrated
+    as compile --precision int8 does)."""
     if path is None:
-        return trusted.from_policy(dataclasses.replace(reference, sensors=sensor_contract(reference)), "c")
+        policy = dataclasses.replace(reference, sensors=sensor_contract(reference))
+        return trusted.from_policy(policy, "c", quant=calibrate_policy(policy) if int8 else None)
     art = trusted.open_artifact(Path(path))
     diffs = artifact.differences(reference, art.policy)
     if diffs:
@@ -146,21 +153,126 @@ def check_contract(path: Path, reference: PiecewiseLinearPolicy, deployed: Piece
 
 def compare_act(stats: BackendStats, deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy,
                 x: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray, backend: Policy, opts: VerifyOptions,
-                where: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                where: dict[str, Any], quant: QuantCheck | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compare ``backend.act`` with torch's on the observations ``x``. With the deployed
     controller's range guard on, the observations outside its ranges must be refused
-    (fold_guarded) and the others agree with torch (fold). Returns the backend's (actions, k,
-    logits)."""
+    (fold_guarded) and the others agree with torch (fold). An int8 backend (``quant``) is
+    judged by the quantisation bounds instead of float32's (QuantCheck). Returns the backend's
+    (actions, k, logits)."""
     actions, k = backend.act(x)
     logits = backend.logits(x)
     refused = deployed.out_of_range(x) if deployed.range_guard else np.zeros(len(x), bool)
     if refused.any():
         fold_guarded(stats, refused, x, k, actions, deployed.safe_action, ERR_OUT_OF_RANGE, where)
     keep = ~refused
-    fold(stats, gate_forward(reference, x[keep]), x[keep], ref_k[keep], ref_actions[keep], k[keep], actions[keep],
-         opts.action_tol, where, own_logits=logits[keep], bound_scale=opts.bound_scale,
-         action_bound=action_bound(reference, x[keep], ref_k[keep]))
+    xk = x[keep]
+    gf = gate_forward(reference, xk) if quant is None else quant.gate(reference, xk)
+    bound = action_bound(reference, xk, ref_k[keep])
+    if quant is not None:
+        bound = bound + quant.action(reference, xk, ref_k[keep])
+    fold(stats, gf, xk, ref_k[keep], ref_actions[keep], k[keep], actions[keep],
+         opts.action_tol, where, own_logits=logits[keep], bound_scale=opts.bound_scale, action_bound=bound)
     return actions, k, logits
+
+
+@dataclass
+class QuantCheck:
+    """How an int8 backend is judged against float torch (hcexport.quant.calibrate):
+
+    * a flip is explained when torch's and the backend's choices are both admissible under the
+      per-logit quantisation bound E_q of ``calibrate.error_bound`` (|z_q - z| <= E_q, exact
+      integer arithmetic against the float64 logits z) plus the float32 rounding bound of
+      torch's own logits (reference.gate_forward); every logit outside E_q is a bound
+      violation, counted, and fails verify;
+    * where k agrees, |delta action| <= --action-tol + reference.action_bound (torch's float32
+      rounding) + ``calibrate.action_error_bound`` (the integer sub-policy stage: the exact
+      pre-activation error, the exhaustively measured error of the tanh table, the float32
+      edges), which is derived, not a tuned tolerance."""
+
+    qp: QuantizedPolicy
+    violations: int = 0
+    steps: int = 0
+
+    def gate(self, reference: PiecewiseLinearPolicy, x: np.ndarray) -> GateForward:
+        gf = gate_forward(reference, x)
+        if not len(x):
+            return gf
+        c = qcal.error_bound(reference, self.qp, x)
+        self.violations += c.violations
+        self.steps += len(x)
+        return GateForward(logits=gf.logits, error_bound=gf.error_bound + c.bound)
+
+    def action(self, reference: PiecewiseLinearPolicy, x: np.ndarray, k: np.ndarray | int) -> np.ndarray:
+        if not len(x):
+            return np.zeros((0, reference.act_dim))
+        kk = np.clip(np.broadcast_to(np.asarray(k, np.int64), (len(x),)), 0, reference.num_subpolicies - 1)
+        return qcal.action_error_bound(reference, self.qp, x, kk)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"bound_violations": self.violations, "steps_bounded": self.steps,
+                "flip_rule": "admissible under calibrate.error_bound + the float32 rounding bound",
+                "action_rule": "action_tol + reference.action_bound + calibrate.action_error_bound",
+                "tanh_table_error": qcal.tanh_error()}
+
+
+def quant_differences(a: QuantizedPolicy, b: QuantizedPolicy) -> list[str]:
+    """Every tensor of ``b`` that is not ``a``'s, by name (empty if identical)."""
+    out = []
+    pairs: list[tuple[str, np.ndarray, np.ndarray]] = [
+             ("obs_shift", a.obs_shift, b.obs_shift), ("coefficients", a.coefficients, b.coefficients),
+             ("bias", a.bias, b.bias), ("pre_frac", np.asarray(a.pre_frac), np.asarray(b.pre_frac)),
+             ("action_mid", a.action_mid, b.action_mid), ("action_scale", a.action_scale, b.action_scale),
+             ("safe_action_q", a.safe_action_q, b.safe_action_q), ("tanh", a.tanh, b.tanh)]
+    if len(a.layers) != len(b.layers):
+        out.append(f"{len(b.layers)} gate layers, expected {len(a.layers)}")
+    for i, (la, lb) in enumerate(zip(a.layers, b.layers)):
+        for f in ("weight", "bias", "multiplier", "shift", "acc_scale", "out_scale"):
+            pairs.append((f"gate layer {i} {f}", getattr(la, f), getattr(lb, f)))
+    for name, x, y in pairs:
+        if x.shape != y.shape or x.tobytes() != y.tobytes():
+            where = ""
+            if x.shape == y.shape and x.ndim and bool((x != y).any()):
+                idx = tuple(int(v) for v in np.argwhere(x != y)[0])
+                where = f" (first at {list(idx)}: {y[idx]!r}, calibration gives {x[idx]!r})"
+            out.append(f"{name} differs{where}")
+    return out
+
+
+def check_calibration(path: Path, art: trusted.Trusted, model: Path) -> dict[str, Any]:
+    """Calibrate again from the checkpoint's tensors (``art.policy``, already proven equal to them)
+    with the seeds the artifact records; its integer tensors must be exactly what that gives."""
+    assert art.quant is not None
+    cal = art.quant.calibration
+    seeds, draw = cal.get("episode_seeds"), cal.get("seed", 0)
+    if not (isinstance(seeds, list) and 1 <= len(seeds) <= 20
+            and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**32 for s in seeds)
+            and isinstance(draw, int) and not isinstance(draw, bool) and 0 <= draw < 2**32):
+        raise VerificationFailed(f"{path}: its calibration record names no valid task seeds "
+                                 f"(expected up to 20 integers, as compile writes {list(CALIBRATION_SEEDS)})")
+    t0 = time.perf_counter()
+    again = calibrate_policy(art.policy, tuple(seeds), draw)
+    diffs = quant_differences(again, art.quant)
+    if diffs:
+        raise VerificationFailed(f"{path}: its int8 tensors are not what calibrating {model.name} on task seeds "
+                                 f"{seeds} gives: {diffs[0]}" + (f" ({len(diffs) - 1} more)" if len(diffs) > 1 else ""))
+    return {"episode_seeds": seeds, "draw_seed": draw, "rounding": again.calibration["rounding"],
+            "tensors_identical": True, "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def int8_identity(identity: BitIdentity, c: Policy, ref: QuantNumpyPolicy, phase: str, where: dict[str, Any],
+                  x: np.ndarray, actions: np.ndarray | None = None, k: np.ndarray | None = None) -> None:
+    """c-int8 against numpy-int8 on ``x``: the same k, action bits and integer logits (``actions``
+    and ``k``: the C's own, from a closed loop; else NAME_act is called here)."""
+    assert isinstance(c, QuantCPolicy)
+    if actions is None or k is None:
+        actions, k = c.act(x)
+        lq: np.ndarray | None = c.logits_q(x)[0].view(np.float32)
+        ref_lq: np.ndarray | None = ref.logits_q(x)[0].view(np.float32)
+    else:
+        lq = ref_lq = None
+    ref_actions, ref_k = ref.act(x)
+    identity.fold(phase, where, x, ref_k, ref_actions, k, np.asarray(actions, np.float32),
+                  host_logits=ref_lq, logits=lq)
 
 
 def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path,
@@ -256,7 +368,7 @@ def check_options(opts: VerifyOptions) -> None:
 
 def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: PiecewiseLinearPolicy,
            reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions,
-           identity: BitIdentity | None = None) -> None:
+           identity: BitIdentity | None = None, quant: QuantCheck | None = None) -> None:
     """Compare ``backend`` with torch on every probe set, then with each sub-policy forced (and a
     PIL backend with the host C, into ``identity``)."""
     for set_name, x in pr.sets.items():
@@ -264,7 +376,7 @@ def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: Piec
             continue
         ref_actions, ref_k = torch_policy.act(x)
         where: dict[str, Any] = {"probe_set": set_name}
-        actions, k, logits = compare_act(stats, deployed, reference, x, ref_k, ref_actions, backend, opts, where)
+        actions, k, logits = compare_act(stats, deployed, reference, x, ref_k, ref_actions, backend, opts, where, quant)
         if identity is not None and isinstance(backend, PilPolicy):
             check_identical(identity, backend, "probes", where, x, actions, k, logits)
     x = pr.forced
@@ -272,8 +384,11 @@ def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: Piec
     for j in range(reference.num_subpolicies):
         ref_actions, ref_k = torch_policy.act_subpolicy(j, x)
         actions, k = backend.act_subpolicy(j, x)
+        bound = action_bound(reference, x, ref_k)
+        if quant is not None:
+            bound = bound + quant.action(reference, x, j)
         fold(forced, gf, x, ref_k, ref_actions, k, actions, opts.action_tol, {"forced_subpolicy": j},
-             action_bound=action_bound(reference, x, ref_k))
+             action_bound=bound)
         if identity is not None and isinstance(backend, PilPolicy):
             host_actions, host_k = backend.host.act_subpolicy(j, x)
             identity.fold("forced", {"forced_subpolicy": j}, x, host_k, host_actions, k, actions)
@@ -307,12 +422,22 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         clock = now
 
     with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp, contextlib.ExitStack() as boards_open:
-        art = open_artifact(opts.artifact, ckpt, reference)
+        wants_int8 = any(b in INT8_BACKENDS for b in opts.backends)
+        art = (open_artifact(opts.artifact, ckpt, reference, int8=True) if wants_int8
+               else open_artifact(opts.artifact, ckpt, reference))
         ranges_check = check_contract(opts.artifact or Path("the compiled policy"), reference, art.policy)
         lap("artifact_check")
+        recalibration = None
+        if art.quant is not None and opts.artifact is not None:
+            recalibration = check_calibration(Path(opts.artifact), art, model)
+            lap("recalibration")
         others = _backends(tuple(opts.backends), art, Path(tmp), boards_open)
         pils = {name: b for name, b in others.items() if isinstance(b, PilPolicy)}
         identity = {name: BitIdentity() for name in pils}
+        quant = {name: QuantCheck(art.quant) for name in others if name in INT8_BACKENDS and art.quant is not None}
+        c_int8 = others.get("c-int8")
+        q_ref = QuantNumpyPolicy(art.quant) if c_int8 is not None and art.quant is not None else None
+        q_identity = BitIdentity()
         lap("build")
         selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
         lap("selftest")
@@ -326,8 +451,12 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             episodes["torch"].append(ref)
             for name, backend in others.items():  # one batched call per episode
                 actions, k, logits = compare_act(stats[name], art.policy, reference, ref.obs, ref.k, ref.actions,
-                                                 backend, opts, {"episode": e})
+                                                 backend, opts, {"episode": e}, quant.get(name))
                 own = rollout(opts.env, seed, single(backend), keys, opts.max_steps)
+                if backend is c_int8 and q_ref is not None:
+                    int8_identity(q_identity, backend, q_ref, "open_loop", {"episode": e}, ref.obs)
+                    int8_identity(q_identity, backend, q_ref, "closed_loop", {"episode": e}, own.obs,
+                                  own.actions, own.k)
                 if isinstance(backend, PilPolicy):
                     check_identical(identity[name], backend, "open_loop", {"episode": e}, ref.obs, actions, k, logits)
                     check_identical(identity[name], backend, "closed_loop", {"episode": e}, own.obs,
@@ -346,7 +475,15 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         forced_stats = {name: BackendStats() for name in others}
         for name, backend in others.items():
             _probe(probe_stats[name], forced_stats[name], pr, art.policy, reference, torch_policy, backend, opts,
-                   identity.get(name))
+                   identity.get(name), quant.get(name))
+        if c_int8 is not None and q_ref is not None:
+            for set_name, x in pr.sets.items():
+                if len(x):
+                    int8_identity(q_identity, c_int8, q_ref, "probes", {"probe_set": set_name}, x)
+            for j in range(reference.num_subpolicies):
+                a, kk = c_int8.act_subpolicy(j, pr.forced)
+                ra, rk = q_ref.act_subpolicy(j, pr.forced)
+                q_identity.fold("forced", {"forced_subpolicy": j}, pr.forced, rk, ra, kk, a)
         lap("probes")
         pil_reports = {name: pil_report(b, identity[name], instructions[name], c_tanh(art)) for name, b in pils.items()}
     visited = sorted({int(k) for ep in episodes["torch"] for k in ep.k})
@@ -361,6 +498,13 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             p = pil_reports[name]
             backends[name]["pil"] = p
             backends[name]["passed"] = ok and p["bit_identity"]["passed"] and p["tables_crc32"]["ok"]
+        if name in quant:
+            backends[name]["quant"] = quant[name].to_json()
+            backends[name]["passed"] = backends[name]["passed"] and quant[name].violations == 0
+        if name == "c-int8" and q_ref is not None:
+            backends[name]["bit_identity"] = {"reference": "numpy-int8", "passed": q_identity.passed,
+                                              "required": True, **q_identity.to_json()}
+            backends[name]["passed"] = backends[name]["passed"] and q_identity.passed
     selftest_ok = selftest is None or selftest["failed"] == 0
     report = {
         "passed": all(b["passed"] for b in backends.values()) and selftest_ok,
@@ -377,6 +521,8 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
                                 else f"derived from {art.policy.sensors.derived_from}: identical"),
             "training_ranges": ranges_check,
             "range_guard": "safe" if art.policy.range_guard else "off",
+            "precision": art.quant.precision if art.quant is not None else "float32",
+            "recalibration": recalibration,
         },
         "selftest": selftest,
         "episodes": opts.episodes,
@@ -420,6 +566,16 @@ def failure_summary(report: dict[str, Any]) -> str:
     for name, b in report["backends"].items():
         if "pil" in b and not b["pil"]["bit_identity"]["passed"]:
             return pil_summary(name, b["pil"])
+        if "bit_identity" in b and not b["bit_identity"]["passed"]:
+            bi = b["bit_identity"]
+            d = bi["first_difference"]
+            return (f"{name} is not bit-identical to numpy-int8 on {bi['steps'] - bi['identical']} of {bi['steps']} "
+                    f"calls; first at {d['phase']} {_where(d)}: "
+                    f"sub-policy numpy-int8 {d['host_c_subpolicy']} vs {name} {d['backend_subpolicy']}, "
+                    f"action[{d['action_index']}] numpy-int8 {d['host_c_bits']} vs {name} {d['backend_bits']}")
+        if "quant" in b and b["quant"]["bound_violations"]:
+            return (f"{name}: {b['quant']['bound_violations']} integer logits lie outside the quantisation bound "
+                    "(calibrate.error_bound)")
         if "pil" in b and not b["pil"]["tables_crc32"]["ok"]:
             c = b["pil"]["tables_crc32"]
             return (f"{name}: the firmware's tables CRC-32 is {c['computed']}, the header's "
