@@ -200,3 +200,9 @@ def test_verify_int8_fails_when_numpy_int8_and_the_c_disagree(int8_dir, monkeypa
     assert main([*VERIFY, "--artifact", str(int8_dir)]) == 1
     out = capsys.readouterr()
     assert "c-int8 is not bit-identical to numpy-int8" in out.out + out.err
+
+
+def test_firmware_refuses_an_int8_artifact_in_one_line(int8_dir, tmp_path, capsys):
+    assert main(["firmware", str(int8_dir), "--board", "microbit", "-o", str(tmp_path / "fw")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--precision int8 artifact" in err[0] and not (tmp_path / "fw").exists()

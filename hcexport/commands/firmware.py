@@ -187,6 +187,9 @@ def write_project(opts: FirmwareOptions) -> tuple[Path, dict | None]:
     art = trusted.open_artifact(opts.artifact)
     if art.c_name is None:
         raise BadInput(f"artifact {opts.artifact} holds no C; compile it with --target c")
+    if art.quant is not None:
+        raise BadInput(f"artifact {opts.artifact} is a --precision int8 artifact; hcexport firmware builds the float32 "
+                       "header only so far (benchmarks/bench_quant.py measures the int8 step on the emulated M0)")
     proj = project.Project(art.policy, art.files, art.c_name, b, opts.opt, opts.command)
     files = proj.files()
     out = Path(opts.output)
