@@ -202,7 +202,31 @@ def test_verify_int8_fails_when_numpy_int8_and_the_c_disagree(int8_dir, monkeypa
     assert "c-int8 is not bit-identical to numpy-int8" in out.out + out.err
 
 
-def test_firmware_refuses_an_int8_artifact_in_one_line(int8_dir, tmp_path, capsys):
-    assert main(["firmware", str(int8_dir), "--board", "microbit", "-o", str(tmp_path / "fw")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--precision int8 artifact" in err[0] and not (tmp_path / "fw").exists()
+def _firmware_run(art: Path, board: str, out: Path, capsys) -> dict:
+    capsys.readouterr()
+    assert main(["firmware", str(art), "--board", board, "-o", str(out), "--run", "--json", str(out) + ".json"]) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in (captured.out + captured.err).lower(), captured.out + captured.err
+    return json.loads(Path(str(out) + ".json").read_text())
+
+
+@pytest.mark.parametrize("board", ["microbit", "mps2-an386"])
+def test_firmware_runs_an_int8_artifact(int8_dir, tmp_path, capsys, board):
+    r = _firmware_run(int8_dir, board, tmp_path / "fw", capsys)
+    assert r["pass"] and r["precision"] == "int8" and r["selftest"] is None and r["crc32"] is None
+    assert (tmp_path / "fw" / "hc_runtime_q.h").read_bytes() == (int8_dir / "hc_runtime_q.h").read_bytes()
+    assert not (tmp_path / "fw" / "hc_policy_selftest.h").exists() and 0 < r["stack_bytes"] < 4096
+    q, f = r["steps"]["act_q"], r["steps"]["in_range"]
+    assert q["n"] == f["n"] == 1000 and 0 < q["median"] < f["median"] and r["flash"]["controller"] > 0
+    device = (tmp_path / "fw" / "hc_policy_device.h").read_text()
+    assert f"#define HC_POLICY_DEVICE_STEP_Q_INSNS_MEDIAN {q['median']}\n" in device
+    assert "HC_POLICY_DEVICE_STEP_INSNS_MEDIAN" in device
+    readme = (tmp_path / "fw" / "README.md").read_text()
+    assert "not in the int8 header" in readme and "act_q" in readme
+    if board == "microbit":  # the int8 step on the M0: steady, and under a tenth of the float32 step
+        assert q["max"] - q["min"] <= 0.02 * q["median"], q
+        f32 = tmp_path / "f32"
+        assert main(["compile", str(MODEL), "-o", str(f32)]) == 0
+        r32 = _firmware_run(f32, board, tmp_path / "fw32", capsys)
+        assert r32["pass"] and "precision" not in r32
+        assert q["median"] < 0.1 * r32["steps"]["in_range"]["median"], (q, r32["steps"]["in_range"])

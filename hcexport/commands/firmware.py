@@ -94,10 +94,11 @@ def _regions(b: Board, sections: dict[str, tuple[int, int]]) -> dict[str, dict[s
     return {"flash": flash, "ram": ram}
 
 
-def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0) -> dict:
+def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0, int8: bool = False) -> dict:
     """Build a project folder with its Makefile, measure its ELFs and run it on the emulated
     board. Returns the report; raises CompileError (one line) when it does not build, does not
-    answer within ``timeout_s`` or prints no result."""
+    answer within ``timeout_s`` or prints no result. ``int8``: a --precision int8 header, which
+    has no self-test and no CRC (both None in the report), so it passes when the run completed."""
     folder = Path(folder)
     build.make(folder)
     elf, base = folder / project.ELF, folder / project.BASELINE_ELF
@@ -118,10 +119,14 @@ def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0) -> 
                                                 and s != vectors)
     memory["flash"]["selftest_symbols"] = sum(n for s, n in symbols.items() if s.startswith(name + "_selftest"))
     selftest, crc = figures.get("selftest"), figures.get("crc32")
-    passed = bool(figures["pass"] and rc == 0 and selftest and selftest["failed"] == 0 and crc and crc["match"])
+    if int8:
+        passed = bool(figures["pass"] and rc == 0)
+    else:
+        passed = bool(figures["pass"] and rc == 0 and selftest and selftest["failed"] == 0 and crc and crc["match"])
     timer = figures.get("timer", {})
     return {
         "board": b.name, "core": b.core, "project": str(folder), "name": name, "unit": project.UNIT,
+        **({"precision": "int8"} if int8 else {}),
         "selftest": selftest, "crc32": crc, **memory, "controller_method": CONTROLLER_METHOD,
         "stack_bytes": figures.get("stack_bytes"), "stack_method": STACK_METHOD.replace("NAME", name),
         "timer": {**timer, "resolution_insns": timer.get("insns_per_tick")},
@@ -146,9 +151,26 @@ def figure_rows(report: dict) -> list[tuple[str, str]]:
     steps, timer = report["steps"], report["timer"]
     sections = ", ".join(f"{s} {_n(n)}" for s, n in f["sections"].items())
     ram_sections = ", ".join(f"{s} {_n(n)}" for s, n in r["sections"].items()) or "none"
-    vec = next((k for k in steps if k not in ("overhead", "selftest", "all")), "in_range")
+    vec = next((k for k in steps if k not in project.STEPS_NOT_VECTORS), "in_range")
     vec_what = "in range" if vec == "in_range" else "random, no ranges"
     overhead = steps.get("overhead", {})
+    instructions = ("instructions", (f"QEMU -icount shift=0, not cycles: {timer['name']} at {_n(timer['hz'])} Hz, "
+                                     f"{timer['insns_per_tick']:g} per tick (the resolution); timer reads and call "
+                                     f"{_n(overhead.get('min'))} to {_n(overhead.get('max'))}, included")
+                    if timer else "?")
+    if report.get("precision") == "int8":
+        n = _n(steps.get(vec, {}).get("n"))
+        return [
+            ("self-test", "not in the int8 header"),
+            ("tables CRC-32", "not in the int8 header"),
+            ("flash", f"{_n(f['total'])} B ({sections}); the controller's {_n(f['controller'])} B "
+                      "(firmware minus baseline)"),
+            ("RAM", f"{_n(r['total'])} B ({ram_sections}); the controller's {_n(r['controller'])} B"),
+            ("stack, one step", f"{_n(report['stack_bytes'])} B (stack painting)"),
+            (f"step, act (float edges), {n} obs. {vec_what}", _steps(steps.get(vec))),
+            (f"step, act_q (integers), {n} obs. {vec_what}", _steps(steps.get("act_q"))),
+            instructions,
+        ]
     return [
         ("self-test", f"{st['failed']} of {st['vectors']} vectors failed"
          + (f", first {st['first_failure']}" if st["failed"] else "") + (": pass" if st["failed"] == 0 else ": FAIL")),
@@ -159,9 +181,7 @@ def figure_rows(report: dict) -> list[tuple[str, str]]:
         ("stack, one step", f"{_n(report['stack_bytes'])} B (stack painting)"),
         (f"step, {st['vectors']} self-test vectors", _steps(steps.get("selftest"))),
         (f"step, {_n(steps.get(vec, {}).get('n'))} obs. {vec_what}", _steps(steps.get(vec))),
-        ("instructions", (f"QEMU -icount shift=0, not cycles: {timer['name']} at {_n(timer['hz'])} Hz, "
-                          f"{timer['insns_per_tick']:g} per tick (the resolution); timer reads and call "
-                          f"{_n(overhead.get('min'))} to {_n(overhead.get('max'))}, included") if timer else "?"),
+        instructions,
     ]
 
 
@@ -187,10 +207,8 @@ def write_project(opts: FirmwareOptions) -> tuple[Path, dict | None]:
     art = trusted.open_artifact(opts.artifact)
     if art.c_name is None:
         raise BadInput(f"artifact {opts.artifact} holds no C; compile it with --target c")
-    if art.quant is not None:
-        raise BadInput(f"artifact {opts.artifact} is a --precision int8 artifact; hcexport firmware builds the float32 "
-                       "header only so far (benchmarks/bench_quant.py measures the int8 step on the emulated M0)")
-    proj = project.Project(art.policy, art.files, art.c_name, b, opts.opt, opts.command)
+    int8 = art.quant is not None
+    proj = project.Project(art.policy, art.files, art.c_name, b, opts.opt, opts.command, int8=int8)
     files = proj.files()
     out = Path(opts.output)
     report = None
@@ -199,7 +217,7 @@ def write_project(opts: FirmwareOptions) -> tuple[Path, dict | None]:
             with open(stage / file_name, "xb") as f:
                 f.write(data)
         if opts.run:
-            report = run_project(stage, b, art.c_name, opts.timeout_s)
+            report = run_project(stage, b, art.c_name, opts.timeout_s, int8=int8)
             report.update({"project": str(out), "artifact": str(opts.artifact), "opt": opts.opt,
                            "command": opts.command})
             readme = proj.files(figure_rows(report), report["toolchain"], report["qemu"])["README.md"]

@@ -36,6 +36,9 @@ HAND_WRITTEN = ("startup.c", "hc_measure.c", "hc_measure.h")
 """Copied from c_runtime/firmware/."""
 GENERATED = ("main.c", "link.ld", "Makefile", "README.md")
 ELF, BASELINE_ELF = "firmware.elf", "baseline.elf"
+INT8_RUNTIME_HEADER = "hc_runtime_q.h"
+STEPS_NOT_VECTORS = ("overhead", "selftest", "all", "act_q")
+"""The steps lines that are not NAME_act over the timed observations."""
 UNIT = "emulated instructions (QEMU -icount), not cycles"
 
 
@@ -79,6 +82,8 @@ class Project:
     opt: str = "-Os"
     command: str = ""
     """The hcexport command line that wrote it (for the README)."""
+    int8: bool = False
+    """A --precision int8 artifact: NAME.h and hc_runtime_q.h, no self-test, no CRC."""
 
     def __post_init__(self) -> None:
         check_opt(self.opt)
@@ -97,6 +102,8 @@ class Project:
 
     @property
     def header_names(self) -> tuple[str, ...]:
+        if self.int8:
+            return (self.names.header, INT8_RUNTIME_HEADER)
         return (self.names.header, *RUNTIME_HEADERS, self.names.selftest_header)
 
     @property
@@ -111,7 +118,7 @@ class Project:
         obs, label, source = timing_observations(self.policy)
         return {"name": self.name, "NAME": self.names.macro, "board": self.board, "version": __version__,
                 "opt": self.opt, "vectors_label": label, "vectors_source": _text(source), "rows": obs.tolist(),
-                "n": len(obs)}
+                "n": len(obs), "int8": self.int8}
 
     @property
     def device_header(self) -> str:
@@ -120,8 +127,9 @@ class Project:
     def device_text(self, report: dict) -> str:
         """NAME_device.h: the figures of a --run report as macros, for the firmware to include."""
         steps = report["steps"]
-        key = next((k for k in steps if k not in ("overhead", "selftest", "all")), None)
-        chosen = steps.get(key) or {"n": 0, "min": 0, "median": 0, "max": 0}
+        key = next((k for k in steps if k not in STEPS_NOT_VECTORS), None)
+        empty = {"n": 0, "min": 0, "median": 0, "max": 0}
+        chosen = steps.get(key) or empty
         return render_template(
             "firmware/device.h.j2", name=self.name, NAME=self.names.macro, board=self.board, opt=self.opt,
             command=_text(self.command or f"hcexport firmware ARTIFACT --board {self.board.name} --run"),
@@ -129,7 +137,8 @@ class Project:
             insns_per_tick=f"{self.board.insns_per_tick:g}", flash=report["flash"]["controller"],
             ram=report["ram"]["controller"], stack=report["stack_bytes"], steps=chosen,
             steps_what="drawn inside the training ranges" if key == "in_range" else "drawn at random (no ranges)",
-            selftest_failed=report["selftest"]["failed"])
+            selftest_failed=None if self.int8 else report["selftest"]["failed"], int8=self.int8,
+            steps_q=steps.get("act_q") or empty)
 
     def files(self, figures: list[tuple[str, str]] | None = None, toolchain: str = "",
               qemu_version: str = "") -> dict[str, bytes]:
