@@ -15,6 +15,7 @@ LAYERS = [
     ("description", ["hcexport.sensors", "hcexport.policy"]),
     ("reference", ["hcexport.reference"]),
     ("quant", ["hcexport.quant"]),
+    ("analysis", ["hcexport.analysis"]),
     ("torch model", ["hcexport.model"]),
     ("formats", ["hcexport.formats"]),
     ("targets", ["hcexport.targets"]),

@@ -4,15 +4,23 @@ A chosen-sub-policy disagreement is counted apart from action error. It is "with
 both choices are admissible under the certified rounding bound (hcexport.reference), and
 "unexplained" otherwise. The action error is only meaningful where the sub-policies agree.
 The first failing step is kept with everything needed to reproduce it.
+
+Every flip is also arbitrated exactly (hcexport.analysis.exact, when fold is given the policy):
+the gate's logits computed in exact rational arithmetic say whether the backend or torch chose
+the true first argmax, whether the true logits tie, or neither. This is information, not a
+verdict: a flip inside the bound passes whoever is right, one outside it fails, as before.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from hcexport.analysis.exact import ARBITRATION_KEYS, arbitrate
+from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import GateForward
 
 
@@ -40,6 +48,10 @@ class BackendStats:
     """Steps outside the training ranges, which a range-guarded controller must refuse."""
     guard_mismatches: int = 0
     """Of those, steps where the backend did not return ERR_OUT_OF_RANGE with the safe action."""
+    flips_arbitrated: dict[str, int] = field(default_factory=lambda: dict.fromkeys(ARBITRATION_KEYS, 0))
+    """Every flip (in bound or not) by who chose the exact first argmax (analysis.exact.arbitrate);
+    the counts add up to flips_within_bound + flips_unexplained."""
+    arbitration_seconds: float = 0.0
 
     def passed(self, action_tol: float | None = None) -> bool:
         """No unexplained flip, no action outside its tolerance, no non-finite action, and the
@@ -65,6 +77,8 @@ class BackendStats:
             "argmax_mismatches": self.argmax_mismatches,
             "max_abs_logit_diff": self.max_abs_logit_diff,
             "max_flip_bound": self.max_flip_bound,
+            "flips_arbitrated": dict(self.flips_arbitrated),
+            "arbitration_seconds": round(self.arbitration_seconds, 4),
             "returns": self.returns,
             "return_mean": float(np.mean(self.returns)) if self.returns else None,
             "return_std": float(np.std(self.returns)) if self.returns else None,
@@ -83,7 +97,7 @@ def _first_diff(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
 def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray,
          k: np.ndarray, actions: np.ndarray, tol: float, where: dict[str, Any] | None = None,
          own_logits: np.ndarray | None = None, bound_scale: float = 1.0,
-         action_bound: np.ndarray | None = None) -> None:
+         action_bound: np.ndarray | None = None, policy: PiecewiseLinearPolicy | None = None) -> None:
     """Add one batch of observations (one episode, or a data set) to ``stats``.
 
     Where k agrees, each action element may differ by ``tol`` plus, if given, ``action_bound``
@@ -93,6 +107,9 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
     ``own_logits`` are the backend's own logits for the same observations. Its k must be their
     first maximum: on an exact float32 tie the rounding bound admits either choice, so only
     this self-consistency check can see a reversed tie rule.
+
+    ``policy`` (the float policy torch runs) turns on the exact arbitration of every flip
+    (``flips_arbitrated``); ``ref_k`` is then torch's choice.
     """
     actions = np.asarray(actions, np.float64)
     ref_actions = np.asarray(ref_actions, np.float64)
@@ -104,6 +121,11 @@ def fold(stats: BackendStats, gf: GateForward, obs: np.ndarray, ref_k: np.ndarra
     explained = gf.admissible(k, bound_scale) & gf.admissible(ref_k, bound_scale)
     stats.flips_within_bound += int((~same & explained).sum())
     stats.flips_unexplained += int((~same & ~explained).sum())
+    if policy is not None and (~same).any():
+        start = time.perf_counter()
+        for verdict in arbitrate(policy, obs[~same], k[~same], ref_k[~same]):
+            stats.flips_arbitrated[verdict] += 1
+        stats.arbitration_seconds += time.perf_counter() - start
     finite = np.isfinite(actions).all(axis=1)
     stats.nonfinite_actions += int((~finite).sum())
     with np.errstate(invalid="ignore"):

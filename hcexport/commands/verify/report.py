@@ -80,6 +80,20 @@ def _pil_lines(name: str, p: dict[str, Any]) -> list[str]:
             f"over {w['frames']} frames, qemu start {w['qemu_start_s']:.2f} s, firmware build {w['firmware_build_s']:.2f} s"]
 
 
+def _arbitration_line(name: str, v: dict[str, Any]) -> str:
+    """Episodes and probes together: who chose the exact first argmax at each flip."""
+    a = {key: v["flips_arbitrated"][key] + v["probe"]["flips_arbitrated"][key] for key in v["flips_arbitrated"]}
+    in_bound = v["flips_within_bound"] + v["probe"]["flips_within_bound"]
+    flips = in_bound + v["flips_unexplained"] + v["probe"]["flips_unexplained"]
+    resolved = sum(a.values())
+    if not flips:
+        return f"  {name}: no flips to arbitrate"
+    return (f"  {name}: {in_bound} flips in bound, arbitrated exactly: backend right {a['backend_right']}, "
+            f"torch right {a['torch_right']}, exact tie {a['exact_tie']}, neither {a['neither']} "
+            f"({100 * resolved / flips:.0f} % of the {flips} flips resolved, "
+            f"{v['arbitration_seconds'] + v['probe']['arbitration_seconds']:.2f} s)")
+
+
 def _checks(report: dict[str, Any]) -> list[str]:
     """The lines under the table: the artifact, the self-test, the probes and the coverage."""
     b = report["backends"]
@@ -108,6 +122,9 @@ def _checks(report: dict[str, Any]) -> list[str]:
               f" flips in bound, {v['probe']['flips_unexplained']} unexplained, max |delta action| "
               f"{v['probe']['max_abs_action_diff']:.2e}; forced sub-policies: max |delta action| "
               f"{v['forced']['max_abs_action_diff']:.2e}" for k, v in b.items()]
+    lines.append("flips arbitrated exactly (episodes and probes; the gate in exact rational arithmetic over the "
+                 "float32 tensors, first maximum wins):")
+    lines += [_arbitration_line(k, v) for k, v in b.items()]
     d = cov["num_subpolicies"]
     lines.append(f"sub-policies exercised: {cov['exercised']} of {d} (chosen by the gate: "
                  f"{len(cov['visited_in_episodes'])} in the episodes, {len(cov['chosen'])} with the probes; all {d} "

@@ -171,7 +171,8 @@ def compare_act(stats: BackendStats, deployed: PiecewiseLinearPolicy, reference:
     if quant is not None:
         bound = bound + quant.action(reference, xk, ref_k[keep])
     fold(stats, gf, xk, ref_k[keep], ref_actions[keep], k[keep], actions[keep],
-         opts.action_tol, where, own_logits=logits[keep], bound_scale=opts.bound_scale, action_bound=bound)
+         opts.action_tol, where, own_logits=logits[keep], bound_scale=opts.bound_scale, action_bound=bound,
+         policy=reference)
     return actions, k, logits
 
 

@@ -1,0 +1,1 @@
+"""Analyses of a policy that more than one command uses (ARCHITECTURE.md: between reference and formats)."""
