@@ -66,10 +66,14 @@ def run_compiler(args: list[str], cwd: Path | None = None) -> None:
 
 
 def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str | None = None,
-                         extra_flags: tuple[str, ...] = ()) -> Path:
+                         extra_flags: tuple[str, ...] = (), shim: str | None = None,
+                         runtime_headers: tuple[str, ...] = RUNTIME_HEADERS) -> Path:
     """Compile c_dir/NAME.h (with the batch shim) into build_dir; returns the library's path.
 
-    A library with the same sources, compiler and flags is reused, not rebuilt.
+    ``shim`` is the batch shim's text (default: templates/batch_shim.c.j2 for the float header)
+    and ``runtime_headers`` the hand-written headers beside NAME.h that the build depends on
+    (the fixed-point target passes its own). A library with the same sources, compiler and flags
+    is reused, not rebuilt.
     """
     names = CNames(name)
     c_dir, build_dir = Path(c_dir).resolve(), Path(build_dir)
@@ -81,11 +85,11 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
     if not header.is_file():
         raise BadInput(f"no generated header {header}; run `hcexport compile --target c` first")
     cmd = compiler_command(compiler)
-    shim = cgen.render_batch_shim(name)
+    shim = cgen.render_batch_shim(name) if shim is None else shim
     digest = hashlib.sha256()
     for part in [shim, header.read_text(encoding="ascii", errors="replace"),
                  *((c_dir / h).read_text(encoding="ascii", errors="replace")
-                   for h in RUNTIME_HEADERS if (c_dir / h).is_file()),
+                   for h in runtime_headers if (c_dir / h).is_file()),
                  *cmd, *BASE_FLAGS, *extra_flags]:
         digest.update(part.encode() + b"\0")
     tag = digest.hexdigest()[:16]
@@ -101,8 +105,28 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
     return so_path
 
 
-_F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
-_I32 = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
+F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
+I32 = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
+
+
+def load_library(so_path: Path, dims: tuple[int, int, int], functions: dict[str, list]) -> ctypes.CDLL:
+    """Load a batch-shim library, check it was built for ``dims`` (obs_dim, act_dim, d_G)
+    through its hcx_dims, and declare ``functions`` {name: argtypes} (all return void)."""
+    try:
+        lib = ctypes.CDLL(str(so_path))
+    except OSError as e:
+        raise CompileError(f"cannot load {so_path}: {e}") from None
+    built = (ctypes.c_long * 4)()
+    lib.hcx_dims.argtypes = [ctypes.c_long * 4]
+    lib.hcx_dims.restype = None
+    lib.hcx_dims(built)
+    if tuple(built[:3]) != tuple(dims):
+        raise BadInput(f"{Path(so_path).name} was built for (obs_dim, act_dim, d_G) = {tuple(built[:3])}, "
+                       f"expected {tuple(dims)}")
+    for fn, args in functions.items():
+        getattr(lib, fn).argtypes = args
+        getattr(lib, fn).restype = None
+    return lib
 
 
 class CPolicy:
@@ -120,26 +144,10 @@ class CPolicy:
     def __init__(self, so_path: Path, c_name: str, obs_dim: int, act_dim: int, num_subpolicies: int) -> None:
         self.so_path, self.c_name = Path(so_path), c_name
         self.obs_dim, self.act_dim, self.num_subpolicies = int(obs_dim), int(act_dim), int(num_subpolicies)
-        try:
-            lib = ctypes.CDLL(str(self.so_path))
-        except OSError as e:
-            raise CompileError(f"cannot load {self.so_path}: {e}") from None
-        dims = (ctypes.c_long * 4)()
-        lib.hcx_dims.argtypes = [ctypes.c_long * 4]
-        lib.hcx_dims.restype = None
-        lib.hcx_dims(dims)
-        expected = (self.obs_dim, self.act_dim, self.num_subpolicies)
-        if tuple(dims[:3]) != expected:
-            raise BadInput(f"{self.so_path.name} was built for (obs_dim, act_dim, d_G) = "
-                           f"{tuple(dims[:3])}, expected {expected}")
         n = ctypes.c_long
-        for fn, args in (("hcx_act_batch", [_F32, n, _F32, _I32]),
-                         ("hcx_logits_batch", [_F32, n, _F32, _I32]),
-                         ("hcx_act_subpolicy_batch", [_I32, _F32, n, _F32, _I32]),
-                         ("hcx_contributions_batch", [_F32, n, _F32, _I32])):
-            getattr(lib, fn).argtypes = args
-            getattr(lib, fn).restype = None
-        self._lib = lib
+        self._lib = load_library(self.so_path, (self.obs_dim, self.act_dim, self.num_subpolicies), {
+            "hcx_act_batch": [F32, n, F32, I32], "hcx_logits_batch": [F32, n, F32, I32],
+            "hcx_act_subpolicy_batch": [I32, F32, n, F32, I32], "hcx_contributions_batch": [F32, n, F32, I32]})
 
     @classmethod
     def build(cls, c_dir: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int,

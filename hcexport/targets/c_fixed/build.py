@@ -13,48 +13,32 @@ flags, so a changed header is a new path for dlopen.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
 
-from hcexport.errors import BadInput, CompileError
+from hcexport.errors import BadInput
 from hcexport.policy import as_batch
-from hcexport.targets.c.build import BASE_FLAGS, compiler_command, run_compiler
+from hcexport.targets.c import build as c_build
+from hcexport.targets.c.build import F32, I32
 from hcexport.targets.c.generate import render_template
 from hcexport.targets.c.names import CNames
 from hcexport.targets.c_fixed.generate import RUNTIME_HEADER
 
 SHIM_TEMPLATE = "batch_shim_q.c.j2"
 
-_F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
-_I32 = np.ctypeslib.ndpointer(np.int32, flags="C_CONTIGUOUS")
-
 
 def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str | None = None) -> Path:
+    """The c-int8 library: the fixed-point NAME.h with templates/batch_shim_q.c.j2, built by the
+    float target's builder (no -ffast-math: a library loaded into Python must not change its
+    floating-point mode)."""
     names = CNames(name)
-    c_dir, build_dir = Path(c_dir).resolve(), Path(build_dir)
-    header = c_dir / names.header
-    if not header.is_file() or not (c_dir / RUNTIME_HEADER).is_file():
+    header = Path(c_dir) / names.header
+    if not header.is_file() or not (Path(c_dir) / RUNTIME_HEADER).is_file():
         raise BadInput(f"no fixed-point header {header} beside {RUNTIME_HEADER}; compile with --precision int8")
-    cmd = compiler_command(compiler)
     shim = render_template(SHIM_TEMPLATE, name=names.prefix, NAME=names.macro)
-    digest = hashlib.sha256()
-    for part in [shim, header.read_text(encoding="ascii", errors="replace"),
-                 (c_dir / RUNTIME_HEADER).read_text(encoding="ascii", errors="replace"), *cmd, *BASE_FLAGS]:
-        digest.update(part.encode() + b"\0")
-    tag = "q-" + digest.hexdigest()[:16]
-    build_dir.mkdir(parents=True, exist_ok=True)
-    so_path = build_dir / names.shared_library(tag)
-    if so_path.is_file():
-        return so_path
-    shim_path = build_dir / names.batch_shim(tag)
-    shim_path.write_text(shim, encoding="ascii")
-    tmp = build_dir / f".{names.shared_library(tag)}.{os.getpid()}"
-    run_compiler([*cmd, *BASE_FLAGS, "-I", str(c_dir), str(shim_path), "-o", str(tmp)])
-    os.replace(tmp, so_path)
-    return so_path
+    return c_build.build_shared_library(c_dir, name, build_dir, compiler=compiler, shim=shim,
+                                        runtime_headers=(RUNTIME_HEADER,))
 
 
 class QuantCPolicy:
@@ -68,22 +52,10 @@ class QuantCPolicy:
                  logit_scale: float) -> None:
         self.so_path, self.c_name, self.logit_scale = Path(so_path), c_name, float(logit_scale)
         self.obs_dim, self.act_dim, self.num_subpolicies = int(obs_dim), int(act_dim), int(num_subpolicies)
-        try:
-            lib = ctypes.CDLL(str(self.so_path))
-        except OSError as e:
-            raise CompileError(f"cannot load {self.so_path}: {e}") from None
-        dims = (ctypes.c_long * 4)()
-        lib.hcx_dims.argtypes = [ctypes.c_long * 4]
-        lib.hcx_dims.restype = None
-        lib.hcx_dims(dims)
-        if tuple(dims[:3]) != (self.obs_dim, self.act_dim, self.num_subpolicies):
-            raise BadInput(f"{self.so_path.name} was built for (obs_dim, act_dim, d_G) = {tuple(dims[:3])}")
         n = ctypes.c_long
-        for fn, args in (("hcx_act_batch", [_F32, n, _F32, _I32]), ("hcx_logits_q_batch", [_F32, n, _I32, _I32]),
-                         ("hcx_act_subpolicy_batch", [_I32, _F32, n, _F32, _I32])):
-            getattr(lib, fn).argtypes = args
-            getattr(lib, fn).restype = None
-        self._lib = lib
+        self._lib = c_build.load_library(self.so_path, (self.obs_dim, self.act_dim, self.num_subpolicies), {
+            "hcx_act_batch": [F32, n, F32, I32], "hcx_logits_q_batch": [F32, n, I32, I32],
+            "hcx_act_subpolicy_batch": [I32, F32, n, F32, I32]})
 
     @classmethod
     def build(cls, c_dir: Path, name: str, obs_dim: int, act_dim: int, num_subpolicies: int, logit_scale: float,
