@@ -20,45 +20,14 @@
 #define HC_POLICY_IMPLEMENTATION
 #include "hc_policy.h"
 #include "vectors.h"
+#include "hc_measure.h"  /* the product's text formatting (c_runtime/firmware/hc_measure.c) */
 
 #if HC_SELFTEST_OBS_DIM != HC_POLICY_OBS_DIM || HC_SELFTEST_ACT_DIM != HC_POLICY_ACT_DIM
 #error "vectors.h was generated for another policy"
 #endif
 
-void hc_write(const char *text);  /* startup.c: semihosting SYS_WRITE0 */
 int main(void);
 
-/* Appends the decimal (or 8-digit hex) form of v at p; returns the new end. */
-static char *put_u32(char *p, uint32_t v, int hex)
-{
-    char digits[10];
-    int n = 0;
-    do {
-        digits[n++] = "0123456789abcdef"[hex ? v % 16u : v % 10u];
-        v = hex ? v / 16u : v / 10u;
-    } while (v != 0u || (hex && n < 8));
-    while (n > 0) {
-        *p++ = digits[--n];
-    }
-    return p;
-}
-
-static char *put_int(char *p, int v)
-{
-    if (v < 0) {
-        *p++ = '-';
-        return put_u32(p, 0u - (uint32_t)v, 0);
-    }
-    return put_u32(p, (uint32_t)v, 0);
-}
-
-static char *put_str(char *p, const char *s)
-{
-    while (*s != '\0') {
-        *p++ = *s++;
-    }
-    return p;
-}
 
 /* 1 when the target's action is the host's, bit for bit or within the tolerance. */
 static int close_enough(float got, uint32_t got_bits, uint32_t want_bits, float tol)
@@ -90,19 +59,19 @@ int main(void)
             same &= act.u[a] == want;
             ok &= close_enough(act.f[a], act.u[a], want, hc_selftest_action_tol[a]);
             if (act.u[a] != want || k != hc_selftest_k[i]) {
-                char *p = put_str(line, "mismatch: vector ");
-                p = put_u32(p, (uint32_t)i, 0);
-                p = put_str(p, " k ");
-                p = put_int(p, k);
-                p = put_str(p, " (host ");
-                p = put_int(p, hc_selftest_k[i]);
-                p = put_str(p, ") action[");
-                p = put_u32(p, (uint32_t)a, 0);
-                p = put_str(p, "] 0x");
-                p = put_u32(p, act.u[a], 1);
-                p = put_str(p, " (host 0x");
-                p = put_u32(p, want, 1);
-                p = put_str(p, ok ? ") within tolerance\n" : ")\n");
+                char *p = hc_put_str(line, "mismatch: vector ");
+                p = hc_put_u32(p, (uint32_t)i);
+                p = hc_put_str(p, " k ");
+                p = hc_put_int(p, k);
+                p = hc_put_str(p, " (host ");
+                p = hc_put_int(p, hc_selftest_k[i]);
+                p = hc_put_str(p, ") action[");
+                p = hc_put_u32(p, (uint32_t)a);
+                p = hc_put_str(p, "] ");
+                p = hc_put_hex(p, act.u[a]);
+                p = hc_put_str(p, " (host ");
+                p = hc_put_hex(p, want);
+                p = hc_put_str(p, ok ? ") within tolerance\n" : ")\n");
                 *p = '\0';
                 hc_write(line);
             }
@@ -126,11 +95,11 @@ int main(void)
         }
         end = systick[2];
         {
-            char *p = put_str(line, "selftest: ");
-            p = put_u32(p, (uint32_t)HC_SELFTEST_N, 0);
-            p = put_str(p, " calls took ");
-            p = put_u32(p, (start - end) & 0x00ffffffu, 0);
-            p = put_str(p, " systick ticks\n");
+            char *p = hc_put_str(line, "selftest: ");
+            p = hc_put_u32(p, (uint32_t)HC_SELFTEST_N);
+            p = hc_put_str(p, " calls took ");
+            p = hc_put_u32(p, (start - end) & 0x00ffffffu);
+            p = hc_put_str(p, " systick ticks\n");
             *p = '\0';
             hc_write(line);
         }
@@ -138,13 +107,13 @@ int main(void)
     }
 #endif
     {
-        char *p = put_str(line, "selftest: ");
-        p = put_u32(p, passed, 0);
-        p = put_str(p, " passed, ");
-        p = put_u32(p, failed, 0);
-        p = put_str(p, " failed, ");
-        p = put_u32(p, exact, 0);
-        p = put_str(p, " bit-exact\n");
+        char *p = hc_put_str(line, "selftest: ");
+        p = hc_put_u32(p, passed);
+        p = hc_put_str(p, " passed, ");
+        p = hc_put_u32(p, failed);
+        p = hc_put_str(p, " failed, ");
+        p = hc_put_u32(p, exact);
+        p = hc_put_str(p, " bit-exact\n");
         *p = '\0';
         hc_write(line);
     }
