@@ -108,13 +108,13 @@ def planted(monkeypatch, model, edit):
     import dataclasses
 
     from hcexport import trusted
-    from hcexport.commands.compile import sensor_contract
     from hcexport.commands.verify import run as verify
     from hcexport.formats import checkpoint
     from hcexport.formats.checkpoint import to_policy
+    from hcexport.sim import contract
 
     good = to_policy(checkpoint.load(model))
-    bad = dataclasses.replace(good, sensors=sensor_contract(good), **edit(good))
+    bad = dataclasses.replace(good, sensors=contract.for_policy(good), **edit(good))
     monkeypatch.setattr(verify, "open_artifact", lambda path, ckpt, reference: trusted.from_policy(bad))
 
 

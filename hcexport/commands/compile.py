@@ -42,7 +42,6 @@ from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.quant import calibrate as qcal
 from hcexport.quant.scheme import QuantizedPolicy
-from hcexport.sensors import SensorContract
 from hcexport.sim import contract, envs
 from hcexport.sim import ranges as measured_ranges
 from hcexport.sim.rollout import rollout, single
@@ -138,18 +137,6 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
                          notices=notices, quant=quant, quant_lines=quant_lines)
 
 
-def sensor_contract(policy: PiecewiseLinearPolicy) -> SensorContract | None:
-    """The contract derived from the policy's task, or None when hcexport offers no such task
-    or the task's observations are not the policy's."""
-    if policy.env not in envs.TASKS:
-        return None
-    try:
-        envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
-    except BadInput:
-        return None
-    return contract.derive(policy.env)
-
-
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False, safe_action: list[float] | None = None,
                  ranges_from_episodes: int | None = None, range_guard: str | None = None,
@@ -176,7 +163,7 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
     if safe_action is not None:
         policy = dataclasses.replace(policy, chosen_safe_action=np.asarray(safe_action, np.float64))
     if policy.sensors is None:
-        policy = dataclasses.replace(policy, sensors=sensor_contract(policy))
+        policy = dataclasses.replace(policy, sensors=contract.for_policy(policy))
     if ranges_from_episodes is not None:
         policy = dataclasses.replace(policy, ranges=measured_ranges.measure(policy, ranges_from_episodes))
     notices = []

@@ -64,6 +64,7 @@ import mujoco
 import numpy as np
 
 from hcexport.errors import BadInput
+from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.sensors import UNKNOWN, Actuator, Feature, SensorContract
 from hcexport.sim import envs
 
@@ -895,3 +896,16 @@ def derive(task_name: str) -> SensorContract:
     versions = f"dm_control {importlib.metadata.version('dm_control')} {task_name}, MuJoCo {mujoco.__version__}"
     return SensorContract(features=features, actions=actions, control_period_s=control,
                           physics_steps_per_control=steps, physics_timestep_s=physics, derived_from=versions)
+
+
+def for_policy(policy: PiecewiseLinearPolicy) -> SensorContract | None:
+    """The contract derived from the policy's task, or None when hcexport offers no such task
+    or the task's observations are not the policy's (compile writes it; verify and explain
+    derive it again)."""
+    if policy.env not in envs.TASKS:
+        return None
+    try:
+        envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
+    except BadInput:
+        return None
+    return derive(policy.env)

@@ -32,12 +32,11 @@ from matplotlib.colors import to_hex
 
 from hcexport import __version__, resources, trusted
 from hcexport.backends import Policy
-from hcexport.commands.compile import sensor_contract
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, pre_activation
-from hcexport.sim import envs
+from hcexport.sim import contract, envs
 from hcexport.sim.envs import check_seeds
 from hcexport.sim.rollout import Episode, rollout, single
 
@@ -262,7 +261,7 @@ def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: P
 def contract_rows(p: PiecewiseLinearPolicy) -> dict[str, Any]:
     """The card's sensor contract (a checkpoint's derived from its task, as compile does): one
     row per feature and per action, and the timing."""
-    s, r = p.sensors or sensor_contract(p), p.ranges
+    s, r = p.sensors or contract.for_policy(p), p.ranges
     features = []
     for i, name in enumerate(p.feature_names):
         f = s.features[i] if s is not None else None

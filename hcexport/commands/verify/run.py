@@ -50,7 +50,7 @@ import numpy as np
 
 from hcexport import trusted
 from hcexport.backends import Policy, QuantNumpyPolicy, TorchPolicy
-from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy, sensor_contract
+from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy
 from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
 from hcexport.commands.verify.probe import Probes, probes
 from hcexport.errors import BadInput, VerificationFailed
@@ -60,7 +60,7 @@ from hcexport.quant import calibrate as qcal
 from hcexport.quant.scheme import QuantizedPolicy
 from hcexport.reference import GateForward, action_bound, gate_forward
 from hcexport.resources import examples_dir
-from hcexport.sim import envs
+from hcexport.sim import contract, envs
 from hcexport.sim import ranges as measured_ranges
 from hcexport.sim.envs import check_seeds
 from hcexport.sim.rollout import Episode, rollout, single
@@ -108,7 +108,7 @@ def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: Pie
     ``path``, the reference compiled in memory with the task's contract (``int8``: calibrated
     as compile --precision int8 does)."""
     if path is None:
-        policy = dataclasses.replace(reference, sensors=sensor_contract(reference))
+        policy = dataclasses.replace(reference, sensors=contract.for_policy(reference))
         return trusted.from_policy(policy, "c", quant=calibrate_policy(policy) if int8 else None)
     art = trusted.open_artifact(Path(path))
     diffs = artifact.differences(reference, art.policy)
@@ -122,7 +122,7 @@ def check_contract(path: Path, reference: PiecewiseLinearPolicy, deployed: Piece
     """The artifact's sensor contract must be the one derived from the task now, and its ranges
     the checkpoint's, or (source "episodes:N") what measuring them again gives, bit for bit.
     Returns how the ranges were checked; raises VerificationFailed naming the first difference."""
-    derived = sensor_contract(reference)
+    derived = contract.for_policy(reference)
     got = deployed.sensors
     if (got is None) != (derived is None):
         raise VerificationFailed(f"{path}: holds {'no' if got is None else 'a'} sensor contract; the task gives "
