@@ -390,6 +390,16 @@ ARTIFACT_FAULTS: dict[str, tuple[Callable[[Env, Path], None], int, str]] = {
     "manifest_formula_changed": (_manifest(_set("action_formula", "tanh(x)")), 1, "action formula is"),
     "manifest_names_changed": (_manifest(_feature_name("=cmd|' /C calc'!A0")), 1, r"hc_policy\.h: differs"),
     "manifest_safe_action_out_of_range": (_manifest(_set("safe_action", [5.0])), 1, "outside the action's range"),
+    "manifest_range_guard_unknown": (_manifest(_set("range_guard", "clip")), 1, "'range_guard' is 'clip'"),
+    "manifest_ranges_min_above_max": (_manifest(_set("observation_ranges", {
+        "source": "replay", "count": 10, "seed": None, "min": [2.0] * 5, "max": [1.0] * 5, "p0_1": [2.0] * 5,
+        "p99_9": [2.0] * 5})), 1, r"range of feature \[0\] has min 2\.0 > max 1\.0"),
+    "manifest_contract_not_ascii": (_manifest(lambda m: m.update(sensor_contract={
+        "features": [{"unit": "m\u00b2", "meaning": "x", "source": "y"}] * 5,
+        "actions": [{"unit": "1", "drives": "x", "force_per_unit": None, "force_unit": "unknown"}],
+        "control_period_s": 0.01, "physics_steps_per_control": 1, "physics_timestep_s": 0.01,
+        "derived_from": "t"})), 1, "contract text is printable ASCII"),
+    "manifest_c_tanh_unknown": (_manifest(lambda m: m["c"].update(tanh="fast")), 1, "'c.tanh' is 'fast'"),
     "manifest_hash_not_hex": (_manifest(lambda m: m["files"].update({"bias.npy": "zz"}), rehash=False), 1,
                               "expected 64 hex digits"),
 }
