@@ -27,3 +27,13 @@ def test_wheel_installs_and_finds_its_data(tmp_path):
     r = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "site-packages" in r.stdout
+
+
+def test_every_package_is_listed():
+    """A subpackage missing from pyproject's list is missing from the wheel (verify imports
+    hcexport.analysis, so a wheel without it cannot verify)."""
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    on_disk = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "hcexport").rglob("__init__.py")}
+    assert on_disk - listed == set()
