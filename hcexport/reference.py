@@ -119,6 +119,33 @@ def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
     return GateForward(logits=h, error_bound=err)
 
 
+def gate_error_over_box(policy: PiecewiseLinearPolicy, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """float64 [d_G] (or [N, d_G] for N boxes): a bound E such that, for every float32 observation
+    x in the box [low, high],
+    every float32 evaluation of logit j lies within E[j] of the exact logit (the bound of
+    ``gate_forward``, with |h| replaced by its largest value over the box, from interval
+    arithmetic through the layers)."""
+    lo = np.asarray(low, np.float64)
+    hi = np.asarray(high, np.float64)
+    err = np.zeros_like(lo)
+    last = len(policy.gate) - 1
+    for i, layer in enumerate(policy.gate):
+        w = layer.weight.astype(np.float64)
+        b = layer.bias.astype(np.float64)
+        aw = np.abs(w)
+        m = layer.in_dim
+        habs = np.maximum(np.abs(lo), np.abs(hi))
+        magnitude = (habs + err) @ aw.T + np.abs(b)
+        err = err @ aw.T + (gamma(m + 1) + gamma64(m + 1)) * magnitude + (2 * m + 1) * TINY32
+        wp, wn = np.maximum(w, 0.0), np.minimum(w, 0.0)
+        lo, hi = lo @ wp.T + hi @ wn.T + b, hi @ wp.T + lo @ wn.T + b
+        # Interval arithmetic is itself rounded; widen by the same relative amount.
+        lo, hi = lo - gamma64(m + 1) * magnitude, hi + gamma64(m + 1) * magnitude
+        if i < last:
+            lo, hi = np.maximum(lo, 0.0), np.maximum(hi, 0.0)
+    return err
+
+
 def action_bound(policy: PiecewiseLinearPolicy, obs: np.ndarray, k: np.ndarray) -> np.ndarray:
     """float64 [N, act_dim]: how far two float32 evaluations of sub-policy k[i]'s action can
     drift apart through the rounding of its pre-activation.

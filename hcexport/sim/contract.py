@@ -909,3 +909,41 @@ def for_policy(policy: PiecewiseLinearPolicy) -> SensorContract | None:
     except BadInput:
         return None
     return derive(policy.env)
+
+
+CIRCLE_STATES = 64
+CIRCLE_TOLERANCE = 1e-9
+
+
+def circles(task_name: str) -> tuple[tuple[int, int], ...]:
+    """The pairs (i, j), i < j, of observation elements that lie on the unit circle in every
+    physical state of the task: x_i^2 + x_j^2 = 1 within CIRCLE_TOLERANCE in CIRCLE_STATES random
+    states, each element varying (a cos/sin pair, such as a planar body's rotation-matrix
+    entries). Found by experiment, like the contract: random qpos and qvel, mj_forward, then the
+    task's own observation (no noise is added to the Cartesian arrays here). Each element is in
+    at most one pair; a task that has none gives ()."""
+    domain, task = envs.resolve(task_name)
+    env = envs.suite.load(domain, task, task_kwargs={"random": 0})
+    physics = env.physics
+    model, data = physics.model, physics.data
+    keys = tuple(env.observation_spec())
+    rng = np.random.default_rng(SEED)
+    rows = []
+    for s in range(CIRCLE_STATES):
+        if task_name not in envs.NEEDS_GL:
+            env.reset()
+        _random_state(model, data, rng, first=s == 0)
+        mujoco.mj_forward(model.ptr, data.ptr)  # the Cartesian arrays again, without the noise
+        rows.append(envs.flatten(env.task.get_observation(physics), keys))
+    x = np.array(rows, dtype=np.float64)
+    varies = x.std(axis=0) > 0.1
+    pairs: list[tuple[int, int]] = []
+    used: set[int] = set()
+    for i in range(x.shape[1]):
+        for j in range(i + 1, x.shape[1]):
+            if i in used or j in used or not (varies[i] and varies[j]):
+                continue
+            if np.max(np.abs(x[:, i] ** 2 + x[:, j] ** 2 - 1.0)) <= CIRCLE_TOLERANCE:
+                pairs.append((i, j))
+                used |= {i, j}
+    return tuple(pairs)
