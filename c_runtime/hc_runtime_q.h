@@ -38,6 +38,8 @@
 #define HC_Q_TANH_LIMIT 8           /* tabulated on [0, 8] */
 #define HC_Q_TANH_ENTRIES 513       /* HC_Q_TANH_LIMIT * 64 + 1 */
 #define HC_Q_OBS_MAX 32767          /* the edge saturates obs_q to [-32767, 32767] */
+#define HC_Q_OBS_FINE_BITS 16       /* obs32, the sub-policy stage's grid, is 2^16 times finer */
+#define HC_Q_OBS32_MAX 2147418112   /* 32767 * 2^16: the edge saturates obs32 to +-this */
 
 /* floor(x / 2^e) for 0 <= e <= 31, without shifting a negative number. */
 HC_Q_INLINE int32_t hc_q_asr(int32_t x, int e)
@@ -175,14 +177,14 @@ HC_Q_INLINE int16_t hc_q_tanh(int32_t u, const int16_t *table)
 }
 
 /*
- * One sub-policy: for each action a,
- *     acc = bias[a] + sum_i coef[a * n + i] * obs_q[i]          (int64; no overflow, scheme.py)
+ * One sub-policy, on the fine grid obs32: for each action a,
+ *     acc = bias[a] + sum_i coef[a * n + i] * obs32[i]          (int64; no overflow, scheme.py)
  *     u   = clamp(RDBP64(acc, pre_shift), -8 * 2^20, 8 * 2^20)   (Q20)
  *     action_q[a] = hc_q_tanh(u)                                  (Q15)
  * coef is the sub-policy's [act_dim][obs_dim] block, pre_shift = P - 20.
  */
 HC_Q_INLINE void hc_q_subpolicy(size_t obs_dim, size_t act_dim, const int32_t *coef, const int64_t *bias,
-                                int pre_shift, const int16_t *obs_q, const int16_t *table, int16_t *action_q)
+                                int pre_shift, const int32_t *obs32, const int16_t *table, int16_t *action_q)
 {
     const int64_t limit = (int64_t)HC_Q_TANH_LIMIT << HC_Q_TANH_IN_FRAC;
     size_t a, i;
@@ -190,12 +192,28 @@ HC_Q_INLINE void hc_q_subpolicy(size_t obs_dim, size_t act_dim, const int32_t *c
         int64_t acc = bias[a];
         int64_t u;
         for (i = 0; i < obs_dim; ++i) {
-            acc += (int64_t)coef[a * obs_dim + i] * (int64_t)obs_q[i];
+            acc += (int64_t)coef[a * obs_dim + i] * (int64_t)obs32[i];
         }
         u = hc_q_rdbp64(acc, pre_shift);
         u = u < -limit ? -limit : u;
         u = u > limit ? limit : u;
         action_q[a] = hc_q_tanh((int32_t)u, table);
+    }
+}
+
+/* The gate's int16 input of an obs32 element: clamp(RDBP(x, 16), -32768, 32767). */
+HC_Q_INLINE int16_t hc_q_gate_input(int32_t x)
+{
+    const int32_t r = hc_q_rdbp(x, HC_Q_OBS_FINE_BITS);  /* in [-32768, 32768] */
+    return (int16_t)(r > 32767 ? 32767 : r);
+}
+
+/* obs32 = obs_q * 2^16 (no overflow: |obs_q| <= 2^15), what NAME_act_q gives the step. */
+HC_Q_INLINE void hc_q_widen(size_t n, const int16_t *obs_q, int32_t *obs32)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        obs32[i] = (int32_t)obs_q[i] * 65536;
     }
 }
 
@@ -242,19 +260,20 @@ HC_Q_INLINE int hc_q_any_nonfinite(size_t n, const float *x)
 }
 
 /*
- * round(x * scale) saturated to [-32767, 32767], half away from zero, for a finite x and a
- * power-of-two scale (so the product is exact): t = trunc(y); y - t is exact for |y| < 2^15.
+ * obs32: round(x * scale) saturated to [-HC_Q_OBS32_MAX, HC_Q_OBS32_MAX] (exact in float32),
+ * half away from zero, for a finite x and a power-of-two scale (so the product is exact):
+ * t = trunc(y); y - t is exact (0 for |y| >= 2^23, where every float32 is an integer).
  */
-HC_Q_INLINE int16_t hc_q_from_float(float x, float scale)
+HC_Q_INLINE int32_t hc_q_from_float(float x, float scale)
 {
     const float y = hc_q_keep(x * scale);
     int32_t t;
     float r;
-    if (y >= 32767.0f) {
-        return (int16_t)HC_Q_OBS_MAX;
+    if (y >= 2147418112.0f) {
+        return (int32_t)HC_Q_OBS32_MAX;
     }
-    if (y <= -32767.0f) {
-        return (int16_t)-HC_Q_OBS_MAX;
+    if (y <= -2147418112.0f) {
+        return -(int32_t)HC_Q_OBS32_MAX;
     }
     t = (int32_t)y;
     r = hc_q_keep(y - (float)t);
@@ -263,7 +282,7 @@ HC_Q_INLINE int16_t hc_q_from_float(float x, float scale)
     } else if (r <= -0.5f) {
         t -= 1;
     }
-    return (int16_t)t;
+    return t;
 }
 
 /* mid + scale * q in float32: the product rounded, then the sum (never fused). */

@@ -144,7 +144,7 @@ class OnnxPolicy:
 class QuantNumpyPolicy:
     """The integer controller's numpy reference (hcexport.quant.scheme), which the fixed-point C
     matches bit for bit: ``act`` is NAME_act (float32 edges, integer step); ``logits`` the
-    integer logits times the one logit scale; ``act_subpolicy`` NAME_act_subpolicy_q on the
+    integer logits times the one logit scale; ``act_subpolicy`` NAME_act_subpolicy_q32 on the
     quantised observation, its action converted at the edge (a non-finite row: the safe action
     and ERR_NONFINITE_INPUT; a sub-policy outside [0, d_G): the safe action and -4)."""
 
@@ -173,7 +173,7 @@ class QuantNumpyPolicy:
         kk = np.broadcast_to(np.asarray(k, np.int64), (len(x),)).copy()
         bad = scheme.nonfinite_rows(x)
         outside = (kk < 0) | (kk >= self.qp.num_subpolicies)
-        action_q = scheme.act_subpolicy_q(self.qp, np.where(outside, 0, kk), scheme.quantize_obs(self.qp, x))
+        action_q = scheme.act_subpolicy_q32(self.qp, np.where(outside, 0, kk), scheme.quantize_obs32(self.qp, x))
         action = scheme.dequantize_action(self.qp, action_q)
         action[bad | outside] = self.qp.safe_action
         code = np.where(bad, np.int64(scheme.ERR_NONFINITE_INPUT), np.where(outside, np.int64(ERR_BAD_SUBPOLICY), kk))

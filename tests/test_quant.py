@@ -90,6 +90,17 @@ def run_s(exe: Path, qp: scheme.QuantizedPolicy, k: np.ndarray, obs_q: np.ndarra
     return np.frombuffer(proc.stdout, np.dtype([("k", "<i4"), ("a", "<i2", (qp.act_dim,))]))
 
 
+def run_w(exe: Path, qp: scheme.QuantizedPolicy, k: np.ndarray, obs32: np.ndarray) -> np.ndarray:
+    """The C's act_q32 and act_subpolicy_q32 (forced k) of int32 observations (quant_host w)."""
+    rows = np.zeros(len(obs32), np.dtype([("k", "<i4"), ("q", "<i4", (qp.obs_dim,))]))
+    rows["k"], rows["q"] = k, obs32
+    proc = subprocess.run([str(exe), "w"], input=np.int32(len(rows)).tobytes() + rows.tobytes(),
+                          capture_output=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return np.frombuffer(proc.stdout, np.dtype([("k", "<i4"), ("a", "<i2", (qp.act_dim,)),
+                                                ("fk", "<i4"), ("fa", "<i2", (qp.act_dim,))]))
+
+
 def differences_q(qp: scheme.QuantizedPolicy, obs_q: np.ndarray, got: np.ndarray) -> list[str]:
     """Where the C's integer results differ from numpy's: row, obs_q, both k, first field."""
     action_q, k = scheme.act_q(qp, obs_q)
@@ -222,7 +233,11 @@ def sets(policy, qp, episodes):
     extremes = np.array([[-32768] * policy.obs_dim, [32767] * policy.obs_dim, [0] * policy.obs_dim,
                          [(-32768 if i % 2 else 32767) for i in range(policy.obs_dim)]], np.int16)
     obs_q = np.concatenate([scheme.quantize_obs(qp, x) for x in floats.values()] + [int16, extremes])
-    return {"floats": floats, "nonfinite": nonfinite, "obs_q": obs_q}
+    int32 = rng.integers(-2**31, 2**31, (1500, policy.obs_dim)).astype(np.int32)
+    extremes32 = np.array([[-2**31] * policy.obs_dim, [2**31 - 1] * policy.obs_dim, [32767 * 65536 + 32768] * policy.obs_dim,
+                           [-32767 * 65536 - 32768] * policy.obs_dim], np.int32)
+    obs32 = np.concatenate([scheme.quantize_obs32(qp, x) for x in floats.values()] + [int32, extremes32])
+    return {"floats": floats, "nonfinite": nonfinite, "obs_q": obs_q, "obs32": obs32}
 
 
 @pytest.fixture(scope="module")
@@ -318,6 +333,12 @@ def test_c_matches_numpy_bit_for_bit(qp, art, sets, tmp_path, compiler, flags):
     assert (got_s["k"] == forced_k).all() and (got_s["a"] == scheme.act_subpolicy_q(qp, forced_k, obs_q)).all()
     proc = subprocess.run([str(exe), "n"], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 0 and "null: 0 failed" in proc.stdout, proc.stdout
+    obs32 = sets["obs32"]
+    forced_k = np.arange(len(obs32)) % qp.num_subpolicies
+    got_w = run_w(exe, qp, forced_k, obs32)
+    action_q, k = scheme.act_q32(qp, obs32)
+    assert (got_w["k"] == k).all() and (got_w["a"] == action_q).all()
+    assert (got_w["fk"] == forced_k).all() and (got_w["fa"] == scheme.act_subpolicy_q32(qp, forced_k, obs32)).all()
 
 
 def test_every_set_saturates_and_ties_where_it_should(qp, sets):
@@ -536,13 +557,19 @@ def test_gate_fits_its_budget_and_the_scales_are_macros(qp, art):
 
 def test_overflow_limits_hold_for_the_worst_input(qp):
     """The worst int16 input of every layer (each input at +-32768 against its weight's sign, or
-    32767 after ReLU) keeps the int32 accumulator inside int32, and the sub-policy's int64."""
+    32767 after ReLU) keeps the int32 accumulator inside int32, and the worst int32 obs32 the
+    sub-policy's int64."""
     for i, layer in enumerate(qp.layers):
         top = 32768 if i == 0 else 32767
         worst = np.abs(layer.weight.astype(np.int64)).sum(axis=1) * top + np.abs(layer.bias.astype(np.int64))
         assert worst.max() <= 2**31 - 1, i
-    worst = np.abs(qp.coefficients.astype(object)).sum(axis=2) * 32768 + np.abs(qp.bias.astype(object))
+    worst = np.abs(qp.coefficients.astype(object)).sum(axis=2) * 2**31 + np.abs(qp.bias.astype(object))
     assert max(worst.reshape(-1)) < 2**63
+    # a row whose |coefficients| sum past 2^31 - 1 could overflow the int64 accumulator on obs32
+    big = qp.coefficients.astype(np.int64).copy()
+    big[0, 0, :] = np.where(np.arange(qp.obs_dim) < 2, 2**30 + 1, 0)
+    with pytest.raises(BadInput, match="row's sum of"):
+        dataclasses.replace(qp, coefficients=big.astype(np.int32))
     layer = qp.layers[0]
     with pytest.raises(BadInput, match="no room in the int32"):
         dataclasses.replace(layer, bias=np.full(layer.out_dim, scheme.bias_limit(layer.in_dim) + 1))

@@ -55,7 +55,7 @@ OPTIONAL_KEYS = ("c", "provenance", "safe_action", "sensor_contract", "observati
 QUANT = "quant.json"
 """--precision int8: the integer controller's tensors (hcexport.quant.scheme.QuantizedPolicy), exact
 integers and the float64 / float32 scales as JSON numbers with round-trip precision."""
-QUANT_FORMAT = "hcexport-quant/1"
+QUANT_FORMAT = "hcexport-quant/2"
 PRECISIONS = ("float32",) + scheme.PRECISIONS
 """The manifest's "precision": absent or "float32" is the float artifact; "int8" adds quant.json
 and its C is the fixed-point header (hcexport.targets.c_fixed)."""

@@ -28,8 +28,9 @@ What is fixed (the scheme; no search):
   logit j is requantised by M_j = acc_scale_j / s_L, and the real value of one accumulator
   unit of row j is redefined as M_j' s_L (M_j' the rounded multiplier), part of that row's
   weight error.
-* The sub-policy stage: C_q = round(C s_i 2^P), B_q = round(b 2^P), P the largest with
-  |C_q| <= 2^31 - 1, |B_q| <= 2^62 and P <= 62 (refused if P < 20).
+* The sub-policy stage: C_q = round(C s_i 2^-16 2^P) per unit of obs32 (the fine grid),
+  B_q = round(b 2^P), P the largest with every row's sum of |C_q| <= 2^31 - 1, |B_q| <= 2^62
+  and P <= 62 (refused if P < 20).
 
 What is searched (what calibration optimises): how each layer's weights are rounded to int8,
 to keep the float policy's sub-policy choice. Three candidates:
@@ -274,20 +275,24 @@ def build(policy: PiecewiseLinearPolicy, calib: np.ndarray, rounding: str = "nea
 
 
 def _subpolicy_stage(policy: PiecewiseLinearPolicy, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    c = policy.coefficients.astype(np.float64) * np.ldexp(1.0, -f)[None, None, :]
+    """(C_q, B_q, P): the coefficients per unit of obs32 (2^-(f_i + 16)) and the bias in Q(P),
+    P the largest in [20, 62] that keeps every row's sum of |C_q| <= 2^31 - 1 and |B_q| <= 2^62
+    (the int64 accumulator's proof, hcexport.quant.scheme)."""
+    c = policy.coefficients.astype(np.float64) * np.ldexp(1.0, -(f + scheme.OBS_FINE_BITS))[None, None, :]
     b = policy.bias.astype(np.float64)
     p = 62
-    cmax, bmax = float(np.abs(c).max(initial=0.0)), float(np.abs(b).max(initial=0.0))
-    if cmax > 0:
-        p = min(p, math.floor(math.log2(scheme.INT32_MAX / cmax)))
+    rmax, bmax = float(np.abs(c).sum(axis=2).max(initial=0.0)), float(np.abs(b).max(initial=0.0))
+    if rmax > 0:
+        p = min(p, math.floor(math.log2(scheme.INT32_MAX / rmax)))
     if bmax > 0:
         p = min(p, math.floor(math.log2(2.0**62 / bmax)))
-    while p >= scheme.TANH_IN_FRAC and (np.round(np.abs(c) * 2.0**p).max(initial=0) > scheme.INT32_MAX
+    while p >= scheme.TANH_IN_FRAC and (np.abs(np.round(c * 2.0**p)).sum(axis=2).max(initial=0) > scheme.INT32_MAX
                                         or np.round(np.abs(b) * 2.0**p).max(initial=0) > 2.0**62):
         p -= 1
     if p < scheme.TANH_IN_FRAC:
         raise BadInput(f"the sub-policy coefficients or bias are too large for Q{scheme.TANH_IN_FRAC} "
-                       f"pre-activations in int64 (largest |coefficient x obs scale| {cmax:.3g}, |bias| {bmax:.3g})")
+                       f"pre-activations in int64 (largest row sum of |coefficient x obs32 scale| {rmax:.3g}, "
+                       f"|bias| {bmax:.3g})")
     coef = np.round(c * 2.0**p).astype(np.int64)
     bias = np.round(b * 2.0**p).astype(np.int64)
     return coef.astype(np.int32), bias, int(p)
@@ -550,7 +555,7 @@ def action_error_bound(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy, obs: 
     the product and the sum, each rounded once)."""
     x = as_batch(obs, policy.obs_dim)
     kk = np.broadcast_to(np.asarray(k, np.int64), (len(x),))
-    u = scheme.pre_q(qp, kk, scheme.quantize_obs(qp, x)).astype(np.float64) * 2.0**-scheme.TANH_IN_FRAC
+    u = scheme.pre_q32(qp, kk, scheme.quantize_obs32(qp, x)).astype(np.float64) * 2.0**-scheme.TANH_IN_FRAC
     c = policy.coefficients.astype(np.float64)[kk]
     p = np.einsum("ban,bn->ba", c, x.astype(np.float64)) + policy.bias.astype(np.float64)
     lim = float(scheme.TANH_LIMIT)

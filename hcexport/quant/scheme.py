@@ -8,10 +8,19 @@ int64 variables (the ranges below prove that the C never overflows).
 
 The step, for one observation, with n features, widths d_0 = n, d_1, ..., d_L = d_G:
 
-1. Observation (int16, per feature i, power-of-two scale s_i = 2^-f_i):
-       x_i = s_i * obs_q[i]   (NAME_act_q takes any int16; the edge gives [-32767, 32767])
-   The edge (``quantize_obs``, NAME_act) computes y = float32(obs[i]) * 2^f_i, exact in float32
-   (a power of two), saturates it to [-32767, 32767] and rounds half away from zero.
+1. Observation, on two grids of one feature i (power-of-two scales):
+       fine (int32, the sub-policy stage): x_i = obs32[i] * 2^-(f_i + 16)
+       gate (int16):                       obs_q[i] = clamp(RDBP(obs32[i], 16), -32768, 32767),
+                                           x_i ~ obs_q[i] * s_i, s_i = 2^-f_i
+   NAME_act_q32 takes any int32 obs32; NAME_act_q takes any int16 obs_q and is NAME_act_q32 of
+   obs32 = obs_q * 2^16 (whose gate input is obs_q itself). The edge (``quantize_obs32``,
+   NAME_act) computes y = float32(obs[i]) * 2^(f_i + 16), exact in float32 (a power of two),
+   saturates it to [-OBS32_MAX, OBS32_MAX] (OBS32_MAX = 32767 * 2^16, exact in float32) and
+   rounds half away from zero; ``quantize_obs`` (NAME_quantize_obs) is the gate's obs_q of that,
+   in [-32767, 32767]. The fine grid keeps the float32 observation to 2^-(f_i + 17) (for the
+   bundled walker, 16 bits finer than the gate's), so the sub-policy stage does not add the
+   gate's input rounding to every action: measured on the walker, that rounding alone was the
+   largest source of closed-loop error.
 
 2. Gate layer l = 0 .. L-1 (int8 weights W_q [d_{l+1}, d_l], int32 bias b_q):
        acc_j = b_q[j] + sum_i W_q[j, i] * h_q[i]                     (int32)
@@ -38,10 +47,11 @@ The step, for one observation, with n features, widths d_0 = n, d_1, ..., d_L = 
    integers are comparable.
 
 4. Sub-policy k (int32 coefficients C_q [d_G, |A|, n], int64 bias B_q [|A|], P fractional
-   bits, the real coefficient being C_q 2^-P / s_i):
-       acc_a = B_q[a] + sum_i C_q[k, a, i] * obs_q[i]                 (int64)
-   Proof of no overflow: calibration keeps |C_q| <= 2^31 - 1 and |B_q| <= 2^62, and refuses
-   n >= 2^16, so |acc_a| <= 2^62 + n (2^31 - 1) 32768 < 2^62 + 2^62 = 2^63.
+   bits, the real coefficient being C_q 2^-P 2^(f_i + 16)):
+       acc_a = B_q[a] + sum_i C_q[k, a, i] * obs32[i]                 (int64)
+   Proof of no overflow: calibration keeps every row's sum_i |C_q[k, a, i]| <= 2^31 - 1 and
+   |B_q| <= 2^62 (QuantizedPolicy refuses anything else), and |obs32[i]| <= 2^31, so every
+   partial sum is at most 2^62 + (2^31 - 1) 2^31 < 2^63.
        u_a = clamp(RDBP64(acc_a, P - 20), -8 * 2^20, 8 * 2^20)       (int32, Q20: pre-activation)
    (P >= 20; RDBP64 is RDBP on int64 with 0 <= e <= 62.)
 
@@ -74,6 +84,10 @@ PRECISIONS = ("int8",)
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 OBS_Q_MAX = 32767
 """The edge gives obs_q in [-OBS_Q_MAX, OBS_Q_MAX] (symmetric); NAME_act_q takes any int16."""
+OBS_FINE_BITS = 16
+"""The sub-policy stage's grid (obs32) is 2^16 times finer than the gate's (obs_q)."""
+OBS32_MAX = OBS_Q_MAX << OBS_FINE_BITS
+"""The edge gives obs32 in [-OBS32_MAX, OBS32_MAX]; NAME_act_q32 takes any int32."""
 IN_Q_ABS = 32768
 """The largest |input| of any gate layer (int16), as the overflow proofs use it."""
 ACT_Q_MAX = 32767
@@ -168,10 +182,11 @@ class QuantizedPolicy:
 
     precision: str
     obs_shift: np.ndarray
-    """int32 [n]: f_i, obs_q[i] = round(obs[i] * 2^f_i), real x_i = obs_q[i] * 2^-f_i."""
+    """int32 [n]: f_i: obs32[i] = round(obs[i] * 2^(f_i + 16)), obs_q[i] ~ obs[i] * 2^f_i."""
     layers: tuple[QuantLayer, ...]
     coefficients: np.ndarray
-    """int32 [d_G, |A|, n]: C_q[k, a, i] = round(coefficients[k, a, i] * 2^-f_i * 2^P)."""
+    """int32 [d_G, |A|, n]: C_q[k, a, i] = round(coefficients[k, a, i] * 2^-(f_i + 16) * 2^P),
+    per unit of obs32[i]."""
     bias: np.ndarray
     """int64 [|A|]: B_q[a] = round(bias[a] * 2^P)."""
     pre_frac: int
@@ -210,8 +225,9 @@ class QuantizedPolicy:
             raise BadInput("quantised observation shifts or tanh table have the wrong shape")
         if not TANH_IN_FRAC <= self.pre_frac <= 62 or n >= 2**16:
             raise BadInput(f"sub-policy fraction bits {self.pre_frac} outside [{TANH_IN_FRAC}, 62]")
-        if (abs(self.bias) > 2**62).any() or (self.coefficients == INT32_MIN).any():
-            raise BadInput("quantised sub-policy constants exceed their proven ranges")
+        if (abs(self.bias) > 2**62).any() or (np.abs(self.coefficients.astype(np.int64)).sum(axis=2) > INT32_MAX).any():
+            raise BadInput("quantised sub-policy constants exceed their proven ranges (|bias| <= 2^62, every "
+                           "row's sum of |coefficients| <= 2^31 - 1)")
         for name in ("bias", "action_mid", "action_scale", "safe_action", "safe_action_q"):
             if getattr(self, name).shape != (a,):
                 raise BadInput(f"quantised {name} has the wrong shape")
@@ -235,6 +251,11 @@ class QuantizedPolicy:
     def obs_scale(self) -> np.ndarray:
         """float64 [n]: the real value of one unit of obs_q[i], 2^-f_i."""
         return np.ldexp(1.0, -self.obs_shift.astype(np.int64))
+
+    @property
+    def obs32_scale(self) -> np.ndarray:
+        """float64 [n]: the real value of one unit of obs32[i], 2^-(f_i + 16)."""
+        return np.ldexp(1.0, -(self.obs_shift.astype(np.int64) + OBS_FINE_BITS))
 
     @property
     def logit_scale(self) -> float:
@@ -296,6 +317,27 @@ def _as_obs_q(qp: QuantizedPolicy, obs_q: np.ndarray) -> np.ndarray:
     return q.astype(np.int64)
 
 
+def _as_obs32(qp: QuantizedPolicy, obs32: np.ndarray) -> np.ndarray:
+    q = np.asarray(obs32)
+    if q.ndim == 1:
+        q = q[None]
+    if q.ndim != 2 or q.shape[1] != qp.obs_dim or not np.issubdtype(q.dtype, np.integer):
+        raise BadInput(f"obs32 has shape {q.shape} and dtype {q.dtype}, expected integer [N, {qp.obs_dim}]")
+    if (q < INT32_MIN).any() or (q > INT32_MAX).any():
+        raise BadInput("obs32 holds values outside int32")
+    return q.astype(np.int64)
+
+
+def widen(obs_q: np.ndarray) -> np.ndarray:
+    """int64 [N, n]: obs32 = obs_q * 2^16, what NAME_act_q gives NAME_act_q32."""
+    return obs_q.astype(np.int64) * (1 << OBS_FINE_BITS)
+
+
+def gate_input(obs32: np.ndarray) -> np.ndarray:
+    """int64 [N, n]: the gate's int16 obs_q of obs32, clamp(RDBP(obs32, 16), -32768, 32767)."""
+    return np.clip(rounding_divide_by_pot(np.asarray(obs32, np.int64), OBS_FINE_BITS), -IN_Q_ABS, IN_Q_ABS - 1)
+
+
 def gate_q(qp: QuantizedPolicy, obs_q: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
     """(every hidden layer's int16 activations, the int32 logits), all as int64 arrays."""
     h = _as_obs_q(qp, obs_q)
@@ -332,9 +374,9 @@ def tanh_q15(qp: QuantizedPolicy, u: np.ndarray) -> np.ndarray:
     return np.where(u < 0, -t, t)
 
 
-def pre_q(qp: QuantizedPolicy, k: np.ndarray, obs_q: np.ndarray) -> np.ndarray:
-    """int64 [N, |A|]: the Q20 pre-activations u of sub-policy k[i] (after the clamp)."""
-    q = _as_obs_q(qp, obs_q)
+def pre_q32(qp: QuantizedPolicy, k: np.ndarray, obs32: np.ndarray) -> np.ndarray:
+    """int64 [N, |A|]: the Q20 pre-activations u of sub-policy k[i] (after the clamp) on obs32."""
+    q = _as_obs32(qp, obs32)
     c = qp.coefficients.astype(np.int64)[np.asarray(k, np.int64)]  # [N, A, n]
     acc = np.einsum("ban,bn->ba", c, q) + qp.bias.astype(np.int64)  # |.| < 2^63, see the proof
     u = rounding_divide_by_pot(acc, qp.pre_frac - TANH_IN_FRAC)
@@ -342,50 +384,74 @@ def pre_q(qp: QuantizedPolicy, k: np.ndarray, obs_q: np.ndarray) -> np.ndarray:
     return np.clip(u, -limit, limit)
 
 
-def act_subpolicy_q(qp: QuantizedPolicy, k: np.ndarray | int, obs_q: np.ndarray) -> np.ndarray:
-    """int16 [N, |A|]: the integer action of sub-policy k (one k, or one per row)."""
-    q = _as_obs_q(qp, obs_q)
+def act_subpolicy_q32(qp: QuantizedPolicy, k: np.ndarray | int, obs32: np.ndarray) -> np.ndarray:
+    """int16 [N, |A|]: the integer action of sub-policy k (one k, or one per row) on obs32
+    (NAME_act_subpolicy_q32)."""
+    q = _as_obs32(qp, obs32)
     kk = np.broadcast_to(np.asarray(k, np.int64), (len(q),))
     if (kk < 0).any() or (kk >= qp.num_subpolicies).any():
         raise BadInput(f"sub-policy index outside [0, {qp.num_subpolicies})")
-    return tanh_q15(qp, pre_q(qp, kk, q)).astype(np.int16)
+    return tanh_q15(qp, pre_q32(qp, kk, q)).astype(np.int16)
+
+
+def act_subpolicy_q(qp: QuantizedPolicy, k: np.ndarray | int, obs_q: np.ndarray) -> np.ndarray:
+    """int16 [N, |A|]: NAME_act_subpolicy_q, the same on int16 obs_q (obs32 = obs_q * 2^16)."""
+    return act_subpolicy_q32(qp, k, widen(_as_obs_q(qp, obs_q)))
+
+
+def act_q32(qp: QuantizedPolicy, obs32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(action_q int16 [N, |A|], k int64 [N]): NAME_act_q32, bit for bit: the gate on
+    gate_input(obs32), the sub-policy on obs32."""
+    q = _as_obs32(qp, obs32)
+    _, logits = gate_q(qp, gate_input(q))
+    k = argmax_first(logits)
+    return act_subpolicy_q32(qp, k, q), k
 
 
 def act_q(qp: QuantizedPolicy, obs_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(action_q int16 [N, |A|], k int64 [N]): NAME_act_q, bit for bit."""
-    q = _as_obs_q(qp, obs_q)
-    _, logits = gate_q(qp, q)
-    k = argmax_first(logits)
-    return act_subpolicy_q(qp, k, q), k
+    """(action_q int16 [N, |A|], k int64 [N]): NAME_act_q, bit for bit (NAME_act_q32 of
+    obs_q * 2^16)."""
+    return act_q32(qp, widen(_as_obs_q(qp, obs_q)))
 
 
 # -- the edges (float32) ---------------------------------------------------------------------
 
+def quantize_obs32(qp: QuantizedPolicy, obs: np.ndarray) -> np.ndarray:
+    """int32 [N, n]: float32 observations on the fine grid, as NAME_act converts them:
+    y = obs * 2^(f + 16) (exact), saturated to [-OBS32_MAX, OBS32_MAX], rounded half away from
+    zero. A NaN becomes 0 here (NAME_act refuses it before converting; see ``act``)."""
+    return quantize32(qp.obs_shift, obs)
+
+
 def quantize_obs(qp: QuantizedPolicy, obs: np.ndarray) -> np.ndarray:
-    """int16 [N, n]: float32 observations on the integer grid, as NAME_act converts them:
-    y = obs * 2^f (exact), saturated to [-32767, 32767], rounded half away from zero.
-    A NaN becomes 0 here (NAME_act refuses it before converting; see ``act``)."""
+    """int16 [N, n]: the gate's obs_q of float32 observations, gate_input(quantize_obs32), in
+    [-32767, 32767] (NAME_quantize_obs)."""
     return quantize(qp.obs_shift, obs)
 
 
 def quantize(obs_shift: np.ndarray, obs: np.ndarray) -> np.ndarray:
     """``quantize_obs`` for the shifts f_i alone (calibration uses it before a policy exists)."""
+    return gate_input(quantize32(obs_shift, obs)).astype(np.int16)
+
+
+def quantize32(obs_shift: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """``quantize_obs32`` for the shifts f_i alone."""
     f = np.asarray(obs_shift, np.int32)
     x = np.asarray(obs, dtype=np.float32)
     if x.ndim == 1:
         x = x[None]
     if x.ndim != 2 or x.shape[1] != len(f):
         raise BadInput(f"obs has shape {x.shape}, expected [N, {len(f)}]")
-    inv = np.ldexp(np.float32(1.0), f).astype(np.float32)
+    inv = np.ldexp(np.float32(1.0), f + OBS_FINE_BITS).astype(np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
         y = x * inv  # a power of two: exact (an overflow is +-Inf, saturated below)
         y = np.where(np.isnan(y), np.float32(0.0), y)
-    lim = np.float32(OBS_Q_MAX)
+    lim = np.float32(OBS32_MAX)  # 32767 * 2^16: exact in float32
     y = np.clip(y, -lim, lim)
     t = np.trunc(y)
-    r = y - t  # exact: |y| < 2^15
-    t = t + (r >= np.float32(0.5)) - (r <= np.float32(-0.5))
-    return t.astype(np.int16)
+    r = y - t  # exact: t and y share their leading bits (r = 0 for |y| >= 2^23)
+    t = t.astype(np.int64) + (r >= np.float32(0.5)) - (r <= np.float32(-0.5))
+    return t.astype(np.int32)
 
 
 def dequantize_action(qp: QuantizedPolicy, action_q: np.ndarray) -> np.ndarray:
@@ -411,7 +477,7 @@ def act(qp: QuantizedPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if x.ndim == 1:
         x = x[None]
     bad = nonfinite_rows(x)
-    action_q, k = act_q(qp, quantize_obs(qp, x))
+    action_q, k = act_q32(qp, quantize_obs32(qp, x))
     action = dequantize_action(qp, action_q)
     action[bad] = qp.safe_action
     k = np.where(bad, np.int64(ERR_NONFINITE_INPUT), k)

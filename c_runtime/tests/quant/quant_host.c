@@ -8,6 +8,9 @@
  *                  stdout per row: int32 k, ACT_DIM float32 action, OBS_DIM int16 obs_q
  *   quant_host s   stdin: int32 N, then N x (int32 k, OBS_DIM int16 obs_q)
  *                  stdout per row: int32 return, ACT_DIM int16 action_q (hc_policy_act_subpolicy_q)
+ *   quant_host w   stdin: int32 N, then N x (int32 k, OBS_DIM int32 obs32)
+ *                  stdout per row: int32 k, ACT_DIM int16 action_q (hc_policy_act_q32), then
+ *                  int32 return, ACT_DIM int16 action_q (hc_policy_act_subpolicy_q32 with that k)
  *   quant_host n   no input: the NULL and bad-argument conventions; prints "null: N failed"
  *                  (one line per failed check before it) and exits 1 if N > 0
  */
@@ -122,6 +125,19 @@ int main(int argc, char **argv)
             fwrite(&k, sizeof k, 1, stdout);
             fwrite(action, sizeof action, 1, stdout);
             fwrite(obs_q, sizeof obs_q, 1, stdout);
+        } else if (mode == 'w') {
+            int32_t obs32[HC_POLICY_OBS_DIM];
+            int16_t action_q[HC_POLICY_ACT_DIM], forced_q[HC_POLICY_ACT_DIM];
+            int32_t want;
+            if (!read_all(&want, sizeof want) || !read_all(obs32, sizeof obs32)) {
+                return 2;
+            }
+            k = hc_policy_act_q32(obs32, action_q);
+            fwrite(&k, sizeof k, 1, stdout);
+            fwrite(action_q, sizeof action_q, 1, stdout);
+            k = hc_policy_act_subpolicy_q32((int)want, obs32, forced_q);
+            fwrite(&k, sizeof k, 1, stdout);
+            fwrite(forced_q, sizeof forced_q, 1, stdout);
         } else {
             int16_t obs_q[HC_POLICY_OBS_DIM], action_q[HC_POLICY_ACT_DIM];
             int32_t want;

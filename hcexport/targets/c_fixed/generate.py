@@ -38,9 +38,9 @@ def _int64_rows(values: np.ndarray, per_line: int = 4) -> list[str]:
 
 
 def _coefficient_table(qp: QuantizedPolicy, per_block: int = 6) -> list[str]:
-    """Comment lines: the real value of every integer coefficient, C_q 2^-P / s_i (%.6g), one row
+    """Comment lines: the real value of every integer coefficient, C_q 2^-P / obs32 scale_i (%.6g), one row
     per (sub-policy, action), features as columns [i], in blocks of ``per_block`` columns."""
-    real = qp.coefficients.astype(np.float64) * np.ldexp(1.0, -qp.pre_frac) / qp.obs_scale[None, None, :]
+    real = qp.coefficients.astype(np.float64) * np.ldexp(1.0, -qp.pre_frac) / qp.obs32_scale[None, None, :]
     bias = qp.bias.astype(np.float64) * np.ldexp(1.0, -qp.pre_frac)
     lines: list[str] = []
     for start in range(0, qp.obs_dim, per_block):
@@ -86,8 +86,10 @@ def _context(qp: QuantizedPolicy, names: CNames, policy: PiecewiseLinearPolicy |
     features = []
     for i in range(qp.obs_dim):
         s = float(qp.obs_scale[i])
+        shift32 = int(qp.obs_shift[i]) + scheme.OBS_FINE_BITS
         features.append({"index": i, "name": comment_text(feature_names[i]), "shift": int(qp.obs_shift[i]),
-                         "scale": c_float_literal(s), "inv_scale": c_float_literal(2.0 ** int(qp.obs_shift[i])),
+                         "scale": c_float_literal(s), "shift32": shift32, "scale32": c_float_literal(2.0 ** -shift32),
+                         "inv_scale": c_float_literal(2.0 ** shift32),
                          "limit": f"{scheme.OBS_Q_MAX * s:.6g}",
                          "trained": None if policy is None or policy.ranges is None else
                          f"[{float(policy.ranges.min[i]):.6g}, {float(policy.ranges.max[i]):.6g}]"})
