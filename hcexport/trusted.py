@@ -15,6 +15,10 @@ Nothing in the artifact folder is compiled, loaded or re-read after that compari
 * The self-test header is built into an executable and run in a subprocess, never loaded into
   this process (``run_selftest``).
 
+An int8 artifact holds the fixed-point header only. Its float C (verify's backend "c", and its
+self-test) is generated here from the artifact's checked float arrays, the ones the integers
+were calibrated from, into the same kind of private folder: never from the artifact's files.
+
 What this proves is that the artifact is exactly what this hcexport writes for its arrays.
 Whether the arrays are the trained policy is the other half: hcexport.commands.verify compares them
 with the checkpoint bit for bit (hcexport.formats.artifact.differences).
@@ -35,6 +39,7 @@ from hcexport.formats import artifact, checkpoint
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.quant.scheme import QuantizedPolicy
 from hcexport.targets.c import generate as cgen
+from hcexport.targets.c import selftest_header as ondevice
 from hcexport.targets.c.build import CPolicy, compiler_command, run_compiler
 from hcexport.targets.c.names import CNames
 from hcexport.targets.c_fixed.build import QuantCPolicy
@@ -131,14 +136,22 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
     return Trusted(art.policy, dict(got), name, art.path, art.quant)
 
 
-def write_c(trusted: Trusted, workdir: Path) -> Path:
-    """Write the checked C files into a new private folder under ``workdir``; return it."""
+def write_c(trusted: Trusted, workdir: Path, float_c: bool = False) -> Path:
+    """Write the checked C files into a new private folder under ``workdir``; return it.
+    ``float_c``: the float C (NAME.h, hc_runtime.h, NAME_selftest.h) of the checked float arrays,
+    generated here: what an int8 artifact's float backend builds (its own NAME.h is the
+    fixed-point one)."""
     if trusted.c_name is None:
         where = trusted.source or "the policy"
         raise BadInput(f"artifact {where} holds no C; compile it with --target c")
+    if float_c:
+        files = {n: t.encode("ascii") for n, t in cgen.render(trusted.policy, trusted.c_name, "builtin").items()}
+        files[CNames(trusted.c_name).selftest_header] = ondevice.render(trusted.policy, trusted.c_name).encode("ascii")
+    else:
+        files = trusted.files
     Path(workdir).mkdir(parents=True, exist_ok=True)
     c_dir = Path(tempfile.mkdtemp(prefix="c-", dir=workdir))  # mode 0700
-    for file_name, data in trusted.files.items():
+    for file_name, data in files.items():
         if file_name.endswith(".h"):
             with open(c_dir / file_name, "xb") as f:
                 f.write(data)
@@ -148,7 +161,8 @@ def write_c(trusted: Trusted, workdir: Path) -> Path:
 def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Policy:
     """The one backend factory: torch (needs the checkpoint ``ckpt``), the numpy float64
     reference, onnxruntime on the checked gate.onnx bytes, the checked C built in a private
-    folder under ``workdir``, or "pil:BOARD": that C built for an emulated board and run there
+    folder under ``workdir`` (of an int8 artifact, "c" is the float C of its checked arrays and
+    "c-int8" its fixed-point header), or "pil:BOARD": that C built for an emulated board and run there
     (hcexport.targets.firmware.pil; close() it to end qemu)."""
     if name == "torch":
         if ckpt is None:
@@ -169,11 +183,11 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
         assert trusted.c_name is not None
         return QuantCPolicy.build(c_dir, trusted.c_name, qp.obs_dim, qp.act_dim, qp.num_subpolicies, qp.logit_scale,
                                   c_dir / "build")
-    if trusted.quant is not None and (name == "c" or name.startswith(pil.PREFIX)):
+    if trusted.quant is not None and name.startswith(pil.PREFIX):
         raise BadInput(f"{trusted.source or 'the policy'} is an int8 artifact: its C is the fixed-point header; "
-                       "use backend c-int8 (or numpy-int8)")
+                       "use backend c-int8 (or numpy-int8), or c for the float C of its arrays")
     if name == "c":
-        c_dir = write_c(trusted, Path(workdir))
+        c_dir = write_c(trusted, Path(workdir), float_c=trusted.quant is not None)
         p = trusted.policy
         assert trusted.c_name is not None
         return CPolicy.build(c_dir, trusted.c_name, p.obs_dim, p.act_dim, p.num_subpolicies, c_dir / "build")
@@ -188,11 +202,10 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
 
 
 def run_selftest(trusted: Trusted, workdir: Path, compiler: str | None = None) -> dict:
-    """Build NAME_selftest.h (from the checked bytes) into an executable and run it in a
-    subprocess. Returns {"header", "compiler", "flags", "vectors", "failed", "first_failure"}."""
-    if trusted.quant is not None:
-        raise BadInput("an int8 artifact has no float self-test header; verify checks its C against numpy-int8")
-    c_dir = write_c(trusted, Path(workdir))
+    """Build NAME_selftest.h (from the checked bytes; for an int8 artifact, the float C's,
+    generated from its checked float arrays) into an executable and run it in a subprocess.
+    Returns {"header", "compiler", "flags", "vectors", "failed", "first_failure"}."""
+    c_dir = write_c(trusted, Path(workdir), float_c=trusted.quant is not None)
     assert trusted.c_name is not None
     names = CNames(trusted.c_name)
     main = c_dir / names.selftest_main

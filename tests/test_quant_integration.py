@@ -230,3 +230,28 @@ def test_firmware_runs_an_int8_artifact(int8_dir, tmp_path, capsys, board):
         r32 = _firmware_run(f32, board, tmp_path / "fw32", capsys)
         assert r32["pass"] and "precision" not in r32
         assert q["median"] < 0.1 * r32["steps"]["in_range"]["median"], (q, r32["steps"]["in_range"])
+
+
+def test_header_states_the_return_it_keeps_and_verify_shows_the_float_c_beside_it(int8_dir, tmp_path):
+    """The header's closed-loop figure is measured (its per-seed int8 returns are the ones the
+    fixed-point C gets when verify lets it drive), and verify runs the float C of the artifact's
+    checked arrays beside the int8 one, with its self-test."""
+    t = trusted.open_artifact(int8_dir)
+    cal = json.loads(t.files[artifact.MANIFEST])["quant"]["calibration"]
+    header = t.files["hc_policy.h"].decode()
+    assert f"return_kept: {cal['return_kept']}" in header and f"return_per_seed: {cal['return_per_seed']}" in header
+    assert "task seeds 0-9" in cal["return_kept"]
+    assert float(cal["return_kept"].split("%")[0]) >= 99.0, cal["return_kept"]  # issue 12: cartpole keeps 99 %
+    pairs = [p.split("/") for p in cal["return_per_seed"].split()[1:]]
+    assert len(pairs) == 10
+    out = tmp_path / "v.json"
+    assert main(["verify", "--env", "cartpole_swingup", "--episodes", "2", "--artifact", str(int8_dir),
+                 "--backends", "torch,c,c-int8,numpy-int8", "--quiet", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert [f"{v:.2f}" for v in r["backends"]["c-int8"]["returns"]] == [q for q, _ in pairs[:2]]
+    assert all(abs(float(f) - v) <= 1 for (_, f), v in zip(pairs, r["reference_returns"]))
+    c, c8 = r["backends"]["c"], r["backends"]["c-int8"]
+    assert r["passed"] and c["passed"] and c8["bit_identity"]["passed"]
+    assert r["selftest"]["vectors"] > 0 and r["selftest"]["failed"] == 0
+    # the float C acts like float torch (float32 rounding), the fixed-point C within its bounds
+    assert c["max_abs_action_diff"] <= 1e-5 < c8["max_abs_action_diff"]

@@ -19,7 +19,10 @@ episodes on task seeds 1000-1004 (CALIBRATION_SEEDS, which verify runs again), t
 agreement with the float policy on held-out sets: the visited states of the float controller's
 episodes on task seeds 0-4, 4,000 uniform draws inside the training ranges (seed 1) and 1,000
 points bisected onto sub-policy boundaries between those draws, every flip against the
-quantisation bound. That summary is written into NAME.h's comment and the manifest.
+quantisation bound; and the closed-loop return it keeps: the float controller and numpy-int8
+(which NAME_act matches bit for bit) each drive deterministic episodes on task seeds 0-9
+(RETURN_SEEDS, issue 12's walker figure). That summary is written into NAME.h's comment and the
+manifest, with the command that measured it.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from hcexport import trusted
-from hcexport.backends import NumpyPolicy
+from hcexport.backends import NumpyPolicy, QuantNumpyPolicy
 from hcexport.commands.verify.probe import boundary_pairs
 from hcexport.errors import BadInput
 from hcexport.formats import artifact
@@ -53,6 +56,8 @@ CALIBRATION_SEEDS = tuple(range(1000, 1005))
 REPORT_SEEDS = tuple(range(5))
 """Task seeds of the held-out episodes compile's agreement report uses."""
 REPORT_RANDOM, REPORT_BOUNDARY, REPORT_SEED = 4000, 1000, 1
+RETURN_SEEDS = tuple(range(10))
+"""Task seeds of the closed-loop episodes whose returns the header states (issue 12's figure)."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,22 @@ def calibrate_policy(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...] = CAL
                        "hcexport offers")
     qp = qcal.calibrate(policy, visited_states(policy, seeds), seed=draw_seed)
     return dataclasses.replace(qp, calibration={**qp.calibration, "episode_seeds": list(seeds)})
+
+
+def return_record(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy,
+                  seeds: tuple[int, ...] = RETURN_SEEDS) -> dict:
+    """The closed-loop return the integer controller keeps: deterministic episodes on task
+    ``seeds``, the float controller (numpy) and the integer one (numpy-int8, which NAME_act
+    matches bit for bit, as verify checks) each driving its own."""
+    f = [rollout(policy.env, s, single(NumpyPolicy(policy)), policy.observation_keys).ret for s in seeds]
+    q = [rollout(policy.env, s, single(QuantNumpyPolicy(qp)), policy.observation_keys).ret for s in seeds]
+    consecutive = seeds == tuple(range(seeds[0], seeds[-1] + 1))
+    where = f"task seeds {seeds[0]}-{seeds[-1]}" if consecutive else f"task seeds {list(seeds)}"
+    kept = sum(q) / sum(f) if sum(f) else float("nan")
+    return {"return_kept": (f"{100 * kept:.2f}% of the float controller's closed-loop return (int8 {sum(q) / len(q):.1f} "
+                            f"vs float {sum(f) / len(f):.1f} per episode, {where}; int8 as numpy-int8, bit-identical "
+                            "to NAME_act)"),
+            "return_per_seed": "int8/float " + " ".join(f"{a:.2f}/{b:.2f}" for a, b in zip(q, f))}
 
 
 def quant_report(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy) -> qcal.QuantReport:
@@ -184,8 +205,11 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
         quant = calibrate_policy(policy)
         rep = quant_report(policy, quant)
         command = f"hcexport compile {Path(source).name} --target c --precision {precision}"
-        quant = dataclasses.replace(quant, calibration={**quant.calibration, **report_record(rep, command)})
-        lines = tuple(rep.lines())
+        returns = return_record(policy, quant)
+        record = report_record(rep, command)
+        record = {**{k: v for k, v in record.items() if k != "measured_by"}, **returns, "measured_by": record["measured_by"]}
+        quant = dataclasses.replace(quant, calibration={**quant.calibration, **record})
+        lines = tuple(rep.lines()) + (f"return kept: {returns['return_kept']}", f"  {returns['return_per_seed']}")
     return compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices),
                           quant=quant, quant_lines=lines)
 
