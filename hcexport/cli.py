@@ -108,6 +108,17 @@ def _cmd_explain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_prove(args: argparse.Namespace) -> int:
+    from hcexport.commands.prove.report import run_prove
+    from hcexport.commands.prove.run import ProveOptions
+
+    opts = ProveOptions(source=args.source, box=args.box, time_limit=args.time_limit, samples=args.samples,
+                        seed=args.seed, episodes=args.episodes, exact_sample=args.exact_sample,
+                        max_steps=args.max_steps,
+                        backends=tuple(b.strip() for b in (args.backends or "").split(",") if b.strip()))
+    return run_prove(opts, json_path=args.json, quiet=args.quiet)
+
+
 def _cmd_firmware(args: argparse.Namespace) -> int:
     from hcexport.commands import firmware
 
@@ -202,6 +213,25 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--force", action="store_true", help="replace an existing output folder")
     x.set_defaults(func=_cmd_explain)
 
+
+    pr = sub.add_parser("prove", formatter_class=_HELP,
+                        help="which sub-policies can ever be chosen over the training box, and how much sensor noise "
+                             "changes the choice")
+    pr.add_argument("source", type=Path, help="checkpoint .pt, or an artifact folder")
+    pr.add_argument("--box", default="training",
+                    help="'training' (the training ranges), or a JSON file: a list of [lo, hi] per feature, or an "
+                         "object of feature name: [lo, hi]")
+    pr.add_argument("--time-limit", type=float, default=300.0, help="seconds for all the reachability verdicts")
+    pr.add_argument("--samples", type=int, default=100_000, help="random physical observations tried as witnesses")
+    pr.add_argument("--seed", type=int, default=0, help="seed of the samples, and first task seed of the episodes")
+    pr.add_argument("--episodes", type=int, default=5, help="deterministic episodes whose states get noise radii (0: none)")
+    pr.add_argument("--exact-sample", type=int, default=3, help="visited states whose radius the MILP computes exactly")
+    pr.add_argument("--max-steps", type=int, help="truncate the episodes (for quick looks)")
+    pr.add_argument("--backends",  # checked by the library against hcexport.trusted.BACKENDS
+                    help="backends that must choose k at each witness (default: torch for a checkpoint, onnx, c)")
+    pr.add_argument("--json", type=Path, help="write the machine-readable report here")
+    pr.add_argument("--quiet", action="store_true", help="no line per verdict as it is decided")
+    pr.set_defaults(func=_cmd_prove)
 
     fw = sub.add_parser("firmware", formatter_class=_HELP,
                         help="a make project running the controller on an emulated Cortex-M board; --run measures it")

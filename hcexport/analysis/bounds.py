@@ -113,13 +113,29 @@ class Phases:
         return sum(((lo < 0) & (hi > 0)).sum(1) for lo, hi in zip(self.lower, self.upper))
 
 
-def _back(gate: Gate, phases: Phases, spec: np.ndarray, top: int) -> tuple[np.ndarray, np.ndarray]:
+def _back(gate: Gate, phases: Phases, spec: np.ndarray | None, top: int, regions: int = 0
+          ) -> tuple[np.ndarray, np.ndarray]:
     """Walk spec [R, S, width of layer ``top``'s output] back to the input: (a [R, S, n], d [R, S])
-    with spec . y_top <= a . x + d over the region (y_top the pre-activation of layer ``top``)."""
+    with spec . y_top <= a . x + d over the region (y_top the pre-activation of layer ``top``).
+    spec None stands for the unit specs +e_i then -e_i of every unit of layer ``top`` (for
+    ``regions`` regions), without multiplying by them."""
+    if spec is None:
+        b = gate.biases[top]
+        d = np.broadcast_to(np.concatenate([b, -b]), (regions, 2 * len(b)))
+        lam_h = np.concatenate([gate.weights[top], -gate.weights[top]])[None] if top else None
+    else:
+        d = spec @ gate.biases[top]
+        lam_h = spec @ gate.weights[top] if top else None
+    if top == 0:
+        w0 = gate.weights[0]
+        a = np.broadcast_to(np.concatenate([w0, -w0]), (regions,) + (2 * w0.shape[0], w0.shape[1])) \
+            if spec is None else spec @ w0
+        return a, d
     lam = spec
-    d = lam @ gate.biases[top]
     for m in range(top, 0, -1):
-        lam_h = lam @ gate.weights[m]
+        if m != top:
+            lam_h = lam @ gate.weights[m]
+        assert lam_h is not None
         up, icpt, down = phases.relaxation(m - 1)
         pos = lam_h > 0
         lam = np.where(pos, lam_h * up[:, None, :], lam_h * down[:, None, :])
@@ -138,9 +154,8 @@ def phases(gate: Gate, region: Relaxed) -> Phases:
     for i in range(len(gate.weights) - 1):
         w, b = gate.weights[i], gate.biases[i]
         width = w.shape[0]
-        eye = np.broadcast_to(np.concatenate([np.eye(width), -np.eye(width)]), (r, 2 * width, width))
         so_far = Phases(tuple(lower), tuple(upper))
-        a, d = _back(gate, so_far, eye, i)
+        a, d = _back(gate, so_far, None, i, regions=r)
         both = linear_max(a, d, region)
         hi, lo = both[:, :width], -both[:, width:]
         # Interval: [ilo, ihi] through W, b (with the same slack).

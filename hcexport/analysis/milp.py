@@ -143,8 +143,13 @@ def margin_at_least(enc: Encoding, k: int, t: float, time_limit: float) -> Solut
 def exact_radius(gate: bounds.Gate, x0: np.ndarray, k0: int, width: np.ndarray, r_max: float,
                  time_limit: float) -> tuple[str, float | None]:
     """The smallest r <= r_max at which some j != k0 reaches z_j >= z_k0 on the box
-    x0 +- r * width: ("exact", r), ("above", r_max) if none does, or ("unknown", None)."""
+    x0 +- r * width: ("exact", r), ("above", r_max) if none does, or ("unknown", None) when the
+    ``time_limit`` seconds (for all the MILPs together) run out."""
+    import time
+
     from hcexport.analysis.domain import boxes
+
+    deadline = time.monotonic() + time_limit
 
     w = np.asarray(width, np.float64)
     region = boxes((x0 - r_max * w)[None], (x0 + r_max * w)[None])
@@ -153,8 +158,12 @@ def exact_radius(gate: bounds.Gate, x0: np.ndarray, k0: int, width: np.ndarray, 
     r_var = enc.n_vars
     mat, off = enc.logit
     best: float | None = None
-    for j in range(mat.shape[0]):
-        if j == k0:
+    # Only the j that CROWN cannot rule out on the whole box need a MILP.
+    spec = -bounds.margin_specs(mat.shape[0], k0)[None]
+    ub, _ = bounds.spec_upper(gate, bounds.phases(gate, region), region, spec)
+    others = [j for j in range(mat.shape[0]) if j != k0]
+    for j, upper in zip(others, ub[0]):
+        if upper < 0:  # z_j - z_k0 < 0 on the whole box: j never catches up
             continue
         extra = []
         for i in range(n):  # |x_i - x0_i| <= r w_i
@@ -166,7 +175,9 @@ def exact_radius(gate: bounds.Gate, x0: np.ndarray, k0: int, width: np.ndarray, 
         extra.append(({r_var: 1.0}, 0.0, r_max if best is None else best))
         objective = np.zeros(enc.n_vars + 1)
         objective[r_var] = 1.0
-        sol = solve(enc, objective, extra, time_limit)
+        if time.monotonic() >= deadline:
+            return "unknown", None
+        sol = solve(enc, objective, extra, deadline - time.monotonic())
         if sol.status == "unknown":
             return "unknown", None
         if sol.status == "feasible" and sol.value is not None:

@@ -109,3 +109,38 @@ def _holds(policy: PiecewiseLinearPolicy, gate: bounds.Gate, x: np.ndarray, k: n
     lower = _lower_margin(gate, low, high, k)
     e = np.sort(gate_error_over_box(policy, low, high), axis=-1)
     return lower > e[:, -1] + e[:, -2]
+
+
+def attack_radius(gate: bounds.Gate, x0: np.ndarray, k0: int, width: np.ndarray, r_max: float = R_MAX,
+                  steps: int = 40) -> float | None:
+    """An upper bound on the true radius: the smallest r (bisected to TOL) at which projected
+    sign-gradient ascent on max_j (z_j - z_k0) inside x0 +- r * width finds a point where some
+    other sub-policy's exact logit reaches z_k0; None if none is found up to r_max."""
+    x0 = np.asarray(x0, np.float64)
+    w = np.asarray(width, np.float64)
+    d = gate.num_outputs
+
+    def flips(r: float) -> bool:
+        others = [j for j in range(d) if j != k0]
+        # one start per competitor, at x0, and the ascent pushes toward it
+        x = np.repeat(x0[None], len(others), axis=0)
+        js = np.array(others)
+        for _ in range(steps):
+            z = gate.forward(x)
+            if np.any(z[np.arange(len(js)), js] >= z[:, k0]):
+                return True
+            g = -gate.margin_gradient(x, k0, js)
+            x = np.clip(x + (r / 8) * w * np.sign(g), x0 - r * w, x0 + r * w)
+        z = gate.forward(x)
+        return bool(np.any(z[np.arange(len(js)), js] >= z[:, k0]))
+
+    if not flips(r_max):
+        return None
+    lo, hi = 0.0, r_max
+    while hi - lo > TOL * hi:
+        mid = (lo + hi) / 2
+        if flips(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi

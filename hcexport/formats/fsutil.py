@@ -187,3 +187,16 @@ def atomic_dir(target: Path, force: bool) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+def check_json_path(json_path: Path | None, flag: str = "--json") -> None:
+    """Refuse an unusable report path before a run, not after it: a folder, or a file in a
+    folder that does not exist."""
+    if json_path is None:
+        return
+    json_path = Path(json_path)
+    if json_path.is_dir():
+        raise BadInput(f"{flag} {str(json_path)!r} is a folder; expected a file name")
+    parent = json_path.parent if str(json_path.parent) else Path(".")
+    if not parent.is_dir():
+        raise BadInput(f"{flag}: output folder {str(parent)!r} does not exist")

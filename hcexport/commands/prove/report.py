@@ -1,0 +1,78 @@
+"""`hcexport prove`'s printed report: one line per verdict with its time, then the radii."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from hcexport.analysis.reach import Verdict
+from hcexport.commands.prove.run import ProveOptions, run
+from hcexport.formats.fsutil import atomic_write_bytes
+
+
+def verdict_line(v: dict[str, Any], delta: float, checks: dict[str, list[int]], index: int | None) -> str:
+    """One sub-policy's verdict, as printed."""
+    head = f"  {v['k']:>2}  {v['verdict']:<13} {v['method']:<16} {v['seconds']:>7.2f} s  "
+    if v["verdict"] == "reachable":
+        where = ", ".join(f"{name} {ks[index]}" for name, ks in checks.items()) if index is not None else ""
+        return head + f"witness margin {v['witness_margin']:.4g} > delta; chosen there by {where or 'no backend run'}"
+    if v["verdict"] == "unreachable":
+        return head + f"max margin < -delta everywhere ({v['regions']} regions; best seen {v['best_margin']:.4g})"
+    if v["verdict"] == "boundary-only":
+        return head + f"max margin <= {v['upper_bound']:.4g} (<= delta); ties within rounding at the witness"
+    ub = "none" if v["upper_bound"] is None else f"{v['upper_bound']:.4g}"
+    return head + f"undecided: best margin seen {v['best_margin']:.4g}, proven upper bound {ub} ({v['regions']} regions)"
+
+
+def lines(report: dict[str, Any]) -> list[str]:
+    d = report["domain"]
+    out = [f"prove {report['source']}: {report['env']}, {report['num_subpolicies']} sub-policies, gate {report['gate_hidden']}",
+           f"domain: {d['source']}; {len(d['low'])} features"
+           + (f", cos/sin pairs {', '.join(f'({a}, {b})' for a, b in d['circles'])} on the unit circle" if d["circles"] else ""),
+           f"delta (certified float32 rounding bound of two logits over the box): {report['delta']:.6g}",
+           "   k  verdict       method              time   evidence"]
+    index = 0
+    for v in report["verdicts"]:
+        has = v["witness"] is not None
+        out.append(verdict_line(v, report["delta"], report["witness_backends"], index if has else None))
+        index += has
+    c = report["counts"]
+    out.append(f"{len(report['verdicts'])} verdicts in {report['reachability_seconds']:.2f} s "
+               f"(limit {report['time_limit_s']:g} s): reachable {c['reachable']}, unreachable {c['unreachable']}, "
+               f"boundary-only {c['boundary-only']}, unknown {c['unknown']}")
+    if report["witness_backends"]:
+        out.append(f"every witness was run on {', '.join(report['witness_backends'])}: each chose its sub-policy")
+    out.append("the proof rests on:")
+    out += [f"  - {line}" for line in report["rests_on"]]
+    r = report.get("radii")
+    if r:
+        out.append(radii_line(r))
+        for e in r["exact_sample"]:
+            exact = ("MILP: time limit" if e["status"] == "unknown" else
+                     f"MILP: none within {e['exact']:.4g}" if e["status"] == "above" else f"exact (MILP) {e['exact']:.4g}")
+            attack = "no flip found by attack" if e["attack"] is None else f"attack flips it at {e['attack']:.4g}"
+            out.append(f"  step {e['step']} (k {e['k']}): certified {e['certified']:.4g} <= {exact}; {attack}")
+    return out
+
+
+def radii_line(r: dict[str, Any]) -> str:
+    """The radius distribution in one line (also on the explain card)."""
+    if not r.get("observations"):
+        return "noise radii: no visited states"
+    return (f"noise radii over {r['observations']} visited states of {r['episodes']} episodes (fraction of each "
+            f"feature's training range, certified): min {r['min']:.3g}, 1% {r['p1']:.3g}, median {r['p50']:.3g}; "
+            f"above 0.1%: {100 * r['above_0.1%']:.1f}% of steps, above 1%: {100 * r['above_1%']:.1f}%")
+
+
+def run_prove(opts: ProveOptions, json_path: Path | None = None, quiet: bool = False) -> int:
+    def progress(v: Verdict) -> None:
+        if not quiet:
+            print(f"  sub-policy {v.k}: {v.verdict} ({v.method}, {v.seconds:.2f} s)", flush=True)
+
+    report = run(opts, json_path=json_path, progress=progress)
+    for line in lines(report):
+        print(line)
+    if json_path is not None:
+        atomic_write_bytes(Path(json_path), (json.dumps(report, indent=2) + "\n").encode())
+    return 0

@@ -1,0 +1,278 @@
+"""hcexport prove: reachability verdicts, their planted faults, and checks that do not trust them.
+
+Each verdict kind is planted and must be found:
+  * a sub-policy dominated everywhere by the last layer  -> unreachable
+  * a sub-policy that wins only in a corner sampling misses -> reachable, found by branch and bound
+  * two identical logit rows                           -> boundary-only
+  * a time limit too short                             -> unknown, never unreachable
+and the bundled cartpole's proof is checked against a million random physical observations.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hcexport.analysis import bounds, milp, radii, reach
+from hcexport.analysis import domain as dm
+from hcexport.backends import NumpyPolicy
+from hcexport.commands.prove.run import check_witnesses
+from hcexport.errors import VerificationFailed
+from hcexport.policy import DenseLayer
+from hcexport.sim import contract
+from hcexport.targets.c.build import CPolicy
+from hcexport.trusted import from_policy, open_source, write_c
+
+from conftest import REPO
+
+CARTPOLE = REPO / "examples" / "cartpole_swingup_hc8.pt"
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return open_source(CARTPOLE).policy
+
+
+@pytest.fixture(scope="module")
+def domain(cartpole):
+    return dm.training_domain(cartpole, contract.circles(cartpole.env))
+
+
+@pytest.fixture(scope="module")
+def proof(cartpole, domain):
+    return reach.decide(cartpole, domain, time_limit=120.0)
+
+
+def with_last_layer(policy, weight, bias):
+    gate = policy.gate[:-1] + (DenseLayer(np.asarray(weight, np.float32), np.asarray(bias, np.float32)),)
+    return dataclasses.replace(policy, gate=gate)
+
+
+def test_circles_are_found_by_experiment():
+    assert contract.circles("cartpole_swingup") == ((1, 2),)
+    assert contract.circles("walker_walk") == tuple((2 * i, 2 * i + 1) for i in range(7))
+    assert contract.circles("cheetah_run") == ()  # cheetah observes raw joint angles
+
+
+def test_bundled_cartpole_all_decided(proof):
+    verdicts = [v.verdict for v in proof.verdicts]
+    assert "unknown" not in verdicts
+    assert verdicts == ["reachable"] * 6 + ["unreachable", "reachable"]
+    for v in proof.verdicts:
+        if v.verdict == "reachable":
+            assert v.witness.dtype == np.float32 and v.witness_margin > proof.delta
+            assert abs(float(v.witness[1]) ** 2 + float(v.witness[2]) ** 2 - 1) <= dm.ON_CIRCLE
+
+
+def test_visited_subpolicies_are_proven_reachable(cartpole, proof):
+    from hcexport.sim.rollout import rollout, single
+
+    ep = rollout(cartpole.env, 0, single(NumpyPolicy(cartpole)), cartpole.observation_keys)
+    visited = set(np.unique(ep.k).tolist())
+    assert len(visited) >= 4
+    assert all(proof.verdicts[k].verdict == "reachable" for k in visited)
+
+
+def test_witnesses_choose_their_subpolicy_on_every_float32_backend(cartpole, proof, tmp_path):
+    w = proof.witnesses()
+    ks = [v.k for v in proof.verdicts if v.witness is not None]
+    c = CPolicy.build(write_c(from_policy(cartpole), tmp_path), "hc_policy", 5, 1, 8, tmp_path / "b")
+    assert c.act(w)[1].tolist() == ks
+    logits32 = NumpyPolicy(cartpole).logits(w).astype(np.float32)
+    assert np.argmax(logits32, axis=1).tolist() == ks
+
+
+def test_a_million_physical_observations_never_choose_an_unreachable_one(cartpole, domain, proof, tmp_path):
+    """The proof checked independently: a million random physical observations, through the
+    float64 reference and the compiled C, never choose a sub-policy proven unreachable."""
+    dead = [v.k for v in proof.verdicts if v.verdict == "unreachable"]
+    assert dead == [6]
+    x = domain.sample(1_100_000, np.random.default_rng(7))[:1_000_000]
+    assert len(x) == 1_000_000 and domain.physical32(x).all()
+    ref_k = np.argmax(bounds.Gate.of(cartpole).forward(x.astype(np.float64)), axis=1)
+    c = CPolicy.build(write_c(from_policy(cartpole), tmp_path), "hc_policy", 5, 1, 8, tmp_path / "b")
+    c_k = c.act(x)[1]
+    for k in dead:
+        assert not (ref_k == k).any() and not (c_k == k).any()
+
+
+def test_the_circle_matters(cartpole):
+    """Over the box alone (cos and sin independent), sub-policy 6 has a witness, and it is not
+    physical: the study's MILP found the same."""
+    box = dm.Domain(cartpole.ranges.min, cartpole.ranges.max, (), "box")
+    v = reach.decide(cartpole, box, time_limit=60.0).verdicts[6]
+    assert v.verdict == "reachable"
+    assert float(v.witness[1]) ** 2 + float(v.witness[2]) ** 2 < 0.9
+
+
+def test_planted_dominated_subpolicy_is_unreachable(cartpole, domain):
+    last = cartpole.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[3], b[3] = w[4], b[4] - 0.25  # sub-policy 3 is sub-policy 4 minus 0.25, everywhere
+    planted = with_last_layer(cartpole, w, b)
+    r = reach.decide(planted, domain, time_limit=60.0)
+    assert r.verdicts[3].verdict == "unreachable"
+    x = domain.sample(200_000, np.random.default_rng(3))
+    assert not (np.argmax(NumpyPolicy(planted).logits(x), axis=1) == 3).any()
+    # control: the same search on the unplanted gate finds 3 reachable
+    assert reach.decide(cartpole, domain, time_limit=60.0).verdicts[3].verdict == "reachable"
+
+
+def corner_policy(policy, eps=1e-3, lift=60.0):
+    """Sub-policy 6 (unreachable in the bundled gate) gets +lift * v, with v > 0 only where
+    (x0 - hi0)/w0 + (x4 - hi4)/w4 > -eps: a corner of about eps^2 / 2 of the box."""
+    lo, hi = policy.ranges.min.astype(np.float64), policy.ranges.max.astype(np.float64)
+    width = hi - lo
+    g0, g1, g2 = policy.gate
+    row = np.zeros(5)
+    row[0], row[4] = 1 / width[0] / eps, 1 / width[4] / eps
+    bias = 1.0 - (hi[0] / width[0] + hi[4] / width[4]) / eps
+    w0 = np.vstack([g0.weight, row[None].astype(np.float32)])
+    b0 = np.append(g0.bias, np.float32(bias))
+    w1 = np.zeros((g1.out_dim + 1, g1.in_dim + 1), np.float32)
+    w1[:-1, :-1] = g1.weight
+    w1[-1, -1] = 1.0
+    b1 = np.append(g1.bias, np.float32(0.0))
+    w2 = np.hstack([g2.weight, np.zeros((g2.out_dim, 1), np.float32)])
+    w2[6, -1] = lift
+    gate = (DenseLayer(w0.astype(np.float32), b0.astype(np.float32)), DenseLayer(w1, b1.astype(np.float32)),
+            DenseLayer(w2.astype(np.float32), g2.bias))
+    return dataclasses.replace(policy, gate=gate), (row, bias)
+
+
+def test_planted_corner_subpolicy_is_found_by_branch_and_bound(cartpole, domain):
+    planted, (row, bias) = corner_policy(cartpole)
+    x = domain.sample(100_000, np.random.default_rng(0))
+    assert not (np.argmax(NumpyPolicy(planted).logits(x), axis=1) == 6).any()  # sampling misses it
+    v = reach.decide(planted, domain, time_limit=120.0).verdicts[6]
+    assert v.verdict == "reachable" and v.method == "branch-and-bound"
+    assert float(row @ v.witness.astype(np.float64) + bias) > 0  # in the corner
+    assert np.argmax(NumpyPolicy(planted).logits(v.witness[None]), axis=1)[0] == 6
+
+
+def test_identical_rows_are_boundary_only(cartpole, domain):
+    last = cartpole.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[7], b[7] = w[0], b[0]
+    r = reach.decide(with_last_layer(cartpole, w, b), domain, time_limit=60.0)
+    assert r.verdicts[7].verdict == "boundary-only" and r.verdicts[0].verdict == "boundary-only"
+    assert r.verdicts[7].upper_bound <= r.delta
+
+
+def test_time_limit_gives_unknown_never_unreachable(cartpole, domain):
+    planted, _ = corner_policy(cartpole)
+    r = reach.decide(planted, domain, time_limit=1e-3, milp_fallback=False)
+    assert r.verdicts[6].verdict == "unknown"
+
+
+def test_crown_bounds_hold_on_random_boxes(cartpole):
+    g = bounds.Gate.of(cartpole)
+    rng = np.random.default_rng(5)
+    lo, hi = cartpole.ranges.min.astype(np.float64), cartpole.ranges.max.astype(np.float64)
+    centre = rng.uniform(lo, hi, size=(64, 5))
+    half = rng.uniform(0, 0.5, size=(64, 5)) * (hi - lo) * rng.choice([0.01, 0.1, 1.0], size=(64, 1))
+    region = dm.boxes(centre - half, centre + half)
+    ph = bounds.phases(g, region)
+    spec = np.broadcast_to(bounds.margin_specs(8, 2), (64, 7, 8))
+    ub, _ = bounds.spec_upper(g, ph, region, spec)
+    for r in range(64):
+        x = rng.uniform(region.low[r], region.high[r], size=(3000, 5))
+        z = g.forward(x)
+        m = z[:, 2:3] - np.delete(z, 2, axis=1)
+        assert (m.max(0) <= ub[r]).all()
+        y0 = x @ g.weights[0].T + g.biases[0]
+        y1 = np.maximum(y0, 0) @ g.weights[1].T + g.biases[1]
+        for y, lo_i, hi_i in zip((y0, y1), ph.lower, ph.upper):
+            assert (y >= lo_i[r]).all() and (y <= hi_i[r]).all()
+
+
+def test_a_wrong_bound_is_caught():
+    """Control for the test above: a relaxation with the upper ReLU line dropped (relu <= 0) is
+    not sound, and the sampled check sees it."""
+    policy = open_source(CARTPOLE).policy
+    g = bounds.Gate.of(policy)
+    lo, hi = policy.ranges.min.astype(np.float64), policy.ranges.max.astype(np.float64)
+    region = dm.boxes(lo[None], hi[None])
+    ph = bounds.phases(g, region)
+    broken = bounds.Phases(ph.lower, tuple(np.minimum(u, 0.0) for u in ph.upper))
+    ub, _ = bounds.spec_upper(g, broken, region, bounds.margin_specs(8, 4)[None])
+    x = np.random.default_rng(0).uniform(lo, hi, size=(20000, 5))
+    z = g.forward(x)
+    assert ((z[:, 4:5] - np.delete(z, 4, axis=1)).max(0) > ub[0]).any()
+
+
+def test_arc_polygons_hold_their_arc():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        a = rng.uniform(-np.pi, np.pi)
+        b = a + rng.uniform(1e-6, 2 * np.pi)
+        box = tuple(sorted(rng.uniform(-1.2, 1.2, 2))) + tuple(sorted(rng.uniform(-1.2, 1.2, 2)))
+        poly = dm.arc_polygon(a, b, box)
+        t = np.linspace(a, b, 2000)
+        pts = np.c_[np.cos(t), np.sin(t)]
+        pts = pts[(pts[:, 0] >= box[0]) & (pts[:, 0] <= box[1]) & (pts[:, 1] >= box[2]) & (pts[:, 1] <= box[3])]
+        if not len(pts):
+            continue
+        assert len(poly) >= 3
+        centre = poly.mean(0)
+        order = np.argsort(np.arctan2(*(poly - centre).T[::-1]))
+        v = poly[order]
+        for p, q in zip(v, np.roll(v, -1, axis=0)):
+            cross = (q[0] - p[0]) * (pts[:, 1] - p[1]) - (q[1] - p[1]) * (pts[:, 0] - p[0])
+            assert (cross >= -1e-12).all()
+
+
+def test_milp_is_exact_and_decides(cartpole, domain):
+    g = bounds.Gate.of(cartpole)
+    last = cartpole.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[3], b[3] = w[4], b[4] - 0.25
+    gd = bounds.Gate.of(with_last_layer(cartpole, w, b))
+    x0 = domain.sample(10, np.random.default_rng(2))[0].astype(np.float64)
+    region = dm.boxes((x0 - 0.01)[None], (x0 + 0.01)[None])
+    # dominated everywhere: infeasible; sub-policy k0 at x0 itself: feasible, and the point found
+    # really has the margin asked for
+    assert milp.margin_at_least(milp.encode(gd, region), 3, -1e-3, 30).status == "infeasible"
+    k0 = int(np.argmax(g.forward(x0[None])))
+    enc = milp.encode(g, region)
+    sol = milp.margin_at_least(enc, k0, 0.0, 30)
+    assert sol.status == "feasible"
+    z = g.forward(sol.x[enc.x][None])[0]
+    assert all(z[k0] - z[j] >= -1e-6 for j in range(8))
+    # a solver stopped by its limit is unknown, never infeasible
+    whole, _ = dm.relax(domain, np.array([[domain.low[0], domain.low[3], domain.low[4], -np.pi]]),
+                        np.array([[domain.high[0], domain.high[3], domain.high[4], np.pi]]))
+    assert milp.margin_at_least(milp.encode(g, whole), 6, -0.0077, 0.2).status == "unknown"
+
+
+def test_certified_radii_are_sound_and_below_the_attack(cartpole, domain):
+    x = domain.sample(300, np.random.default_rng(4))[:60]
+    width = cartpole.ranges.max.astype(np.float64) - cartpole.ranges.min.astype(np.float64)
+    r = radii.certified_radii(cartpole, x, width)
+    g = bounds.Gate.of(cartpole)
+    rng = np.random.default_rng(0)
+    for i in range(len(x)):
+        noisy = x[i] + rng.uniform(-1, 1, size=(4000, 5)) * r.radius[i] * width
+        corners = x[i] + np.sign(rng.uniform(-1, 1, size=(500, 5))) * r.radius[i] * width
+        z = g.forward(np.concatenate([noisy, corners]))
+        assert (np.argmax(z, axis=1) == r.k[i]).all()
+        up = radii.attack_radius(g, x[i].astype(np.float64), int(r.k[i]), width)
+        if up is not None:
+            assert r.radius[i] <= up
+    s = r.summary()
+    assert s["observations"] == 60 and 0 <= s["min"] <= s["p1"] <= s["p50"]
+
+
+def test_witness_check_catches_a_backend_that_chooses_otherwise(cartpole, proof, tmp_path):
+    """A C build of the gate with sub-policies 1 and 5 swapped in the last layer: at their
+    witnesses it chooses the other one, and the witness check fails."""
+    last = cartpole.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[[1, 5]], b[[1, 5]] = w[[5, 1]], b[[5, 1]]
+    bad = with_last_layer(cartpole, w, b)
+    c = CPolicy.build(write_c(from_policy(bad), tmp_path), "hc_policy", 5, 1, 8, tmp_path / "b")
+    checks = {"c": [int(k) for k in c.act(proof.witnesses())[1]]}
+    with pytest.raises(VerificationFailed, match="backend c chose sub-policy 5 at the witness of sub-policy 1"):
+        check_witnesses(proof, checks)
+    good = CPolicy.build(write_c(from_policy(cartpole), tmp_path / "g"), "hc_policy", 5, 1, 8, tmp_path / "g" / "b")
+    check_witnesses(proof, {"c": [int(k) for k in good.act(proof.witnesses())[1]]})
