@@ -14,7 +14,8 @@ For each bundled controller (examples/cartpole_swingup_hc8.pt, examples/walker_w
   margin distribution; every flip's float margin against the quantisation bound;
 * closed-loop return over task seeds 0-9 (--seeds N: 0 .. N-1) with the numpy integer policy (scheme.act) driving the
   task, beside the float controller's; and, as the task's own sensitivity, the float controller
-  with a uniform +-1e-4 perturbation of every action (seeded);
+  with a uniform +-1e-6 and +-1e-4 perturbation of every action, 5 seeded draws each, and how
+  many of them keep 95 % of the float return;
 * bytes: the gate's int8 weights, int32 biases, Q31 multipliers and shifts, and the whole
   .rodata of the generated C (one .c defining NAME_IMPLEMENTATION) with gcc -Os on the host
   and arm-none-eabi-gcc -Os -mcpu=cortex-m0, beside the float32 header's (`hcexport compile`);
@@ -49,6 +50,8 @@ MODELS = {"cartpole": REPO / "examples" / "cartpole_swingup_hc8.pt",
           "walker": REPO / "examples" / "walker_walk_hc8.pt"}
 CALIBRATION_SEEDS = range(1000, 1005)
 M0_VECTORS = {"cartpole": 1000, "walker": 300}
+NOISE_AMPS = (1e-6, 1e-4)
+NOISE_DRAWS = 5
 
 
 def episodes(policy, seeds, act=None):
@@ -138,20 +141,30 @@ def bench(name: str, run_m0: bool, work: Path, seeds: int = 10) -> dict:
 
     float_ret = np.array([e.ret for e in float_eps])
     q_ret = np.array([e.ret for e in episodes(policy, task_seeds, int_act)])
-    noise = np.random.default_rng(7)
-
-    def noisy(x):
-        from hcexport import reference
-        a, k = reference.act(policy, x[None])
-        return np.clip(a[0] + noise.uniform(-1e-4, 1e-4, policy.act_dim), policy.action_low, policy.action_high), int(k[0])
-
-    noisy_ret = np.array([e.ret for e in episodes(policy, task_seeds, noisy)])
     print(f"closed-loop return over task seeds {task_seeds.start}-{task_seeds.stop - 1}:")
     print(f"  float   mean {float_ret.mean():7.2f}  {np.round(float_ret, 1).tolist()}")
     print(f"  int8    mean {q_ret.mean():7.2f}  {np.round(q_ret, 1).tolist()}  ({100 * q_ret.mean() / float_ret.mean():.2f} %"
           " of float)")
-    print(f"  float, actions +-1e-4 uniform noise: mean {noisy_ret.mean():7.2f}  {np.round(noisy_ret, 1).tolist()} "
-          f"({100 * noisy_ret.mean() / float_ret.mean():.2f} %)")
+    # The task's own sensitivity: the float controller with every action perturbed, uniformly in
+    # +-amp, over NOISE_DRAWS seeded draws. Where the float controller itself loses the figure
+    # under perturbations far below the int8 error, the figure measures chaos, not quantisation.
+    for amp in NOISE_AMPS:
+        kept = []
+        for draw in range(NOISE_DRAWS):
+            noise = np.random.default_rng(7 + draw)
+
+            def noisy(x, noise=noise, amp=amp):
+                from hcexport import reference
+                a, k = reference.act(policy, x[None])
+                return (np.clip(a[0] + noise.uniform(-amp, amp, policy.act_dim), policy.action_low, policy.action_high),
+                        int(k[0]))
+
+            noisy_ret = np.array([e.ret for e in episodes(policy, task_seeds, noisy)])
+            kept.append(noisy_ret.mean() / float_ret.mean())
+            print(f"  float, actions +-{amp:g} uniform noise (draw {draw}): mean {noisy_ret.mean():7.2f}  "
+                  f"{np.round(noisy_ret, 1).tolist()} ({100 * kept[-1]:.2f} %)")
+        print(f"  float, actions +-{amp:g}: {sum(k >= 0.95 for k in kept)} of {NOISE_DRAWS} draws keep >= 95 % "
+              f"(min {100 * min(kept):.2f} %, max {100 * max(kept):.2f} %)")
     print(f"max |int8 action - float64 action| on visited steps with the same k: {by['visited'].max_action_error:.3g}")
 
     art = work / f"{name}-int8"
