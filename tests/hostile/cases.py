@@ -108,8 +108,13 @@ def explain_argv(e: Env, src: Path) -> list[str]:
     return ["explain", str(src), "-o", str(e.out), "--episodes", "1", "--max-steps", "5"]
 
 
+def prove_argv(e: Env, src: Path) -> list[str]:
+    return ["prove", str(src), "--episodes", "1", "--max-steps", "5", "--time-limit", "5", "--quiet",
+            "--json", str(e.report)]
+
+
 CHECKPOINT_COMMANDS = {"compile": compile_argv, "evaluate": evaluate_argv,
-                       "verify": lambda e, p: verify_argv(e, p), "explain": explain_argv}
+                       "verify": lambda e, p: verify_argv(e, p), "explain": explain_argv, "prove": prove_argv}
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -424,11 +429,17 @@ def artifact_cases() -> list[Case]:
             plant(e, art)
             return compile_argv(e, art)
 
+        def build_prove(e: Env, plant=plant) -> list[str]:
+            art = e.art()
+            plant(e, art)
+            return prove_argv(e, art)
+
         cases.append(Case(f"artifact-{name}-verify", build_verify, rc, says))
         if name == "c_header_matches_edited_arrays":
             # consistent in itself: only the checkpoint can tell, and explain and compile have none
             continue
         cases.append(Case(f"artifact-{name}-explain", build_explain, rc, says))
+        cases.append(Case(f"artifact-{name}-prove", build_prove, rc, says))
         if name != "manifest_other_version":  # compile ARTIFACT is the way to upgrade an old artifact
             cases.append(Case(f"artifact-{name}-compile", build_compile, rc, says))
     for what, path in (("missing", "nope"), ("file", "afile"), ("empty_folder", "empty")):
@@ -462,6 +473,18 @@ def flag_cases() -> list[Case]:
 
     def v(*extra):
         return lambda e: [*verify_argv(e, e.ckpt()), *extra]
+
+    def pr(*extra):
+        return lambda e: [*prove_argv(e, e.ckpt()), *extra]
+
+    def box(data: str, *extra):
+        """prove over a box file holding ``data`` (no episodes: the corpus checkpoint has no ranges)."""
+        def build(e: Env) -> list[str]:
+            (e.tmp / "box.json").write_text(data)
+            return [*prove_argv(e, e.ckpt()), "--box", str(e.tmp / "box.json"), "--episodes", "0", *extra]
+        return build
+
+    good_box = "[[-1, 1], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]"
 
     def x(*extra):
         return lambda e: [*explain_argv(e, e.ckpt()), *extra]
@@ -584,6 +607,34 @@ def flag_cases() -> list[Case]:
                                                   str(e.tmp / "art" / "fw")], "overlap"),
         ("firmware-of-a-checkpoint", lambda e: ["firmware", ck(e), "--board", "microbit", "-o", str(e.out)],
          "expected an artifact folder"),
+        ("prove-without-ranges", pr(), r"a proof over the training box needs the training ranges, and this policy has "
+         r"none; compile with --ranges-from-episodes N"),
+        ("prove-box-lo-above-hi", box("[[1, 0], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]"),
+         r"--box feature 0 \('cart_position'\) has lo 1\.0 > hi 0\.0$"),
+        ("prove-box-nan", box("[[NaN, 1], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]"), r"holds NaN, expected finite numbers"),
+        ("prove-box-infinity", box("[[-1, Infinity], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]"), r"holds Infinity"),
+        ("prove-box-huge-is-inf", box("[[-1, 1e999], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]"),
+         r"holds inf, expected a finite number"),
+        ("prove-box-four-features", box("[[-1, 1], [-1, 1], [-1, 1], [-5, 5]]"), r"gives 4 features; the policy has 5"),
+        ("prove-box-unknown-name", box('{"cart_position": [0, 1], "pole_tip": [0, 1]}'),
+         r"names feature 'pole_tip', which the policy does not have"),
+        ("prove-box-missing-name", box('{"cart_position": [0, 1]}'), r"gives 1 of the policy's 5 features"),
+        ("prove-box-text-number", box('[["0", 1], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]'), r'holds "0", expected a number'),
+        ("prove-box-bool", box("[[false, 1], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]"), r"holds false, expected a number"),
+        ("prove-box-not-json", box("[[-1, 1],"), r"is not JSON"),
+        ("prove-box-a-number", box("3"), r"is a JSON int, expected a list"),
+        ("prove-box-misses-the-circle", box("[[-1, 1], [2, 3], [2, 3], [-5, 5], [-10, 10]]"),
+         r"features 1 and 2 are cos/sin of one angle, and their box .* misses the unit circle"),
+        ("prove-box-missing-file", lambda e: [*prove_argv(e, e.ckpt()), "--box", str(e.tmp / "nope.json")],
+         r"No such file"),
+        ("prove-time-limit-0", box(good_box, "--time-limit", "0"), r"--time-limit is 0\.0"),
+        ("prove-time-limit-nan", box(good_box, "--time-limit", "nan"), r"--time-limit is nan"),
+        ("prove-samples-negative", box(good_box, "--samples", "-1"), r"--samples is -1"),
+        ("prove-episodes-negative", pr("--episodes", "-2"), r"--episodes is -2"),
+        ("prove-seed-negative", pr("--seed", "-1"), r"--seed is -1"),
+        ("prove-backends-unknown", box(good_box, "--backends", "onnx,tflite"), r"unknown backend 'tflite'"),
+        ("prove-json-folder-missing", lambda e: [*box(good_box)(e), "--json", str(e.tmp / "no" / "r.json")],
+         "does not exist"),
         ("no-command", lambda e: ["frobnicate"], "invalid choice"),
     ]
     return [Case(f"flag-{name}", build, 2, says) for name, build, says in rows]

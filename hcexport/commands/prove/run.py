@@ -130,6 +130,9 @@ def check(opts: ProveOptions) -> None:
         envs.check_seeds(opts.seed, opts.episodes)
     elif isinstance(opts.seed, bool) or not isinstance(opts.seed, int) or opts.seed < 0:
         raise BadInput(f"--seed is {opts.seed!r}, expected an integer >= 0")
+    for name in opts.backends:
+        if name not in trusted.BACKENDS and not name.startswith("pil:"):
+            raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(trusted.BACKENDS)} or pil:BOARD")
     if opts.max_steps is not None and (isinstance(opts.max_steps, bool) or not isinstance(opts.max_steps, int)
                                        or opts.max_steps < 1):
         raise BadInput(f"--max-steps is {opts.max_steps!r}, expected an integer >= 1")
