@@ -276,3 +276,47 @@ def test_witness_check_catches_a_backend_that_chooses_otherwise(cartpole, proof,
         check_witnesses(proof, checks)
     good = CPolicy.build(write_c(from_policy(cartpole), tmp_path / "g"), "hc_policy", 5, 1, 8, tmp_path / "g" / "b")
     check_witnesses(proof, {"c": [int(k) for k in good.act(proof.witnesses())[1]]})
+
+
+def test_prove_command_end_to_end(tmp_path, capsys):
+    import json
+
+    from hcexport.cli import main
+
+    rc = main(["prove", str(CARTPOLE), "--episodes", "1", "--max-steps", "100", "--exact-sample", "1",
+               "--json", str(tmp_path / "p.json"), "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    r = json.loads((tmp_path / "p.json").read_text())
+    assert r["counts"] == {"reachable": 7, "unreachable": 1, "boundary-only": 0, "unknown": 0}
+    assert set(r["witness_backends"]) == {"torch", "onnx", "c"}
+    assert all(ks == [0, 1, 2, 3, 4, 5, 7] for ks in r["witness_backends"].values())
+    assert r["radii"]["observations"] == 100 and len(r["radii"]["exact_sample"]) == 1
+    e = r["radii"]["exact_sample"][0]
+    assert e["status"] != "exact" or e["certified"] <= e["exact"] + 1e-9
+    assert "   6  unreachable   branch-and-bound" in out and "the proof rests on:" in out
+
+
+def test_explain_card_shows_the_verdicts_and_radii(tmp_path):
+    import json
+
+    from hcexport.commands.explain import run as explain
+
+    explain.run(CARTPOLE, tmp_path / "ex", episodes=1, max_steps=60)
+    u = json.loads((tmp_path / "ex" / "usage.json").read_text())
+    assert u["reachability"]["verdicts"][6] == "unreachable" and u["reachability"]["counts"]["reachable"] == 7
+    assert u["noise_radii"]["observations"] == 60
+    card = " ".join((tmp_path / "ex" / "card.html").read_text().split())
+    assert "reachable 7, unreachable 1, boundary-only 0, unknown 0" in card
+    assert "Noise radius of a visited step" in card
+
+
+def test_explain_without_ranges_says_why(tmp_path):
+    import json
+
+    from hcexport.commands.explain import run as explain
+
+    policy = open_source(CARTPOLE).policy
+    summary = explain.prove_summary(dataclasses.replace(policy, ranges=None), np.zeros((3, 5), np.float32))
+    assert "needs the training ranges" in summary["reachability"]["absent"]
+    json.dumps(summary)

@@ -20,6 +20,7 @@ import numpy as np
 
 from hcexport.analysis import bounds
 from hcexport.analysis.domain import boxes
+from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import gate_error_over_box, gate_forward
 
@@ -144,3 +145,15 @@ def attack_radius(gate: bounds.Gate, x0: np.ndarray, k0: int, width: np.ndarray,
         else:
             lo = mid
     return hi
+
+
+def training_widths(policy: PiecewiseLinearPolicy) -> np.ndarray:
+    """float64 [n]: max - min of each feature's training range (what radii are fractions of); a
+    one-line refusal for a policy without ranges or with a range 0 wide."""
+    r = policy.need_ranges("noise radii")
+    width = r.max.astype(np.float64) - r.min.astype(np.float64)
+    if not np.all(width > 0):
+        i = int(np.flatnonzero(~(width > 0))[0])
+        raise BadInput(f"feature {i} ({policy.feature_names[i]!r}) has a training range 0 wide; radii are fractions "
+                       "of the range, so measure ranges where it varies (--ranges-from-episodes N)")
+    return width

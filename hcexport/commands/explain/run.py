@@ -31,6 +31,8 @@ from matplotlib import colormaps
 from matplotlib.colors import to_hex
 
 from hcexport import __version__, resources, trusted
+from hcexport.analysis import radii, reach
+from hcexport.analysis.domain import training_domain
 from hcexport.backends import Policy
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
@@ -236,7 +238,8 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
     return [(key, visible(value)) for key, value in rows]
 
 
-def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None) -> bytes:
+def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None,
+                proof: dict) -> bytes:
     p = src.policy
     lim = float(np.max(np.abs(p.coefficients))) or 1.0
     colors = plots.subpolicy_colors(p.num_subpolicies)
@@ -254,7 +257,8 @@ def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: P
         title=f"HC policy card: {_short(visible(p.env), 60)}", provenance=_provenance(src, env, backend, use, seed, max_steps),
         features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],
         rows=rows, subs=[dict(s, color=colors[s["index"]]) for s in use["subpolicies"]], use=use, images=images,
-        threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide, contract=contract_rows(p))
+        threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide, contract=contract_rows(p),
+        proof=proof)
     return html.encode("utf-8")
 
 
@@ -283,6 +287,36 @@ def contract_rows(p: PiecewiseLinearPolicy) -> dict[str, Any]:
             "guard": "safe" if p.range_guard else "off"}
 
 
+REACH_TIME_LIMIT = 30.0
+"""Seconds explain gives the reachability verdicts (hcexport prove gives more)."""
+
+
+def prove_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
+    """usage.json's and the card's "reachability" (a verdict per sub-policy over the training box,
+    analysis.reach) and "noise_radii" (certified radii of the visited states, analysis.radii), or
+    the reason each is absent (no training ranges, a range 0 wide)."""
+    out: dict[str, Any] = {}
+    try:
+        widths = radii.training_widths(p)
+    except BadInput as e:
+        return {"reachability": {"absent": str(e)}, "noise_radii": {"absent": str(e)}}
+    circles = contract.circles(p.env) if p.env in envs.TASKS else ()
+    result = reach.decide(p, training_domain(p, circles), REACH_TIME_LIMIT)
+    out["reachability"] = {"verdicts": [v.verdict for v in result.verdicts], "methods": [v.method for v in result.verdicts],
+                           "delta": result.delta, "seconds": round(result.seconds, 3),
+                           "counts": {name: result.count(name) for name in reach.VERDICTS},
+                           "circles": [[c.cos, c.sin] for c in result.domain.circles]}
+    r = radii.certified_radii(p, obs, widths)
+    summary = r.summary()
+    per_k = {}
+    for k in range(p.num_subpolicies):
+        mine = r.radius[r.k == k]
+        per_k[str(k)] = None if not len(mine) else float(np.min(mine))
+    out["noise_radii"] = {**summary, "min_per_subpolicy": per_k,
+                          "noise_model": "independent bounded error per feature, r x (max - min) of its training range"}
+    return out
+
+
 # ----------------------------------------------------------------------------- entry point
 
 def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, seed: int = 0, force: bool = False,
@@ -309,6 +343,7 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
         backend, actor = make_backend(src, backend, Path(tmp))
         eps = [rollout(env, seed + e, single(actor), p.observation_keys, max_steps) for e in range(episodes)]
         use = usage(p, eps)
+        proof = prove_summary(p, np.concatenate([ep.obs for ep in eps]))
         share = use["share_per_subpolicy"]
         (stage / "coefficients.csv").write_bytes(coefficients_csv(p, share))
         (stage / "coefficients.md").write_bytes(coefficients_md(p, share))
@@ -334,8 +369,9 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
         meta = {"env": env, "backend": backend, "source": str(source), "source_kind": src.kind,
                 "source_sha256": p.source_sha256, "hcexport_version": __version__, "seeds": arrays["seeds"].tolist(),
                 "max_steps": max_steps, "figures": figures}
-        (stage / "usage.json").write_text(json.dumps({**meta, **use}, indent=2, allow_nan=False) + "\n", "utf-8")
-        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps))
+        (stage / "usage.json").write_text(json.dumps({**meta, **use, **proof}, indent=2, allow_nan=False) + "\n",
+                                          "utf-8")
+        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps, proof))
         files = sorted(f.name for f in stage.iterdir())
     return {"out_dir": str(out_dir), "files": files, "env": env, "backend": backend, "source": str(source),
             "source_sha256": p.source_sha256, "figures": figures, "usage": use}

@@ -226,12 +226,7 @@ def rests_on(result: reach.Reachability) -> list[str]:
 def noise_radii(policy: PiecewiseLinearPolicy, opts: ProveOptions) -> dict[str, Any]:
     """Certified radii over the visited states of opts.episodes deterministic episodes (the float64
     reference drives them), with exact MILP radii on a sample."""
-    ranges = policy.need_ranges("noise radii")
-    width = ranges.max.astype(np.float64) - ranges.min.astype(np.float64)
-    if not np.all(width > 0):
-        i = int(np.flatnonzero(~(width > 0))[0])
-        raise BadInput(f"feature {i} ({policy.feature_names[i]!r}) has a training range 0 wide; radii are relative "
-                       "to the range, so measure ranges where it varies (--ranges-from-episodes N)")
+    width = radii.training_widths(policy)
     act = single(NumpyPolicy(policy))
     t = time.monotonic()
     obs = np.concatenate([rollout(policy.env, opts.seed + e, act, policy.observation_keys, opts.max_steps).obs
