@@ -240,8 +240,7 @@ def test_milp_is_exact_and_decides(cartpole, domain):
     z = g.forward(sol.x[enc.x][None])[0]
     assert all(z[k0] - z[j] >= -1e-6 for j in range(8))
     # a solver stopped by its limit is unknown, never infeasible
-    whole, _ = dm.relax(domain, np.array([[domain.low[0], domain.low[3], domain.low[4], -np.pi]]),
-                        np.array([[domain.high[0], domain.high[3], domain.high[4], np.pi]]))
+    whole, _ = dm.relax(domain, *domain.root())
     assert milp.margin_at_least(milp.encode(g, whole), 6, -0.0077, 0.2).status == "unknown"
 
 

@@ -92,6 +92,14 @@ class Domain:
     def n_params(self) -> int:
         return len(self.free) + len(self.circles)
 
+    def root(self) -> tuple[np.ndarray, np.ndarray]:
+        """The whole domain as one region of parameter space: (lo [1, p], hi [1, p]), each angle
+        over (-pi, pi]."""
+        free = list(self.free)
+        lo = np.concatenate([self.low[free], np.full(len(self.circles), -math.pi)])[None]
+        hi = np.concatenate([self.high[free], np.full(len(self.circles), math.pi)])[None]
+        return lo, hi
+
     def relaxation(self) -> str:
         """What a proof over this domain assumes, in words."""
         if not self.circles:

@@ -244,8 +244,7 @@ class _Search:
                          ) -> tuple[str, np.ndarray | None, float | None, float, int]:
         """(verdict, witness, proven upper bound or None, best margin, regions bounded)."""
         d = self.domain
-        plo = np.concatenate([d.low[list(d.free)], np.full(len(d.circles), -np.pi)])[None]
-        phi = np.concatenate([d.high[list(d.free)], np.full(len(d.circles), np.pi)])[None]
+        plo, phi = d.root()
         ub, score, centre = self.bound(plo, phi, k)
         self.bounded = 1
         heap: list[tuple[float, int, np.ndarray, np.ndarray, int]] = []
@@ -281,9 +280,7 @@ class _Search:
         infeasible MILP holds). A feasible point is moved onto the circle and uphill, and counts
         only if it then certifies as a physical witness."""
         d = self.domain
-        plo = np.concatenate([d.low[list(d.free)], np.full(len(d.circles), -np.pi)])[None]
-        phi = np.concatenate([d.high[list(d.free)], np.full(len(d.circles), np.pi)])[None]
-        region, _ = relax(d, plo, phi)
+        region, _ = relax(d, *d.root())
         enc = milp.encode(self.gate, region)
         sol = milp.margin_at_least(enc, k, -self.delta, deadline - time.monotonic())
         if sol.status == "infeasible":
