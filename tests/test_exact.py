@@ -117,3 +117,36 @@ def test_verify_arbitrates_every_flip_on_the_bundled_cartpole(tmp_path, capsys):
         assert f"  {name}: " in printed
     assert "flips arbitrated exactly" in printed
     assert printed.count("100 % of the") + printed.count("no flips to arbitrate") == len(report["backends"])
+    # the table's column: each backend row holds its episodes' counts
+    assert "backend right" in printed and "torch right" in printed and "exact tie" in printed
+    for name, b in report["backends"].items():
+        a = b["flips_arbitrated"]
+        row = next(line for line in printed.splitlines() if line.lstrip("│ ").startswith(name + " "))
+        assert f"{a['backend_right']} / {a['torch_right']} / {a['exact_tie']}" in row
+
+
+def test_the_table_column_counts_who_was_right_and_shows_neither(tmp_path):
+    """verify's table, rendered from a report whose episodes hold flips of every kind."""
+    import io
+
+    from rich.console import Console
+
+    from hcexport.commands.verify.report import _checks, _table
+
+    out = tmp_path / "report.json"
+    assert main(["verify", "--env", "cartpole_swingup", "--episodes", "1", "--max-steps", "20", "--quiet",
+                 "--backends", "torch,c", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    c = report["backends"]["c"]
+    c["flips_arbitrated"] = {"backend_right": 158, "torch_right": 151, "exact_tie": 3, "neither": 2}
+    c["flips_within_bound"] = 314
+    c["probe"]["flips_arbitrated"] = dict.fromkeys(c["flips_arbitrated"], 0)
+    c["probe"]["flips_within_bound"] = c["probe"]["flips_unexplained"] = 0
+    buf = io.StringIO()
+    Console(file=buf, width=300, force_terminal=False).print(_table(report))
+    text = buf.getvalue()
+    assert "flips: backend right / torch right / exact tie" in text
+    row = next(line for line in text.splitlines() if line.lstrip("│ ").startswith("c "))
+    assert "158 / 151 / 3 / neither 2" in row
+    line = next(x for x in _checks(report) if x.startswith("  c: ") and "arbitrated exactly" in x)
+    assert "neither 2" in line and "(99.3 % of the 314 flips resolved" in line  # never rounded up to 100

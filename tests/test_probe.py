@@ -59,3 +59,36 @@ def test_the_box_covers_the_visited_range_and_more():
     pr = probe.probes(p, visited, seed=0)
     assert (pr.box_low <= visited.min(axis=0)).all() and (pr.box_high >= visited.max(axis=0)).all()
     assert pr.box_high[0] == 20 and pr.box_low[1] == -40
+
+
+def test_reachability_witnesses_join_the_probes_and_a_miss_is_named():
+    """The bundled cartpole over its training domain: one witness per sub-policy proven
+    reachable, in the probe set "witness"; check_witnesses names a choice that is not its."""
+    from hcexport.formats import checkpoint
+
+    from conftest import REPO
+
+    p = checkpoint.to_policy(checkpoint.load(REPO / "examples" / "cartpole_swingup_hc8.pt"))
+    w = probe.reachability(p)
+    assert w.skipped is None and w.count("reachable") == len(w.k) == 7 and w.count("unreachable") == 1
+    assert (gate_forward(p, w.x).reference_k == w.k).all()
+    assert (p.out_of_range(w.x) == 0).all()  # inside the training ranges: a range guard never refuses one
+    pr = probe.probes(p, np.zeros((3, 5), np.float32), seed=0, witnesses=w)
+    assert np.array_equal(pr.sets["witness"], w.x) and pr.chosen["witness"] == sorted(w.k.tolist())
+    assert probe.check_witnesses(w, w.k) == {"witnesses": 7, "chosen": 7, "first_miss": None}
+    wrong = w.k.copy()
+    wrong[3] = (wrong[3] + 1) % 8
+    got = probe.check_witnesses(w, wrong)
+    assert got["chosen"] == 6 and got["first_miss"] == {"subpolicy": int(w.k[3]), "backend_subpolicy": int(wrong[3]),
+                                                        "observation": [float(v) for v in w.x[3]]}
+
+
+def test_without_ranges_or_a_known_task_there_are_no_witnesses():
+    import dataclasses
+
+    p = corner_policy()  # no training ranges
+    w = probe.reachability(p)
+    assert "needs the training ranges" in w.skipped and not len(w.k)
+    assert "witness" not in probe.probes(p, np.zeros((3, 5), np.float32), witnesses=w).sets
+    other = dataclasses.replace(p, task=dataclasses.replace(p.task, env="pendulum_spin"))
+    assert "not a task hcexport offers" in probe.reachability(other).skipped

@@ -12,6 +12,7 @@ from hcexport.cli import main
 from hcexport.commands.compile import compile_file
 
 import faults
+from conftest import REPO
 from factories import random_checkpoint
 
 QUICK = ["--episodes", "2", "--max-steps", "150", "--quiet"]
@@ -53,6 +54,9 @@ def test_faithful_export_passes_with_the_report_keys(tmp_path, model, art):
         assert len(b["returns"]) == 2
         # the rounding actually met lies inside the certified bound
         assert 0 < b["max_abs_logit_diff"] < b["max_flip_bound"]
+    # a random checkpoint holds no training ranges: no domain to prove over, and the report says so
+    assert "needs the training ranges" in r["reachability"]["skipped"] and not r["reachability"]["verdicts"]
+    assert "witness" not in r["coverage"]["probes"]["counts"]
     # the closed-loop returns are real episode returns, close to torch's
     np.testing.assert_allclose(r["backends"]["c"]["returns"], r["reference_returns"], rtol=1e-3, atol=1e-3)
     for png in ("subpolicy_sequence.png", "actions.png"):
@@ -177,6 +181,12 @@ def test_a_gate_fault_for_an_unvisited_subpolicy_is_caught_by_the_probes(tmp_pat
     b = r["backends"]["onnx"]
     assert rc == 1 and b["probe"]["flips_unexplained"] > 0
     assert b["probe"]["first_failure"]["backend_subpolicy"] == j
+    # arbitrated exactly: at the fault's flips torch (the checkpoint's gate) chose the true argmax
+    # (the backend is right only at near-ties inside the bound, which a raised row does not make)
+    a = b["probe"]["flips_arbitrated"]
+    assert a["torch_right"] >= b["probe"]["flips_unexplained"] - a["neither"] > 0
+    assert a["backend_right"] <= b["probe"]["flips_within_bound"]
+    assert sum(a.values()) == b["probe"]["flips_within_bound"] + b["probe"]["flips_unexplained"]
 
 
 def test_altered_c_literals_are_refused_before_anything_is_built(tmp_path, model, art, capsys):
@@ -314,3 +324,85 @@ def test_bundled_six_action_walker_verifies(tmp_path):
     assert rc == 0, r["summary"]
     assert r["model"].endswith("walker_walk_hc8.pt") and r["steps"] == 600
     assert all(b["max_abs_action_diff"] <= 1e-5 for b in r["backends"].values())
+
+
+# -- reachability witnesses (hcexport.analysis.reach) ---------------------------------------
+
+BUNDLED_CARTPOLE = REPO / "examples" / "cartpole_swingup_hc8.pt"
+
+
+def test_every_reachable_subpolicy_is_chosen_by_every_backend_at_its_witness(tmp_path, capsys):
+    """The bundled cartpole: 7 sub-policies proven reachable over the training domain, 1 proven
+    unreachable; each witness is in the probe set and every backend chooses its sub-policy there."""
+    rc, r = run_verify(BUNDLED_CARTPOLE, None, tmp_path, "--backends", "torch,numpy,onnx,c")
+    out = capsys.readouterr().out
+    assert rc == 0, r["summary"]
+    reach = r["reachability"]
+    assert reach["skipped"] is None and reach["counts"] == {"reachable": 7, "unreachable": 1, "boundary-only": 0,
+                                                            "unknown": 0}
+    assert [v["k"] for v in reach["verdicts"] if v["verdict"] == "unreachable"] == [6]
+    assert sorted(w["k"] for w in reach["required"]) == [0, 1, 2, 3, 4, 5, 7]
+    assert set(reach["backends"]) == {"torch", "numpy", "onnx", "c"}
+    for at in reach["backends"].values():
+        assert at == {"required": True, "witnesses": 7, "chosen": 7, "first_miss": None}
+    assert r["coverage"]["probes"]["counts"]["witness"] == 7
+    assert r["coverage"]["probes"]["chosen"]["witness"] == [0, 1, 2, 3, 4, 5, 7]
+    assert "seconds" in reach and "reachability" in r["seconds"]
+    assert ("proven reachable 7, unreachable 1; every reachable one chosen by every backend at its witness)"
+            in out)
+    assert "7 reachability witnesses" in out
+
+
+def lowered_at_witness(good):
+    """A policy edit for ``planted``: the logit of the first sub-policy proven reachable lowered
+    by more than its margin at its witness, so a backend built from it chooses another there."""
+    from hcexport.commands.verify import probe
+    from hcexport.policy import DenseLayer
+
+    w = probe.reachability(good)
+    k = int(w.k[0])
+    margin = next(v.witness_margin for v in w.verdicts if v.k == k)
+    last = good.gate[-1]
+    b = last.bias.copy()
+    b[k] -= np.float32(margin + 1.0)
+    return k, {"gate": (*good.gate[:-1], DenseLayer(last.weight, b))}
+
+
+@pytest.mark.parametrize("backend", ["c", "onnx"])
+def test_a_backend_that_chooses_otherwise_at_a_witness_fails(tmp_path, monkeypatch, backend):
+    """A C (or ONNX) build of the bundled cartpole with one reachable sub-policy's gate row
+    lowered. With --bound-scale 1e9 every flip counts as explained by rounding, so only the
+    certified witness stands between the fault and a PASS: it fails, naming the backend, the
+    sub-policy and the observation."""
+    from hcexport.formats import checkpoint
+    from hcexport.formats.checkpoint import to_policy
+
+    k, edit = lowered_at_witness(to_policy(checkpoint.load(BUNDLED_CARTPOLE)))
+    planted(monkeypatch, BUNDLED_CARTPOLE, lambda p: edit)
+    rc, r = run_verify(BUNDLED_CARTPOLE, None, tmp_path, "--backends", f"torch,{backend}", "--bound-scale", "1e9")
+    assert rc == 1 and not r["passed"]
+    b = r["backends"][backend]
+    assert not b["passed"] and b["flips_unexplained"] == 0 and b["probe"]["flips_unexplained"] == 0
+    at = r["reachability"]["backends"][backend]
+    assert at["chosen"] == 6 and at["first_miss"]["subpolicy"] == k
+    assert r["reachability"]["backends"]["torch"]["chosen"] == 7  # the reference itself is right
+    s = r["summary"]
+    assert s.startswith(f"{backend} chose sub-policy {at['first_miss']['backend_subpolicy']} at the witness of "
+                        f"sub-policy {k}") and "observation [" in s and "\n" not in s
+    witness = next(w["witness"] for w in r["reachability"]["required"] if w["k"] == k)
+    assert at["first_miss"]["observation"] == witness
+
+
+def test_without_the_witnesses_the_same_fault_passes(tmp_path, monkeypatch):
+    """Control for the test above: the same fault and --bound-scale, with reachability switched
+    off, passes; the witness check is what caught it."""
+    from hcexport.commands.verify import probe
+    from hcexport.commands.verify import run as verify
+    from hcexport.formats import checkpoint
+    from hcexport.formats.checkpoint import to_policy
+
+    _, edit = lowered_at_witness(to_policy(checkpoint.load(BUNDLED_CARTPOLE)))
+    planted(monkeypatch, BUNDLED_CARTPOLE, lambda p: edit)
+    monkeypatch.setattr(verify, "reachability", lambda policy: probe.Witnesses(skipped="switched off"))
+    rc, r = run_verify(BUNDLED_CARTPOLE, None, tmp_path, "--backends", "torch,c", "--bound-scale", "1e9")
+    assert rc == 0 and r["passed"] and r["reachability"]["skipped"] == "switched off"

@@ -13,9 +13,17 @@ episodes' observations, verify feeds every backend these probe sets:
     searched   for each sub-policy that no observation so far chose, a projected
                subgradient ascent of its logit margin from random starts in the box; each
                point found, and the boundary between it and where it started, are added
+    witness    for each sub-policy that hcexport.analysis.reach proves reachable over the
+               training domain (the training ranges, cos/sin pairs on the unit circle), its
+               witness: a physical float32 observation where every gap z_k - z_j exceeds the
+               certified float32 rounding bound, so every float32 backend must choose k there
+               (``check_witnesses``: choosing otherwise fails verify, whatever --bound-scale
+               says); boundary-only witnesses (ties within rounding) are compared, not required.
+               A policy without training ranges, or of a task hcexport does not offer, has none,
+               and the report says why.
 
-A sub-policy that no search reaches may be dead (``hcexport prove`` will say for certain). Its
-coefficients are still compared: verify also forces every sub-policy through
+A sub-policy that no search reaches may be dead (``reach`` then says so, within its time
+limit). Its coefficients are still compared: verify also forces every sub-policy through
 ``act_subpolicy`` on a sample of the random observations.
 
 Everything is seeded, so a verify run is reproducible.
@@ -23,12 +31,18 @@ Everything is seeded, so a verify run is reproducible.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from hcexport.analysis import domain as dm
+from hcexport.analysis import reach
+from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import gate_forward
+from hcexport.sim import contract, envs
 
 RANDOM = 4000
 BOUNDARY = 1000
@@ -37,12 +51,85 @@ SEARCH_STARTS = 64
 SEARCH_STEPS = 150
 FORCED = 256
 """Observations on which every sub-policy is forced through act_subpolicy."""
+REACH_TIME_LIMIT = 20.0
+"""Seconds for reach.decide over all sub-policies (about 0.5 s on the bundled gates); a
+sub-policy it leaves unknown just has no witness."""
+
+
+@dataclass
+class Witnesses:
+    """The reachability verdicts of the reference policy over its training domain, and the
+    witnesses every float32 backend must choose (``x``, ``k``: the reachable verdicts whose
+    certificate verify checks again with reach.certified)."""
+
+    verdicts: tuple[reach.Verdict, ...] = ()
+    x: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    """float32 [W, n]: one certified witness per reachable sub-policy."""
+    k: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    ties: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    """float32 [T, n]: the boundary-only verdicts' tie points (compared, not required)."""
+    seconds: float = 0.0
+    time_limit: float = REACH_TIME_LIMIT
+    delta: float | None = None
+    domain: str | None = None
+    relaxation: str | None = None
+    skipped: str | None = None
+    """Why no verdict was sought (no training ranges, a task hcexport does not offer), else None."""
+
+    def count(self, verdict: str) -> int:
+        return sum(v.verdict == verdict for v in self.verdicts)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"skipped": self.skipped, "time_limit": self.time_limit, "seconds": round(self.seconds, 3),
+                "domain": self.domain, "relaxation": self.relaxation, "delta": self.delta,
+                "counts": {v: self.count(v) for v in reach.VERDICTS},
+                "verdicts": [v.to_dict() for v in self.verdicts],
+                "required": [{"k": int(k), "witness": [float(v) for v in x]} for k, x in zip(self.k, self.x)]}
+
+
+def reachability(policy: PiecewiseLinearPolicy, time_limit: float = REACH_TIME_LIMIT) -> Witnesses:
+    """reach.decide over the policy's training domain; without ranges, or for a task hcexport
+    does not offer (no cos/sin pairs to find), no verdicts and the reason."""
+    if policy.env not in envs.TASKS:
+        return Witnesses(time_limit=time_limit, skipped=f"{policy.env!r} is not a task hcexport offers, so its "
+                         "cos/sin pairs are unknown")
+    try:
+        policy.need_ranges("a reachability witness")
+        envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
+    except BadInput as e:
+        return Witnesses(time_limit=time_limit, skipped=str(e))
+    t0 = time.perf_counter()
+    domain = dm.training_domain(policy, contract.circles(policy.env))
+    r = reach.decide(policy, domain, time_limit=time_limit)
+    n = policy.obs_dim
+    reachable = [v for v in r.verdicts if v.verdict == "reachable" and v.witness is not None]
+    x = np.array([v.witness for v in reachable], np.float32).reshape(-1, n)
+    k = np.array([v.k for v in reachable], np.int64)
+    # the certificate again, here: a witness the rounding bound does not certify is not required
+    ok = np.array([bool(reach.certified(policy, xi[None], int(ki))[0]) for xi, ki in zip(x, k)], bool)
+    ties = np.array([v.witness for v in r.verdicts if v.verdict == "boundary-only" and v.witness is not None],
+                    np.float32).reshape(-1, n)
+    return Witnesses(r.verdicts, x[ok], k[ok], ties, time.perf_counter() - t0, time_limit, r.delta, domain.source,
+                     domain.relaxation())
+
+
+def check_witnesses(w: Witnesses, k: np.ndarray) -> dict[str, Any]:
+    """A backend's choices ``k`` at ``w.x``: how many are the witness's sub-policy, and the first
+    that is not (sub-policy, what was chosen, observation)."""
+    k = np.asarray(k, np.int64).reshape(-1)
+    miss = np.flatnonzero(k != w.k)
+    first = None
+    if len(miss):
+        i = int(miss[0])
+        first = {"subpolicy": int(w.k[i]), "backend_subpolicy": int(k[i]),
+                 "observation": [float(v) for v in w.x[i]]}
+    return {"witnesses": int(len(w.k)), "chosen": int(len(w.k) - len(miss)), "first_miss": first}
 
 
 @dataclass
 class Probes:
     sets: dict[str, np.ndarray]
-    """{"random", "boundary", "searched"}: float32 [N, obs_dim] each."""
+    """{"random", "boundary", "searched", and "witness" when verdicts were sought}: float32 [N, obs_dim] each."""
     box_low: np.ndarray
     box_high: np.ndarray
     chosen: dict[str, list[int]] = field(default_factory=dict)
@@ -139,8 +226,10 @@ def search(policy: PiecewiseLinearPolicy, k: int, low: np.ndarray, high: np.ndar
     return x32[ok], start[ok].astype(np.float32)
 
 
-def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0) -> Probes:
-    """The probe sets for ``policy`` around the observations ``visited`` in the episodes."""
+def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0,
+           witnesses: Witnesses | None = None) -> Probes:
+    """The probe sets for ``policy`` around the observations ``visited`` in the episodes, with
+    the reachability ``witnesses`` (required and tie points) as the set "witness" if given."""
     rng = np.random.default_rng(seed)
     n = policy.obs_dim
     visited = np.asarray(visited, np.float64).reshape(-1, n)
@@ -166,8 +255,9 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0) ->
             found += [pts, bisect(policy, pts[differ], starts[differ])]
     searched = np.concatenate(found) if found else np.zeros((0, n), np.float32)
     sets = {"random": random, "boundary": boundary, "searched": searched}
-    chosen = {name: sorted({int(v) for v in ks})
-              for name, ks in (("random", k_random), ("boundary", k_boundary), ("searched", choices(policy, searched)))}
+    if witnesses is not None and witnesses.skipped is None:
+        sets["witness"] = np.concatenate([witnesses.x, witnesses.ties]).astype(np.float32).reshape(-1, n)
+    chosen = {name: sorted({int(v) for v in choices(policy, x)}) for name, x in sets.items()}
     reached = set().union(*chosen.values())
     return Probes(sets, low.astype(np.float32), high.astype(np.float32), chosen,
                   [k for k in range(policy.num_subpolicies) if k not in reached])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,12 +20,13 @@ def _table(report: dict[str, Any]):
     title = (f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
              f"(torch return {_mean_std(report['reference_returns'])}; sub-policies visited: "
              f"{len(report['subpolicies_visited'])} of {report['num_subpolicies']})")
-    caption = ("closed loop: each backend drives its own episode; a divergence after the states have drifted "
-               "apart is chaos, not a policy difference")
+    caption = ("flips: the episodes', arbitrated exactly (the probes' are below); closed loop: each backend drives "
+               "its own episode; a divergence after the states have drifted apart is chaos, not a policy difference")
     t = Table(title=title, caption=caption)
     pil = any("pil" in b for b in report["backends"].values())
     for col in ("backend", "steps", "same sub-policy", "flips in bound", "flips unexplained",
-                "max |delta action|", "closed-loop return", "first divergence",
+                "flips: backend right / torch right / exact tie", "max |delta action|", "closed-loop return",
+                "first divergence",
                 *(["emulated instructions/step min/med/max"] if pil else [])):
         if col == "backend":
             t.add_column(col, justify="left", no_wrap=True)
@@ -38,9 +40,16 @@ def _table(report: dict[str, Any]):
                  f"state drift {div[0]['observation_drift']:.1g})" if div else "none")
         ok = b["passed"]
         t.add_row(f"[{'green' if ok else 'red'}]{name}[/]", str(b["steps"]), f"{100 * b['subpolicy_agreement']:.3f}%",
-                  str(b["flips_within_bound"]), str(b["flips_unexplained"]), f"{b['max_abs_action_diff']:.2e}",
+                  str(b["flips_within_bound"]), str(b["flips_unexplained"]), _arbitrated(b["flips_arbitrated"]),
+                  f"{b['max_abs_action_diff']:.2e}",
                   _mean_std(b["returns"]), first, *([_instructions(b, short=True)] if pil else []))
     return t
+
+
+def _arbitrated(a: dict[str, int]) -> str:
+    """backend right / torch right / exact tie, and neither in red where a third sub-policy was right."""
+    cell = f"{a['backend_right']} / {a['torch_right']} / {a['exact_tie']}"
+    return cell + (f" [red]/ neither {a['neither']}[/]" if a["neither"] else "")
 
 
 def _count(n: float) -> str:
@@ -85,13 +94,20 @@ def _arbitration_line(name: str, v: dict[str, Any]) -> str:
     a = {key: v["flips_arbitrated"][key] + v["probe"]["flips_arbitrated"][key] for key in v["flips_arbitrated"]}
     in_bound = v["flips_within_bound"] + v["probe"]["flips_within_bound"]
     flips = in_bound + v["flips_unexplained"] + v["probe"]["flips_unexplained"]
-    resolved = sum(a.values())
+    resolved = a["backend_right"] + a["torch_right"] + a["exact_tie"]  # "neither": who was right is no one
     if not flips:
         return f"  {name}: no flips to arbitrate"
     return (f"  {name}: {in_bound} flips in bound, arbitrated exactly: backend right {a['backend_right']}, "
             f"torch right {a['torch_right']}, exact tie {a['exact_tie']}, neither {a['neither']} "
-            f"({100 * resolved / flips:.0f} % of the {flips} flips resolved, "
+            f"({_percent(resolved, flips)} % of the {flips} flips resolved, "
             f"{v['arbitration_seconds'] + v['probe']['arbitration_seconds']:.2f} s)")
+
+
+def _percent(part: int, whole: int) -> str:
+    """100 only when all are: 999 of 1000 is 99.9, not a rounded 100."""
+    if part == whole:
+        return "100"
+    return f"{math.floor(1000 * part / whole) / 10:g}"
 
 
 def _checks(report: dict[str, Any]) -> list[str]:
@@ -116,8 +132,12 @@ def _checks(report: dict[str, Any]) -> list[str]:
             lines += _pil_lines(k, v["pil"])
     cov = report["coverage"]
     counts = cov["probes"]["counts"]
+    reach = report.get("reachability")
+    witness = ("" if not reach or reach["skipped"] else
+               f", {counts.get('witness', 0)} reachability witnesses (hcexport.analysis.reach, {reach['seconds']:.2f} s)")
     lines.append(f"probe observations: {counts['random']} random, {counts['boundary']} on sub-policy boundaries "
-                 f"(near-exact ties: flips in bound are expected there), {counts['searched']} found by search")
+                 f"(near-exact ties: flips in bound are expected there), {counts['searched']} found by search"
+                 + witness)
     lines += [f"  {k}: {100 * v['probe']['subpolicy_agreement']:.3f}% same sub-policy, {v['probe']['flips_within_bound']}"
               f" flips in bound, {v['probe']['flips_unexplained']} unexplained, max |delta action| "
               f"{v['probe']['max_abs_action_diff']:.2e}; forced sub-policies: max |delta action| "
@@ -128,11 +148,38 @@ def _checks(report: dict[str, Any]) -> list[str]:
     d = cov["num_subpolicies"]
     lines.append(f"sub-policies exercised: {cov['exercised']} of {d} (chosen by the gate: "
                  f"{len(cov['visited_in_episodes'])} in the episodes, {len(cov['chosen'])} with the probes; all {d} "
-                 f"forced through act_subpolicy on {cov['probes']['forced_observations']} observations)")
+                 f"forced through act_subpolicy on {cov['probes']['forced_observations']} observations"
+                 + (_reachability(reach) if reach else "") + ")")
     lines.append("gate rounding actually met: max |logit - float64 logit| "
                  + ", ".join(f"{v['max_abs_logit_diff']:.1e} ({k})" for k, v in b.items())
                  + f"; certified flip bound up to {max(v['max_flip_bound'] for v in b.values()):.1e}")
     return lines
+
+
+def _reachability(r: dict[str, Any]) -> str:
+    """The coverage line's reachability part: the verdicts, and whether every backend chose each
+    reachable sub-policy at its witness."""
+    if r["skipped"]:
+        return f"; reachability not decided: {r['skipped']}"
+    c = r["counts"]
+    verdicts = f"; proven reachable {c['reachable']}, unreachable {c['unreachable']}" + "".join(
+        f", {v} {c[v]}" for v in ("boundary-only", "unknown") if c[v])
+    if c["unknown"]:
+        verdicts += f" (time limit {r['time_limit']:g} s)"
+    at = r["backends"]
+    n = len(r["required"])
+    if not n:
+        return verdicts + "; no witness to require"
+    missed = [f"{name} at {a['witnesses'] - a['chosen']} of {n}" for name, a in at.items()
+              if a["required"] and a["chosen"] < n]
+    if missed:
+        return verdicts + f"; [red]witness not chosen by {', '.join(missed)}[/]"
+    floats = [name for name, a in at.items() if a["required"]]
+    if len(floats) == len(at):
+        return verdicts + "; every reachable one chosen by every backend at its witness"
+    other = ", ".join(f"{name} chose {a['chosen']} of {n} (not required)" for name, a in at.items()
+                      if not a["required"])
+    return verdicts + f"; every reachable one chosen by every float32 backend at its witness; {other}"
 
 
 def _mean_std(xs: list[float]) -> str:

@@ -15,9 +15,11 @@ compiled or loaded: the C is built from the checked bytes in a private folder, O
 from memory, and the self-test header runs in a subprocess.
 
 Beyond the episodes, every backend is compared on probe observations (hcexport.commands.verify.probe:
-random, on sub-policy boundaries, and found by search for sub-policies that none of those
-chose), and every sub-policy is forced through act_subpolicy, so a fault in a sub-policy that
-no episode visits is still caught.
+random, on sub-policy boundaries, found by search for sub-policies that none of those
+chose, and the witnesses of hcexport.analysis.reach over the training domain), and every
+sub-policy is forced through act_subpolicy, so a fault in a sub-policy that no episode visits
+is still caught. At the witness of each sub-policy proven reachable, torch and every float32
+backend must choose that sub-policy (the witness's margin exceeds the certified rounding bound).
 
 Processor-in-the-loop ("pil:BOARD", hcexport.targets.firmware.pil): the controller runs on an
 emulated board, one frame per step, open and closed loop alike. Beside the columns of every
@@ -30,8 +32,8 @@ Verdict: pass iff the artifact is what hcexport generates from the checkpoint's 
 self-test passes, and on the episodes and the probes: no unexplained flip, |delta action| <=
 action_tol plus the certified rounding of the sub-policy stage (hcexport.reference.action_bound,
 which grows with |obs|) wherever k agrees, k the first maximum of the backend's own logits (the tie
-rule), and no non-finite action; and every PIL backend bit-identical to the host C, with its
-tables CRC as generated.
+rule), and no non-finite action; every float32 backend choosing each reachable sub-policy at its
+witness; and every PIL backend bit-identical to the host C, with its tables CRC as generated.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ from hcexport import trusted
 from hcexport.backends import Policy, QuantNumpyPolicy, TorchPolicy
 from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy
 from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
-from hcexport.commands.verify.probe import Probes, probes
+from hcexport.commands.verify.probe import Probes, Witnesses, check_witnesses, probes, reachability
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
 from hcexport.policy import ERR_OUT_OF_RANGE, PiecewiseLinearPolicy
@@ -471,7 +473,9 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         lap("episodes")
         instructions = {name: list(b.step_instructions) for name, b in pils.items()}
         visited_obs = np.concatenate([ep.obs for ep in episodes["torch"]])
-        pr = probes(reference, visited_obs, seed=opts.seed)
+        witnesses = reachability(reference)
+        lap("reachability")
+        pr = probes(reference, visited_obs, seed=opts.seed, witnesses=witnesses)
         probe_stats = {name: BackendStats() for name in others}
         forced_stats = {name: BackendStats() for name in others}
         for name, backend in others.items():
@@ -485,6 +489,7 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
                 a, kk = c_int8.act_subpolicy(j, pr.forced)
                 ra, rk = q_ref.act_subpolicy(j, pr.forced)
                 q_identity.fold("forced", {"forced_subpolicy": j}, pr.forced, rk, ra, kk, a)
+        at_witness = _at_witnesses(witnesses, torch_policy, others)
         lap("probes")
         pil_reports = {name: pil_report(b, identity[name], instructions[name], c_tanh(art)) for name, b in pils.items()}
     visited = sorted({int(k) for ep in episodes["torch"] for k in ep.k})
@@ -506,9 +511,11 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             backends[name]["bit_identity"] = {"reference": "numpy-int8", "passed": q_identity.passed,
                                               "required": True, **q_identity.to_json()}
             backends[name]["passed"] = backends[name]["passed"] and q_identity.passed
+        if not _witnesses_ok(at_witness[name]):
+            backends[name]["passed"] = False
     selftest_ok = selftest is None or selftest["failed"] == 0
     report = {
-        "passed": all(b["passed"] for b in backends.values()) and selftest_ok,
+        "passed": all(b["passed"] for b in backends.values()) and selftest_ok and _witnesses_ok(at_witness["torch"]),
         "env": opts.env,
         "model": str(model),
         "model_sha256": ckpt.sha256,
@@ -545,9 +552,25 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             "probes": pr.to_json(),
         },
         "backends": backends,
+        "reachability": {**witnesses.to_json(), "backends": at_witness},
         "seconds": seconds,
     }
     return VerifyResult(report, episodes)
+
+
+def _at_witnesses(w: Witnesses, torch_policy: TorchPolicy, others: dict[str, Policy]) -> dict[str, dict[str, Any]]:
+    """Every backend's choice at each reachable sub-policy's witness. Required of torch and every
+    float32 backend (the witness is certified against float32 rounding in any order: choosing
+    otherwise is a fault, whatever --bound-scale says); counted, not required, for int8 ones."""
+    out = {}
+    for name, backend in {"torch": torch_policy, **others}.items():
+        k = backend.act(w.x)[1] if len(w.k) else np.zeros(0, np.int64)
+        out[name] = {"required": name not in INT8_BACKENDS, **check_witnesses(w, k)}
+    return out
+
+
+def _witnesses_ok(at: dict[str, Any]) -> bool:
+    return not at["required"] or at["chosen"] == at["witnesses"]
 
 
 def _where(f: dict[str, Any]) -> str:
@@ -564,6 +587,14 @@ def failure_summary(report: dict[str, Any]) -> str:
     if st and st["failed"]:
         return (f"{st['header']} failed {st['failed']} of {st['vectors']} vectors (first: vector "
                 f"{st['first_failure']})")
+    for name, at in report.get("reachability", {}).get("backends", {}).items():
+        if not _witnesses_ok(at):
+            m = at["first_miss"]
+            return (f"{name} chose sub-policy {m['backend_subpolicy']} at the witness of sub-policy {m['subpolicy']} "
+                    f"({at['witnesses'] - at['chosen']} of {at['witnesses']} witnesses missed), where every float32 "
+                    f"backend must choose {m['subpolicy']} (hcexport.analysis.reach: its margin exceeds the certified "
+                    "rounding bound); observation "
+                    f"{np.array2string(np.array(m['observation']), precision=9, max_line_width=10**6)}")
     for name, b in report["backends"].items():
         if "pil" in b and not b["pil"]["bit_identity"]["passed"]:
             return pil_summary(name, b["pil"])
