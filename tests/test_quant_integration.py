@@ -54,7 +54,9 @@ def test_compile_int8_writes_an_artifact_that_regenerates(int8_dir, capsys):
     assert "agreement_visited: " in header and "measured_by: hcexport compile cartpole_swingup_hc8.pt" in header
     visited = m["quant"]["calibration"]["agreement_visited"]
     assert float(visited.split("%")[0]) >= 99.5, visited
-    for name in ("visited", "random", "boundary"):
+    # the witnesses of hcexport prove: one per reachable sub-policy, each kept by the int8 gate
+    assert m["quant"]["calibration"]["agreement_witnesses"].startswith("100.00% same k as float of 7 ")
+    for name in ("visited", "random", "boundary", "witnesses"):
         rec = m["quant"]["calibration"][f"agreement_{name}"]
         flips, explained = (int(x) for x in
                             (rec.split("flips ")[1].split(",")[0], rec.split("explained by the bound ")[1].split(";")[0]))

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from hcexport import trusted
+from hcexport.analysis import reach
+from hcexport.analysis.domain import training_domain
 from hcexport.backends import NumpyPolicy, QuantNumpyPolicy
 from hcexport.commands.verify.probe import boundary_pairs
 from hcexport.errors import BadInput
@@ -121,15 +123,30 @@ def quant_report(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy) -> qcal.Qua
     random = (lo + rng.random((REPORT_RANDOM, policy.obs_dim)) * (hi - lo)).astype(np.float32)
     k_random = qcal.float_forward(policy, random)[1][-1].argmax(axis=1)
     boundary = boundary_pairs(policy, random.astype(np.float64), k_random, REPORT_BOUNDARY, rng)
-    return qcal.report(policy, qp, {"visited": visited_states(policy, REPORT_SEEDS), "random": random,
-                                    "boundary": boundary})
+    sets = {"visited": visited_states(policy, REPORT_SEEDS), "random": random, "boundary": boundary}
+    witnesses = reachability_witnesses(policy)
+    if len(witnesses):
+        sets["witnesses"] = witnesses
+    return qcal.report(policy, qp, sets)
+
+
+WITNESS_TIME_LIMIT = 20.0
+"""Seconds compile gives the reachability verdicts whose witnesses join the int8 report."""
+
+
+def reachability_witnesses(policy: PiecewiseLinearPolicy) -> np.ndarray:
+    """float32 [W, n]: one certified witness per sub-policy proven reachable over the training box
+    (analysis.reach, as `hcexport prove` finds them), where the float gate must choose it."""
+    circles = contract.circles(policy.env) if policy.env in envs.TASKS else ()
+    return reach.decide(policy, training_domain(policy, circles), WITNESS_TIME_LIMIT).witnesses()
 
 
 def report_record(rep: qcal.QuantReport, command: str) -> dict:
     """The report's summary as the manifest and NAME.h's comment keep it."""
     seeds = f"task seeds {REPORT_SEEDS[0]}-{REPORT_SEEDS[-1]}"
     what = {"visited": f"visited states of the float controller, {seeds}, held out",
-            "random": f"uniform in the training ranges, seed {REPORT_SEED}", "boundary": "on sub-policy boundaries"}
+            "random": f"uniform in the training ranges, seed {REPORT_SEED}", "boundary": "on sub-policy boundaries",
+            "witnesses": "one witness per sub-policy proven reachable (hcexport prove)"}
     out: dict = {}
     for s in rep.sets:
         out[f"agreement_{s.name}"] = (f"{100 * s.agreement:.2f}% same k as float of {s.count} "
