@@ -319,3 +319,12 @@ def test_explain_without_ranges_says_why(tmp_path):
     summary = explain.prove_summary(dataclasses.replace(policy, ranges=None), np.zeros((3, 5), np.float32))
     assert "needs the training ranges" in summary["reachability"]["absent"]
     json.dumps(summary)
+
+
+def test_a_box_that_misses_the_circle_is_refused():
+    from hcexport.errors import BadInput
+
+    low, high = np.array([-1.0, 0.5, 0.5]), np.array([1.0, 0.6, 0.6])  # |(c, s)| <= 0.85 < 1
+    with pytest.raises(BadInput, match="features 1 and 2 are cos/sin of one angle"):
+        dm.Domain(low, high, (dm.Circle(1, 2),), "test")
+    dm.Domain(low, np.array([1.0, 0.6, 0.9]), (dm.Circle(1, 2),), "test")  # (0.6, 0.8) is on it

@@ -74,7 +74,12 @@ class Domain:
         if len(set(used)) != len(used) or any(not 0 <= i < len(low) for i in used):
             raise BadInput(f"circle pairs {[(c.cos, c.sin) for c in self.circles]} overlap or leave the features")
         for c in self.circles:
-            if not root_arcs(self, c):
+            # A box meets the circle exactly when the circle's radius lies between the box's
+            # nearest and farthest points from the origin (the box is connected).
+            near = sum(0.0 if lo <= 0 <= hi else min(lo * lo, hi * hi)
+                       for lo, hi in ((low[c.cos], high[c.cos]), (low[c.sin], high[c.sin])))
+            far = max(low[c.cos] ** 2, high[c.cos] ** 2) + max(low[c.sin] ** 2, high[c.sin] ** 2)
+            if not near <= 1.0 <= far:
                 raise BadInput(f"features {c.cos} and {c.sin} are cos/sin of one angle, and their box "
                                f"[{low[c.cos]}, {high[c.cos]}] x [{low[c.sin]}, {high[c.sin]}] misses the unit circle")
 

@@ -64,10 +64,14 @@ class Verdict:
     """Regions bounded by branch and bound."""
 
     def to_dict(self) -> dict:
+        """Plain JSON (a margin that is not finite, as when no physical point was seen, is None)."""
+        def num(v: float | None) -> float | None:
+            return None if v is None or not np.isfinite(v) else float(v)
+
         return {"k": self.k, "verdict": self.verdict, "method": self.method, "seconds": round(self.seconds, 3),
                 "witness": None if self.witness is None else [float(v) for v in self.witness],
-                "witness_margin": self.witness_margin,
-                "upper_bound": self.upper_bound, "best_margin": float(self.best_margin), "regions": self.regions}
+                "witness_margin": num(self.witness_margin), "upper_bound": num(self.upper_bound),
+                "best_margin": num(self.best_margin), "regions": self.regions}
 
 
 @dataclass(frozen=True)

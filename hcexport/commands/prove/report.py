@@ -18,11 +18,15 @@ def verdict_line(v: dict[str, Any], delta: float, checks: dict[str, list[int]], 
         where = ", ".join(f"{name} {ks[index]}" for name, ks in checks.items()) if index is not None else ""
         return head + f"witness margin {v['witness_margin']:.4g} > delta; chosen there by {where or 'no backend run'}"
     if v["verdict"] == "unreachable":
-        return head + f"max margin < -delta everywhere ({v['regions']} regions; best seen {v['best_margin']:.4g})"
+        return head + f"max margin < -delta everywhere ({v['regions']} regions; best seen {_num(v['best_margin'])})"
     if v["verdict"] == "boundary-only":
         return head + f"max margin <= {v['upper_bound']:.4g} (<= delta); ties within rounding at the witness"
-    ub = "none" if v["upper_bound"] is None else f"{v['upper_bound']:.4g}"
-    return head + f"undecided: best margin seen {v['best_margin']:.4g}, proven upper bound {ub} ({v['regions']} regions)"
+    return head + (f"undecided: best margin seen {_num(v['best_margin'])}, proven upper bound "
+                   f"{_num(v['upper_bound'])} ({v['regions']} regions)")
+
+
+def _num(v: float | None) -> str:
+    return "none" if v is None else f"{v:.4g}"
 
 
 def lines(report: dict[str, Any]) -> list[str]:
