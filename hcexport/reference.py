@@ -105,38 +105,40 @@ def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
         h = h[None]
     err = np.zeros_like(h)
     last = len(policy.gate) - 1
-    for i, layer in enumerate(policy.gate):
-        w = layer.weight.astype(np.float64)
-        b = layer.bias.astype(np.float64)
-        aw = np.abs(w)
-        m = layer.in_dim
+    for i, (w, b, m) in enumerate(_layers64(policy)):
         y = h @ w.T + b
-        magnitude = (np.abs(h) + err) @ aw.T + np.abs(b)
-        err = err @ aw.T + (gamma(m + 1) + gamma64(m + 1)) * magnitude + (2 * m + 1) * TINY32
+        _, err = _rounded(np.abs(h), err, w, b, m)
         if i < last:
             y = np.maximum(y, 0.0)
         h = y
     return GateForward(logits=h, error_bound=err)
 
 
+def _layers64(policy: PiecewiseLinearPolicy) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """(weight, bias, inputs) of each gate layer, in float64 (exact copies)."""
+    return [(layer.weight.astype(np.float64), layer.bias.astype(np.float64), layer.in_dim) for layer in policy.gate]
+
+
+def _rounded(habs: np.ndarray, err: np.ndarray, w: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """One layer of the bound (the module docstring): (the magnitude |W| (|h| + e) + |b|, the
+    output's error bound), from the input's largest magnitude ``habs`` and error bound ``err``."""
+    aw = np.abs(w)
+    magnitude = (habs + err) @ aw.T + np.abs(b)
+    return magnitude, err @ aw.T + (gamma(m + 1) + gamma64(m + 1)) * magnitude + (2 * m + 1) * TINY32
+
+
 def gate_error_over_box(policy: PiecewiseLinearPolicy, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """float64 [d_G] (or [N, d_G] for N boxes): a bound E such that, for every float32 observation
-    x in the box [low, high],
-    every float32 evaluation of logit j lies within E[j] of the exact logit (the bound of
+    x in the box [low, high], every float32 evaluation of logit j lies within E[j] of the exact
+    logit (the bound of
     ``gate_forward``, with |h| replaced by its largest value over the box, from interval
     arithmetic through the layers)."""
     lo = np.asarray(low, np.float64)
     hi = np.asarray(high, np.float64)
     err = np.zeros_like(lo)
     last = len(policy.gate) - 1
-    for i, layer in enumerate(policy.gate):
-        w = layer.weight.astype(np.float64)
-        b = layer.bias.astype(np.float64)
-        aw = np.abs(w)
-        m = layer.in_dim
-        habs = np.maximum(np.abs(lo), np.abs(hi))
-        magnitude = (habs + err) @ aw.T + np.abs(b)
-        err = err @ aw.T + (gamma(m + 1) + gamma64(m + 1)) * magnitude + (2 * m + 1) * TINY32
+    for i, (w, b, m) in enumerate(_layers64(policy)):
+        magnitude, err = _rounded(np.maximum(np.abs(lo), np.abs(hi)), err, w, b, m)
         wp, wn = np.maximum(w, 0.0), np.minimum(w, 0.0)
         lo, hi = lo @ wp.T + hi @ wn.T + b, hi @ wp.T + lo @ wn.T + b
         # Interval arithmetic is itself rounded; widen by the same relative amount.

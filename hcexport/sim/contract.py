@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import functools
 import importlib.metadata
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -187,15 +187,26 @@ def _random_state(model: Any, data: Any, rng: np.random.Generator, first: bool) 
         data.sensordata[adr:adr + dim] = reading
 
 
-def _states(name: str, env: Any, keys: tuple[str, ...]) -> list[_State]:
-    physics = env.physics
-    model, data = physics.model, physics.data
+def _each_state(name: str, env: Any, count: int, clean: bool = False) -> Iterator[None]:
+    """Put the task into ``count`` random physics states, one per step of the iteration (reset,
+    then _random_state; ``clean`` runs mj_forward again, so the Cartesian arrays hold the
+    physics without the noise _random_state adds to tell them apart)."""
+    model, data = env.physics.model, env.physics.data
     rng = np.random.default_rng(SEED)
-    out = []
-    for s in range(STATES):
+    for s in range(count):
         if name not in envs.NEEDS_GL:
             env.reset()
         _random_state(model, data, rng, first=s == 0)
+        if clean:
+            mujoco.mj_forward(model.ptr, data.ptr)
+        yield
+
+
+def _states(name: str, env: Any, keys: tuple[str, ...]) -> list[_State]:
+    physics = env.physics
+    model, data = physics.model, physics.data
+    out = []
+    for _ in _each_state(name, env, STATES):
         obs = envs.flatten(env.task.get_observation(physics), keys)
         arrays = {k: np.array(getattr(data, k), dtype=np.float64).reshape(-1) for k in _ARRAYS}
         arrays.update(_velocities(model, data))
@@ -924,18 +935,9 @@ def circles(task_name: str) -> tuple[tuple[int, int], ...]:
     at most one pair; a task that has none gives ()."""
     domain, task = envs.resolve(task_name)
     env = envs.suite.load(domain, task, task_kwargs={"random": 0})
-    physics = env.physics
-    model, data = physics.model, physics.data
     keys = tuple(env.observation_spec())
-    rng = np.random.default_rng(SEED)
-    rows = []
-    for s in range(CIRCLE_STATES):
-        if task_name not in envs.NEEDS_GL:
-            env.reset()
-        _random_state(model, data, rng, first=s == 0)
-        mujoco.mj_forward(model.ptr, data.ptr)  # the Cartesian arrays again, without the noise
-        rows.append(envs.flatten(env.task.get_observation(physics), keys))
-    x = np.array(rows, dtype=np.float64)
+    x = np.array([envs.flatten(env.task.get_observation(env.physics), keys)
+                  for _ in _each_state(task_name, env, CIRCLE_STATES, clean=True)], dtype=np.float64)
     varies = x.std(axis=0) > 0.1
     pairs: list[tuple[int, int]] = []
     used: set[int] = set()
