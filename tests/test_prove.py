@@ -328,3 +328,29 @@ def test_a_box_that_misses_the_circle_is_refused():
     with pytest.raises(BadInput, match="features 1 and 2 are cos/sin of one angle"):
         dm.Domain(low, high, (dm.Circle(1, 2),), "test")
     dm.Domain(low, np.array([1.0, 0.6, 0.9]), (dm.Circle(1, 2),), "test")  # (0.6, 0.8) is on it
+
+
+def test_milp_fallback_decides_both_ways(cartpole, domain, proof):
+    """The fallback path of decide (used above 6 parameters): infeasible over the relaxation is a
+    proof; a feasible point counts only once moved onto the circle and certified; a solver out of
+    time says unknown."""
+    import time
+
+    last = cartpole.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[3], b[3] = w[4], b[4] - 0.25
+    planted = with_last_layer(cartpole, w, b)
+    search = reach._Search(planted, domain, reach.rounding_delta(planted, domain))
+    verdict, witness, _ = search.by_milp(3, time.monotonic() + 60, -np.inf)
+    assert verdict == "unreachable" and witness is None
+    # near sub-policy 4's witness (1 % of each range around it), the MILP finds a point at once
+    x4 = proof.verdicts[4].witness.astype(np.float64)
+    half = 0.01 * (domain.high - domain.low)
+    near = dm.Domain(np.maximum(x4 - half, domain.low), np.minimum(x4 + half, domain.high), domain.circles, "near")
+    search = reach._Search(cartpole, near, reach.rounding_delta(cartpole, near))
+    verdict, witness, best = search.by_milp(4, time.monotonic() + 60, -np.inf)
+    assert verdict == "reachable" and reach.certified(cartpole, witness[None], 4)[0] and best > 0
+    assert near.physical32(witness[None])[0]
+    # over the whole domain the same question is too hard for HiGHS in a second: unknown
+    search = reach._Search(cartpole, domain, reach.rounding_delta(cartpole, domain))
+    assert search.by_milp(4, time.monotonic() + 1.0, -np.inf)[0] == "unknown"

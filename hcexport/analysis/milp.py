@@ -38,9 +38,12 @@ class Encoding:
     x: slice
 
 
-def encode(gate: bounds.Gate, region: Relaxed, r: int = 0) -> Encoding:
+def encode(gate: bounds.Gate, region: Relaxed, r: int = 0,
+           sectors: tuple[list[np.ndarray], ...] | None = None) -> Encoding:
     """The gate over region r of ``region`` (its box; a circle pair's polygon is added as
-    constraints on the pair's two features)."""
+    constraints on the pair's two features). ``sectors``, per circle, a list of convex polygons
+    whose union holds the pair instead (the outer polygons of the circle's arcs): a much tighter,
+    still sound, relaxation of the circle, at one binary per polygon."""
     ph = bounds.phases(gate, region)
     n = gate.weights[0].shape[1]
     lo = [region.low[r]]
@@ -80,7 +83,27 @@ def encode(gate: bounds.Gate, region: Relaxed, r: int = 0) -> Encoding:
     w, b = gate.weights[-1], gate.biases[-1]
     mat = np.zeros((w.shape[0], offset))
     mat[:, prev_idx] = w
-    for c, verts in zip(region.circles, region.polygons):
+    for i, (c, verts) in enumerate(zip(region.circles, region.polygons)):
+        if sectors is not None:
+            # (cos, sin) in the union of the sector polygons: a vertex-weight formulation of the
+            # disjunction, one binary per sector (the convex hull of each sector, exactly).
+            cos_row: dict[int, float] = {c.cos: 1.0}
+            sin_row: dict[int, float] = {c.sin: 1.0}
+            rows += [(cos_row, 0.0, 0.0), (sin_row, 0.0, 0.0)]
+            pick: dict[int, float] = {}
+            for poly in sectors[i]:
+                bin_var = offset
+                weights = offset + 1 + np.arange(len(poly))
+                offset += 1 + len(poly)
+                lo += [np.zeros(1 + len(poly))]
+                hi += [np.ones(1 + len(poly))]
+                integral += [np.concatenate([[1.0], np.zeros(len(poly))])]
+                cos_row.update({int(v): -float(p[0]) for v, p in zip(weights, poly)})
+                sin_row.update({int(v): -float(p[1]) for v, p in zip(weights, poly)})
+                rows.append(({**{int(v): 1.0 for v in weights}, bin_var: -1.0}, 0.0, 0.0))
+                pick[bin_var] = 1.0
+            rows.append((pick, 1.0, 1.0))
+            continue
         # the pair's polygon as half-planes through consecutive vertices (counter-clockwise)
         v = np.unique(np.round(verts[r], 15), axis=0)
         if len(v) >= 3:
@@ -90,6 +113,7 @@ def encode(gate: bounds.Gate, region: Relaxed, r: int = 0) -> Encoding:
             for p, q in zip(v, np.roll(v, -1, axis=0)):
                 nx, ny = q[1] - p[1], p[0] - q[0]  # outward normal of a counter-clockwise edge
                 rows.append(({c.cos: nx, c.sin: ny}, -np.inf, nx * p[0] + ny * p[1] + 1e-12))
+    mat = np.hstack([mat, np.zeros((mat.shape[0], offset - mat.shape[1]))])
     return Encoding(offset, rows, np.concatenate(lo), np.concatenate(hi), np.concatenate(integral), (mat, b), slice(0, n))
 
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hcexport.analysis import bounds, milp
-from hcexport.analysis.domain import Domain, relax
+from hcexport.analysis.domain import Domain, arc_polygon, relax, root_arcs
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import gate_error_over_box, gate_forward
 
@@ -154,6 +154,23 @@ class _Search:
         for i, c in enumerate(d.circles):
             p[:, len(d.free) + i] = np.arctan2(x[:, c.sin], x[:, c.cos])
         return p
+
+    def onto(self, x: np.ndarray) -> np.ndarray:
+        """The physical observation nearest to x [n] in each part: box features clipped, each
+        pair at the admissible angle (its cos and sin inside the box) nearest to its own."""
+        d = self.domain
+        p = self.params_of(np.asarray(x, np.float64)[None])
+        nf = len(d.free)
+        p[:, :nf] = np.clip(p[:, :nf], d.low[list(d.free)], d.high[list(d.free)])
+        grid = np.linspace(-np.pi, np.pi, 1 << 14)
+        for i, c in enumerate(d.circles):
+            ok = ((np.cos(grid) >= d.low[c.cos]) & (np.cos(grid) <= d.high[c.cos])
+                  & (np.sin(grid) >= d.low[c.sin]) & (np.sin(grid) <= d.high[c.sin]))
+            t = p[0, nf + i]
+            inside = d.low[c.cos] <= np.cos(t) <= d.high[c.cos] and d.low[c.sin] <= np.sin(t) <= d.high[c.sin]
+            if not inside and ok.any():
+                p[0, nf + i] = grid[ok][np.argmin(np.abs(np.angle(np.exp(1j * (grid[ok] - t)))))]
+        return d.features(p)[0]
 
     def ascend(self, x0: np.ndarray, k: int, steps: int = 80) -> np.ndarray:
         """float32 [N, n]: x0 moved uphill on m_k by normalised gradient steps in parameter space,
@@ -279,23 +296,22 @@ class _Search:
         return "unreachable", None, -self.delta, best, self.bounded
 
     def by_milp(self, k: int, deadline: float, best: float) -> tuple[str, np.ndarray | None, float]:
-        """(verdict, witness, best margin) from the MILP over the whole domain, each circle pair
-        bounded by the outer polygon of its circle (a sound relaxation: "unreachable" from an
-        infeasible MILP holds). A feasible point is moved onto the circle and uphill, and counts
-        only if it then certifies as a physical witness."""
+        """(verdict, witness, best margin) from the MILP over the whole domain, each circle pair in
+        the union of the outer polygons of its 16 arcs (one binary each; a sound relaxation, so
+        "unreachable" from an infeasible MILP holds, and within 2 % of the circle). A feasible point
+        is moved onto the circle and uphill, and counts only if it then certifies as a physical
+        witness."""
         d = self.domain
         region, _ = relax(d, *d.root())
-        enc = milp.encode(self.gate, region)
+        sectors = tuple([arc_polygon(a, b, (d.low[c.cos], d.high[c.cos], d.low[c.sin], d.high[c.sin]))
+                         for a, b in root_arcs(d, c)] for c in d.circles)
+        enc = milp.encode(self.gate, region, sectors=sectors)
         sol = milp.margin_at_least(enc, k, -self.delta, deadline - time.monotonic())
         if sol.status == "infeasible":
             return "unreachable", None, best
         if sol.status == "feasible" and sol.x is not None:
-            x = sol.x[enc.x].copy()
-            for c in d.circles:
-                norm = np.hypot(x[c.cos], x[c.sin])
-                if norm > 0:
-                    x[c.cos], x[c.sin] = x[c.cos] / norm, x[c.sin] / norm
-            x = np.clip(x, d.low, d.high)
+            # onto the circle: the pair's angle, the box features clipped into their box
+            x = self.onto(sol.x[enc.x])
             moved = self.ascend(x[None], k)
             w, m = self.try_witness(np.concatenate([x[None].astype(np.float32), moved]), k)
             best = max(best, m)
