@@ -14,11 +14,10 @@
  *   - Multiply-adds are never fused where it would change bits: hc_tanhf guards itself against
  *     contraction and -ffast-math (hc_keep); the other kernels need -ffp-contract=off, which
  *     hcexport passes, because GCC in its GNU modes fuses across statements by default.
- *   - No sum is reordered. hc_dense runs in "axpy" order: y = b, then for each input i,
- *     y += W^T[i] * x[i]. Each output is still accumulated in input order (the same rounding as
- *     a sequential dot product), but the inner loop runs over independent outputs, so compilers
- *     vectorise it at plain -O2 without -ffast-math (a row-major dot product would need
- *     reassociation to vectorise).
+ *   - No sum is reordered. hc_dense sums each output from its bias, inputs in ascending order
+ *     (the rounding of a sequential dot product), but keeps a block of independent outputs in
+ *     registers across the input loop, so it vectorises over outputs, without -ffast-math, at
+ *     plain -O2 (a row-major dot product would need reassociation to vectorise).
  *   - Non-finite values are found by testing the float's bits as an integer, which keeps
  *     working under -ffast-math / -ffinite-math-only, where isnan() may be folded to 0.
  */
@@ -77,23 +76,155 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
 }
 
 /*
- * y[j] = b[j] + sum_i wt[i * out_dim + j] * x[i], optionally followed by ReLU.
- * wt is the layer's weight TRANSPOSED, [in_dim][out_dim] row-major. x and y must not overlap.
- * ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does.
+ * The gate's dense layers, register-blocked.
+ *
+ * y[j] = b[j] + sum_i W[j][i] * x[i], optionally followed by ReLU, with each output summed in
+ * exactly one order: from its bias, then inputs in ascending order i = 0, 1, ..., one multiply
+ * and one add each (the same rounding as y = b; for i: y += W^T[i] * x[i], the "axpy" order of
+ * earlier versions, bit for bit; -ffp-contract=off keeps the multiply and the add apart).
+ *
+ * What changed is only where the partial sums live: a block of outputs is held in local
+ * variables (registers) across the WHOLE input loop and stored once at the end, instead of
+ * being loaded and stored back for every input. The weights are laid out for that by the
+ * generator (hcexport/targets/c/generate.py, panel_layout), in "panels" of HC_PANEL outputs:
+ *
+ *   wp = [panel 0: W^T[0][0..16), W^T[1][0..16), ..., W^T[in-1][0..16)]
+ *        [panel 1: W^T[0][16..32), ...] ...
+ *        [tail:    W^T[0][full..out), ..., W^T[in-1][full..out)]    full = out - out % 16
+ *
+ * so a block reads each of its panels as one forward stream. The tail (out % 16 outputs) is
+ * [in][out % 16] row-major; for out < 16 the whole layout is plain W^T, [in][out].
+ *
+ * A block is HC_NACC accumulators of HC_LANES floats. With GCC or clang and SIMD in the target
+ * (SSE2: 16 bytes; AVX and AVX-512: 32, which measured faster than 64 on the bundled gate, whose
+ * 8 logits would leave a 64-byte build scalar; NEON: 16) an accumulator is a GNU vector of
+ * HC_VECTOR_BYTES bytes, whose
+ * lanes are independent outputs: the same IEEE operations in the same order as scalar code, so
+ * the same bits from every width and every compiler (tests/test_c_runtime.py compares the
+ * blocked kernel with the axpy one, c_runtime/tests/dense_reference.h, bit for bit). Elsewhere
+ * (Cortex-M, MSVC) an accumulator is one float. -DHC_VECTOR_BYTES=0, 16, 32 or 64 and
+ * -DHC_NACC=N (1, 2, 4, 8 or 16) override the choice.
  */
-HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wt,
+#define HC_PANEL 16
+
+#ifndef HC_VECTOR_BYTES
+#  if defined(__GNUC__) && defined(__AVX__)  /* AVX-512 too: 64-byte vectors leave 8-wide tails scalar */
+#    define HC_VECTOR_BYTES 32
+#  elif defined(__GNUC__) && (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ARM_NEON__))
+#    define HC_VECTOR_BYTES 16
+#  else
+#    define HC_VECTOR_BYTES 0
+#  endif
+#endif
+
+#if HC_VECTOR_BYTES > 0
+#  define HC_LANES (HC_VECTOR_BYTES / 4)
+/* hc_vf is the accumulator; hc_vfu, the same vector at float alignment, is for loads and
+ * stores (the tables and buffers are only float-aligned), and may alias float. */
+typedef float hc_vf __attribute__((vector_size(HC_VECTOR_BYTES)));
+typedef float hc_vfu __attribute__((vector_size(HC_VECTOR_BYTES), aligned(4), may_alias));
+#  define HC_VLOAD(p) (*(const hc_vfu *)(const void *)(p))
+#  define HC_VSTORE(p, v) (*(hc_vfu *)(void *)(p) = (v))
+#else
+#  define HC_LANES 1
+typedef float hc_vf;
+#  define HC_VLOAD(p) (*(p))
+#  define HC_VSTORE(p, v) (*(p) = (v))
+#endif
+
+/* Accumulators per block: half the register file (16 vector registers on x86 before AVX-512,
+ * 32 with it and on NEON; a Cortex-M4F/M7 has 32 single-precision registers; soft float keeps
+ * them in core registers, of which there are fewer). */
+#ifndef HC_NACC
+#  if defined(__AVX512F__) || defined(__aarch64__) || (HC_VECTOR_BYTES == 0 && !defined(__SOFTFP__))
+#    define HC_NACC 16
+#  else
+#    define HC_NACC 8
+#  endif
+#endif
+
+/* A block spans whole panels or lies inside one (so a power of two, at most 16 x 16 lanes). */
+typedef char hc_block_shape_check[(HC_NACC >= 1 && HC_NACC <= 16 && HC_PANEL % HC_LANES == 0 &&
+                                   ((HC_NACC * HC_LANES) % HC_PANEL == 0 ||
+                                    HC_PANEL % (HC_NACC * HC_LANES) == 0)) ? 1 : -1];
+
+/* Accumulator k's weight at input 0, from the block's first weight: accumulator k holds outputs
+ * k*L .. k*L+L-1 of the block, in panel (k*L) / HC_PANEL at offset (k*L) % HC_PANEL. */
+#define HC_ACC_OFFSET(k, pstride) ((((size_t)(k) * HC_LANES) / HC_PANEL) * (pstride) + \
+                                   ((size_t)(k) * HC_LANES) % HC_PANEL)
+
+/* Calls M(k) for k = 0..15; M tests k < nv itself, a constant once inlined. */
+#define HC_EACH_ACC(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7) \
+                       M(8) M(9) M(10) M(11) M(12) M(13) M(14) M(15)
+
+/*
+ * One block: nv <= HC_NACC accumulators, outputs y[0 .. nv*L), from b[0 .. nv*L). w is the
+ * block's first weight; input i of accumulator k is at w[i * stride + HC_ACC_OFFSET(k, pstride)]
+ * (stride HC_PANEL in whole panels, pstride = in_dim * HC_PANEL from one panel to the next; in
+ * the tail, stride is the tail's width and every accumulator is in panel 0).
+ */
+HC_INLINE void hc_dense_block(size_t in_dim, size_t nv, size_t stride, size_t pstride,
+                              const float *HC_RESTRICT w, const float *HC_RESTRICT b,
+                              const float *HC_RESTRICT x, float *HC_RESTRICT y)
+{
+#define HC_STEP(k) if ((k) < nv) { a##k = a##k + HC_VLOAD(row + HC_ACC_OFFSET(k, pstride)) * xi; }
+#define HC_STORE(k) if ((k) < nv) { HC_VSTORE(y + (k) * HC_LANES, a##k); }
+    size_t i;
+    /* Every accumulator starts from its bias (those past nv, never used, from a0's). */
+    hc_vf a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15;
+#define HC_INIT(k) a##k = a0; if ((k) < nv) { a##k = HC_VLOAD(b + (k) * HC_LANES); }
+    a0 = HC_VLOAD(b);
+    HC_INIT(1) HC_INIT(2) HC_INIT(3) HC_INIT(4) HC_INIT(5) HC_INIT(6) HC_INIT(7) HC_INIT(8)
+    HC_INIT(9) HC_INIT(10) HC_INIT(11) HC_INIT(12) HC_INIT(13) HC_INIT(14) HC_INIT(15)
+    for (i = 0; i < in_dim; ++i) {
+        const float xi = x[i];
+        const float *HC_RESTRICT row = w + i * stride;
+        HC_EACH_ACC(HC_STEP)
+    }
+    HC_EACH_ACC(HC_STORE)
+#undef HC_STEP
+#undef HC_STORE
+#undef HC_INIT
+}
+
+/*
+ * y = W x + b (then ReLU if relu), W given as wp in the panel layout above. x and y must not
+ * overlap. ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does.
+ */
+HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wp,
                         const float *HC_RESTRICT b, const float *HC_RESTRICT x, float *HC_RESTRICT y,
                         int relu)
 {
-    size_t i, j;
-    for (j = 0; j < out_dim; ++j) {
-        y[j] = b[j];
+    const size_t full = out_dim - out_dim % HC_PANEL;  /* outputs in whole panels */
+    const size_t group = (size_t)HC_NACC * HC_LANES;   /* outputs of a full block */
+    const size_t pstride = in_dim * HC_PANEL;
+    const size_t r = out_dim - full;                    /* the tail's width */
+    const float *HC_RESTRICT tail = wp + full * in_dim;
+    const size_t blocked = full - full % group;         /* outputs in full blocks */
+    size_t o, rv, i, j;
+    for (o = 0; o < blocked; o += group) {
+        hc_dense_block(in_dim, HC_NACC, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride + o % HC_PANEL,
+                       b + o, x, y + o);
     }
-    for (i = 0; i < in_dim; ++i) {
-        const float xi = x[i];
-        const float *HC_RESTRICT row = wt + i * out_dim;
-        for (j = 0; j < out_dim; ++j) {
-            y[j] += row[j] * xi;
+    o = blocked;
+    if (o < full) {  /* fewer whole panels than a block */
+        hc_dense_block(in_dim, (full - o) / HC_LANES, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride,
+                       b + o, x, y + o);
+    }
+    rv = r - r % HC_LANES;  /* the tail's outputs that fill whole vectors */
+    if (rv > 0) {
+        hc_dense_block(in_dim, rv / HC_LANES, r, 0, tail, b + full, x, y + full);
+    }
+    if (rv < r) {  /* fewer than HC_LANES outputs left: the axpy order, in memory */
+        for (j = full + rv; j < out_dim; ++j) {
+            y[j] = b[j];
+        }
+        for (i = 0; i < in_dim; ++i) {
+            const float xi = x[i];
+            const float *HC_RESTRICT row = tail + i * r;
+            for (j = rv; j < r; ++j) {
+                y[full + j] += row[j] * xi;
+            }
         }
     }
     if (relu) {

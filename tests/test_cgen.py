@@ -95,7 +95,7 @@ def policy_arrays(policy: PiecewiseLinearPolicy, name: str = "hc_policy") -> dic
            f"{name}_action_low": policy.action_low, f"{name}_action_high": policy.action_high,
            f"{name}_safe_action": cgen.safe_action(policy)}
     for i, layer in enumerate(policy.gate):
-        out[f"{name}_gate_weight_t{i}"] = layer.weight.T  # stored [in][out]
+        out[f"{name}_gate_weight_t{i}"] = cgen.panel_layout(layer.weight)  # hc_dense's panel layout
         out[f"{name}_gate_bias{i}"] = layer.bias
     return {k: np.ascontiguousarray(v, dtype=np.float32).ravel() for k, v in out.items()}
 
@@ -390,3 +390,16 @@ def test_the_coefficient_table_never_cuts_a_name():
         assert f"[{i}] {name}" in head  # the observation contract, in full
     table = head[head.index("k  action"):]
     assert "[0]" in table and "[2]" in table and names[0] not in table
+
+
+def test_panel_layout_matches_the_runtime():
+    """generate.PANEL is hc_runtime.h's HC_PANEL, and the layout holds W's values: panels of
+    PANEL outputs, each [in][PANEL], then the tail [in][out % PANEL]; W^T when out <= PANEL."""
+    text = (cgen.c_runtime_dir() / "hc_runtime.h").read_text(encoding="ascii")
+    assert re.search(rf"^#define HC_PANEL {cgen.PANEL}$", text, re.MULTILINE)
+    w = np.arange(35 * 3, dtype=np.float32).reshape(35, 3)  # out 35, in 3
+    flat = cgen.panel_layout(w)
+    assert flat.size == w.size and sorted(flat.tolist()) == sorted(w.ravel().tolist())
+    first = flat[:3 * 16].reshape(3, 16)
+    assert np.array_equal(first, w[:16].T) and np.array_equal(flat[3 * 32:].reshape(3, 3), w[32:].T)
+    assert np.array_equal(cgen.panel_layout(w[:16]), w[:16].T.ravel())

@@ -37,9 +37,10 @@ MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
 # cpu -> (QEMU machine, compiler flags): the product's boards (hcexport.targets.firmware.boards).
 TARGETS = {cpu: (machine, list(BOARDS[machine].cflags))
            for cpu, machine in (("cortex-m4f", "mps2-an386"), ("cortex-m3", "mps2-an385"), ("cortex-m0", "microbit"))}
-M4F_INSNS_PER_CALL = 35_600
+M4F_INSNS_PER_CALL = 17_170
 """Emulated Cortex-M4F instructions per hc_policy_act of the bundled cartpole, averaged over the 202
-vectors (8 of them non-finite, which return early), as the README quotes it."""
+vectors (8 of them non-finite, which return early), as the README quotes it: 35,600 with the axpy
+dense kernel, 17,170 since the register-blocked one (16 accumulators in s-registers)."""
 SUMMARY = re.compile(r"selftest: (\d+) passed, (\d+) failed, (\d+) bit-exact")
 TICKS = re.compile(r"selftest: (\d+) calls took (\d+) systick ticks")
 # MPS2's SysTick runs at the 25 MHz system clock; under -icount shift=0 one instruction is 1 ns.

@@ -89,7 +89,7 @@ def test_timed_observations_lie_inside_the_training_ranges(art, tmp_path):
 
 
 # Plausible figures per board: emulated instructions per step inside the training ranges.
-STEP_INSNS = {"mps2-an386": (20_000, 60_000), "mps2-an500": (20_000, 60_000),
+STEP_INSNS = {"mps2-an386": (8_000, 60_000), "mps2-an500": (8_000, 60_000),  # 12,960 at -Os, blocked kernel
               "mps2-an385": (200_000, 1_000_000), "microbit": (400_000, 2_000_000)}
 
 

@@ -159,6 +159,7 @@ extern const float hc_policy_action_high[HC_POLICY_ACT_DIM];
 extern const float hc_policy_safe_action[HC_POLICY_ACT_DIM];
 extern const char *const hc_policy_feature_names[HC_POLICY_OBS_DIM];
 extern const char *const hc_policy_action_names[HC_POLICY_ACT_DIM];
+/* The gate: each layer's weight in hc_dense's panel layout (see its definition below), and bias. */
 extern const float hc_policy_gate_weight_t0[3 * 4];
 extern const float hc_policy_gate_bias0[4];
 extern const float hc_policy_gate_weight_t1[4 * 3];
@@ -228,16 +229,18 @@ HC_POLICY_RODATA_ATTR const float hc_policy_safe_action[HC_POLICY_ACT_DIM] = {
     0.0f, 0.0f,
 };
 
-/* Gate layers, each weight TRANSPOSED to [in][out] (element (i, j) at i * out + j), the order
- * hc_dense reads it in. */
+/* Gate layers. Each weight is stored in the panel layout hc_dense reads (hc_runtime.h): the
+ * outputs in panels of 16, each panel one row of 16 weights per input (W^T's columns j..j+15),
+ * then the last out % 16 outputs the same way; a layer of at most 16 outputs is plain W^T,
+ * [in][out]. So a block of outputs held in registers reads its weights as forward streams. */
 
 /* layer 0: 3 -> 4, ReLU */
 HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t0[3 * 4] = {
-    /* input 0 */
+    /* outputs 0..3, input 0 */
     -0.773490191f, 0.277870357f, -0.255371273f, -0.509202063f,
-    /* input 1 */
+    /* outputs 0..3, input 1 */
     -0.0587764569f, -0.623277485f, -0.768121898f, 0.134384632f,
-    /* input 2 */
+    /* outputs 0..3, input 2 */
     -0.438503981f, 0.288512409f, -0.0519183427f, 0.849576175f,
 };
 
@@ -247,13 +250,13 @@ HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias0[4] = {
 
 /* layer 1: 4 -> 3, logits */
 HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t1[4 * 3] = {
-    /* input 0 */
+    /* outputs 0..2, input 0 */
     0.264794827f, 0.134535491f, 0.520458996f,
-    /* input 1 */
+    /* outputs 0..2, input 1 */
     -0.608093321f, 0.408621371f, 0.623521447f,
-    /* input 2 */
+    /* outputs 0..2, input 2 */
     0.134211361f, -0.791867256f, 0.536108255f,
-    /* input 3 */
+    /* outputs 0..2, input 3 */
     0.73627007f, 0.433445901f, 0.23006855f,
 };
 
@@ -306,16 +309,18 @@ HC_POLICY_RODATA_ATTR const float hc_policy_safe_action[HC_POLICY_ACT_DIM] = {
     0.0f, 0.0f,
 };
 
-/* Gate layers, each weight TRANSPOSED to [in][out] (element (i, j) at i * out + j), the order
- * hc_dense reads it in. */
+/* Gate layers. Each weight is stored in the panel layout hc_dense reads (hc_runtime.h): the
+ * outputs in panels of 16, each panel one row of 16 weights per input (W^T's columns j..j+15),
+ * then the last out % 16 outputs the same way; a layer of at most 16 outputs is plain W^T,
+ * [in][out]. So a block of outputs held in registers reads its weights as forward streams. */
 
 /* layer 0: 3 -> 4, ReLU */
 HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t0[3 * 4] = {
-    /* input 0 */
+    /* outputs 0..3, input 0 */
     -0x1.8c06e8p-1f, 0x1.1c8a0cp-2f, -0x1.05800cp-2f, -0x1.04b622p-1f,
-    /* input 1 */
+    /* outputs 0..3, input 1 */
     -0x1.e17f2ap-5f, -0x1.3f1e3ap-1f, -0x1.894746p-1f, 0x1.13384p-3f,
-    /* input 2 */
+    /* outputs 0..3, input 2 */
     -0x1.c1073p-2f, 0x1.276fccp-2f, -0x1.a950a8p-5f, 0x1.b2fba6p-1f,
 };
 
@@ -325,13 +330,13 @@ HC_POLICY_RODATA_ATTR const float hc_policy_gate_bias0[4] = {
 
 /* layer 1: 4 -> 3, logits */
 HC_POLICY_RODATA_ATTR const float hc_policy_gate_weight_t1[4 * 3] = {
-    /* input 0 */
+    /* outputs 0..2, input 0 */
     0x1.0f266p-2f, 0x1.138758p-3f, 0x1.0a799ap-1f,
-    /* input 1 */
+    /* outputs 0..2, input 1 */
     -0x1.375802p-1f, 0x1.a26da4p-2f, 0x1.3f3e34p-1f,
-    /* input 2 */
+    /* outputs 0..2, input 2 */
     0x1.12dd68p-3f, -0x1.956fap-1f, 0x1.127cc8p-1f,
-    /* input 3 */
+    /* outputs 0..2, input 3 */
     0x1.78f864p-1f, 0x1.bbd93ep-2f, 0x1.d72e2ep-3f,
 };
 

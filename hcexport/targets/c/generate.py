@@ -146,14 +146,42 @@ TANH = ("builtin", "libm")
 everywhere), or the C library's tanhf."""
 
 
+PANEL = 16
+"""Outputs per panel of the gate weights' layout: HC_PANEL in c_runtime/hc_runtime.h."""
+
+
+def panel_layout(weight: np.ndarray) -> np.ndarray:
+    """A dense layer's weight W [out][in] as hc_dense reads it (c_runtime/hc_runtime.h): the
+    outputs in panels of PANEL, each panel [in][PANEL] (W^T's columns j0..j0+PANEL), one after
+    the other, then the out % PANEL remaining outputs as [in][out % PANEL]. 1-D, float32, the
+    same values as W; for out <= PANEL it is plain W^T, [in][out]."""
+    wt = np.asarray(weight, dtype=np.float32).T  # [in][out]
+    out = wt.shape[1]
+    full = out - out % PANEL
+    parts = [wt[:, j:j + PANEL] for j in range(0, full, PANEL)] + ([wt[:, full:]] if full < out else [])
+    return np.concatenate([np.ascontiguousarray(p).ravel() for p in parts])
+
+
+def _panels(weight: np.ndarray) -> list[dict]:
+    """The panel layout as the template writes it: per panel, its outputs and one row per input."""
+    out, in_dim = weight.shape
+    flat, panels, start = panel_layout(weight).tolist(), [], 0
+    for j in range(0, out, PANEL):
+        width = min(PANEL, out - j)
+        rows = [flat[start + i * width:start + (i + 1) * width] for i in range(in_dim)]
+        panels.append({"first": j, "last": j + width - 1, "rows": rows})
+        start += in_dim * width
+    return panels
+
+
 def tables_crc32(policy: PiecewiseLinearPolicy) -> int:
     """CRC-32 (zlib's) of every constant float table of NAME.h, in the order and layout
     NAME_tables_crc32() reads them: coefficients [k][a][i], bias, low, high, safe action, then
-    each gate layer's transposed weight [in][out] and bias, then (when there are ranges) the
+    each gate layer's weight in the panel layout (``panel_layout``) and bias, then (when there are ranges) the
     features' min and max; float32, little-endian."""
     arrays = [policy.coefficients, policy.bias, policy.action_low, policy.action_high, safe_action(policy)]
     for layer in policy.gate:
-        arrays += [layer.weight.T, layer.bias]
+        arrays += [panel_layout(layer.weight), layer.bias]
     if policy.ranges is not None:
         arrays += [policy.ranges.min, policy.ranges.max]
     crc = 0
@@ -168,7 +196,7 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
         last = index == len(policy.gate) - 1
         layers.append({
             "index": index, "in_dim": layer.in_dim, "out_dim": layer.out_dim, "relu": not last,
-            "wt": layer.weight.T.tolist(),  # [in][out]: the axpy order of hc_dense
+            "panels": _panels(layer.weight),  # the layout hc_dense reads (panel_layout)
             "bias": layer.bias.tolist(),
             "src": "obs" if index == 0 else f"scratch[{(index - 1) % 2}]",
             "dst": f"scratch[{index % 2}]",
