@@ -207,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--episodes", type=int, default=5, help="deterministic episodes for the usage figures")
     x.add_argument("--seed", type=int, default=0, help="first task seed")
     x.add_argument("--backend",  # checked by the library against hcexport.trusted.BACKENDS
-                   help="torch, numpy, onnx or c (default: torch for a checkpoint, C or ONNX for an artifact)")
+                   help="torch, numpy, onnx, c, or for an int8 artifact c-int8 or numpy-int8 (default: torch for a "
+                        "checkpoint, what an artifact deploys: its C, fixed-point C or ONNX)")
     x.add_argument("--max-steps", type=int, help="truncate episodes (for quick looks)")
     x.add_argument("-o", "--output", type=Path, required=True, help="output folder (written atomically)")
     x.add_argument("--force", action="store_true", help="replace an existing output folder")

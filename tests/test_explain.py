@@ -236,6 +236,10 @@ def test_an_artifact_is_explained_through_what_it_deploys(tmp_path, cartpole, ta
     compile_policy(_policy(model), tmp_path / "art", target=target)
     summary = explain.run(tmp_path / "art", tmp_path / "out", episodes=1, max_steps=50)
     assert summary["backend"] == target
+    # a float artifact's explanation has no int8 part: no "quant" key, no integer table
+    assert "quant" not in summary and "quant" not in json.loads((tmp_path / "out" / "usage.json").read_text())
+    assert "coefficients_q.csv" not in summary["files"]
+    assert "int8" not in (tmp_path / "out" / "card.html").read_text()
     art = artifact.load(tmp_path / "art")
     _check_csv(tmp_path / "out", art.policy)
     assert summary["source_sha256"] == checkpoint.load(model).sha256

@@ -3,8 +3,10 @@ byte-for-byte regeneration, the numpy-int8 and c-int8 backends, and verify on th
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import hashlib
+import html
 import json
 import shutil
 from pathlib import Path
@@ -257,3 +259,98 @@ def test_header_states_the_return_it_keeps_and_verify_shows_the_float_c_beside_i
     assert r["selftest"]["vectors"] > 0 and r["selftest"]["failed"] == 0
     # the float C acts like float torch (float32 rounding), the fixed-point C within its bounds
     assert c["max_abs_action_diff"] <= 1e-5 < c8["max_abs_action_diff"]
+
+
+# -- explain: the deployed int8 controller beside the float one ------------------------------
+
+def _int8_explanation_faults(out: Path, t) -> list[str]:
+    """What is wrong with an explanation of the int8 artifact ``t`` in ``out``: its episodes
+    were not driven by the integer controller (every step's k and action bits must be numpy-int8's
+    on the recorded observation), its usage does not recount from them, or its integer table is
+    not the artifact's integers or misstates the real value each stands for."""
+    from hcexport.backends import QuantNumpyPolicy
+    qp, p = t.quant, t.policy
+    faults = []
+    use = json.loads((out / "usage.json").read_text())
+    q = use["quant"]
+    ep = np.load(out / "episodes.npz")
+    ref = QuantNumpyPolicy(qp)
+    ks = []
+    for e in range(len(use["returns"])):
+        obs, k, act = ep[f"obs_{e}"], ep[f"k_{e}"], ep[f"actions_{e}"]
+        a_ref, k_ref = ref.act(obs)
+        if not np.array_equal(k, k_ref):
+            faults.append(f"episode {e}: k differs from numpy-int8 at {int(np.flatnonzero(k != k_ref)[0])} steps in")
+        if not np.array_equal(act.astype(np.float32).view(np.uint32), a_ref.view(np.uint32)):
+            faults.append(f"episode {e}: action bits differ from numpy-int8")
+        ks.append(k)
+    if np.bincount(np.concatenate(ks), minlength=qp.num_subpolicies).tolist() != use["steps_per_subpolicy"]:
+        faults.append("usage does not recount from the episodes")
+    if q["coefficients_q"] != qp.coefficients.tolist() or q["bias_q"] != qp.bias.tolist():
+        faults.append("the integer table is not the artifact's")
+    exps = np.asarray(q["coefficient_unit_exponent"])
+    if not np.array_equal(exps, qp.obs_shift.astype(np.int64) + 16 - qp.pre_frac):
+        faults.append("the unit exponents are not f_i + 16 - P")
+    real = np.asarray(q["coefficients_real"])
+    if not np.array_equal(real, qp.coefficients.astype(np.float64) * np.ldexp(1.0, exps)):
+        faults.append("a real value is not integer * 2^e")
+    # each integer is the float32 coefficient rounded to its unit: within half of it
+    if (np.abs(real - p.coefficients.astype(np.float64)) > np.ldexp(0.5, exps)).any():
+        faults.append("a real value is not the float32 coefficient to half a unit")
+    with open(out / "coefficients_q.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))[1:]
+    n = qp.obs_dim
+    for r, row in enumerate(rows):
+        kk, a, i = r // ((n + 1) * qp.act_dim), (r // (n + 1)) % qp.act_dim, r % (n + 1)
+        integer, e, value = int(row[3]), int(row[4]), float(row[5])
+        want = int(qp.bias[a]) if i == n else int(qp.coefficients[kk, a, i])
+        if integer != want or value != (float(np.ldexp(float(integer), e)) if i < n else q["bias_real"][a]):
+            faults.append(f"coefficients_q.csv row {r + 2} is not the artifact's integer and its value")
+            break
+    return faults
+
+
+def test_explain_shows_the_int8_controller_beside_the_float_one(int8_dir, tmp_path):
+    from hcexport.commands.explain import run as explain
+    t = trusted.open_artifact(int8_dir)
+    cal = json.loads(t.files[artifact.MANIFEST])["quant"]["calibration"]
+    summary = explain.run(int8_dir, tmp_path / "x", episodes=2, max_steps=200)
+    assert summary["backend"] == "c-int8" and "coefficients_q.csv" in summary["files"]
+    assert _int8_explanation_faults(tmp_path / "x", t) == []
+    q = json.loads((tmp_path / "x" / "usage.json").read_text())["quant"]
+    assert q["calibration"] == {k: v for k, v in cal.items() if k.startswith(("agreement_", "return_", "measured_by"))}
+    assert q["calibration"]["measured_by"].startswith("hcexport compile cartpole_swingup_hc8.pt")
+    fu = q["float_usage"]
+    assert fu["steps"] == 400 and len(fu["steps_per_subpolicy"]) == 8 and q["same_k_as_float"]["steps"] == 400
+    card = (tmp_path / "x" / "card.html").read_text()
+    assert "The deployed int8 controller beside the float one" in card and "the fixed-point C" in card
+    for text in (cal["agreement_visited"], cal["return_kept"], cal["measured_by"],
+                 str(int(t.quant.coefficients[1, 0, 2])), str(int(t.quant.bias[0])), f"2^{q['bias_unit_exponent']}"):
+        assert text in html.unescape(card), text
+    # numpy-int8 is bit-identical: the same episodes, step for step
+    explain.run(int8_dir, tmp_path / "n", episodes=2, max_steps=200, backend="numpy-int8")
+    a, b = np.load(tmp_path / "x" / "episodes.npz"), np.load(tmp_path / "n" / "episodes.npz")
+    assert all(np.array_equal(a[k], b[k]) for k in a.files)
+
+
+def test_the_int8_explanation_checks_catch_planted_faults(int8_dir, tmp_path, monkeypatch):
+    """Planted: the artifact explained through its float C (not what it deploys); the real
+    values computed with the gate's grid (f_i) instead of the fine one (f_i + 16)."""
+    from hcexport.commands.explain import run as explain
+    t = trusted.open_artifact(int8_dir)
+    explain.run(int8_dir, tmp_path / "c", episodes=1, max_steps=200, backend="c")
+    assert any("action bits differ" in f for f in _int8_explanation_faults(tmp_path / "c", t))
+    monkeypatch.setattr(explain, "OBS_FINE_BITS", 0)
+    explain.run(int8_dir, tmp_path / "e", episodes=1, max_steps=20)
+    faults = _int8_explanation_faults(tmp_path / "e", t)
+    assert "a real value is not the float32 coefficient to half a unit" in faults, faults
+
+
+def test_explain_refuses_int8_backends_for_a_float_source(tmp_path, capsys):
+    out = tmp_path / "f32"
+    assert main(["compile", str(MODEL), "-o", str(out)]) == 0
+    for source in (out, MODEL):
+        assert main(["explain", str(source), "--backend", "c-int8", "-o", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "compile it with --precision int8" in err[0], err
+        assert not (tmp_path / "x").exists()

@@ -10,7 +10,12 @@
 Low level: the exact float32 coefficients of every sub-policy (pre = coefficients[k] @ obs + bias).
 High level: which sub-policy the gate chose at each step of N episodes, and how often, for how
 long and after which other one. A checkpoint is explained through torch, an artifact through
-what it deploys (its C when it holds C, else its ONNX gate). Everything is written into a
+what it deploys (its C when it holds C, else its ONNX gate; an int8 artifact through its
+fixed-point C, backend c-int8, or numpy-int8, which is bit-identical to it). An int8 artifact's
+card and usage.json also hold the integer controller beside the float one (``quant_summary``):
+the integer coefficient table with its formats and the real value of every integer, the
+agreement and return kept that compile measured, and the float controller's usage on the same
+task seeds; coefficients_q.csv holds that table exactly. Everything is written into a
 staging folder renamed into place at the end, so an error leaves no output folder behind.
 """
 
@@ -33,11 +38,12 @@ from matplotlib.colors import to_hex
 from hcexport import __version__, resources, trusted
 from hcexport.analysis import radii, reach
 from hcexport.analysis.domain import training_domain
-from hcexport.backends import Policy
+from hcexport.backends import NumpyPolicy, Policy
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy, pre_activation
+from hcexport.quant.scheme import ACTION_FRAC, OBS_FINE_BITS, QuantizedPolicy
 from hcexport.sim import contract, envs
 from hcexport.sim.envs import check_seeds
 from hcexport.sim.rollout import Episode, rollout, single
@@ -64,10 +70,12 @@ def _check_paths(source: Path, out_dir: Path, force: bool) -> None:
 
 def make_backend(src: trusted.Source, name: str | None, workdir: Path) -> tuple[str, Policy]:
     """The policy that drives the episodes: torch for a checkpoint; for an artifact, its C if it
-    holds C, else onnxruntime on gate.onnx, built from the checked bytes (hcexport.trusted).
-    A checkpoint explained through onnx or c is compiled in memory first."""
+    holds C (an int8 artifact's fixed-point C: c-int8), else onnxruntime on gate.onnx, built from
+    the checked bytes (hcexport.trusted). A checkpoint explained through onnx or c is compiled in
+    memory first; c-int8 and numpy-int8 need an int8 artifact."""
     if name is None:
-        name = "torch" if src.kind == "checkpoint" else ("c" if (src.art and src.art.c_name) else "onnx")
+        name = ("torch" if src.kind == "checkpoint" else "c-int8" if (src.art and src.art.quant is not None)
+                else "c" if (src.art and src.art.c_name) else "onnx")
     if name not in BACKENDS:
         raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(BACKENDS)}")
     if name == "torch" and src.ckpt is None:
@@ -195,6 +203,103 @@ def coefficients_md(policy: PiecewiseLinearPolicy, share: list[float]) -> bytes:
     return ("\n".join(lines) + "\n").encode("utf-8")
 
 
+# ----------------------------------------------------------------------------- the int8 controller
+
+CALIBRATION_RECORD = ("agreement_", "return_", "measured_by")
+"""The keys of an int8 artifact's calibration record (quant.json) that explain shows: the
+agreement and the closed-loop return compile measured, and the command that measured them."""
+
+
+def quant_table(qp: QuantizedPolicy) -> dict[str, Any]:
+    """The integer sub-policy table and what each integer stands for: coefficient C_q[k][a][i]
+    is C_q 2^e_i with e_i = f_i + 16 - P (per unit of obs32[i], whose unit is 2^-(f_i + 16));
+    bias B_q[a] is B_q 2^-P. The real coefficients are exact in float64 (int32 times a power
+    of two); a bias is the nearest float64 (|B_q| may exceed 2^53)."""
+    exps = [int(f) + OBS_FINE_BITS - qp.pre_frac for f in qp.obs_shift]
+    real = qp.coefficients.astype(np.float64) * np.ldexp(1.0, np.asarray(exps, np.int64))[None, None, :]
+    bias_real = qp.bias.astype(np.float64) * np.ldexp(1.0, -qp.pre_frac)
+    return {"coefficient_unit_exponent": exps, "bias_unit_exponent": -qp.pre_frac,
+            "coefficients_q": qp.coefficients.tolist(), "bias_q": qp.bias.tolist(),
+            "coefficients_real": real.tolist(), "bias_real": bias_real.tolist()}
+
+
+def quant_summary(p: PiecewiseLinearPolicy, qp: QuantizedPolicy, backend: str, eps: list[Episode],
+                  float_eps: list[Episode]) -> dict[str, Any]:
+    """usage.json's and the card's "quant": the integer controller beside the float one. Its
+    table (``quant_table``) with the largest |real - float32| coefficient difference, its formats,
+    the calibration record compile wrote (agreement, return kept, the command), the float
+    controller's usage on the same task seeds (the numpy float64 reference driving its own
+    episodes), and how often the float gate chooses the int8 controller's k on the int8
+    episodes' own observations."""
+    table = quant_table(qp)
+    real = np.asarray(table["coefficients_real"])
+    float_use = usage(p, float_eps)
+    obs = np.concatenate([ep.obs for ep in eps])
+    k = np.concatenate([ep.k for ep in eps]).astype(np.int64)
+    k_float = np.argmax(NumpyPolicy(p).logits(obs), axis=1)
+    same = int((k_float == k).sum())
+    record = {key: v for key, v in (qp.calibration or {}).items() if key.startswith(CALIBRATION_RECORD)}
+    return {
+        "precision": qp.precision, "backend": backend,
+        "formats": {"obs_shift": [int(f) for f in qp.obs_shift], "obs_fine_bits": OBS_FINE_BITS,
+                    "pre_frac": qp.pre_frac, "logit_scale": qp.logit_scale, "action_frac": ACTION_FRAC,
+                    "gate_bytes": qp.gate_bytes(),
+                    "coefficient": "C_q[k][a][i] * 2^(f_i + 16 - P): per unit of obs32[i] = obs[i] * 2^(f_i + 16)",
+                    "bias": "B_q[a] * 2^-P"},
+        **table,
+        "max_abs_coefficient_error": float(np.max(np.abs(real - p.coefficients.astype(np.float64)))),
+        "calibration": record,
+        "float_usage": {"backend": "numpy", **{key: float_use[key] for key in
+                        ("steps", "returns", "return_mean", "steps_per_subpolicy", "share_per_subpolicy",
+                         "dead_subpolicies", "distinct_subpolicies")}},
+        "same_k_as_float": {"steps": len(k), "same": same, "share": same / max(len(k), 1),
+                            "float": "argmax of the numpy float64 gate on the int8 episodes' observations"},
+    }
+
+
+def coefficients_q_csv(p: PiecewiseLinearPolicy, q: dict[str, Any]) -> bytes:
+    """One row per (sub-policy, action, term), term a feature or "bias": the integer, the
+    exponent e of its unit (it stands for integer * 2^e), that real value (shortest exact
+    float64 text) and the float32 value it was quantised from. Names are made inert."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\r\n", quoting=csv.QUOTE_MINIMAL)
+    w.writerow(["subpolicy", "action", "term", "integer", "unit_exponent", "real", "float32"])
+    for i, j in table_rows(p):
+        for f, name in enumerate(p.feature_names):
+            w.writerow([f"B{i}", csv_text(p.action_names[j]), csv_text(name), q["coefficients_q"][i][j][f],
+                        q["coefficient_unit_exponent"][f], repr(q["coefficients_real"][i][j][f]),
+                        _exact(p.coefficients[i, j, f])])
+        w.writerow([f"B{i}", csv_text(p.action_names[j]), "bias", q["bias_q"][j], q["bias_unit_exponent"],
+                    repr(q["bias_real"][j]), _exact(p.bias[j])])
+    return buf.getvalue().encode("utf-8")
+
+
+def _quant_card(p: PiecewiseLinearPolicy, q: dict[str, Any], use: dict, fmt: str) -> dict[str, Any]:
+    """What the card's int8 sections show, formatted."""
+    d = p.num_subpolicies
+    rows = [{"label": f"B{i}", "action": _short(visible(p.action_names[j]), 32),
+             "dead": use["steps_per_subpolicy"][i] == 0,
+             "cells": [(str(q["coefficients_q"][i][j][f]), fmt.format(q["coefficients_real"][i][j][f]),
+                        f"{q['coefficients_q'][i][j][f]} x 2^{q['coefficient_unit_exponent'][f]} = "
+                        f"{q['coefficients_real'][i][j][f]!r} (float32 {_exact(p.coefficients[i, j, f])})")
+                       for f in range(p.obs_dim)],
+             "bias": (str(q["bias_q"][j]), fmt.format(q["bias_real"][j]))} for i, j in table_rows(p)]
+    fu = q["float_usage"]
+    usage_rows = [{"label": f"B{i}", "steps": use["steps_per_subpolicy"][i],
+                   "share": f"{100 * use['share_per_subpolicy'][i]:.1f}%", "float_steps": fu["steps_per_subpolicy"][i],
+                   "float_share": f"{100 * fu['share_per_subpolicy'][i]:.1f}%"} for i in range(d)]
+    record = [(visible(key), visible(str(v))) for key, v in q["calibration"].items() if key != "measured_by"]
+    return {"rows": rows, "units": [f"2^{e}" for e in q["coefficient_unit_exponent"]],
+            "bias_unit": f"2^{q['bias_unit_exponent']}", "usage": usage_rows, "record": record,
+            "measured_by": visible(str(q["calibration"].get("measured_by", "not recorded"))),
+            "same": q["same_k_as_float"], "float_return": fu["return_mean"], "precision": q["precision"],
+            "backend": q["backend"], "pre_frac": q["formats"]["pre_frac"],
+            "max_error": f"{q['max_abs_coefficient_error']:.3g}",
+            "gate_bytes": sum(q["formats"]["gate_bytes"].values()),
+            "obs": [{"name": _short(visible(name)), "shift": q["formats"]["obs_shift"][i],
+                     "fine": q["formats"]["obs_shift"][i] + OBS_FINE_BITS} for i, name in enumerate(p.feature_names)]}
+
+
 # ----------------------------------------------------------------------------- card
 
 def _short(text: str, limit: int = 48) -> str:
@@ -214,7 +319,11 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
     made_by = (f"checkpoint written by {prov.get('checkpoint_hcexport_version', '?')}" if src.ckpt else
                f"artifact compiled by {__version__}" if src.art else "")
     backend_text = {"torch": "torch (the checkpoint's actor)", "numpy": "numpy float64 reference",
-                    "onnx": "onnxruntime on gate.onnx", "c": "the generated C, compiled and called through ctypes"}
+                    "onnx": "onnxruntime on gate.onnx", "c": "the generated C, compiled and called through ctypes",
+                    "c-int8": "the fixed-point C (the int8 artifact's header), compiled and called through ctypes",
+                    "numpy-int8": "the numpy integer reference, bit-identical to the fixed-point C"}
+    if src.art is not None and src.art.quant is not None and backend == "c":
+        backend_text["c"] = "the float C of the int8 artifact's checked float arrays (not what it deploys)"
     rows = [("Source", f"{src.kind} {src.path.name}"), ("Source sha256", p.source_sha256),
             ("Task trained on", p.env), ("Task explained", env),
             ("Observation", f"{p.obs_dim} features from {', '.join(p.observation_keys)}"),
@@ -223,6 +332,11 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
             ("Gate", " \u2192 ".join(map(str, (p.obs_dim, *p.gate_hidden, p.num_subpolicies))) +
              f" (ReLU, first argmax); {p.macs_per_step} multiply-adds per step"),
             ("hcexport", f"{__version__} (this card); {made_by}"), ("Backend explained", backend_text[backend])]
+    qp = src.art.quant if src.art is not None else None
+    if qp is not None:
+        rows.insert(8, ("Precision", f"{qp.precision} gate (int16 activations, int32 logits), fixed-point sub-policy "
+                        f"stage (Q{qp.pre_frac} coefficients per unit of obs32, int16 Q15 actions); gate constants "
+                        f"{sum(qp.gate_bytes().values())} bytes"))
     if train:
         rows.append(("Training", f"{train.get('steps', '?')} steps, seed {train.get('seed', '?')}"))
         if train.get("command"):
@@ -239,7 +353,7 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
 
 
 def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None,
-                proof: dict) -> bytes:
+                proof: dict, quant: dict | None = None) -> bytes:
     p = src.policy
     lim = float(np.max(np.abs(p.coefficients))) or 1.0
     colors = plots.subpolicy_colors(p.num_subpolicies)
@@ -258,7 +372,7 @@ def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: P
         features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],
         rows=rows, subs=[dict(s, color=colors[s["index"]]) for s in use["subpolicies"]], use=use, images=images,
         threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide, contract=contract_rows(p),
-        proof=proof)
+        proof=proof, quant=_quant_card(p, quant, use, fmt) if quant is not None else None)
     return html.encode("utf-8")
 
 
@@ -347,6 +461,12 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
         share = use["share_per_subpolicy"]
         (stage / "coefficients.csv").write_bytes(coefficients_csv(p, share))
         (stage / "coefficients.md").write_bytes(coefficients_md(p, share))
+        quant = None
+        if src.art is not None and src.art.quant is not None:
+            float_eps = [rollout(env, seed + e, single(NumpyPolicy(p)), p.observation_keys, max_steps)
+                         for e in range(episodes)]
+            quant = quant_summary(p, src.art.quant, backend, eps, float_eps)
+            (stage / "coefficients_q.csv").write_bytes(coefficients_q_csv(p, quant))
         share_a = np.asarray(share)
         figures = {
             "coefficients.png": plots.coefficients_heatmap(stage / "coefficients.png", p.coefficients, p.bias,
@@ -369,9 +489,10 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
         meta = {"env": env, "backend": backend, "source": str(source), "source_kind": src.kind,
                 "source_sha256": p.source_sha256, "hcexport_version": __version__, "seeds": arrays["seeds"].tolist(),
                 "max_steps": max_steps, "figures": figures}
-        (stage / "usage.json").write_text(json.dumps({**meta, **use, **proof}, indent=2, allow_nan=False) + "\n",
-                                          "utf-8")
-        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps, proof))
+        extra = {"quant": quant} if quant is not None else {}
+        (stage / "usage.json").write_text(json.dumps({**meta, **use, **proof, **extra}, indent=2, allow_nan=False)
+                                          + "\n", "utf-8")
+        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps, proof, quant))
         files = sorted(f.name for f in stage.iterdir())
     return {"out_dir": str(out_dir), "files": files, "env": env, "backend": backend, "source": str(source),
-            "source_sha256": p.source_sha256, "figures": figures, "usage": use}
+            "source_sha256": p.source_sha256, "figures": figures, "usage": use, **extra}
