@@ -18,7 +18,7 @@ from hcexport.reference import gate_forward
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy
 
-from conftest import REPO, record_agreement
+from conftest import _AGREEMENT, REPO, record_agreement
 from factories import boundary_observations, random_checkpoint, random_observations
 
 BUNDLED = REPO / "examples" / "cartpole_swingup_hc8.pt"
@@ -173,7 +173,8 @@ stage is numpy float32 (einsum order); C's is one sequential float32 dot product
 
 
 def agreement(ckpt, obs, build_dir):
-    """Every backend against the float64 bound; actions against torch where k agrees."""
+    """Every backend against the float64 bound; actions against torch where k agrees. Returns
+    (stats, the bound, each backend's choices) by backend."""
     policy = to_policy(ckpt)
     compile_policy(policy, build_dir / "art")
     art = artifact.load(build_dir / "art")
@@ -186,15 +187,57 @@ def agreement(ckpt, obs, build_dir):
     gf = gate_forward(policy, obs)
     ref_actions, ref_k = backends["torch"].act(obs)
     assert gf.admissible(ref_k).all(), "torch chose a sub-policy the rounding bound cannot explain"
-    out = {}
+    out, chosen = {}, {}
     for name, backend in backends.items():
         stats = BackendStats()
         actions, k = backend.act(obs)
-        fold(stats, gf, obs, ref_k, ref_actions, k, actions, ACTION_TOL[name], own_logits=backend.logits(obs))
+        # policy=: every flip against torch arbitrated exactly (analysis.exact), flip rows only
+        fold(stats, gf, obs, ref_k, ref_actions, k, actions, ACTION_TOL[name], own_logits=backend.logits(obs),
+             policy=policy)
         # against the float64 reference too: every choice admissible
         assert gf.admissible(k).all(), name
         out[name] = stats
-    return out, gf
+        chosen[name] = k
+    return out, gf, chosen
+
+
+def arbitrated(label: str, backend: str, stats: BackendStats) -> dict[str, int]:
+    """Record who chose the true first argmax at each of ``stats``' flips (printed at the end of
+    the run beside the agreement figures), and require every flip resolved: the backend right,
+    the reference (torch) right, or an exact tie; never a third sub-policy ("neither")."""
+    a = stats.flips_arbitrated
+    flips = stats.flips_within_bound + stats.flips_unexplained
+    resolved = a["backend_right"] + a["torch_right"] + a["exact_tie"]
+    _AGREEMENT.append(
+        f"{label:48s} {backend:6s} {flips} flips arbitrated exactly: backend right {a['backend_right']}, "
+        f"reference right {a['torch_right']}, exact tie {a['exact_tie']}, neither {a['neither']} "
+        f"({100 * resolved / flips if flips else 100:.1f} % resolved, {stats.arbitration_seconds:.2f} s)")
+    return check_resolved(backend, stats)
+
+
+def check_resolved(backend: str, stats: BackendStats) -> dict[str, int]:
+    """Every flip row arbitrated, and none left to "neither"."""
+    a = stats.flips_arbitrated
+    assert sum(a.values()) == stats.flips_within_bound + stats.flips_unexplained, (backend, a)
+    assert a["neither"] == 0, (backend, a)
+    return a
+
+
+def bundled_witnesses(policy):
+    """The prove witnesses of a policy over its training domain (analysis.reach): one float32
+    observation per reachable sub-policy where every float32 backend must choose it."""
+    from hcexport.analysis import domain as dm
+    from hcexport.analysis import reach
+    from hcexport.sim import contract
+
+    r = reach.decide(policy, dm.training_domain(policy, contract.circles(policy.env)), time_limit=30.0)
+    kept = [v for v in r.verdicts if v.verdict == "reachable"]
+    return np.array([v.witness for v in kept], np.float32), np.array([v.k for v in kept], np.int64)
+
+
+def witness_misses(k: np.ndarray, witness_k: np.ndarray) -> list[tuple[int, int]]:
+    """(sub-policy, backend's choice) at every witness where the backend chose otherwise."""
+    return [(int(w), int(c)) for w, c in zip(witness_k, k) if w != c]
 
 
 @pytest.mark.parametrize("shape", SHAPES, ids=[f"dG{s[0]}-A{s[1]}-n{s[2]}-{len(s[3])}L" for s in SHAPES])
@@ -205,25 +248,80 @@ def test_backends_agree_on_random_checkpoints(tmp_path, shape):
     ckpt = checkpoint.load(model)
     obs = np.concatenate([random_observations(n, 10_000, seed=n),
                           boundary_observations(to_policy(ckpt), 2_000, seed=n)])
-    stats, gf = agreement(ckpt, obs, tmp_path)
+    stats, gf, _ = agreement(ckpt, obs, tmp_path)
     for name, s in stats.items():
-        record_agreement(f"random {shape}, 10^4 random + boundary", name, s, gf)
+        label = f"random {shape}, 10^4 random + boundary"
+        record_agreement(label, name, s, gf)
+        if name != "torch":  # torch is the reference
+            arbitrated(label, name, s)
         assert s.passed(), (name, s.first_failure)
 
 
 def test_backends_agree_on_the_bundled_controller(tmp_path):
+    """Visited, random and boundary observations, and the prove witnesses (7 reachable
+    sub-policies of 8): every flip arbitrated exactly, and every backend choosing each witness's
+    sub-policy."""
     ckpt = checkpoint.load(BUNDLED)
     visited = _visited_cartpole_observations(ckpt)
+    witnesses, witness_k = bundled_witnesses(to_policy(ckpt))
+    assert witness_k.tolist() == [0, 1, 2, 3, 4, 5, 7]  # 6 is proven unreachable over the training domain
     obs = np.concatenate([visited, random_observations(5, 10_000, seed=1),
-                          boundary_observations(to_policy(ckpt), 2_000)])
+                          boundary_observations(to_policy(ckpt), 2_000), witnesses])
     assert len(visited) == 10_000
-    stats, gf = agreement(ckpt, obs, tmp_path)
+    stats, gf, chosen = agreement(ckpt, obs, tmp_path)
     for name, s in stats.items():
-        record_agreement("bundled cartpole, 10^4 visited + random + boundary", name, s, gf)
+        label = "bundled cartpole, 10^4 visited + random + boundary + 7 witnesses"
+        record_agreement(label, name, s, gf)
+        if name != "torch":  # torch is the reference
+            arbitrated(label, name, s)
         assert s.passed(), (name, s.first_failure)
+        assert witness_misses(chosen[name][-len(witness_k):], witness_k) == [], name
 
 
 # -- planted faults -------------------------------------------------------------------------
+
+
+def test_a_flip_that_neither_side_got_right_fails_the_arbitration_check(tmp_path, policy8):
+    """The check on arbitrated flips, against a planted fault: the reference is the policy with
+    sub-policy j's logit sunk, the C build also has sub-policy m's raised to win everywhere. Where
+    j is the true argmax they choose differently and both wrong: "neither", which fails."""
+    obs = random_observations(5, 1_000)
+    truth_k = gate_forward(policy8, obs).reference_k
+    j = int(np.bincount(truth_k).argmax())
+    m = (j + 1) % policy8.num_subpolicies
+    last = policy8.gate[-1]
+
+    def with_bias(**shifts):
+        b = last.bias.copy()
+        for i, v in shifts.items():
+            b[int(i[1:])] += np.float32(v)
+        return dataclasses.replace(policy8, gate=policy8.gate[:-1] + (dataclasses.replace(last, bias=b),))
+
+    ref_actions, ref_k = NumpyPolicy(with_bias(**{f"k{j}": -100})).act(obs)
+    impl = CPolicy.for_policy(with_bias(**{f"k{j}": -100, f"k{m}": 100}), tmp_path)
+    actions, k = impl.act(obs)
+    stats = BackendStats()
+    fold(stats, gate_forward(policy8, obs), obs, ref_k, ref_actions, k, actions, 1e-5, policy=policy8)
+    assert stats.flips_arbitrated["neither"] == int(((truth_k == j) & (ref_k != m)).sum()) > 0
+    with pytest.raises(AssertionError, match="neither"):
+        check_resolved("c", stats)
+    check_resolved("c", BackendStats())  # control: nothing to arbitrate passes
+
+
+def test_a_c_build_that_chooses_otherwise_at_a_witness_is_caught(tmp_path):
+    """The witness check, against a planted fault: the bundled cartpole's C built with the first
+    reachable sub-policy's logit lowered by more than its margin at its witness."""
+    policy = to_policy(checkpoint.load(BUNDLED))
+    witnesses, witness_k = bundled_witnesses(policy)
+    faithful = CPolicy.for_policy(policy, tmp_path / "good").act(witnesses)[1]
+    assert witness_misses(faithful, witness_k) == []
+    last = policy.gate[-1]
+    b = last.bias.copy()
+    b[witness_k[0]] -= np.float32(gate_forward(policy, witnesses[:1]).margin()[0] + 1.0)
+    faulty = dataclasses.replace(policy, gate=policy.gate[:-1] + (dataclasses.replace(last, bias=b),))
+    k = CPolicy.for_policy(faulty, tmp_path / "bad").act(witnesses)[1]
+    misses = witness_misses(k, witness_k)
+    assert [w for w, _ in misses] == [int(witness_k[0])]
 
 
 def _check(policy, faulty, obs, build_dir, backend="c"):
