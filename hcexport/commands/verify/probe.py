@@ -257,7 +257,9 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0,
     sets = {"random": random, "boundary": boundary, "searched": searched}
     if witnesses is not None and witnesses.skipped is None:
         sets["witness"] = np.concatenate([witnesses.x, witnesses.ties]).astype(np.float32).reshape(-1, n)
-    chosen = {name: sorted({int(v) for v in choices(policy, x)}) for name, x in sets.items()}
+    ks = {"random": k_random, "boundary": k_boundary}  # each set's choices computed once
+    chosen = {name: sorted({int(v) for v in (ks[name] if name in ks else choices(policy, x))})
+              for name, x in sets.items()}
     reached = set().union(*chosen.values())
     return Probes(sets, low.astype(np.float32), high.astype(np.float32), chosen,
                   [k for k in range(policy.num_subpolicies) if k not in reached])
