@@ -285,6 +285,29 @@ HC_Q_INLINE int32_t hc_q_from_float(float x, float scale)
     return t;
 }
 
+/* How many of x[0..n) lie outside [lo[i], hi[i]] (the range guard of NAME_act; x is finite
+ * here, NaN and +-Inf being refused first): the float header's test, !(lo <= x && x <= hi). */
+HC_Q_INLINE size_t hc_q_count_outside(size_t n, const float *x, const float *lo, const float *hi)
+{
+    size_t count = 0u, i;
+    for (i = 0; i < n; ++i) {
+        count += (size_t)!(lo[i] <= x[i] && x[i] <= hi[i]);
+    }
+    return count;
+}
+
+/* The first i with x[i] outside [lo[i], hi[i]] (as hc_q_count_outside), or -1 if none; n < INT_MAX. */
+HC_Q_INLINE int hc_q_first_outside(size_t n, const float *x, const float *lo, const float *hi)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        if (!(lo[i] <= x[i] && x[i] <= hi[i])) {
+            return (int)i;
+        }
+    }
+    return -1;
+}
+
 /* mid + scale * q in float32: the product rounded, then the sum (never fused). */
 HC_Q_INLINE float hc_q_to_float(int16_t q, float mid, float scale)
 {

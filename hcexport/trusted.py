@@ -37,6 +37,7 @@ from hcexport.backends import NumpyPolicy, OnnxPolicy, Policy, QuantNumpyPolicy,
 from hcexport.errors import BadArtifact, BadInput, CompileError
 from hcexport.formats import artifact, checkpoint
 from hcexport.policy import PiecewiseLinearPolicy
+from hcexport.quant.calibrate import guarded
 from hcexport.quant.scheme import QuantizedPolicy
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c import selftest_header as ondevice
@@ -70,6 +71,7 @@ class Trusted:
 def from_policy(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
                 tanh: str = "builtin", quant: QuantizedPolicy | None = None) -> Trusted:
     """The artifact of ``policy`` generated in memory (what verify runs without --artifact)."""
+    quant = guarded(quant, policy) if quant is not None else None
     return Trusted(policy, render_files(policy, target, name, tanh=tanh, quant=quant),
                    name if target == "c" else None, None, quant)
 
@@ -117,9 +119,11 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
         raise BadArtifact(f"{art.path / artifact.MANIFEST}: an int8 artifact must name its C ('c')")
     if tanh not in cgen.TANH:
         raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.tanh' is {str(tanh)[:20]!r}; expected one of {list(cgen.TANH)}")
+    # the range guard is the float policy's (the manifest's), applied by the integer controller too
+    quant = guarded(art.quant, art.policy) if art.quant is not None else None
     try:
         expected = render_files(art.policy, "c" if name else "onnx", name or DEFAULT_NAME,
-                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=art.quant)
+                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=quant)
     except BadInput as e:
         raise BadArtifact(f"{art.path}: its arrays cannot be compiled again ({e})") from None
     got = art.files
@@ -133,7 +137,7 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
             raise BadArtifact(f"{art.path / file_name}: differs from what hcexport {__version__} generates from "
                               f"the artifact's arrays (first at {_where(expected[file_name], got[file_name])}); "
                               "the artifact was changed after compile; nothing of it was built or loaded")
-    return Trusted(art.policy, dict(got), name, art.path, art.quant)
+    return Trusted(art.policy, dict(got), name, art.path, quant)
 
 
 def write_c(trusted: Trusted, workdir: Path, float_c: bool = False) -> Path:

@@ -172,3 +172,110 @@ def test_verify_fails_an_artifact_whose_ranges_were_widened_consistently(guarded
                "--quiet"])
     assert rc == 1
     assert "training ranges (episodes:20) differ from the checkpoint's" in capsys.readouterr().err
+
+
+# -- the int8 header's guard ---------------------------------------------------------------
+
+def guarded_int8(p, tmp_path: Path, plant: tuple[str, str] | None = None):
+    """(the integer controller of the guarded policy ``p``, its fixed-point C built through ctypes);
+    ``plant`` replaces one string of hc_runtime_q.h first."""
+    from hcexport.quant import calibrate as qcal
+    from hcexport.targets.c_fixed import generate as qgen
+    from hcexport.targets.c_fixed.build import QuantCPolicy
+    x = np.random.default_rng(9).uniform(p.ranges.min, p.ranges.max, (600, p.obs_dim)).astype(np.float32)
+    qp = qcal.calibrate(p, x)
+    c_dir = tmp_path / "q"
+    c_dir.mkdir()
+    for name, text in qgen.render(qp, "hc_policy", p).items():
+        if plant is not None and name == qgen.RUNTIME_HEADER:
+            assert plant[0] in text
+            text = text.replace(plant[0], plant[1])
+        (c_dir / name).write_text(text)
+    return qp, QuantCPolicy.build(c_dir, "hc_policy", qp.obs_dim, qp.act_dim, qp.num_subpolicies, qp.logit_scale,
+                                  tmp_path / "qbuild")
+
+
+def int8_guard_faults(qp, c, p, x: np.ndarray) -> list[str]:
+    """How the int8 guard departs from the float header's: the rows c-int8 refuses must be
+    exactly the finite rows PiecewiseLinearPolicy.out_of_range refuses, with the safe action;
+    and c-int8 must be numpy-int8 bit for bit (k and action bits) on every row."""
+    from hcexport.backends import QuantNumpyPolicy
+    a_c, k_c = c.act(x)
+    a_n, k_n = QuantNumpyPolicy(qp).act(x)
+    faults = []
+    if not (np.array_equal(k_c, k_n) and np.array_equal(f32_bits(a_c), f32_bits(a_n))):
+        faults.append(f"c-int8 and numpy-int8 differ on {int((k_c != k_n).sum())} rows")
+    want = p.out_of_range(x) & np.isfinite(x).all(axis=1)
+    got = k_c == ERR_OUT_OF_RANGE
+    if not np.array_equal(got, want):
+        faults.append(f"c-int8 refuses {int(got.sum())} rows, the float header's test {int(want.sum())}")
+    if not (f32_bits(a_c[got]) == f32_bits(np.broadcast_to(qp.safe_action, a_c[got].shape))).all():
+        faults.append("a refused row did not get the safe action")
+    return faults
+
+
+def test_the_int8_guard_refuses_exactly_what_the_float_header_refuses(tmp_path):
+    p = guarded_policy()
+    qp, c = guarded_int8(p, tmp_path)
+    assert qp.range_min is not None and np.array_equal(qp.range_min, p.ranges.min)
+    x = probe_observations(p)
+    x[7, 2], x[8, 0] = np.nan, np.inf  # non-finite keeps its own error
+    assert 0.2 < p.out_of_range(x).mean() < 0.95
+    assert int8_guard_faults(qp, c, p, x) == []
+    a_c, k_c = c.act(x)
+    assert k_c[7] == k_c[8] == -1 and (k_c == ERR_OUT_OF_RANGE).sum() > 500
+    # the same refusals as the float C's guard, row for row
+    _, k_f = CPolicy.for_policy(p, tmp_path / "f").act(x)
+    assert np.array_equal(k_c == ERR_OUT_OF_RANGE, k_f == ERR_OUT_OF_RANGE)
+    # act_subpolicy and the integer logits are not guarded
+    refused = k_c == ERR_OUT_OF_RANGE
+    assert (c.act_subpolicy(0, x[refused])[1] == 0).all()
+
+
+@pytest.mark.parametrize("plant", [
+    ("        count += (size_t)!(lo[i] <= x[i] && x[i] <= hi[i]);",
+     "        count += (size_t)(i == 0 && !(lo[i] <= x[i] && x[i] <= hi[i]));"),  # reads x[0] only
+    ("        count += (size_t)!(lo[i] <= x[i] && x[i] <= hi[i]);",
+     "        count += (size_t)!(lo[i] < x[i] && x[i] < hi[i]);"),  # refuses the exact bounds
+], ids=["first-feature-only", "strict-bounds"])
+def test_a_planted_int8_guard_fault_is_caught(tmp_path, plant):
+    p = guarded_policy()
+    qp, c = guarded_int8(p, tmp_path, plant)
+    faults = int8_guard_faults(qp, c, p, probe_observations(p))
+    assert any("differ" in f for f in faults) and any("refuses" in f for f in faults), faults
+
+
+def test_a_planted_numpy_int8_guard_fault_is_caught(tmp_path, monkeypatch):
+    from hcexport.quant import scheme
+    p = guarded_policy()
+    qp, c = guarded_int8(p, tmp_path)
+    monkeypatch.setattr(scheme, "outside_rows", lambda q, x: np.zeros(len(np.atleast_2d(x)), bool))  # guard off
+    assert "c-int8 and numpy-int8 differ" in " ".join(int8_guard_faults(qp, c, p, probe_observations(p)))
+
+
+def test_compile_int8_with_the_range_guard(guarded_cartpole, tmp_path, capsys):
+    """The bundled cartpole, --precision int8 --range-guard safe: the artifact regenerates byte
+    for byte, its header states and applies the guard, and verify passes it."""
+    from hcexport import trusted
+    out = tmp_path / "q8"
+    assert main(["compile", str(CARTPOLE), "--target", "c", "--precision", "int8", "--range-guard", "safe",
+                 "-o", str(out)]) == 0
+    t = trusted.open_artifact(out)
+    assert t.policy.range_guard and t.quant is not None and np.array_equal(t.quant.range_max, t.policy.ranges.max)
+    h = t.files["hc_policy.h"].decode()
+    assert "#define HC_POLICY_RANGE_GUARD 1" in h and "--range-guard safe" in h
+    assert "int hc_policy_out_of_range(const float *obs);" in h
+    c = trusted.make_backend("c-int8", t, tmp_path)
+    assert int8_guard_faults(t.quant, c, t.policy, probe_observations(t.policy)) == []
+    # the float artifact's guard and the int8 one refuse the same observations
+    ft = trusted.open_artifact(guarded_cartpole)
+    x = probe_observations(t.policy)
+    assert np.array_equal(trusted.make_backend("c", ft, tmp_path).act(x)[1] == ERR_OUT_OF_RANGE,
+                          c.act(x)[1] == ERR_OUT_OF_RANGE)
+    capsys.readouterr()
+    report = tmp_path / "r.json"
+    assert main(["verify", "--env", "cartpole_swingup", "--artifact", str(out), "--episodes", "1", "--max-steps", "200",
+                 "--backends", "torch,c,c-int8,numpy-int8", "--quiet", "--json", str(report)]) == 0
+    r = json.loads(report.read_text())
+    assert r["backends"]["c-int8"]["probe"]["guard_mismatches"] == 0
+    assert r["backends"]["c-int8"]["probe"]["guard_refusals"] > 1000

@@ -217,11 +217,10 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
     quant: QuantizedPolicy | None = None
     lines: tuple[str, ...] = ()
     if precision != "float32":
-        if policy.range_guard:
-            raise BadInput("--range-guard safe is not offered with --precision int8 yet (its header has no guard)")
         quant = calibrate_policy(policy)
         rep = quant_report(policy, quant)
-        command = f"hcexport compile {Path(source).name} --target c --precision {precision}"
+        command = (f"hcexport compile {Path(source).name} --target c --precision {precision}"
+                   + (" --range-guard safe" if policy.range_guard else ""))
         returns = return_record(policy, quant)
         record = report_record(rep, command)
         record = {**{k: v for k, v in record.items() if k != "measured_by"}, **returns, "measured_by": record["measured_by"]}

@@ -348,7 +348,17 @@ def calibrate(policy: PiecewiseLinearPolicy, observations: np.ndarray, seed: int
     qp = best[1]
     info = {"rounding": qp.calibration["rounding"], "observations": int(len(obs)), "random_draws": RANDOM_DRAWS,
             "seed": seed, "agreement": scores}
-    return dataclasses.replace(qp, calibration=info)
+    return guarded(dataclasses.replace(qp, calibration=info), policy)
+
+
+def guarded(qp: QuantizedPolicy, policy: PiecewiseLinearPolicy) -> QuantizedPolicy:
+    """``qp`` with the float policy's range guard: its training ranges when ``policy.range_guard``
+    (compile --range-guard safe), else none. The guard is the float policy's (the manifest
+    records it); the integer controller applies it at NAME_act's float edge."""
+    if not policy.range_guard:
+        return dataclasses.replace(qp, range_min=None, range_max=None)
+    r = policy.need_ranges("--range-guard safe")
+    return dataclasses.replace(qp, range_min=r.min, range_max=r.max)
 
 
 # -- the bound and the report ----------------------------------------------------------------

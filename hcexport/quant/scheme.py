@@ -69,6 +69,11 @@ The step, for one observation, with n features, widths d_0 = n, d_1, ..., d_L = 
 
 Errors (as the float header where they apply): a non-finite observation element (NAME_act
 only) gives k = ERR_NONFINITE_INPUT and the safe action; NAME_act_q has no error but NULL.
+With the range guard on (compile --range-guard safe: ``range_min``/``range_max`` set), NAME_act
+answers a finite observation with any feature outside [range_min, range_max] (the training
+ranges, float32, compared as the float header compares them: not min <= x <= max) with
+ERR_OUT_OF_RANGE and the safe action; the integer entry points (NAME_act_q, NAME_act_q32),
+like NAME_logits_q and NAME_act_subpolicy_q, are not guarded.
 """
 
 from __future__ import annotations
@@ -105,6 +110,7 @@ ACTION_FRAC = 15
 """action_q is tanh(pre) in Q15."""
 ERR_NONFINITE_INPUT = -1
 ERR_NULL = -3
+ERR_OUT_OF_RANGE = -6
 
 
 def bias_limit(in_dim: int) -> int:
@@ -204,6 +210,11 @@ class QuantizedPolicy:
     source_sha256: str = ""
     calibration: dict = field(default_factory=dict, compare=False)
     """Informational: what calibration chose and measured (hcexport.quant.calibrate)."""
+    range_min: np.ndarray | None = None
+    """float32 [n] or None: with the range guard on, the training ranges NAME_act refuses an
+    observation outside of (the float policy's, attached by calibrate.guarded; not in quant.json:
+    the manifest records them and the guard)."""
+    range_max: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -214,6 +225,13 @@ class QuantizedPolicy:
             object.__setattr__(self, name, _frozen(getattr(self, name), dtype))
         object.__setattr__(self, "layers", tuple(self.layers))
         d, a, n = self.coefficients.shape
+        if (self.range_min is None) != (self.range_max is None):
+            raise BadInput("a range guard needs both range_min and range_max")
+        if self.range_min is not None:
+            for name in ("range_min", "range_max"):
+                object.__setattr__(self, name, _frozen(getattr(self, name), np.float32))
+                if getattr(self, name).shape != (n,):
+                    raise BadInput(f"the range guard's {name} has the wrong shape")
         if not self.layers or self.layers[0].in_dim != n or self.layers[-1].out_dim != d:
             raise BadInput("quantised gate sizes do not match the coefficient tensor")
         for prev, nxt in zip(self.layers[:-1], self.layers[1:]):
@@ -481,4 +499,21 @@ def act(qp: QuantizedPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     action = dequantize_action(qp, action_q)
     action[bad] = qp.safe_action
     k = np.where(bad, np.int64(ERR_NONFINITE_INPUT), k)
+    if qp.range_min is not None:
+        refused = (k >= 0) & outside_rows(qp, x)
+        action[refused] = qp.safe_action
+        k = np.where(refused, np.int64(ERR_OUT_OF_RANGE), k)
     return action, k
+
+
+def outside_rows(qp: QuantizedPolicy, obs: np.ndarray) -> np.ndarray:
+    """bool [N]: rows with a feature outside [range_min, range_max], not (min <= x <= max) in
+    float32 (NAME_out_of_range > 0); all False without a range guard."""
+    x = np.asarray(obs, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None]
+    if qp.range_min is None or qp.range_max is None:
+        return np.zeros(len(x), bool)
+    with np.errstate(invalid="ignore"):
+        inside = (qp.range_min <= x) & (x <= qp.range_max)
+    return np.asarray(~inside.all(axis=1))

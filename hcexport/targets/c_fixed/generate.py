@@ -100,6 +100,12 @@ def _context(qp: QuantizedPolicy, names: CNames, policy: PiecewiseLinearPolicy |
                         "safe": c_float_literal(qp.safe_action[a]), "safe_q": int(qp.safe_action_q[a])})
     cal = qp.calibration or {}
     bytes_ = qp.gate_bytes()
+    guard = qp.range_min is not None and qp.range_max is not None
+    if guard:
+        assert qp.range_min is not None and qp.range_max is not None
+        for i, f in enumerate(features):
+            f["guard_min"], f["guard_max"] = c_float_literal(qp.range_min[i]), c_float_literal(qp.range_max[i])
+            f["guard_text"] = f"[{float(qp.range_min[i]):.9g}, {float(qp.range_max[i]):.9g}]"
     return {
         "name": names.prefix, "NAME": names.macro, "version": __version__,
         "sha256": comment_text(qp.source_sha256 or "unknown", limit=80), "precision": qp.precision,
@@ -113,7 +119,7 @@ def _context(qp: QuantizedPolicy, names: CNames, policy: PiecewiseLinearPolicy |
         "logit_scale": f"{qp.logit_scale:.17g}", "table": _coefficient_table(qp),
         "gate_bytes": bytes_, "gate_bytes_total": sum(bytes_.values()),
         "calibration": [comment_text(f"{k}: {_plain(v)}", limit=200) for k, v in cal.items()],
-        "runtime_header": RUNTIME_HEADER,
+        "runtime_header": RUNTIME_HEADER, "range_guard": guard,
     }
 
 
@@ -126,6 +132,12 @@ def render(qp: QuantizedPolicy, name: str = "hc_policy", policy: PiecewiseLinear
         raise BadInput(f"C name {name!r} is the name of the integer runtime header; choose another")
     if policy is not None and (policy.obs_dim, policy.act_dim) != (qp.obs_dim, qp.act_dim):
         raise BadInput("the float policy given for the names does not match the quantised one")
+    guard = None if qp.range_min is None or qp.range_max is None else (qp.range_min, qp.range_max)
+    if policy is not None and (policy.range_guard != (guard is not None) or (
+            guard is not None and policy.ranges is not None and not (
+                np.array_equal(policy.ranges.min, guard[0]) and np.array_equal(policy.ranges.max, guard[1])))):
+        raise BadInput("the quantised controller's range guard is not the float policy's (attach it with "
+                       "hcexport.quant.calibrate.guarded)")
     files = {names.header: render_template(TEMPLATE, **_context(qp, names, policy))}
     files[RUNTIME_HEADER] = (resources.c_runtime_dir() / RUNTIME_HEADER).read_text(encoding="ascii")
     return files
