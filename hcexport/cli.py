@@ -45,7 +45,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from hcexport.commands import train
 
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    row = train.run(cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), quiet=args.quiet)
+    row = train.run(cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), quiet=args.quiet,
+                    resume=args.resume)
     print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
           f"(task seeds {row['seeds'][0]}-{row['seeds'][-1]}), usage {row['subpolicy_usage']}")
     return 0
@@ -154,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
                        metavar="W,W,..." if kind is _ints else f.name.upper())
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run from its last snapshot (beside -o), with the flags it began with; exit 2 "
+                        "when there is none or it is corrupt")
     t.set_defaults(func=_cmd_train)
 
     c = sub.add_parser("compile", formatter_class=_HELP,

@@ -9,15 +9,22 @@ from hcexport.learn.config import TrainConfig
 from hcexport.learn.train import train
 
 
-def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False) -> dict[str, Any]:
-    """Train with a progress bar (none when ``quiet``) and a log line per evaluation; returns
-    the final evaluation's log row."""
+def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, resume: bool = False) -> dict[str, Any]:
+    """Train with a progress bar (none when ``quiet``) and a log line per evaluation and per
+    snapshot (printed even when ``quiet``); ``resume`` continues from the run's snapshot.
+    Returns the final evaluation's log row."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, disable=quiet, transient=False) as bar:
         task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
+
+        def announce(line: str) -> None:
+            if quiet:
+                print(line, flush=True)
+            else:
+                bar.console.log(line)
 
         def progress(step: int, row: dict[str, Any] | None) -> None:
             if row is not None:
@@ -26,4 +33,4 @@ def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False) -> 
                     bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
             bar.update(task, completed=step)
 
-        return train(cfg, Path(out), command=command, progress=progress)
+        return train(cfg, Path(out), command=command, progress=progress, resume=resume, announce=announce)

@@ -139,7 +139,7 @@ MAX_NESTING = 64
 """Deepest nesting of lists and dicts accepted in ``training`` and ``evaluation``."""
 
 
-def _read_bytes(path: Path) -> bytes:
+def _read_bytes(path: Path, limit: int = MAX_FILE_BYTES) -> bytes:
     """The file's bytes, read once: they are scanned, hashed and loaded, so nothing that
     changes the file afterwards can slip between the checks and the load."""
     if not path.exists():
@@ -149,18 +149,18 @@ def _read_bytes(path: Path) -> bytes:
     if not path.is_file():
         raise _fail(path, "is not a regular file")
     size = path.stat().st_size
-    if size > MAX_FILE_BYTES:
-        raise _fail(path, f"is {size} bytes, over the {MAX_FILE_BYTES}-byte limit")
+    if size > limit:
+        raise _fail(path, f"is {size} bytes, over the {limit}-byte limit")
     with open(path, "rb") as f:
-        data = f.read(MAX_FILE_BYTES + 1)
-    if len(data) > MAX_FILE_BYTES:
-        raise _fail(path, f"is over the {MAX_FILE_BYTES}-byte limit")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise _fail(path, f"is over the {limit}-byte limit")
     if not data:
         raise _fail(path, "is empty (0 bytes)")
     return data
 
 
-def _check_container(path: Path, data: bytes) -> bytes:
+def _check_container(path: Path, data: bytes, limit: int = MAX_FILE_BYTES) -> bytes:
     """Zip-level checks; returns the one pickle that torch will read (its bytes).
 
     torch's zip reader (miniz) looks names up without regard to case and takes the archive
@@ -192,8 +192,8 @@ def _check_container(path: Path, data: bytes) -> bytes:
             if any(n.endswith("constants.pkl") or "/code/" in n for n in names):
                 raise _fail(path, "is a TorchScript archive, not an hcexport checkpoint")
             total = sum(i.file_size for i in infos)
-            if total > MAX_FILE_BYTES:
-                raise _fail(path, f"unpacks to {total} bytes, over the {MAX_FILE_BYTES}-byte limit")
+            if total > limit:
+                raise _fail(path, f"unpacks to {total} bytes, over the {limit}-byte limit")
             if any(i.compress_type != zipfile.ZIP_STORED for i in infos):
                 raise _fail(path, "has compressed entries (torch.save never compresses; possible zip bomb)")
             # bit 0 encrypted, bit 5 patched data, bit 6 strong encryption: torch.save sets none
@@ -435,6 +435,16 @@ def _check_task(path: Path, d: Any, arch: Architecture) -> TaskContract:
         return TaskContract.read(d, "task.", arch.obs_dim, arch.act_dim)
     except BadInput as e:
         raise _fail(path, str(e)) from None
+
+
+def read_plain(path: Path, limit: int = MAX_FILE_BYTES) -> tuple[Any, str]:
+    """The safe reader alone, for other torch.save files of tensors and plain data (the
+    trainer's snapshots, hcexport.formats.snapshot): the file read once, the zip and pickle
+    checks, torch.load(weights_only=True) of those bytes; returns the loaded object and the
+    bytes' sha256. Its errors are BadCheckpoint lines that begin "checkpoint PATH:"."""
+    raw = _read_bytes(path, limit)
+    _scan_pickle(path, _check_container(path, raw, limit))
+    return _torch_load(path, raw), hashlib.sha256(raw).hexdigest()
 
 
 def load(path: str | Path) -> Checkpoint:

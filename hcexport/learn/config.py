@@ -56,6 +56,9 @@ class TrainConfig:
     """Deterministic episodes of the final evaluation, on task seeds 0..N-1."""
     threads: int = 1
     """torch intra-op threads."""
+    snapshot_every: int = 10_000
+    """Environment steps between snapshots (model.snapshot.pt beside the checkpoint: the whole
+    training state, rewritten atomically), which --resume continues from."""
 
 
 def field_docs() -> dict[str, str]:

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from hcexport.errors import BadInput
-from hcexport.formats import checkpoint
+from hcexport.formats import checkpoint, snapshot
+from hcexport.learn import state as learn_state
 from hcexport.learn.config import TrainConfig
 from hcexport.model import (
     Architecture,
@@ -33,8 +33,6 @@ from hcexport.model import (
     assignment_entropy,
     deployed_action,
     first_argmax_onehot,
-    mlp,
-    orthogonal_init,
 )
 from hcexport.policy import scale_action
 from hcexport.sensors import FeatureRanges
@@ -42,35 +40,62 @@ from hcexport.sim import envs
 
 
 class Critic(nn.Module):
+    """The two Q networks of SAC as one ensemble: layer i of both is one [2, in, out] weight
+    and one baddbmm, instead of two Linear calls (and twice the kernel launches) per layer.
+    Each network is [obs + act, *hidden, 1] with ReLU between layers, its weights initialised
+    orthogonally and its biases at zero, as two separate mlp()s with orthogonal_init would be.
+    forward returns [2, B, 1]: Q1 and Q2."""
+
+    members = 2
+
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
         super().__init__()
-        self.q1 = mlp([obs_dim + act_dim, *hidden, 1])
-        self.q2 = mlp([obs_dim + act_dim, *hidden, 1])
-        self.apply(orthogonal_init)
+        sizes = [obs_dim + act_dim, *hidden, 1]
+        self.weight = nn.ParameterList()
+        self.bias = nn.ParameterList()
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            w = torch.empty(self.members, b, a)  # each member as a Linear's [out, in] weight
+            for m in range(self.members):
+                nn.init.orthogonal_(w[m])
+            self.weight.append(nn.Parameter(w.transpose(1, 2).contiguous()))
+            self.bias.append(nn.Parameter(torch.zeros(self.members, 1, b)))
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, act], dim=-1)
-        return self.q1(x), self.q2(x)
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, act], dim=-1).expand(self.members, -1, -1)
+        last = len(self.weight) - 1
+        for i, (w, b) in enumerate(zip(self.weight, self.bias)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = torch.relu(x)
+        return x
 
 
 class Replay:
+    """The transitions in one float32 array, one row each: obs, action, reward, next obs,
+    not-done. A batch is one fancy index of rows (one copy), split into views."""
+
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.act = np.zeros((capacity, act_dim), np.float32)
-        self.rew = np.zeros((capacity, 1), np.float32)
-        self.not_done = np.zeros((capacity, 1), np.float32)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.widths = [obs_dim, act_dim, 1, obs_dim, 1]
+        self.data = np.zeros((capacity, sum(self.widths)), np.float32)
         self.size = 0
 
+    @property
+    def obs(self) -> np.ndarray:
+        return self.data[:, :self.obs_dim]
+
+    @property
+    def next_obs(self) -> np.ndarray:
+        start = self.obs_dim + self.act_dim + 1
+        return self.data[:, start:start + self.obs_dim]
+
     def add(self, o: np.ndarray, a: np.ndarray, r: float, o2: np.ndarray, done: bool) -> None:
-        i = self.size
-        self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = o, a, r, o2
-        self.not_done[i] = 0.0 if done else 1.0
+        self.data[self.size] = np.concatenate([o, a, [r], o2, [0.0 if done else 1.0]])
         self.size += 1
 
     def sample(self, rng: np.random.Generator, n: int) -> list[torch.Tensor]:
         idx = rng.integers(0, self.size, size=n)
-        return [torch.from_numpy(x[idx]) for x in (self.obs, self.act, self.rew, self.next_obs, self.not_done)]
+        return list(torch.from_numpy(self.data[idx]).split(self.widths, dim=1))
 
 
 def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...]) -> tuple[list[float], np.ndarray]:
@@ -90,7 +115,7 @@ def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...])
         total = 0.0
         while not ts.last():
             x = torch.as_tensor(envs.flatten(ts.observation, keys), dtype=torch.float32)[None]
-            with torch.no_grad():
+            with torch.inference_mode():
                 logits = actor.logits(x)
                 onehot = first_argmax_onehot(logits)
                 a = deployed_action(actor.pre_activation(x, onehot), low, high)
@@ -103,11 +128,19 @@ def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...])
 
 
 class SAC:
+    """SAC's update, written for a CPU core: the twin critics as one batched ensemble, fused
+    Adam (one kernel per optimiser step, not a dozen per parameter), no critic weight
+    gradients in the actor's backward pass (they were discarded anyway), one exp of log-alpha
+    per update, and losses returned as tensors, read only when an evaluation logs them. The
+    algorithm and its hyperparameters are those of the unbatched version before it."""
+
     def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
         self.cfg = cfg
         self.actor = HCActor(arch)
         self.critic = Critic(arch.obs_dim, arch.act_dim, cfg.critic_hidden)
-        self.critic_target = copy.deepcopy(self.critic)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self._critic_params: list[torch.Tensor] = list(self.critic.parameters())
+        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
         self.target_entropy = -float(arch.act_dim)
         last = self.actor.gate_last_layer()
@@ -115,46 +148,53 @@ class SAC:
         others = [p for p in self.actor.parameters() if id(p) not in decayed]
         groups: list[dict[str, Any]] = [{"params": others},
                                         {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}]
-        self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, fused=True)
 
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
 
-    def update(self, batch: list[torch.Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         obs, act, rew, next_obs, not_done = batch
+        alpha = self.log_alpha.exp()
+        alpha_now = alpha.detach()
         with torch.no_grad():
             # Target actions come from the policy as it interacts: no Gumbel noise.
             next_a, next_logp, _ = self.actor.sample(next_obs, gumbel=False)
-            tq1, tq2 = self.critic_target(next_obs, next_a)
-            target = rew + not_done * self.cfg.discount * (torch.min(tq1, tq2) - self.alpha * next_logp[:, None])
-        q1, q2 = self.critic(obs, act)
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+            tq = self.critic_target(next_obs, next_a).min(0).values
+            target = rew + not_done * self.cfg.discount * (tq - alpha_now * next_logp[:, None])
+        q = self.critic(obs, act)
+        critic_loss = (q - target).pow(2).mean(dim=(1, 2)).sum()  # mse(Q1, y) + mse(Q2, y)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
-        # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment.
+        # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment. The
+        # critics' weights take no gradient here: only the action's path through them.
         a, logp, onehot = self.actor.sample(obs, gumbel=True)
-        q1_pi, q2_pi = self.critic(obs, a)
+        for p in self._critic_params:
+            p.requires_grad_(False)
+        q_pi = self.critic(obs, a).min(0).values[:, 0]
+        for p in self._critic_params:
+            p.requires_grad_(True)
         h_assig = assignment_entropy(onehot)
-        actor_loss = (self.alpha.detach() * logp - torch.min(q1_pi, q2_pi)[:, 0]).mean() - self.cfg.lambda_assig * h_assig
+        actor_loss = (alpha_now * logp - q_pi).mean() - self.cfg.lambda_assig * h_assig
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
-        alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
+        alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
         self.alpha_opt.step()
 
         if step % self.cfg.target_update_every == 0:
-            with torch.no_grad():
-                for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
-                    tp.mul_(1 - self.cfg.critic_tau).add_(self.cfg.critic_tau * p)
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
-                "alpha": self.alpha.item(), "assignment_entropy": h_assig.item()}
+            with torch.no_grad():  # target <- (1 - tau) target + tau critic, all tensors at once
+                torch._foreach_mul_(self._target_params, 1 - self.cfg.critic_tau)
+                torch._foreach_add_(self._target_params, self._critic_params, alpha=self.cfg.critic_tau)
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
 
 
 def _validate(cfg: TrainConfig) -> None:
@@ -163,7 +203,7 @@ def _validate(cfg: TrainConfig) -> None:
     ints = {"subpolicies": (1, checkpoint.MAX_SUBPOLICIES), "steps": (1, None), "seed": (0, envs.MAX_SEED),
             "batch_size": (1, None), "seed_steps": (0, None), "target_update_every": (1, None),
             "eval_every": (1, None), "eval_episodes": (1, None), "final_eval_episodes": (1, None),
-            "threads": (1, None)}
+            "threads": (1, None), "snapshot_every": (1, None)}
     positive = ("lr", "alpha_lr", "init_alpha", "temperature")  # finite, > 0
     non_negative = ("lambda_assig", "gate_weight_decay")        # finite, >= 0
     fractions = ("discount", "critic_tau")                      # in (0, 1]
@@ -194,18 +234,28 @@ def _validate(cfg: TrainConfig) -> None:
 
 
 def train(cfg: TrainConfig, out: Path, command: str = "",
-          progress: Callable[[int, dict[str, Any] | None], None] | None = None) -> dict[str, Any]:
+          progress: Callable[[int, dict[str, Any] | None], None] | None = None,
+          resume: bool = False, announce: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Train, evaluate every ``eval_every`` steps, and write ``out`` plus its logs beside it.
 
     Beside ``out`` (say model.pt): model.train.jsonl (one line per evaluation, with the
-    sub-policy usage histogram; appended as training goes), model.curve.png, and
-    model.command.txt. ``progress(step, row)`` is called after every environment step, with
-    the evaluation's log row when one was just made (else None); the UI is the caller's.
+    sub-policy usage histogram; appended as training goes), model.curve.png,
+    model.command.txt, and model.snapshot.pt, the run's whole state, rewritten atomically every
+    ``snapshot_every`` steps (formats/snapshot). ``resume`` continues from that snapshot, with
+    the result an uninterrupted run would have had, byte for byte; it refuses (exit 2) when
+    there is none, when it is corrupt, or when this command's flags differ from the run's.
+    ``progress(step, row)`` is called after every environment step, with the evaluation's log
+    row when one was just made (else None); ``announce(line)`` gets one line per snapshot
+    written or resumed from. The UI is the caller's.
     """
     _validate(cfg)
     out = Path(out)
     if not out.parent.is_dir():
         raise BadInput(f"output folder {str(out.parent)!r} does not exist")
+    snap_path = snapshot.path_for(out)
+    resumed = snapshot.read(snap_path) if resume else None
+    if resumed is not None:
+        _check_same_run(snap_path, resumed["config"], cfg)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -221,12 +271,28 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     env = envs.load(cfg.env, seed=cfg.seed)
     keys = spec.observation_keys
     log_path = out.with_suffix(".train.jsonl")
-    log_path.write_text("")
-    if command:
-        out.with_suffix(".command.txt").write_text(command + "\n")
     history: list[dict[str, Any]] = []
-    t0 = time.time()
-    updates, t_updates = 0, 0.0
+    updates, t_updates, t_learning = 0, 0.0, 0.0
+    info: dict[str, Any] = {}
+    first = 1
+    if resumed is not None:
+        obs = learn_state.restore(snap_path, resumed, agent=agent, replay=replay, rng=rng, env=env)
+        first = resumed["step"] + 1
+        command = resumed["command"]  # the run's command: the checkpoints record how the run began
+        history = list(resumed["history"])
+        updates = int(resumed["trainer"]["updates"])
+        info = dict(resumed["trainer"]["info"])
+        log_path.write_text("".join(json.dumps(row) + "\n" for row in history))  # drop rows after the snapshot
+        if announce:
+            announce(f"resumed {snap_path} at step {resumed['step']} ({replay.size} transitions in the replay buffer)")
+    else:
+        snap_path.unlink(missing_ok=True)  # a stale snapshot of an earlier run is never resumed into this one
+        log_path.write_text("")
+        if command:
+            out.with_suffix(".command.txt").write_text(command + "\n")
+        ts = env.reset()
+        obs = envs.flatten(ts.observation, keys).astype(np.float32)
+    t0 = time.perf_counter()
 
     def save(returns: list[float], seeds: list[int], step: int) -> None:
         training = {"config": asdict(cfg), "seed": cfg.seed, "steps": step, "command": command}
@@ -236,30 +302,31 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
         evaluation = {"returns": [float(r) for r in returns], "seeds": seeds}
         checkpoint.save(out, agent.actor.state_dict(), arch, task, training, evaluation)
 
-    def run_eval(step: int, episodes: int, info: dict[str, float]) -> list[float]:
+    def run_eval(step: int, episodes: int) -> None:
         seeds = list(range(episodes))
         agent.actor.eval()
         returns, counts = evaluate(agent.actor, cfg.env, seeds, keys)
         agent.actor.train()
+        learned = step - cfg.seed_steps if step > cfg.seed_steps else 0
         row = {"step": step, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
                "returns": returns, "seeds": seeds, "subpolicy_usage": counts.tolist(),
-               "distinct_subpolicies": int((counts > 0).sum()), "elapsed_s": round(time.time() - t0, 1),
-               "updates_per_s": round(updates / t_updates, 1) if t_updates else None, **info}
+               "distinct_subpolicies": int((counts > 0).sum()), "elapsed_s": round(time.perf_counter() - t0, 1),
+               "updates_per_s": round(updates_here / t_updates, 1) if t_updates else None,
+               "steps_per_s": round(learned_here / t_learning, 1) if t_learning and learned else None,
+               **{k: float(v) for k, v in info.items()}}
         history.append(row)
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
         save(returns, seeds, step)
-        return returns
 
-    ts = env.reset()
-    obs = envs.flatten(ts.observation, keys).astype(np.float32)
-    info: dict[str, float] = {}
     low, high = np.array(spec.action_low, np.float64), np.array(spec.action_high, np.float64)
-    for step in range(1, cfg.steps + 1):
+    updates_here = learned_here = 0  # in this process: the rates are of this process's work
+    for step in range(first, cfg.steps + 1):
+        t_step = time.perf_counter()
         if step <= cfg.seed_steps:
             action = rng.uniform(-1.0, 1.0, arch.act_dim).astype(np.float32)
         else:
-            with torch.no_grad():
+            with torch.inference_mode():
                 a, _, _ = agent.actor.sample(torch.from_numpy(obs)[None], gumbel=False)
             action = a[0].numpy()
         ts = env.step(scale_action(action.astype(np.float64), low, high))
@@ -271,21 +338,43 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
             ts = env.reset()
             obs = envs.flatten(ts.observation, keys).astype(np.float32)
         if step > cfg.seed_steps:
-            t = time.time()
+            t = time.perf_counter()
             info = agent.update(replay.sample(rng, cfg.batch_size), step)
-            t_updates += time.time() - t
+            t_updates += time.perf_counter() - t
+            t_learning += time.perf_counter() - t_step  # acting, the task's step and the update
             updates += 1
+            updates_here += 1
+            learned_here += 1
         row = None
         if step % cfg.eval_every == 0 and step < cfg.steps:
-            run_eval(step, cfg.eval_episodes, info)
+            run_eval(step, cfg.eval_episodes)
             row = history[-1]
         if step == cfg.steps:
-            run_eval(cfg.steps, cfg.final_eval_episodes, info)
+            run_eval(cfg.steps, cfg.final_eval_episodes)
             row = history[-1]
+        if step % cfg.snapshot_every == 0 and step < cfg.steps:
+            data = learn_state.payload(config=asdict(cfg), command=command, step=step, agent=agent, replay=replay,
+                                       rng=rng, env=env, obs=obs, updates=updates,
+                                       info={k: float(v) for k, v in info.items()}, history=history)
+            snapshot.write(snap_path, data)
+            if announce:
+                announce(f"step {step}: snapshot {snap_path.name}, {len(data) / 2**20:.1f} MiB "
+                         f"({replay.size} transitions in the replay buffer)")
         if progress:
             progress(step, row)
     plot_curve(history, out.with_suffix(".curve.png"), cfg.env, cfg.subpolicies)
     return history[-1]
+
+
+def _check_same_run(path: Path, saved: Any, cfg: TrainConfig) -> None:
+    """--resume continues the run the snapshot is of: every flag must be the one it began with."""
+    now = asdict(cfg)
+    if not isinstance(saved, dict) or set(saved) != set(now):
+        raise snapshot.fail(path, "was written by a trainer with other settings; start the run again without --resume")
+    for name, value in now.items():
+        if saved[name] != value:
+            raise snapshot.fail(path, f"is of a run with --{name.replace('_', '-')} {saved[name]!r}; this command "
+                                      f"has {value!r} (resume with the run's own flags)")
 
 
 def plot_curve(history: list[dict[str, Any]], path: Path, env: str, d_g: int) -> None:

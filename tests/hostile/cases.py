@@ -498,6 +498,13 @@ def flag_cases() -> list[Case]:
     def fw(*extra):
         return lambda e: ["firmware", str(e.art()), "-o", str(e.out), *extra]
 
+    def snap(data: bytes | None, *extra):
+        """train --resume over a snapshot holding ``data`` (None: a checkpoint's bytes)."""
+        def build(e: Env) -> list[str]:
+            (e.tmp / "t.snapshot.pt").write_bytes(e.ckpt().read_bytes() if data is None else data)
+            return tr(*extra)(e)
+        return build
+
     seed = r"must lie in 0 \.\. 4294967295|invalid int"
     rows = [
         ("verify-seed-negative", v("--seed", "-5"), seed),
@@ -596,6 +603,13 @@ def flag_cases() -> list[Case]:
          "cartpol_swingup"),
         ("train-output-folder-missing", lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "no" / "t.pt")],
          "does not exist"),
+        ("train-snapshot-every-0", tr("--snapshot-every", "0"), "--snapshot-every is 0"),
+        ("train-resume-no-snapshot", tr("--resume"), r"snapshot '.*t\.snapshot\.pt': no such file; there is nothing to resume"),
+        ("train-resume-snapshot-empty", snap(b"", "--resume"), r"snapshot '.*t\.snapshot\.pt': is empty"),
+        ("train-resume-snapshot-truncated", snap(b"PK\x03\x04" + bytes(60), "--resume"),
+         r"snapshot '.*t\.snapshot\.pt': is (a corrupt zip|not a torch\.save zip)"),
+        ("train-resume-snapshot-is-a-checkpoint", snap(None, "--resume"),
+         r"snapshot '.*t\.snapshot\.pt': format is 'hcexport-checkpoint/1', expected 'hcexport-snapshot/1'"),
         ("firmware-board-unknown", fw("--board", "nope"),
          r"unknown board 'nope'; boards: mps2-an385, mps2-an386, mps2-an500, microbit$"),
         ("firmware-board-missing", lambda e: ["firmware", str(e.art()), "-o", str(e.out)], "--board"),

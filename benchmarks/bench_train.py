@@ -1,0 +1,166 @@
+"""hcexport's SAC trainer against Stable-Baselines3 SAC at the same sizes (issue 14, part 1).
+
+    .venv/bin/pip install -e '.[bench]'          # stable-baselines3 and gymnasium, benchmark only
+    .venv/bin/python benchmarks/bench_train.py [--reps 5] [--learn-steps 1500] [--old PATH]
+
+Both train on dm_control cartpole_swingup (the real task; for SB3 through a small gymnasium
+wrapper written here) with critics [256, 256], batch 256, one gradient update per environment
+step, torch threads 1, on the CPU, after --seed-steps uniform random steps. hcexport's actor is
+its HC8 actor (gate [64, 64], log-sigma [256, 256]); SB3's is its default MLP actor [256, 256].
+
+Each measurement is a fresh process; the trainers alternate within every repetition (hcexport,
+SB3, then SB3, hcexport, ...), so that load from other processes on the machine falls on both.
+Reported, per trainer, the median and min/max over repetitions of
+
+* updates/s: gradient updates per second spent in the update itself (sampling the batch
+  included), for SB3 the time inside ``SAC.train``;
+* steps/s: environment steps per second of the whole loop after learning starts (acting, the
+  task's step, storing, the update), evaluations excluded.
+
+``--old PATH`` adds a third trainer: hcexport's trainer as it is in another checkout (PATH/hcexport,
+say a ``git worktree`` of an earlier commit), for updates/s only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+SIZES = {"critic_hidden": [256, 256], "batch_size": 256, "threads": 1}
+
+
+def run_hcexport(seed_steps: int, learn_steps: int) -> dict:
+    from hcexport.learn.config import TrainConfig
+    from hcexport.learn.train import train
+
+    steps = seed_steps + learn_steps
+    cfg = TrainConfig(env="cartpole_swingup", steps=steps, seed=0, seed_steps=seed_steps, eval_every=steps + 1,
+                      eval_episodes=1, final_eval_episodes=1, **SIZES)
+    if hasattr(cfg, "snapshot_every"):
+        cfg.snapshot_every = steps + 1
+    with tempfile.TemporaryDirectory() as d:
+        row = train(cfg, Path(d) / "m.pt")
+    return {"updates_per_s": row["updates_per_s"], "steps_per_s": row.get("steps_per_s")}
+
+
+def run_sb3(seed_steps: int, learn_steps: int) -> dict:
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from hcexport.sim import envs
+
+    torch.set_num_threads(SIZES["threads"])
+    spec = envs.spec("cartpole_swingup")
+
+    class DmControl(gym.Env):
+        """dm_control cartpole_swingup as a gymnasium env: flat float32 observation, actions in
+        [-1, 1] scaled to the task's bounds, truncated (never terminated) at the time limit."""
+
+        def __init__(self) -> None:
+            self.env = envs.load("cartpole_swingup", seed=0)
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.act_dim,), np.float32)
+            self.low, self.high = np.array(spec.action_low), np.array(spec.action_high)
+
+        def _obs(self, ts) -> np.ndarray:
+            return envs.flatten(ts.observation, spec.observation_keys).astype(np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return self._obs(self.env.reset()), {}
+
+        def step(self, action):
+            a = self.low + (np.asarray(action, np.float64) + 1.0) / 2.0 * (self.high - self.low)
+            ts = self.env.step(a)
+            return self._obs(ts), float(ts.reward or 0.0), False, ts.last(), {}
+
+    steps = seed_steps + learn_steps
+    model = SAC("MlpPolicy", DmControl(), learning_starts=seed_steps, batch_size=SIZES["batch_size"], train_freq=1,
+                gradient_steps=1, buffer_size=steps, device="cpu", seed=0, verbose=0,
+                policy_kwargs={"net_arch": {"pi": [256, 256], "qf": SIZES["critic_hidden"]}})
+    spent = {"train": 0.0, "updates": 0}
+    real_train = model.train
+
+    def timed_train(gradient_steps: int, batch_size: int = 64) -> None:
+        t = time.perf_counter()
+        real_train(gradient_steps=gradient_steps, batch_size=batch_size)
+        spent["train"] += time.perf_counter() - t
+        spent["updates"] += gradient_steps
+
+    model.train = timed_train  # type: ignore[method-assign]
+
+    class Clock(BaseCallback):
+        start: float | None = None
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == seed_steps:
+                self.start = time.perf_counter()
+            return True
+
+    clock = Clock()
+    model.learn(total_timesteps=steps, callback=clock)
+    end = time.perf_counter()
+    assert clock.start is not None and spent["updates"] == learn_steps, spent
+    return {"updates_per_s": round(spent["updates"] / spent["train"], 1),
+            "steps_per_s": round(learn_steps / (end - clock.start), 1)}
+
+
+def measure(which: str, args: argparse.Namespace) -> dict:
+    env = {**os.environ, "MUJOCO_GL": "disable", "PYTHONPATH": str(REPO)}
+    if which == "old":
+        env["PYTHONPATH"] = str(Path(args.old).resolve())
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", "hcexport" if which == "old" else which,
+           "--seed-steps", str(args.seed_steps), "--learn-steps", str(args.learn_steps)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd=REPO if which != "old" else args.old)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--seed-steps", type=int, default=1000)
+    p.add_argument("--learn-steps", type=int, default=1500)
+    p.add_argument("--old", help="another checkout whose hcexport trainer to measure too")
+    p.add_argument("--one", choices=["hcexport", "sb3"], help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.one:
+        fn = run_hcexport if args.one == "hcexport" else run_sb3
+        print(json.dumps(fn(args.seed_steps, args.learn_steps)))
+        return
+    order = ["hcexport", "sb3"] + (["old"] if args.old else [])
+    results: dict[str, list[dict]] = {k: [] for k in order}
+    for rep in range(args.reps):
+        for which in (order if rep % 2 == 0 else order[::-1]):
+            r = measure(which, args)
+            results[which].append(r)
+            print(f"rep {rep}: {which:8s} {r}", flush=True)
+    print(f"\ncartpole_swingup, critics [256, 256], batch 256, 1 update/step, torch threads 1; {args.seed_steps} "
+          f"random steps, then {args.learn_steps} learning steps; {args.reps} repetitions, interleaved")
+    print(f"{'trainer':10s} {'updates/s median [min, max]':>30s} {'steps/s median [min, max]':>30s}")
+    med = {}
+    for which, rs in results.items():
+        cells = []
+        for key in ("updates_per_s", "steps_per_s"):
+            v = [r[key] for r in rs if r.get(key) is not None]
+            cells.append(f"{statistics.median(v):.1f} [{min(v):.1f}, {max(v):.1f}]" if v else "-")
+            if key == "updates_per_s":
+                med[which] = statistics.median(v)
+        print(f"{which:10s} {cells[0]:>30s} {cells[1]:>30s}")
+    print(f"\nhcexport / SB3 updates/s (medians): {med['hcexport'] / med['sb3']:.2f}x (target >= 1.5x)")
+    if "old" in med:
+        print(f"hcexport / its previous trainer (medians): {med['hcexport'] / med['old']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""Deterministic resume (issue 14, part 2): a run killed with SIGKILL after a snapshot and
+resumed, twice, writes the checkpoint an uninterrupted run writes, byte for byte; and a
+snapshot that leaves out one piece of state (planted here) does not.
+
+Real dm_control cartpole, the real trainer; tiny networks so that 3,000 steps stay cheap. Every
+run records the command it began with, so each runs in its own folder with the same relative
+``-o m.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hcexport.cli import main
+from hcexport.formats import snapshot
+from hcexport.learn import state as learn_state
+from hcexport.learn import train as train_module
+from hcexport.learn.config import TrainConfig
+
+STEPS = 3000
+ARGS = ["train", "--env", "cartpole_swingup", "--subpolicies", "3", "--steps", str(STEPS), "--seed", "2",
+        "--seed-steps", "500", "--eval-every", "1000", "--eval-episodes", "1", "--final-eval-episodes", "1",
+        "--batch-size", "16", "--gate-hidden", "8", "--critic-hidden", "16,16", "--logstd-hidden", "8",
+        "--snapshot-every", "500", "--quiet", "-o", "m.pt"]
+COMMAND = "hcexport " + shlex.join(ARGS)  # what the CLI records for ARGS
+TIMING = ("elapsed_s", "updates_per_s", "steps_per_s")  # measured, so never the same twice
+
+
+def config() -> TrainConfig:
+    return TrainConfig(env="cartpole_swingup", subpolicies=3, steps=STEPS, seed=2, seed_steps=500, eval_every=1000,
+                       eval_episodes=1, final_eval_episodes=1, batch_size=16, gate_hidden=[8], critic_hidden=[16, 16],
+                       logstd_hidden=[8], snapshot_every=500)
+
+
+def rows(folder: Path) -> list[dict]:
+    lines = (folder / "m.train.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k not in TIMING} for line in lines]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("uninterrupted")
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        assert main(ARGS) == 0
+    finally:
+        os.chdir(cwd)
+    return folder
+
+
+def _start(folder: Path, *extra: str) -> subprocess.Popen:
+    env = {**os.environ, "MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "hcexport", *ARGS, *extra], cwd=folder, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _kill_after_a_snapshot(proc: subprocess.Popen, rng: random.Random) -> list[str]:
+    """Read the run's lines until it reports a snapshot, then SIGKILL it a random moment later."""
+    seen: list[str] = []
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        seen.append(line.rstrip())
+        if ": snapshot m.snapshot.pt" in line:
+            break
+    else:
+        pytest.fail(f"the run ended without writing a snapshot: {seen[-5:]}")
+    time.sleep(rng.uniform(0.0, 0.6))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL, f"the run finished before it was killed: {seen[-3:]}"
+    return seen
+
+
+def test_killed_twice_and_resumed_gives_the_uninterrupted_checkpoint(uninterrupted, tmp_path, capsys):
+    rng = random.Random()
+    _kill_after_a_snapshot(_start(tmp_path), rng)
+    first = snapshot.read(tmp_path / "m.snapshot.pt")["step"]
+    assert 500 <= first < STEPS
+    seen = _kill_after_a_snapshot(_start(tmp_path, "--resume"), rng)  # the resumed run, killed again
+    assert f"resumed m.snapshot.pt at step {first} ({first} transitions in the replay buffer)" in seen[0]
+    second = snapshot.read(tmp_path / "m.snapshot.pt")["step"]
+    assert first < second < STEPS
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert main([*ARGS, "--resume"]) == 0
+    finally:
+        os.chdir(cwd)
+    assert f"resumed m.snapshot.pt at step {second}" in capsys.readouterr().out
+    assert (tmp_path / "m.pt").read_bytes() == (uninterrupted / "m.pt").read_bytes(), (first, second)
+    assert rows(tmp_path) == rows(uninterrupted)
+    assert [r["step"] for r in rows(tmp_path)] == [1000, 2000, 3000]
+
+
+@pytest.fixture(scope="module")
+def crashed(tmp_path_factory) -> Path:
+    """The same run stopped in-process at step 1600: its snapshot is of step 1500, before an
+    episode boundary (step 2000), so the task's random state is used after resuming."""
+    folder = tmp_path_factory.mktemp("crashed")
+
+    def stop(step: int, row: object) -> None:
+        if step == 1600:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_module.train(config(), folder / "m.pt", command=COMMAND, progress=stop)
+    assert snapshot.read(folder / "m.snapshot.pt")["step"] == 1500
+    return folder
+
+
+def _resume_copy(crashed: Path, folder: Path) -> bytes:
+    (folder / "m.snapshot.pt").write_bytes((crashed / "m.snapshot.pt").read_bytes())
+    train_module.train(config(), folder / "m.pt", resume=True)
+    return (folder / "m.pt").read_bytes()
+
+
+def test_resuming_after_a_crash_gives_the_uninterrupted_checkpoint(uninterrupted, crashed, tmp_path):
+    assert _resume_copy(crashed, tmp_path) == (uninterrupted / "m.pt").read_bytes()
+
+
+def _without_torch_rng(monkeypatch):
+    monkeypatch.setattr(learn_state.torch, "set_rng_state", lambda state: None)
+
+
+def _without_task_random(monkeypatch):
+    real = learn_state.restore_env
+
+    def restore_env(env, state):
+        keep = env.task.random.get_state()
+        real(env, state)
+        env.task.random.set_state(keep)
+
+    monkeypatch.setattr(learn_state, "restore_env", restore_env)
+
+
+@pytest.mark.parametrize("plant", [_without_torch_rng, _without_task_random])
+def test_a_snapshot_missing_one_piece_of_state_is_caught(plant, uninterrupted, crashed, tmp_path, monkeypatch):
+    plant(monkeypatch)
+    assert _resume_copy(crashed, tmp_path) != (uninterrupted / "m.pt").read_bytes(), plant.__name__
+
+
+def test_resume_refusals_exit_2_and_write_nothing(crashed, tmp_path, capsys):
+    base = ["train", "--steps", str(STEPS), "--quiet", "-o", str(tmp_path / "m.pt")]
+    assert main([*base, "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "m.snapshot.pt" in err and "no such file" in err and len(err.splitlines()) == 1
+    assert not list(tmp_path.iterdir())
+
+    good = (crashed / "m.snapshot.pt").read_bytes()
+    for name, data in [("truncated", good[: len(good) // 2]), ("empty", b""),
+                       ("flipped", good[:2000] + bytes([good[2000] ^ 0xFF]) + good[2001:])]:
+        snap = tmp_path / "m.snapshot.pt"
+        snap.write_bytes(data)
+        assert main([*base, "--resume"]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert str(snap) in err and len(err.splitlines()) == 1, (name, err)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["m.snapshot.pt"], name
+        assert snap.read_bytes() == data  # a refused snapshot is left as it was
+
+    (tmp_path / "m.snapshot.pt").write_bytes(good)  # a good snapshot, but of another run's flags
+    assert main([*base, "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--env" not in err and "is of a run with --subpolicies 3; this command has 8" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.snapshot.pt"]
