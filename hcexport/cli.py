@@ -120,6 +120,47 @@ def _cmd_prove(args: argparse.Namespace) -> int:
     return run_prove(opts, json_path=args.json, quiet=args.quiet)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.live import Live
+    from rich.table import Table
+
+    from hcexport.commands.sweep import run as sweep
+
+    opts = sweep.SweepOptions(
+        envs=sweep.parse_envs(args.envs), seeds=sweep.parse_seeds(args.seeds),
+        subpolicies=sweep.parse_subpolicies(args.subpolicies), steps=args.steps, output=Path(args.output),
+        address=args.address, cpus_per_trial=args.cpus_per_trial, verify_episodes=args.verify_episodes,
+        train={f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name not in sweep.SWEPT})
+
+    def table(status: dict[str, str]) -> Table:
+        t = Table(title=f"hcexport sweep -> {args.output}")
+        t.add_column("cell")
+        t.add_column("status")
+        for cell, text in status.items():
+            t.add_row(cell, text)
+        return t
+
+    live: list[Live] = []  # started at the first update, once Ray is up: a failed start prints one line only
+
+    def update(status: dict[str, str]) -> None:
+        if args.quiet:
+            return
+        if not live:
+            live.append(Live(table(status), console=Console(), refresh_per_second=2))
+            live[0].start()
+        live[0].update(table(status))
+
+    try:
+        results = sweep.run(opts, on_update=update)
+    finally:
+        if live:
+            live[0].stop()
+    print(f"wrote {args.output}/: results.jsonl ({len(results)} cells), summary.md, return_vs_subpolicies.png, "
+          "return_vs_distinct.png")
+    return 0
+
+
 def _cmd_firmware(args: argparse.Namespace) -> int:
     from hcexport.commands import firmware
 
@@ -139,6 +180,18 @@ def _opt_values_attached(argv: list[str]) -> list[str]:
     return out
 
 
+def _train_flags(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+    """One flag per TrainConfig field (but ``skip``), its docstring as the help."""
+    docs = field_docs()
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in skip:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
+        kind = _ints if isinstance(default, list) else type(default)
+        parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=default, help=docs[f.name],
+                            metavar="W,W,..." if kind is _ints else f.name.upper())
+
+
 def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog="hcexport", description="Train, compile, verify and explain HyperCombinator controllers.")
@@ -147,12 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", formatter_class=_HELP,
                        help="train an HC actor with SAC on a dm_control task")
-    docs = field_docs()  # one flag per TrainConfig field, its docstring as the help
-    for f in dataclasses.fields(TrainConfig):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
-        kind = _ints if isinstance(default, list) else type(default)
-        t.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=default, help=docs[f.name],
-                       metavar="W,W,..." if kind is _ints else f.name.upper())
+    _train_flags(t)
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.add_argument("--resume", action="store_true",
@@ -218,6 +266,21 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--force", action="store_true", help="replace an existing output folder")
     x.set_defaults(func=_cmd_explain)
 
+
+    sw = sub.add_parser("sweep", formatter_class=_HELP,
+                        help="a grid of training runs (tasks x seeds x d_G) on Ray: each cell trains with snapshots, "
+                             "compiles, verifies and evaluates; rerun to resume")
+    sw.add_argument("--envs", required=True, help="comma-separated tasks")
+    sw.add_argument("--seeds", required=True, help="a range A-B (inclusive) or comma-separated seeds")
+    sw.add_argument("--subpolicies", required=True, help="comma-separated d_G values")
+    sw.add_argument("--steps", type=int, required=True, help="environment steps per cell")
+    sw.add_argument("-o", "--output", required=True, help="sweep folder (cells/, results.jsonl, summary.md, plots)")
+    sw.add_argument("--address", help="join the Ray cluster at this address (default: start a local one)")
+    sw.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs Ray reserves per cell (torch threads)")
+    sw.add_argument("--verify-episodes", type=int, default=2, help="verify episodes per cell")
+    sw.add_argument("--quiet", action="store_true", help="no live table")
+    _train_flags(sw, skip=("env", "seed", "subpolicies", "steps", "threads"))  # the rest, shared by the cells
+    sw.set_defaults(func=_cmd_sweep)
 
     pr = sub.add_parser("prove", formatter_class=_HELP,
                         help="which sub-policies can ever be chosen over the training box, and how much sensor noise "

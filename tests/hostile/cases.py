@@ -474,6 +474,14 @@ def flag_cases() -> list[Case]:
     def v(*extra):
         return lambda e: [*verify_argv(e, e.ckpt()), *extra]
 
+    def sw(*extra):
+        """a one-cell sweep into e.out, with ``extra`` flags overriding the defaults"""
+        flags = {"--envs": ENV, "--seeds": "0", "--subpolicies": "2", "--steps": "100"}
+        rest = list(extra)
+        for i in range(0, len(rest) - 1, 2):
+            flags[rest[i]] = rest[i + 1]
+        return lambda e: ["sweep", *[w for k, v in flags.items() for w in (k, v)], "-o", str(e.out), "--quiet"]
+
     def pr(*extra):
         return lambda e: [*prove_argv(e, e.ckpt()), *extra]
 
@@ -652,6 +660,15 @@ def flag_cases() -> list[Case]:
         ("prove-backends-unknown", box(good_box, "--backends", "onnx,tflite"), r"unknown backend 'tflite'"),
         ("prove-json-folder-missing", lambda e: [*box(good_box)(e), "--json", str(e.tmp / "no" / "r.json")],
          "does not exist"),
+        ("sweep-seeds-backwards", sw("--seeds", "5-2"), r"--seeds '5-2': the range runs backwards \(5 > 2\)"),
+        ("sweep-seeds-text", sw("--seeds", "a-b"), r"--seeds 'a-b': expected a range A-B"),
+        ("sweep-env-unknown", sw("--envs", "cartpole_swingup,cartpol_swingup"), "cartpol_swingup"),
+        ("sweep-subpolicies-0", sw("--subpolicies", "0"), r"--subpolicies '0' holds 0; every d_G must be >= 1"),
+        ("sweep-steps-0", sw("--steps", "0"), r"--steps is 0"),
+        ("sweep-cpus-per-trial-0", sw("--cpus-per-trial", "0"), r"--cpus-per-trial is 0\.0"),
+        ("sweep-address-unreachable", sw("--address", "127.0.0.1:1"),
+         r"cannot reach the Ray cluster at '127\.0\.0\.1:1': Connection refused$"),
+        ("sweep-address-no-port", sw("--address", "localhost"), r"--address 'localhost': expected HOST:PORT"),
         ("no-command", lambda e: ["frobnicate"], "invalid choice"),
     ]
     return [Case(f"flag-{name}", build, 2, says) for name, build, says in rows]
