@@ -58,6 +58,7 @@ def test_bundled_cartpole_all_decided(proof):
     verdicts = [v.verdict for v in proof.verdicts]
     assert "unknown" not in verdicts
     assert verdicts == ["reachable"] * 6 + ["unreachable", "reachable"]
+    assert -proof.delta > proof.verdicts[6].upper_bound > -proof.delta - 10  # the bound reached, not the threshold
     for v in proof.verdicts:
         if v.verdict == "reachable":
             assert v.witness.dtype == np.float32 and v.witness_margin > proof.delta
@@ -75,7 +76,7 @@ def test_visited_subpolicies_are_proven_reachable(cartpole, proof):
 
 def test_witnesses_choose_their_subpolicy_on_every_float32_backend(cartpole, proof, tmp_path):
     w = proof.witnesses()
-    ks = [v.k for v in proof.verdicts if v.witness is not None]
+    ks = [v.k for v in proof.verdicts if v.verdict == "reachable"]
     c = CPolicy.build(write_c(from_policy(cartpole), tmp_path), "hc_policy", 5, 1, 8, tmp_path / "b")
     assert c.act(w)[1].tolist() == ks
     logits32 = NumpyPolicy(cartpole).logits(w).astype(np.float32)
@@ -157,6 +158,7 @@ def test_identical_rows_are_boundary_only(cartpole, domain):
     r = reach.decide(with_last_layer(cartpole, w, b), domain, time_limit=60.0)
     assert r.verdicts[7].verdict == "boundary-only" and r.verdicts[0].verdict == "boundary-only"
     assert r.verdicts[7].upper_bound <= r.delta
+    assert not len(r.witnesses()) or 7 not in [v.k for v in r.verdicts if v.verdict == "reachable"]
 
 
 def test_time_limit_gives_unknown_never_unreachable(cartpole, domain):

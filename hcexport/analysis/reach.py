@@ -83,8 +83,9 @@ class Reachability:
     domain: Domain = field(repr=False)
 
     def witnesses(self) -> np.ndarray:
-        """float32 [W, n]: every witness (reachable and boundary-only)."""
-        rows = [v.witness for v in self.verdicts if v.witness is not None]
+        """float32 [W, n]: the witness of every reachable sub-policy, in order of k: observations
+        where every float32 backend must choose it (boundary-only tie points are not here)."""
+        rows = [v.witness for v in self.verdicts if v.verdict == "reachable"]
         return np.array(rows, np.float32).reshape(-1, self.domain.n)
 
     def count(self, verdict: str) -> int:
@@ -270,6 +271,7 @@ class _Search:
         self.bounded = 1
         heap: list[tuple[float, int, np.ndarray, np.ndarray, int]] = []
         serial = 0
+        pruned = float(ub[0]) if ub[0] < -self.delta else -np.inf
         if ub[0] >= -self.delta:
             heap.append((-ub[0], serial, plo[0], phi[0], score[0]))
         while heap:
@@ -290,10 +292,13 @@ class _Search:
                     mm = self.margin(phys, k)
                     if mm.max() >= -self.delta:
                         tie = phys[int(mm.argmax())]
+            closed = ub[ub < -self.delta]
+            if len(closed):
+                pruned = max(pruned, float(closed.max()))
             for i in np.flatnonzero(ub >= -self.delta):
                 serial += 1
                 heapq.heappush(heap, (-float(ub[i]), serial, clo[i], chi[i], score[i]))
-        return "unreachable", None, -self.delta, best, self.bounded
+        return "unreachable", None, pruned, best, self.bounded
 
     def by_milp(self, k: int, deadline: float, best: float) -> tuple[str, np.ndarray | None, float]:
         """(verdict, witness, best margin) from the MILP over the whole domain, each circle pair in

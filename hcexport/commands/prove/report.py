@@ -18,7 +18,8 @@ def verdict_line(v: dict[str, Any], delta: float, checks: dict[str, list[int]], 
         where = ", ".join(f"{name} {ks[index]}" for name, ks in checks.items()) if index is not None else ""
         return head + f"witness margin {v['witness_margin']:.4g} > delta; chosen there by {where or 'no backend run'}"
     if v["verdict"] == "unreachable":
-        return head + f"max margin < -delta everywhere ({v['regions']} regions; best seen {_num(v['best_margin'])})"
+        return head + (f"max margin <= {_num(v['upper_bound'])} < -delta everywhere ({v['regions']} regions; "
+                       f"best seen {_num(v['best_margin'])})")
     if v["verdict"] == "boundary-only":
         return head + f"max margin <= {v['upper_bound']:.4g} (<= delta); ties within rounding at the witness"
     return head + (f"undecided: best margin seen {_num(v['best_margin'])}, proven upper bound "
@@ -38,7 +39,7 @@ def lines(report: dict[str, Any]) -> list[str]:
            "   k  verdict       method              time   evidence"]
     index = 0
     for v in report["verdicts"]:
-        has = v["witness"] is not None
+        has = v["verdict"] == "reachable"
         out.append(verdict_line(v, report["delta"], report["witness_backends"], index if has else None))
         index += has
     c = report["counts"]

@@ -155,10 +155,10 @@ def _witness_checks(src: trusted.Source, result: reach.Reachability, names: tupl
 
 def check_witnesses(result: reach.Reachability, checks: dict[str, list[int]]) -> None:
     """Every backend must choose k at k's reachable witness (every float32 evaluation must)."""
-    rows = [v for v in result.verdicts if v.witness is not None]
+    rows = [v for v in result.verdicts if v.verdict == "reachable"]
     for name, ks in checks.items():
         for v, got in zip(rows, ks):
-            if v.verdict == "reachable" and got != v.k:
+            if got != v.k:
                 assert v.witness is not None
                 raise VerificationFailed(
                     f"backend {name} chose sub-policy {got} at the witness of sub-policy {v.k} "
