@@ -11,7 +11,7 @@ from typing import Any
 from hcexport import __version__
 from hcexport.commands.verify.run import VerifyOptions, failure_summary, run
 from hcexport.errors import BadInput
-from hcexport.formats.fsutil import atomic_write_bytes
+from hcexport.formats.fsutil import atomic_write_bytes, check_json_path
 
 
 def _table(report: dict[str, Any]):
@@ -190,13 +190,7 @@ def _mean_std(xs: list[float]) -> str:
 
 def check_outputs(json_path: Path | None, plots_dir: Path | None) -> None:
     """Refuse unusable output paths before the run, not after it."""
-    if json_path is not None:
-        json_path = Path(json_path)
-        if json_path.is_dir():
-            raise BadInput(f"--json {str(json_path)!r} is a folder; expected a file name")
-        parent = json_path.parent if str(json_path.parent) else Path(".")
-        if not parent.is_dir():
-            raise BadInput(f"--json: output folder {str(parent)!r} does not exist")
+    check_json_path(json_path)
     if plots_dir is not None and Path(plots_dir).exists() and not Path(plots_dir).is_dir():
         raise BadInput(f"--plots {str(plots_dir)!r} exists and is not a folder")
 
