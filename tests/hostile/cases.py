@@ -652,6 +652,8 @@ def flag_cases() -> list[Case]:
          r"features 1 and 2 are cos/sin of one angle, and their box .* misses the unit circle"),
         ("prove-box-missing-file", lambda e: [*prove_argv(e, e.ckpt()), "--box", str(e.tmp / "nope.json")],
          r"No such file"),
+        ("prove-box-radii-without-ranges", box(good_box, "--episodes", "1"),
+         r"noise radii needs the training ranges, and this policy has none"),
         ("prove-time-limit-0", box(good_box, "--time-limit", "0"), r"--time-limit is 0\.0"),
         ("prove-time-limit-nan", box(good_box, "--time-limit", "nan"), r"--time-limit is nan"),
         ("prove-samples-negative", box(good_box, "--samples", "-1"), r"--samples is -1"),

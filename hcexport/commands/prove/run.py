@@ -181,8 +181,9 @@ def run(opts: ProveOptions, json_path: Path | None = None, progress=None) -> dic
     policy = src.policy
     domain = build_domain(policy, opts.box)
     names = opts.backends or default_backends(src)
-    if opts.episodes:
+    if opts.episodes:  # refused before the proof, not after it
         envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
+        radii.training_widths(policy)
     t0 = time.monotonic()
     result = reach.decide(policy, domain, float(opts.time_limit), samples=opts.samples, seed=opts.seed,
                           progress=progress)
