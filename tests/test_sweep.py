@@ -75,15 +75,21 @@ def test_a_killed_worker_is_retried_and_the_cell_resumes(tmp_path):
     assert all(r["verify"] == "PASS" for r in rows)
     for name in ("summary.md", "return_vs_subpolicies.png", "return_vs_distinct.png"):
         assert (out / name).stat().st_size > 0
-    # the resumed cell's checkpoint is the one an uninterrupted run writes, byte for byte
-    from hcexport.learn.train import train
-
-    cfg = sweep.config(sweep.SweepOptions(envs=("cartpole_swingup",), seeds=(victim["seed"],), subpolicies=(2,),
-                                          steps=600, output=out, train=_train_fields(victim["config"])),
-                       sweep.Cell("cartpole_swingup", victim["seed"], 2))
+    # the resumed cell's checkpoint is the one an uninterrupted run writes, byte for byte (in a
+    # fresh process, as a cell runs: pickle's memo follows object identity, which a long-lived
+    # process such as this one can share differently)
     fresh = tmp_path / "fresh" / "model.pt"
     fresh.parent.mkdir()
-    train(cfg, fresh, command=f"hcexport sweep cell {killed}")
+    script = ("import json, sys\n"
+              "from hcexport.commands.sweep import run as sweep\n"
+              "from hcexport.learn.train import train\n"
+              "v = json.loads(sys.argv[1])\n"
+              "opts = sweep.SweepOptions(envs=(v['env'],), seeds=(v['seed'],), subpolicies=(v['subpolicies'],),\n"
+              "    steps=v['steps'], output=sys.argv[2], train={k: x for k, x in v['config'].items() if k not in sweep.SWEPT})\n"
+              "train(sweep.config(opts, sweep.Cell(v['env'], v['seed'], v['subpolicies'])), sys.argv[3],\n"
+              "      command='hcexport sweep cell ' + v['cell'])\n")
+    subprocess.run([sys.executable, "-c", script, json.dumps(victim), str(out), str(fresh)], cwd=REPO, env=env,
+                   check=True, capture_output=True, timeout=300)
     assert fresh.read_bytes() == (out / "cells" / killed / "model.pt").read_bytes()
     # run again: every cell is read back, none retrained
     before = (out / "results.jsonl").read_bytes()
@@ -91,6 +97,3 @@ def test_a_killed_worker_is_retried_and_the_cell_resumes(tmp_path):
     assert again.returncode == 0, again.stderr[-2000:]
     assert (out / "results.jsonl").read_bytes() == before
 
-
-def _train_fields(config: dict) -> dict:
-    return {k: v for k, v in config.items() if k not in sweep.SWEPT}
