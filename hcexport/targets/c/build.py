@@ -129,6 +129,20 @@ def load_library(so_path: Path, dims: tuple[int, int, int], functions: dict[str,
     return lib
 
 
+
+def act_subpolicy_batch(lib, k: np.ndarray | int, x: np.ndarray, act_dim: int,
+                        num_subpolicies: int) -> tuple[np.ndarray, np.ndarray]:
+    """A batch shim's hcx_act_subpolicy_batch (the float one and the fixed-point one share its
+    signature): sub-policy k (one, or one per row) on the float32 rows x; (actions, codes)."""
+    kk = np.ascontiguousarray(np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)))
+    if np.any((kk < np.iinfo(np.int32).min) | (kk > np.iinfo(np.int32).max)):
+        raise BadInput(f"sub-policy index out of range, expected 0..{num_subpolicies - 1}")
+    actions = np.empty((len(x), act_dim), np.float32)
+    ks = np.empty(len(x), np.int32)
+    lib.hcx_act_subpolicy_batch(kk.astype(np.int32), x, len(x), actions, ks)
+    return actions, ks.astype(np.int64)
+
+
 class CPolicy:
     """The compiled controller, batched: one ctypes call per batch of observations.
 
@@ -189,14 +203,7 @@ class CPolicy:
 
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The action of sub-policy k (one k, or one per row); returns (actions, codes)."""
-        x = self._batch(obs)
-        kk = np.ascontiguousarray(np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)))
-        if np.any((kk < np.iinfo(np.int32).min) | (kk > np.iinfo(np.int32).max)):
-            raise BadInput(f"sub-policy index out of range, expected 0..{self.num_subpolicies - 1}")
-        actions = np.empty((len(x), self.act_dim), np.float32)
-        ks = np.empty(len(x), np.int32)
-        self._lib.hcx_act_subpolicy_batch(kk.astype(np.int32), x, len(x), actions, ks)
-        return actions, ks.astype(np.int64)
+        return act_subpolicy_batch(self._lib, k, self._batch(obs), self.act_dim, self.num_subpolicies)
 
     def contributions(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(contrib float32 [N, act_dim, obs_dim] = coefficients[k] * obs, k int64 [N])."""

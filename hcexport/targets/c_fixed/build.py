@@ -81,11 +81,5 @@ class QuantCPolicy:
         return self.logits_q(obs)[0].astype(np.float64) * self.logit_scale
 
     def act_subpolicy(self, k: np.ndarray | int, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = as_batch(obs, self.obs_dim)
-        kk = np.ascontiguousarray(np.broadcast_to(np.asarray(k, dtype=np.int64), (len(x),)))
-        if np.any((kk < np.iinfo(np.int32).min) | (kk > np.iinfo(np.int32).max)):
-            raise BadInput(f"sub-policy index out of range, expected 0..{self.num_subpolicies - 1}")
-        actions = np.empty((len(x), self.act_dim), np.float32)
-        ks = np.empty(len(x), np.int32)
-        self._lib.hcx_act_subpolicy_batch(kk.astype(np.int32), x, len(x), actions, ks)
-        return actions, ks.astype(np.int64)
+        return c_build.act_subpolicy_batch(self._lib, k, as_batch(obs, self.obs_dim), self.act_dim,
+                                           self.num_subpolicies)
