@@ -120,6 +120,18 @@ def _cmd_prove(args: argparse.Namespace) -> int:
     return run_prove(opts, json_path=args.json, quiet=args.quiet)
 
 
+def _cmd_distill(args: argparse.Namespace) -> int:
+    from hcexport.commands.distill.report import run_distill
+    from hcexport.commands.distill.run import DistillOptions
+
+    opts = DistillOptions(model=Path(args.model), output=Path(args.output), max_depth=args.max_depth, env=args.env,
+                          iterations=args.iterations, episodes=args.episodes, select_seed=args.select_seed,
+                          select_episodes=args.select_episodes, eval_seed=args.eval_seed,
+                          eval_episodes=args.eval_episodes, weighting=args.weighting, max_steps=args.max_steps,
+                          seed=args.seed, force=args.force, command="hcexport " + shlex.join(args.argv))
+    return run_distill(opts, json_path=args.json, quiet=args.quiet)
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.live import Live
@@ -300,6 +312,30 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--json", type=Path, help="write the machine-readable report here")
     pr.add_argument("--quiet", action="store_true", help="no line per verdict as it is decided")
     pr.set_defaults(func=_cmd_prove)
+
+    ds = sub.add_parser("distill", formatter_class=_HELP,
+                        help="distil the neural gate into a decision tree over the named features (DAgger); the "
+                             "coefficients and bias stay bit for bit")
+    ds.add_argument("model", help="neural checkpoint .pt")
+    ds.add_argument("--max-depth", type=int, required=True, help="deepest tree (comparisons per step), 1 .. 32")
+    ds.add_argument("--env", help="task to roll out in (default: the checkpoint's)")
+    ds.add_argument("--iterations", type=int, default=10,
+                    help="DAgger iterations (trees fitted; the first on the neural policy's own states)")
+    ds.add_argument("--episodes", type=int, default=5, help="data episodes per iteration, on fresh task seeds from 10000")
+    ds.add_argument("--select-seed", type=int, default=100,
+                    help="first held-out task seed the iterate is chosen on (closed-loop return)")
+    ds.add_argument("--select-episodes", type=int, default=10, help="episodes the iterate is chosen on")
+    ds.add_argument("--eval-seed", type=int, default=0, help="first task seed of the reported figure (chooses nothing)")
+    ds.add_argument("--eval-episodes", type=int, default=10, help="episodes of the reported figure")
+    ds.add_argument("--weighting", default="none",  # checked by the library: one line, exit 2
+                    help="none, or margin: weight each state by the neural gate's top-2 logit margin")
+    ds.add_argument("--seed", type=int, default=0, help="random_state of the tree learner")
+    ds.add_argument("--max-steps", type=int, help="truncate every episode (for quick checks)")
+    ds.add_argument("-o", "--output", required=True, help="tree checkpoint to write (TREE.pt)")
+    ds.add_argument("--force", action="store_true", help="replace an existing output file")
+    ds.add_argument("--json", type=Path, help="write the machine-readable report here")
+    ds.add_argument("--quiet", action="store_true", help="no line per iteration as it runs")
+    ds.set_defaults(func=_cmd_distill)
 
     fw = sub.add_parser("firmware", formatter_class=_HELP,
                         help="a make project running the controller on an emulated Cortex-M board; --run measures it")

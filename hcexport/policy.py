@@ -16,13 +16,14 @@ action bounds) with the one validating reader that checkpoints and artifacts sha
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from hcexport.errors import BadInput
 from hcexport.sensors import FeatureRanges, SensorContract
+from hcexport.tree import TreeGate
 
 ACTION_FORMULA = "low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 * (high - low)"
 ERR_OUT_OF_RANGE = -6
@@ -250,6 +251,10 @@ class PiecewiseLinearPolicy:
     range_guard: bool = field(default=False, compare=False)
     """Whether the deployed controller refuses an observation outside ``ranges`` (the safe
     action, error NAME_ERR_OUT_OF_RANGE) rather than extrapolating."""
+    tree: TreeGate | None = field(default=None, compare=False)
+    """A distilled decision-tree gate (hcexport.tree, ``hcexport distill``): when set, it is what
+    chooses k everywhere the policy is deployed, and ``gate`` is the neural gate it was distilled
+    from, kept to measure its fidelity. None: ``gate`` chooses."""
 
     def __post_init__(self) -> None:
         for name in ("coefficients", "bias"):
@@ -285,6 +290,21 @@ class PiecewiseLinearPolicy:
             raise BadInput(f"range_guard is {self.range_guard!r}, expected True or False")
         if self.range_guard:
             self.need_ranges("the range guard (--range-guard safe)")
+        if self.tree is not None:
+            if not isinstance(self.tree, TreeGate):
+                raise BadInput(f"tree is a {type(self.tree).__name__}, expected a TreeGate")
+            problem = self.tree.problems(n, d)
+            if problem:
+                raise BadInput(problem)
+
+    @property
+    def gate_kind(self) -> str:
+        """"tree" for a distilled decision-tree gate, "mlp" for the neural one."""
+        return "mlp" if self.tree is None else "tree"
+
+    def neural(self) -> PiecewiseLinearPolicy:
+        """The same policy gated by its neural gate (the one a tree was distilled from)."""
+        return self if self.tree is None else replace(self, tree=None)
 
     def need_ranges(self, what: str) -> FeatureRanges:
         """The training ranges, or a one-line refusal naming ``what`` needs them."""
@@ -368,6 +388,9 @@ class PiecewiseLinearPolicy:
 
     @property
     def gate_macs(self) -> int:
+        """Multiply-adds of the deployed gate (a tree compares, it does not multiply: 0)."""
+        if self.tree is not None:
+            return 0
         return sum(layer.in_dim * layer.out_dim for layer in self.gate)
 
     @property
@@ -377,6 +400,9 @@ class PiecewiseLinearPolicy:
 
     @property
     def gate_parameter_count(self) -> int:
+        """Constants of the deployed gate: weights and biases, or a tree's thresholds."""
+        if self.tree is not None:
+            return self.tree.splits
         return sum(layer.weight.size + layer.bias.size for layer in self.gate)
 
     @property
@@ -387,7 +413,10 @@ class PiecewiseLinearPolicy:
 
     @property
     def scratch_bytes(self) -> int:
-        """Two ping-pong float32 buffers of the widest gate layer (stack space per call)."""
+        """Two ping-pong float32 buffers of the widest gate layer (stack space per call); a tree
+        gate's are d_G wide (its one-hot class scores)."""
+        if self.tree is not None:
+            return 4 * 2 * self.num_subpolicies
         return 4 * 2 * max(layer.out_dim for layer in self.gate)
 
 

@@ -99,7 +99,12 @@ class GateForward:
 
 
 def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
-    """Float64 logits of float32 observations, with the per-logit rounding bound."""
+    """Float64 logits of float32 observations, with the per-logit rounding bound. A tree gate's
+    "logits" are its one-hot class scores (hcexport.tree.TreeGate.one_hot), with a bound of 0:
+    it only compares float32 values, so every backend must choose exactly as it does."""
+    if policy.tree is not None:
+        z, _ = policy.tree.one_hot(as_batch(obs, policy.obs_dim), policy.num_subpolicies)
+        return GateForward(logits=z, error_bound=np.zeros_like(z))
     h = np.asarray(obs, dtype=np.float32).astype(np.float64)
     if h.ndim == 1:
         h = h[None]
@@ -181,7 +186,13 @@ def act_subpolicy(policy: PiecewiseLinearPolicy, k: np.ndarray | int, obs: np.nd
 
 def act(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The float64 reference of the whole policy: (actions float64 [N, act_dim], k int64 [N]),
-    k the first maximal float64 logit."""
+    k the first maximal float64 logit. With a tree gate, k is the tree's choice, and a row with a
+    NaN or Inf gets ERR_NONFINITE_INPUT and the safe action, as the C returns."""
     x = as_batch(obs, policy.obs_dim)
+    if policy.tree is not None:
+        k = policy.tree.choose(x)
+        actions = act_subpolicy(policy, np.maximum(k, 0), x)
+        actions[k < 0] = policy.safe_action
+        return actions, k
     k = gate_forward(policy, x).reference_k
     return act_subpolicy(policy, k, x), k

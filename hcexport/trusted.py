@@ -169,6 +169,9 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
     "c-int8" its fixed-point header), or "pil:BOARD": that C built for an emulated board and run there
     (hcexport.targets.firmware.pil; close() it to end qemu)."""
     if name == "torch":
+        if trusted.policy.tree is not None:
+            raise BadInput(f"{trusted.source or 'the policy'} is tree-gated: torch runs the neural actor it was distilled "
+                           "from; use the backends numpy, onnx and c (verify reports the fidelity to the neural gate)")
         if ckpt is None:
             raise BadInput(f"{trusted.source}: an artifact holds no torch actor; use --backend onnx or c")
         return TorchPolicy(ckpt)

@@ -2,7 +2,7 @@
 # Set up hcexport on a fresh machine, in .venv beside this script's repository.
 #
 #   bash scripts/setup.sh         the package and what it needs to compile, verify and explain
-#   bash scripts/setup.sh --dev   also the test tools, Ray (hcexport sweep), and clang for the compiler matrix
+#   bash scripts/setup.sh --dev   also the test tools, Ray (hcexport sweep), scikit-learn (hcexport distill), and clang for the compiler matrix
 #
 # torch is installed first, pinned, as a CPU build: `pip install torch==2.13.0` takes the CPU
 # wheel where one is provided locally (as on the hcexport CI machines). Elsewhere, point
@@ -22,7 +22,7 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   "${pip[@]}" install "torch==2.13.0" ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"}
 fi
 if [ "$dev" = 1 ]; then
-  "${pip[@]}" install -e ".[dev,sweep]"
+  "${pip[@]}" install -e ".[dev,sweep,distill]"
 else
   "${pip[@]}" install -e .
 fi

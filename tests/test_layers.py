@@ -12,7 +12,7 @@ PACKAGE = REPO / "hcexport"
 # Bottom to top. A module belongs to the longest prefix listed here.
 LAYERS = [
     ("base", ["hcexport", "hcexport.errors", "hcexport.resources", "hcexport.data"]),
-    ("description", ["hcexport.sensors", "hcexport.policy"]),
+    ("description", ["hcexport.sensors", "hcexport.tree", "hcexport.policy"]),
     ("reference", ["hcexport.reference"]),
     ("quant", ["hcexport.quant"]),
     ("analysis", ["hcexport.analysis"]),

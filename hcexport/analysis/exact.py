@@ -56,7 +56,11 @@ def _layers(policy: PiecewiseLinearPolicy) -> tuple[_Layer, ...]:
 
 
 def exact_logits_scaled(policy: PiecewiseLinearPolicy, obs_row: np.ndarray) -> tuple[list[int], int]:
-    """The exact logits of one float32 observation as (integers z, exponent s): logit_j = z[j] / 2**s."""
+    """The exact logits of one float32 observation as (integers z, exponent s): logit_j = z[j] / 2**s.
+    A tree gate's are its one-hot choice (1 at k, s = 0): float32 comparisons are exact already."""
+    if policy.tree is not None:
+        k = int(policy.tree.choose(np.asarray(obs_row, np.float32).reshape(1, -1))[0])
+        return [int(j == k) for j in range(policy.num_subpolicies)], 0
     h, hs = _dyadic(np.asarray(obs_row, np.float32).reshape(-1))
     layers = _layers(policy)
     for i, layer in enumerate(layers):

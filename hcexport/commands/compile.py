@@ -198,6 +198,9 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
     # its hash-checked arrays, which is how an old artifact is upgraded.
     src = trusted.open_source(source, other_versions=True)
     policy = src.policy
+    if precision != "float32" and policy.tree is not None:
+        raise BadInput(f"--precision {precision} quantises the neural gate's arithmetic; {Path(source).name} is tree-gated, "
+                       "and a tree only compares float32 values: compile it as float32")
     if safe_action is not None:
         policy = dataclasses.replace(policy, chosen_safe_action=np.asarray(safe_action, np.float64))
     if policy.sensors is None:

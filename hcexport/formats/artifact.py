@@ -36,11 +36,13 @@ from google.protobuf.message import DecodeError
 
 from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
+from hcexport.formats import onnx_tree
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
 from hcexport.policy import ACTION_FORMULA, VERSION_RE, PiecewiseLinearPolicy, TaskContract, safe_action_problem
 from hcexport.quant import scheme
 from hcexport.quant.scheme import QuantizedPolicy, QuantLayer
 from hcexport.sensors import FeatureRanges, SensorContract
+from hcexport.tree import RULE, TreeGate
 
 FORMAT = "hcexport-artifact/1"
 MANIFEST = "manifest.json"
@@ -51,7 +53,14 @@ REQUIRED_KEYS = ("format", "hcexport_version", "source_sha256", "env", "obs_dim"
                  "action_low", "action_high", "gate", "onnx_opset", "stats", "action_formula",
                  "files")
 OPTIONAL_KEYS = ("c", "provenance", "safe_action", "sensor_contract", "observation_ranges", "range_guard",
-                 "precision", "quant")
+                 "precision", "quant", "tree")
+TREE, NEURAL_GATE = "tree.json", "neural_gate.onnx"
+"""A tree-gated artifact ("gate": "tree", from `hcexport distill`): tree.json holds the tree's
+node arrays (thresholds as JSON doubles that are float32 values), gate.onnx the tree as
+onnxruntime runs it (hcexport.formats.onnx_tree, regenerated from tree.json and compared on
+reading), and neural_gate.onnx the neural gate it was distilled from (the Gemm chain of
+hcexport.formats.onnx_gate): not deployed, kept so verify and explain measure the tree's fidelity."""
+TREE_FORMAT = "hcexport-tree/1"
 QUANT = "quant.json"
 """--precision int8: the integer controller's tensors (hcexport.quant.scheme.QuantizedPolicy), exact
 integers and the float64 / float32 scales as JSON numbers with round-trip precision."""
@@ -86,9 +95,29 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 
 
 def array_files(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> dict[str, bytes]:
-    """The bytes of gate.onnx, coefficients.npy and bias.npy."""
+    """The bytes of gate.onnx, coefficients.npy and bias.npy (and, for a tree gate, tree.json
+    and neural_gate.onnx)."""
+    if policy.tree is not None:
+        return {GATE: onnx_tree.model_bytes(policy, opset), TREE: tree_bytes(policy.tree, policy.feature_names),
+                NEURAL_GATE: model_bytes(policy.neural(), opset),
+                COEFFICIENTS: _npy_bytes(policy.coefficients), BIAS: _npy_bytes(policy.bias)}
     return {GATE: model_bytes(policy, opset), COEFFICIENTS: _npy_bytes(policy.coefficients),
             BIAS: _npy_bytes(policy.bias)}
+
+
+def tree_bytes(tree: TreeGate, feature_names: tuple[str, ...]) -> bytes:
+    """tree.json: the node arrays and the features they read."""
+    d = {"format": TREE_FORMAT, "feature_names": list(feature_names), "nodes": tree.to_dict()}
+    return (json.dumps(d, separators=(",", ":"), allow_nan=False, ensure_ascii=True) + "\n").encode("ascii")
+
+
+def tree_entry(policy: PiecewiseLinearPolicy) -> dict:
+    """The manifest's "tree" object: the tree's shape and rule, and the neural gate kept beside it."""
+    assert policy.tree is not None
+    t = policy.tree
+    return {"file": TREE, "depth": t.depth, "leaves": t.leaves, "splits": t.splits, "rule": RULE,
+            "onnx": "ai.onnx.ml TreeEnsembleClassifier (BRANCH_LEQ, float32 thresholds), non-finite rows -1",
+            "neural_gate": {"file": NEURAL_GATE, **_gate_entry(policy.gate_hidden)}}
 
 
 def quant_bytes(qp: QuantizedPolicy) -> bytes:
@@ -175,12 +204,14 @@ def manifest_dict(policy: PiecewiseLinearPolicy, files: dict[str, str], opset: i
         "sensor_contract": None if policy.sensors is None else policy.sensors.to_dict(),
         "observation_ranges": None if policy.ranges is None else policy.ranges.to_dict(),
         "range_guard": RANGE_GUARDS[policy.range_guard],
-        "gate": _gate_entry(policy.gate_hidden),
+        "gate": "tree" if policy.tree is not None else _gate_entry(policy.gate_hidden),
         "onnx_opset": opset,
         "stats": _stats(policy),
         "action_formula": ACTION_FORMULA,
         "files": dict(sorted(files.items())),
     }
+    if policy.tree is not None:
+        m["tree"] = tree_entry(policy)
     if c is not None:
         m["c"] = c
     if policy.provenance:
@@ -391,15 +422,23 @@ def load(dir: Path) -> Artifact:
             f"action formula is {m['action_formula']!r}; expected {ACTION_FORMULA!r}")
     _expect(isinstance(m.get("c", {}), dict), mp, f"'c' is {m.get('c')!r}; expected an object")
     _expect(isinstance(m.get("provenance", {}), dict), mp, "'provenance' is not an object")
-    model, gate = _load_gate(d / GATE, files[GATE], m["onnx_opset"])
+    is_tree = m["gate"] == "tree"
+    _expect(is_tree == ("tree" in m), mp, "'gate' is 'tree' exactly when the manifest has a 'tree' object")
+    gate_file = NEURAL_GATE if is_tree else GATE
+    if is_tree:
+        entry = m["tree"]
+        _expect(isinstance(entry, dict) and entry.get("file") == TREE and TREE in files and NEURAL_GATE in files, mp,
+                f"a tree-gated artifact lists {TREE} and {NEURAL_GATE} and its 'tree' object names {TREE}")
+    model, gate = _load_gate(d / gate_file, files[gate_file], m["onnx_opset"])
     props = {p.key: p.value for p in model.metadata_props}
     for key in ("source_sha256", "env"):
-        _expect(props.get(key) == m[key], d / GATE,
+        _expect(props.get(key) == m[key], d / gate_file,
                 f"metadata {key} is {props.get(key)!r}; manifest.json says {m[key]!r}")
     hidden = [layer.out_dim for layer in gate[:-1]]
-    _expect(m["gate"] == _gate_entry(hidden), mp,
-            f"'gate' is {m['gate']!r}; gate.onnx holds {_gate_entry(hidden)!r}")
-    _expect(gate[0].in_dim == n and gate[-1].out_dim == k, d / GATE,
+    if not is_tree:
+        _expect(m["gate"] == _gate_entry(hidden), mp,
+                f"'gate' is {str(m['gate'])[:200]!r}; gate.onnx holds {_gate_entry(hidden)!r}")
+    _expect(gate[0].in_dim == n and gate[-1].out_dim == k, d / gate_file,
             f"maps {gate[0].in_dim} inputs to {gate[-1].out_dim} logits; manifest.json says "
             f"obs_dim {n} and num_subpolicies {k}")
     try:
@@ -419,6 +458,7 @@ def load(dir: Path) -> Artifact:
             sensors=sensors,
             ranges=ranges,
             range_guard=guard,
+            tree=_read_tree(d, files[TREE], task) if is_tree else None,
         )
     except BadArtifact:
         raise
@@ -426,8 +466,45 @@ def load(dir: Path) -> Artifact:
         raise BadArtifact(f"{d}: {e}") from None
     _expect(m["stats"] == _stats(policy), mp,
             f"'stats' is {m['stats']!r}; the arrays give {_stats(policy)!r}")
+    if is_tree:
+        _expect(m["tree"] == tree_entry(policy), mp, f"'tree' is {str(m['tree'])[:200]!r}; tree.json and "
+                f"{NEURAL_GATE} give {tree_entry(policy)!r}")
+        _check_tree_onnx(d / GATE, files[GATE], policy, m["onnx_opset"])
     quant = _precision(m, files, policy, d)
     return Artifact(path=d, manifest=m, policy=policy, files={**files, MANIFEST: raw}, quant=quant)
+
+
+def _read_tree(d: Path, data: bytes, task: TaskContract) -> TreeGate:
+    """tree.json's bytes, checked: its format, the features it reads (the manifest's), a proper tree."""
+    path = d / TREE
+    try:
+        t = json.loads(data.decode("ascii"), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise BadArtifact(f"{path}: is not ASCII JSON ({str(e)[:80]})") from None
+    _expect(isinstance(t, dict) and set(t) == {"format", "feature_names", "nodes"}, path,
+            "must be an object of exactly format, feature_names and nodes")
+    _expect(t["format"] == TREE_FORMAT, path, f"format is {str(t['format'])[:40]!r}; expected {TREE_FORMAT!r}")
+    _expect(isinstance(t["feature_names"], list) and tuple(t["feature_names"]) == task.feature_names, path,
+            "its feature_names are not the manifest's: the tree does not read this policy's features")
+    try:
+        return TreeGate.read(t["nodes"], "nodes")
+    except BadInput as e:
+        raise BadArtifact(f"{path}: {e}") from None
+
+
+def _check_tree_onnx(path: Path, data: bytes, policy: PiecewiseLinearPolicy, opset: int) -> None:
+    """gate.onnx of a tree-gated artifact must be exactly the graph of its tree.json (self-contained,
+    checked before anything else reads it)."""
+    try:
+        model = onnx.load_model_from_string(data)
+    except (DecodeError, ValueError) as e:
+        raise BadArtifact(f"{path}: is not an ONNX model ({e})") from None
+    refuse_external_data(model, str(path))
+    try:
+        expected = onnx_tree.model_bytes(policy, opset)
+    except BadInput as e:
+        raise BadArtifact(f"{path}: cannot be written again from {TREE} ({e})") from None
+    _expect(data == expected, path, f"is not the tree of {TREE} as hcexport writes it; the artifact was changed")
 
 
 _INT_RANGES: dict[Any, tuple[int, int]] = {np.int8: (-128, 127), np.int16: (-32768, 32767), np.int32: (-(2**31), 2**31 - 1),
@@ -593,6 +670,7 @@ def differences(reference: PiecewiseLinearPolicy, candidate: PiecewiseLinearPoli
                                        f"checkpoint's: {_first_bit_difference(xa[j:j + 1], ya[j:j + 1])}")
                 elif not _same_bits(xa, ya):
                     out.append(f"gate layer {i} {part} differs from the checkpoint's: {_first_bit_difference(xa, ya)}")
+    out += tree_differences(reference.tree, candidate.tree)
     for f in ("observation_keys", "feature_names", "action_names"):
         a, b = tuple(getattr(reference, f)), tuple(getattr(candidate, f))
         if a != b:
@@ -603,6 +681,30 @@ def differences(reference: PiecewiseLinearPolicy, candidate: PiecewiseLinearPoli
         out.append(f"env is {candidate.env[:60]!r}, expected {reference.env[:60]!r}")
     if candidate.source_sha256 != reference.source_sha256:
         out.append(f"source_sha256 is {candidate.source_sha256[:16]}..., expected {reference.source_sha256[:16]}...")
+    return out
+
+
+def tree_differences(reference: TreeGate | None, candidate: TreeGate | None) -> list[str]:
+    """How a candidate's tree gate differs from the reference's, node by node, thresholds bit for bit."""
+    if reference is None and candidate is None:
+        return []
+    if reference is None or candidate is None:
+        kinds = ("a decision tree", "the neural MLP")
+        return [f"gate is {kinds[candidate is None]}, expected {kinds[reference is None]}"]
+    if reference.nodes != candidate.nodes:
+        return [f"tree has {candidate.nodes} nodes, expected {reference.nodes}"]
+    out = []
+    for part in ("feature", "left", "right", "leaf"):
+        x, y = getattr(reference, part), getattr(candidate, part)
+        if not np.array_equal(x, y):
+            j = int(np.nonzero(x != y)[0][0])
+            what = "sub-policy of leaf" if part == "leaf" else f"{part} of node"
+            out.append(f"tree {what} {j} is {int(y[j])}, expected {int(x[j])}")
+    tx, ty = reference.threshold.view(np.uint32), candidate.threshold.view(np.uint32)
+    if not np.array_equal(tx, ty):
+        j = int(np.nonzero(tx != ty)[0][0])
+        out.append(f"tree threshold of node {j} is {float(candidate.threshold[j])!r}, expected "
+                   f"{float(reference.threshold[j])!r} (bit for bit)")
     return out
 
 

@@ -11,6 +11,19 @@ strings, lists and dicts only:
     training        config (dict), seed (int), steps (int)
     evaluation      returns (list of float), seeds (list of int)
 
+A checkpoint written by ``hcexport distill`` has two more keys (``save_tree``), both or neither:
+
+    gate            "tree": the deployed gate is a decision tree (hcexport.tree), not the MLP
+    tree            nodes (TreeGate.to_dict: feature, threshold (float32 values), left, right,
+                    leaf), feature_names (must be the task's), num_subpolicies (must be d_G),
+                    distilled_from (sha256 of the checkpoint it came from), distillation (plain
+                    data: how it was fitted and what it measured)
+
+Everything else is the source checkpoint's, unchanged: the actor (so the coefficients and bias
+are bit for bit the neural policy's, and its gate MLP is kept to measure the tree's fidelity),
+the task, training and evaluation. A reader that predates trees refuses such a file ("unexpected
+key"), so it can never be mistaken for the neural policy.
+
 Loading never runs code. The file is read once; those bytes are checked as a zip (one pickle,
 at the name torch's reader will use, no names equal up to case, CRCs), the pickle is scanned
 statically with a model of the unpickler's stack and memo, and any global outside a short
@@ -41,6 +54,7 @@ from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.model import Architecture, HCActor
 from hcexport.policy import VERSION_RE, DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
 from hcexport.sensors import FeatureRanges
+from hcexport.tree import TreeGate
 
 FORMAT = "hcexport-checkpoint/1"
 FORMAT_PREFIX = "hcexport-checkpoint/"
@@ -49,6 +63,9 @@ MAX_SUBPOLICIES = 4096
 MAX_DIM = 100_000
 MAX_WIDTH = 16_384
 TOP_KEYS = ("format", "hcexport_version", "architecture", "actor", "task", "training", "evaluation")
+TREE_KEYS = ("gate", "tree")
+"""Optional top-level keys of a distilled checkpoint (both or neither)."""
+TREE_ENTRY_KEYS = ("nodes", "feature_names", "num_subpolicies", "distilled_from", "distillation")
 TASK_KEYS = ("env", "observation_keys", "feature_names", "action_names", "action_low", "action_high")
 RANGES_KEY = "observation_ranges"
 """training.observation_ranges: the FeatureRanges of the observations trained on (hcexport.sensors).
@@ -85,6 +102,10 @@ class Checkpoint:
     hcexport_version: str
     ranges: FeatureRanges | None = None
     """training.observation_ranges, checked; None when the checkpoint has none."""
+    tree: TreeGate | None = None
+    """The distilled tree gate ("gate": "tree"), checked against the task; None for the MLP."""
+    tree_info: dict | None = None
+    """The checkpoint's ``tree`` entry less its nodes: distilled_from, distillation."""
 
 
 def expected_actor_shapes(arch: Architecture) -> dict[str, tuple[int, ...]]:
@@ -357,13 +378,13 @@ def _check_plain(path: Path, value: Any, where: str) -> None:
             raise _fail(path, f"{where} holds a {type(v).__name__}; expected plain data")
 
 
-def _require_keys(path: Path, d: Any, keys: tuple[str, ...], where: str) -> None:
+def _require_keys(path: Path, d: Any, keys: tuple[str, ...], where: str, optional: tuple[str, ...] = ()) -> None:
     if not isinstance(d, dict):
         raise _fail(path, f"{where} is a {type(d).__name__}, expected a dict")
     for k in keys:
         if k not in d:
             raise _fail(path, f"missing key {where}.{k}" if where != "top level" else f"missing key {k!r}")
-    extra = sorted(str(k) for k in d if k not in keys)
+    extra = sorted(str(k) for k in d if k not in keys and k not in optional)
     if extra:
         raise _fail(path, f"unexpected key {extra[0]!r} in {where}")
 
@@ -462,7 +483,7 @@ def load(path: str | Path) -> Checkpoint:
         raise _fail(path, f"format is {fmt!r}, expected {FORMAT!r}")
     if fmt != FORMAT:
         raise _fail(path, f"unknown format version {fmt!r}; this hcexport reads {FORMAT!r}")
-    _require_keys(path, data, TOP_KEYS, "top level")
+    _require_keys(path, data, TOP_KEYS, "top level", optional=TREE_KEYS)
     arch = _check_architecture(path, data["architecture"])
     actor = _check_actor(path, data["actor"], arch)
     task = _check_task(path, data["task"], arch)
@@ -479,6 +500,7 @@ def load(path: str | Path) -> Checkpoint:
             ranges = FeatureRanges.read(data["training"][RANGES_KEY], f"training.{RANGES_KEY}", arch.obs_dim)
         except BadInput as e:
             raise _fail(path, str(e)) from None
+    tree, tree_info = _check_tree(path, data, task, arch)
     return Checkpoint(
         path=path,
         sha256=hashlib.sha256(raw).hexdigest(),
@@ -489,7 +511,69 @@ def load(path: str | Path) -> Checkpoint:
         evaluation=data["evaluation"],
         hcexport_version=version,
         ranges=ranges,
+        tree=tree,
+        tree_info=tree_info,
     )
+
+
+def _check_tree(path: Path, data: dict, task: TaskContract, arch: Architecture) -> tuple[TreeGate | None, dict | None]:
+    """The distilled tree gate of a checkpoint ("gate": "tree"), checked: its nodes (a proper
+    tree, finite float32 thresholds), the features it reads (the task's, in order) and the
+    sub-policies its leaves choose (< d_G). (None, None) for a neural checkpoint."""
+    present = [k for k in TREE_KEYS if k in data]
+    if not present:
+        return None, None
+    if len(present) != len(TREE_KEYS):
+        missing = next(k for k in TREE_KEYS if k not in data)
+        raise _fail(path, f"has {present[0]!r} without {missing!r}; a distilled checkpoint has both")
+    if data["gate"] != "tree":
+        raise _fail(path, f"gate is {short_repr(data['gate'])}, expected 'tree' (the only gate kind stored by name)")
+    entry = data["tree"]
+    _require_keys(path, entry, TREE_ENTRY_KEYS, "tree")
+    _check_plain(path, entry, "tree")
+    names = entry["feature_names"]
+    if not isinstance(names, list) or tuple(names) != task.feature_names:
+        shown = names[:6] if isinstance(names, list) else names
+        raise _fail(path, f"tree.feature_names are {short_repr(shown, 120)}; the policy reads "
+                          f"{short_repr(list(task.feature_names)[:6], 120)}: the tree does not read this policy's features")
+    d = entry["num_subpolicies"]
+    if d != arch.num_subpolicies or isinstance(d, bool):
+        raise _fail(path, f"tree.num_subpolicies is {short_repr(d)}; the policy has {arch.num_subpolicies} sub-policies")
+    sha = entry["distilled_from"]
+    if not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
+        raise _fail(path, f"tree.distilled_from is {short_repr(sha)}, expected a sha256 (64 hex digits)")
+    if not isinstance(entry["distillation"], dict):
+        raise _fail(path, "tree.distillation must be a dict")
+    try:
+        tree = TreeGate.read(entry["nodes"], "tree.nodes")
+    except BadInput as e:
+        raise _fail(path, str(e)) from None
+    problem = tree.problems(arch.obs_dim, arch.num_subpolicies)
+    if problem:
+        raise _fail(path, problem)
+    return tree, {"distilled_from": sha, "distillation": entry["distillation"]}
+
+
+def save_tree(source: str | Path, tree: TreeGate, distillation: dict[str, Any], out: str | Path) -> None:
+    """Write ``out``: the neural checkpoint at ``source`` (loaded and checked first) with the
+    tree gate ``tree`` ("gate": "tree"); every other key, the actor's tensors included, as it was."""
+    ckpt = load(source)
+    if ckpt.tree is not None:
+        raise BadInput(f"{source} is already a distilled (tree-gated) checkpoint; distil the neural one")
+    problem = tree.problems(ckpt.arch.obs_dim, ckpt.arch.num_subpolicies)
+    if problem:
+        raise BadInput(problem)
+    raw = _read_bytes(Path(source))
+    payload = _torch_load(Path(source), raw)  # the bytes load() scanned and checked, read again unchanged
+    if hashlib.sha256(raw).hexdigest() != ckpt.sha256:
+        raise _fail(Path(source), "changed while it was being read")
+    payload["gate"] = "tree"
+    payload["tree"] = {"nodes": tree.to_dict(), "feature_names": list(ckpt.task.feature_names),
+                       "num_subpolicies": ckpt.arch.num_subpolicies, "distilled_from": ckpt.sha256,
+                       "distillation": distillation}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(Path(out), buf.getvalue())
 
 
 def with_ranges(path: str | Path, ranges: FeatureRanges, out: str | Path) -> None:
@@ -532,6 +616,8 @@ def to_policy(ckpt: Checkpoint) -> PiecewiseLinearPolicy:
         bias=bias.numpy(),
         source_sha256=ckpt.sha256,
         provenance={"training": {k: v for k, v in ckpt.training.items() if k != RANGES_KEY},
-                    "evaluation": ckpt.evaluation, "checkpoint_hcexport_version": ckpt.hcexport_version},
+                    "evaluation": ckpt.evaluation, "checkpoint_hcexport_version": ckpt.hcexport_version,
+                    **({} if ckpt.tree_info is None else {"tree": ckpt.tree_info})},
         ranges=ckpt.ranges,
+        tree=ckpt.tree,
     )

@@ -50,6 +50,9 @@ def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = D
     check_options(target, name, tanh)
     files = artifact.array_files(policy, opset)
     c_info = None
+    if quant is not None and policy.tree is not None:
+        raise BadInput("--precision int8 quantises the neural gate's arithmetic; a tree gate only compares float32 "
+                       "values and has none to quantise: compile it as float32")
     if quant is not None:
         if target != "c":
             raise BadInput("--precision int8 is a C target: use --target c")

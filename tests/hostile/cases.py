@@ -108,6 +108,11 @@ def explain_argv(e: Env, src: Path) -> list[str]:
     return ["explain", str(src), "-o", str(e.out), "--episodes", "1", "--max-steps", "5"]
 
 
+def distill_argv(e: Env, src: Path) -> list[str]:
+    return ["distill", str(src), "--max-depth", "2", "--iterations", "1", "--episodes", "1", "--select-episodes", "1",
+            "--eval-episodes", "1", "--max-steps", "5", "-o", str(e.out), "--quiet"]
+
+
 def prove_argv(e: Env, src: Path) -> list[str]:
     return ["prove", str(src), "--episodes", "1", "--max-steps", "5", "--time-limit", "5", "--quiet",
             "--json", str(e.report)]
@@ -115,6 +120,10 @@ def prove_argv(e: Env, src: Path) -> list[str]:
 
 CHECKPOINT_COMMANDS = {"compile": compile_argv, "evaluate": evaluate_argv,
                        "verify": lambda e, p: verify_argv(e, p), "explain": explain_argv, "prove": prove_argv}
+DISTILL_CHECKPOINTS = ("pickle_reduce_protocol2", "zip_compressed", "file_legacy_pickle", "schema_nan_weight",
+                       "schema_extra_key", "path_folder")
+"""Checkpoint faults also run through distill (it reads a checkpoint through the same checkpoint.load)."""
+TREE_COMMANDS = ("compile", "verify", "evaluate", "distill")
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -180,16 +189,61 @@ def _checkpoint_builders() -> dict[str, tuple[Callable[[Env], Path], str]]:
     def device(e: Env) -> Path:
         return Path("/dev/null")
 
+    for name, (edit, said) in TREE_FAULTS.items():
+        out[f"tree_{name}"] = (lambda e, edit=edit: _tree_checkpoint(e, edit), said)
     out["path_missing"] = (missing, "no such file|does not exist")
     out["path_device"] = (device, "not a regular file")
     out["path_folder"] = (folder, "is a folder|not an hcexport artifact")
     return out
 
 
+GOOD_TREE = {"feature": [1, 4, -1, -1, -1], "threshold": [0.8999999761581421, -1.5, 0.0, 0.0, 0.0],
+             "left": [1, 2, -1, -1, -1], "right": [4, 3, -1, -1, -1], "leaf": [-1, -1, 3, 2, 1]}
+"""A proper tree for the corpus checkpoint (5 features, d_G 4): each fault below breaks one thing."""
+
+
+def _tree_edit(key, index, value):
+    def fn(d):
+        d["tree"]["nodes"][key][index] = value
+    return fn
+
+
+TREE_FAULTS = {
+    "features_not_the_policys": (lambda d: d["tree"].update(feature_names=["a", "b", "c", "d", "e"]),
+                                 "does not read this policy's features"),
+    "leaf_beyond_d_g": (_tree_edit("leaf", 4, 4), r"tree leaf 4 chooses sub-policy 4; the policy has 4 \(0 \.\. 3\)"),
+    "nan_threshold": (_tree_edit("threshold", 0, float("nan")), "thresholds must be finite"),
+    "cycle": (_tree_edit("right", 1, 1), "reached twice"),
+    "feature_beyond_n": (_tree_edit("feature", 1, 5), "compares feature 5; the policy has 5 features"),
+    "threshold_not_float32": (_tree_edit("threshold", 1, 0.1), "0.1, which is not a float32 value"),
+    "gate_without_tree": (lambda d: d.pop("tree"), "has 'gate' without 'tree'"),
+    "gate_kind_unknown": (lambda d: d.update(gate="forest"), "gate is 'forest', expected 'tree'"),
+}
+"""name -> (edit of a good tree checkpoint's payload, what the refusal says)."""
+
+
+def _tree_checkpoint(e: Env, edit) -> Path:
+    from hcexport.formats import checkpoint
+    from hcexport.tree import TreeGate
+
+    good = e.tmp / "tree_good.pt"
+    checkpoint.save_tree(e.good_ckpt, TreeGate.read(GOOD_TREE), {"method": "corpus"}, good)
+    d = payloads.load_raw(good)
+    edit(d)
+    import torch
+
+    torch.save(d, e.tmp / "bad.pt")
+    return e.tmp / "bad.pt"
+
+
 def checkpoint_cases() -> list[Case]:
     cases = []
+    commands = {**CHECKPOINT_COMMANDS, "distill": distill_argv}
     for name, (build, says) in _checkpoint_builders().items():
-        for command, argv in CHECKPOINT_COMMANDS.items():
+        chosen = (TREE_COMMANDS if name.startswith("tree_") else
+                  (*CHECKPOINT_COMMANDS, "distill") if name in DISTILL_CHECKPOINTS else CHECKPOINT_COMMANDS)
+        for command in chosen:
+            argv = commands[command]
             cases.append(Case(f"checkpoint-{name}-{command}",
                               lambda e, build=build, argv=argv: argv(e, build(e)), 2, says))
     return cases
@@ -411,6 +465,53 @@ ARTIFACT_FAULTS: dict[str, tuple[Callable[[Env, Path], None], int, str]] = {
 """name -> (plant it in a copy of the good artifact, exit code, what the error says)."""
 
 
+def _tree_art(e: Env) -> Path:
+    """A tree artifact of the corpus checkpoint (compiled here, in the case's folder)."""
+    from hcexport.commands.compile import compile_file
+    from hcexport.formats import checkpoint
+    from hcexport.tree import TreeGate
+
+    ckpt = e.tmp / "tree.pt"
+    checkpoint.save_tree(e.good_ckpt, TreeGate.read(GOOD_TREE), {"method": "corpus"}, ckpt)
+    compile_file(ckpt, e.tmp / "tart", target="c")
+    return e.tmp / "tart"
+
+
+def _tree_json(fn):
+    def plant(e: Env, art: Path) -> None:
+        d = json.loads((art / "tree.json").read_text())
+        fn(d)
+        (art / "tree.json").write_text(json.dumps(d, separators=(",", ":")) + "\n")
+        faults.rehash(art)
+    return plant
+
+
+TREE_ARTIFACT_FAULTS = {
+    "tree_json_leaf_swapped": (_tree_json(lambda d: d["nodes"]["leaf"].__setitem__(4, 0)), 1,
+                               r"gate\.onnx: is not the tree of tree\.json"),
+    "tree_json_threshold_nan": (_tree_json(lambda d: d["nodes"]["threshold"].__setitem__(0, "NaN")), 1,
+                                r"tree\.json: nodes\.threshold holds 'NaN', expected numbers"),
+    "tree_json_features_renamed": (_tree_json(lambda d: d["feature_names"].__setitem__(0, "x")), 1,
+                                   "the tree does not read this policy's features"),
+    "tree_manifest_says_mlp": (_manifest(lambda m: m.pop("tree")), 1, "'gate' is 'tree' exactly when"),
+    "tree_neural_gate_missing": (lambda e, art: ((art / "neural_gate.onnx").unlink(), _rewrite_manifest(
+        art, lambda m: m["files"].pop("neural_gate.onnx"))), 1, "lists tree.json and neural_gate.onnx"),
+}
+"""name -> (plant it in a fresh tree artifact, exit code, what the error says)."""
+
+
+def tree_artifact_cases() -> list[Case]:
+    cases = []
+    for name, (plant, rc, says) in TREE_ARTIFACT_FAULTS.items():
+        for command, argv in (("explain", explain_argv), ("compile", compile_argv)):
+            def build(e: Env, plant=plant, argv=argv) -> list[str]:
+                art = _tree_art(e)
+                plant(e, art)
+                return argv(e, art)
+            cases.append(Case(f"artifact-{name}-{command}", build, rc, says))
+    return cases
+
+
 def artifact_cases() -> list[Case]:
     cases = []
     for name, (plant, rc, says) in ARTIFACT_FAULTS.items():
@@ -500,6 +601,19 @@ def flag_cases() -> list[Case]:
     def ev(*extra):
         return lambda e: [*evaluate_argv(e, e.ckpt()), *extra]
 
+    def ds(*extra):
+        """distill with ``extra`` replacing or adding flags"""
+        def build(e: Env) -> list[str]:
+            argv = distill_argv(e, e.ckpt())
+            rest = list(extra)
+            for i in range(0, len(rest) - 1, 2):
+                if rest[i] in argv:
+                    argv[argv.index(rest[i]) + 1] = rest[i + 1]
+                else:
+                    argv[-1:-1] = [rest[i], rest[i + 1]]
+            return argv
+        return build
+
     def tr(*extra):
         return lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "t.pt"), "--quiet", *extra]
 
@@ -541,6 +655,27 @@ def flag_cases() -> list[Case]:
         ("verify-json-folder-missing", lambda e: [*verify_argv(e, e.ckpt())[:-2], "--json",
                                                   str(e.tmp / "no" / "r.json")], "does not exist"),
         ("verify-plots-is-a-file", lambda e: [*verify_argv(e, e.ckpt()), "--plots", ck(e)], "is not a folder"),
+        ("distill-max-depth-0", ds("--max-depth", "0"), r"--max-depth is 0, expected an integer in 1 \.\. 32"),
+        ("distill-max-depth-negative", ds("--max-depth", "-1"), r"--max-depth is -1"),
+        ("distill-max-depth-33", ds("--max-depth", "33"), r"--max-depth is 33"),
+        ("distill-max-depth-text", ds("--max-depth", "deep"), "invalid int value"),
+        ("distill-max-depth-missing", lambda e: ["distill", ck(e), "-o", str(e.out)], "--max-depth"),
+        ("distill-iterations-0", ds("--iterations", "0"), "--iterations is 0"),
+        ("distill-episodes-0", ds("--episodes", "0"), "--episodes is 0"),
+        ("distill-weighting-unknown", ds("--weighting", "q"), r"--weighting is 'q'; expected one of none, margin"),
+        ("distill-max-steps-1", ds("--max-steps", "1"), "--max-steps is 1"),
+        ("distill-select-overlaps-eval", ds("--select-seed", "0"), "the selection and evaluation seeds overlap"),
+        ("distill-eval-overlaps-data", ds("--eval-seed", "10000"), "the data and evaluation seeds overlap"),
+        ("distill-seed-negative", ds("--select-seed", "-1"), seed),
+        ("distill-json-folder-missing", ds("--json", "/nonexistent/r.json"), "does not exist"),
+        ("distill-a-tree-checkpoint", lambda e: [*distill_argv(e, _tree_checkpoint(e, lambda d: None))],
+         "is already tree-gated"),
+        ("distill-output-is-the-model", lambda e: [*distill_argv(e, e.ckpt())[:-3], "-o", str(e.tmp / "model.pt"),
+                                                   "--force"], "is MODEL itself"),
+        ("compile-tree-int8", lambda e: [*compile_argv(e, _tree_checkpoint(e, lambda d: None)), "--precision", "int8"],
+         "a tree only compares float32 values"),
+        ("explain-torch-on-tree", lambda e: [*explain_argv(e, _tree_checkpoint(e, lambda d: None)), "--backend",
+                                             "torch"], "torch runs the neural actor"),
         ("evaluate-episodes-0", ev("--episodes", "0"), "--episodes is 0"),
         ("evaluate-episodes-negative", ev("--episodes", "-1"), "--episodes is -1"),
         ("evaluate-seed-negative", ev("--seed", "-5"), seed),
@@ -728,4 +863,5 @@ def operation_cases() -> list[Case]:
 
 
 def all_cases() -> list[Case]:
-    return [*checkpoint_cases(), *artifact_cases(), *name_cases(), *flag_cases(), *operation_cases()]
+    return [*checkpoint_cases(), *artifact_cases(), *tree_artifact_cases(), *name_cases(), *flag_cases(),
+            *operation_cases()]

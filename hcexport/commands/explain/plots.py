@@ -282,3 +282,61 @@ def states(path: Path, obs: np.ndarray, k: np.ndarray, feature_names, d: int) ->
                    title_fontsize=7)
     _save(fig, path)
     return {"panels": len(pairs), "mode": mode}
+
+
+def tree_diagram(path: Path, tree, feature_names, units, leaf_rows: dict[int, dict], d: int) -> dict:
+    """The decision-tree gate drawn top down: each split "feature <= threshold [unit]" (yes to the
+    left), each leaf its sub-policy in its colour with its share of steps and fidelity. Leaves are
+    spread evenly in the order the rules list them; a split sits above the middle of its leaves."""
+    colors = subpolicy_colors(d)
+    order: list[int] = []
+    depth: dict[int, int] = {0: 0}
+    stack = [0]
+    while stack:  # preorder: left subtree first, so leaves come in reading order
+        j = stack.pop()
+        if tree.left[j] < 0:
+            order.append(j)
+            continue
+        for c in (int(tree.right[j]), int(tree.left[j])):
+            depth[c] = depth[j] + 1
+            stack.append(c)
+    xpos: dict[int, float] = {j: float(i) for i, j in enumerate(order)}
+
+    def place(j: int) -> float:
+        if j not in xpos:
+            xpos[j] = (place(int(tree.left[j])) + place(int(tree.right[j]))) / 2
+        return xpos[j]
+
+    place(0)
+    n_leaves, levels = len(order), tree.depth + 1
+    fig = Figure(figsize=(min(2.0 + 1.55 * n_leaves, 40.0), 1.2 + 1.1 * levels))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.set_axis_off()
+    for j in range(tree.nodes):
+        if tree.left[j] >= 0:
+            for c, label in ((int(tree.left[j]), "yes"), (int(tree.right[j]), "no")):
+                ax.plot([xpos[j], xpos[c]], [-depth[j], -depth[c]], color="#888888", lw=1, zorder=1)
+                ax.text((xpos[j] + xpos[c]) / 2, -(depth[j] + depth[c]) / 2, label, fontsize=7, color="#666666",
+                        ha="center", va="center", backgroundcolor="white", zorder=2)
+    for j in range(tree.nodes):
+        if tree.left[j] >= 0:
+            f = int(tree.feature[j])
+            unit = units[f] if units is not None else ""
+            unit = f" {plot_label(unit, 12)}" if unit and unit not in ("unknown", "1") else ""
+            text = f"{plot_label(feature_names[f], 24)}\n<= {float(tree.threshold[j]):.4g}{unit}"
+            ax.text(xpos[j], -depth[j], text, ha="center", va="center", fontsize=8, zorder=3, parse_math=False,
+                    bbox={"boxstyle": "round,pad=0.3", "fc": "#f4f4f4", "ec": "#999999"})
+        else:
+            k = int(tree.leaf[j])
+            row = leaf_rows.get(j, {})
+            share, fid = row.get("share", 0.0), row.get("fidelity")
+            text = f"B{k}\n{_pct(share)}" + ("" if fid is None else f"\nfid {100 * fid:.0f}%")
+            ax.text(xpos[j], -depth[j], text, ha="center", va="center", fontsize=8, zorder=3, color="black",
+                    bbox={"boxstyle": "round,pad=0.35", "fc": colors[k], "ec": "black", "alpha": 0.85})
+    ax.set_xlim(-0.8, n_leaves - 0.2)
+    ax.set_ylim(-tree.depth - 0.6, 0.6)
+    ax.set_title("The gate: a decision tree (x <= threshold goes left, float32); leaves: sub-policy, share of "
+                 "steps, fidelity to the neural gate", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    return {"panels": [{"leaves": n_leaves, "depth": tree.depth, "splits": tree.splits}]}

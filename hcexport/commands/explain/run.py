@@ -36,7 +36,7 @@ from matplotlib import colormaps
 from matplotlib.colors import to_hex
 
 from hcexport import __version__, resources, trusted
-from hcexport.analysis import radii, reach
+from hcexport.analysis import radii, reach, tree_reach
 from hcexport.analysis.domain import training_domain
 from hcexport.backends import NumpyPolicy, Policy
 from hcexport.commands.explain import plots
@@ -52,6 +52,8 @@ BACKENDS = trusted.BACKENDS
 SATURATION = 3.0
 """|pre-activation| above which tanh is saturated (tanh(3) = 0.995: the action is at a bound)."""
 PICTURES = ("coefficients.png", "subpolicies.png", "sequence.png", "transitions.png", "states.png")
+TREE_PICTURE = "tree.png"
+"""A tree-gated policy's card also draws its gate (plots.tree_diagram) and prints its rules (rules.txt)."""
 """In card order; their titles and captions are in templates/card.html.j2."""
 
 
@@ -73,6 +75,8 @@ def make_backend(src: trusted.Source, name: str | None, workdir: Path) -> tuple[
     holds C (an int8 artifact's fixed-point C: c-int8), else onnxruntime on gate.onnx, built from
     the checked bytes (hcexport.trusted). A checkpoint explained through onnx or c is compiled in
     memory first; c-int8 and numpy-int8 need an int8 artifact."""
+    if name is None and src.policy.tree is not None:  # torch would be the neural actor it was distilled from
+        name = "numpy" if src.kind == "checkpoint" else "c" if (src.art and src.art.c_name) else "onnx"
     if name is None:
         name = ("torch" if src.kind == "checkpoint" else "c-int8" if (src.art and src.art.quant is not None)
                 else "c" if (src.art and src.art.c_name) else "onnx")
@@ -330,7 +334,11 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
             ("Actions", f"{p.act_dim}: " + ", ".join(_short(a, 32) for a in p.action_names)),
             ("Sub-policies (d_G)", str(p.num_subpolicies)),
             ("Gate", " \u2192 ".join(map(str, (p.obs_dim, *p.gate_hidden, p.num_subpolicies))) +
-             f" (ReLU, first argmax); {p.macs_per_step} multiply-adds per step"),
+             f" (ReLU, first argmax); {p.macs_per_step} multiply-adds per step") if p.tree is None else
+            ("Gate", f"a decision tree: depth {p.tree.depth}, {p.tree.leaves} leaves, {p.tree.splits} float32 comparisons "
+             "(at most " + str(p.tree.depth) + " per step), distilled by hcexport distill from the neural gate " +
+             " \u2192 ".join(map(str, (p.obs_dim, *p.gate_hidden, p.num_subpolicies))) +
+             f"; {p.macs_per_step} multiply-adds per step (the sub-policy alone)"),
             ("hcexport", f"{__version__} (this card); {made_by}"), ("Backend explained", backend_text[backend])]
     qp = src.art.quant if src.art is not None else None
     if qp is not None:
@@ -352,8 +360,36 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
     return [(key, visible(value)) for key, value in rows]
 
 
+def feature_units(p: PiecewiseLinearPolicy) -> list[str] | None:
+    """Each feature's unit, from the policy's sensor contract or (a checkpoint's) its task's, as the card shows."""
+    s = p.sensors or contract.for_policy(p)
+    return [f.unit for f in s.features] if s is not None else None
+
+
+def tree_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
+    """usage.json's and the card's "tree": the rules (if/else, thresholds in the features' units),
+    each leaf's sub-policy, share of the visited steps and fidelity to the neural gate it was
+    distilled from (commands.distill.run.fidelity_record), and the tree's node arrays."""
+    from hcexport.commands.distill.run import fidelity_record
+
+    assert p.tree is not None
+    fid = fidelity_record(p, obs)
+    rows = {r["leaf"]: r for r in fid["leaves"]}
+    units = feature_units(p)
+
+    def note(j: int) -> str:
+        r = rows[j]
+        f = "n/a" if r["fidelity"] is None else f"{100 * r['fidelity']:.1f} %"
+        return f"{100 * r['share']:.1f} % of steps, fidelity {f}"
+
+    return {"depth": p.tree.depth, "leaves": p.tree.leaves, "splits": p.tree.splits, "fidelity": fid["fidelity"],
+            "states": fid["states"], "leaf_rows": fid["leaves"],
+            "rules": [visible(line) for line in p.tree.rules(p.feature_names, units, note)],
+            "nodes": p.tree.to_dict(), "distillation": (p.provenance or {}).get("tree")}
+
+
 def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: Path, seed: int, max_steps: int | None,
-                proof: dict, quant: dict | None = None) -> bytes:
+                proof: dict, quant: dict | None = None, tree: dict | None = None) -> bytes:
     p = src.policy
     lim = float(np.max(np.abs(p.coefficients))) or 1.0
     colors = plots.subpolicy_colors(p.num_subpolicies)
@@ -366,13 +402,16 @@ def render_card(src: trusted.Source, env: str, backend: str, use: dict, stage: P
             for i, j in table_rows(p)]
     images = {f: "data:image/png;base64," + base64.b64encode((stage / f).read_bytes()).decode("ascii")
               for f in PICTURES}
+    tree_image = ("data:image/png;base64," + base64.b64encode((stage / TREE_PICTURE).read_bytes()).decode("ascii")
+                  if tree is not None else None)
     jenv = Environment(loader=FileSystemLoader(str(resources.templates_dir())), autoescape=True, undefined=StrictUndefined)
     html = jenv.get_template("card.html.j2").render(
         title=f"HC policy card: {_short(visible(p.env), 60)}", provenance=_provenance(src, env, backend, use, seed, max_steps),
         features=[{"full": visible(f), "short": _short(visible(f))} for f in p.feature_names],
         rows=rows, subs=[dict(s, color=colors[s["index"]]) for s in use["subpolicies"]], use=use, images=images,
         threshold=SATURATION, d=p.num_subpolicies, rounding=rounding, wide=wide, contract=contract_rows(p),
-        proof=proof, quant=_quant_card(p, quant, use, fmt) if quant is not None else None)
+        proof=proof, quant=_quant_card(p, quant, use, fmt) if quant is not None else None,
+        tree=tree, tree_image=tree_image)
     return html.encode("utf-8")
 
 
@@ -415,12 +454,15 @@ def prove_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
     except BadInput as e:
         return {"reachability": {"absent": str(e)}, "noise_radii": {"absent": str(e)}}
     circles = contract.circles(p.env) if p.env in envs.TASKS else ()
-    result = reach.decide(p, training_domain(p, circles), REACH_TIME_LIMIT)
+    if p.tree is not None:  # exact, by leaf boxes (hcexport.analysis.tree_reach)
+        result = tree_reach.decide(p, training_domain(p, circles))[0]
+    else:
+        result = reach.decide(p, training_domain(p, circles), REACH_TIME_LIMIT)
     out["reachability"] = {"verdicts": [v.verdict for v in result.verdicts], "methods": [v.method for v in result.verdicts],
                            "delta": result.delta, "seconds": round(result.seconds, 3),
                            "counts": {name: result.count(name) for name in reach.VERDICTS},
                            "circles": [[c.cos, c.sin] for c in result.domain.circles]}
-    r = radii.certified_radii(p, obs, widths)
+    r = radii.certified_radii(p, obs, widths) if p.tree is None else tree_reach.exact_radii(p, obs, widths)
     summary = r.summary()
     per_k = {}
     for k in range(p.num_subpolicies):
@@ -489,10 +531,19 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
         meta = {"env": env, "backend": backend, "source": str(source), "source_kind": src.kind,
                 "source_sha256": p.source_sha256, "hcexport_version": __version__, "seeds": arrays["seeds"].tolist(),
                 "max_steps": max_steps, "figures": figures}
-        extra = {"quant": quant} if quant is not None else {}
+        extra: dict[str, Any] = {"quant": quant} if quant is not None else {}
+        tree = None
+        if p.tree is not None:
+            tree = tree_summary(p, np.concatenate([ep.obs for ep in eps]))
+            units = feature_units(p)
+            figures[TREE_PICTURE] = plots.tree_diagram(stage / TREE_PICTURE, p.tree, p.feature_names, units,
+                                                       {r["leaf"]: r for r in tree["leaf_rows"]}, p.num_subpolicies)
+            (stage / "rules.txt").write_text("\n".join(tree["rules"]) + "\n", "utf-8")
+            extra["tree"] = tree
         (stage / "usage.json").write_text(json.dumps({**meta, **use, **proof, **extra}, indent=2, allow_nan=False)
                                           + "\n", "utf-8")
-        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps, proof, quant))
+        (stage / "card.html").write_bytes(render_card(src, env, backend, use, stage, seed, max_steps, proof, quant,
+                                                      tree))
         files = sorted(f.name for f in stage.iterdir())
     return {"out_dir": str(out_dir), "files": files, "env": env, "backend": backend, "source": str(source),
             "source_sha256": p.source_sha256, "figures": figures, "usage": use, **extra}

@@ -11,9 +11,13 @@ from hcexport.commands.prove.run import ProveOptions, run
 from hcexport.formats.fsutil import atomic_write_bytes
 
 
-def verdict_line(v: dict[str, Any], delta: float, checks: dict[str, list[int]], index: int | None) -> str:
+def verdict_line(v: dict[str, Any], delta: float, checks: dict[str, list[int]], index: int | None,
+                 tree: bool = False) -> str:
     """One sub-policy's verdict, as printed."""
     head = f"  {v['k']:>2}  {v['verdict']:<13} {v['method']:<16} {v['seconds']:>7.2f} s  "
+    if tree and v["verdict"] != "reachable":
+        return head + (f"no leaf box of it ({v['regions']} leaves choose it) meets the domain" if v["verdict"] ==
+                       "unreachable" else "a leaf box only grazes the circle's tolerance; undecided")
     if v["verdict"] == "reachable":
         where = ", ".join(f"{name} {ks[index]}" for name, ks in checks.items()) if index is not None else ""
         return head + f"witness margin {v['witness_margin']:.4g} > delta; chosen there by {where or 'no backend run'}"
@@ -32,7 +36,9 @@ def _num(v: float | None) -> str:
 
 def lines(report: dict[str, Any]) -> list[str]:
     d = report["domain"]
-    out = [f"prove {report['source']}: {report['env']}, {report['num_subpolicies']} sub-policies, gate {report['gate_hidden']}",
+    gate = (f"gate: decision tree, depth {report['tree']['depth']}, {report['tree']['leaves']} leaves (distilled from "
+            f"the MLP gate {report['gate_hidden']})" if report.get("gate") == "tree" else f"gate {report['gate_hidden']}")
+    out = [f"prove {report['source']}: {report['env']}, {report['num_subpolicies']} sub-policies, {gate}",
            f"domain: {d['source']}; {len(d['low'])} features"
            + (f", cos/sin pairs {', '.join(f'({a}, {b})' for a, b in d['circles'])} on the unit circle" if d["circles"] else ""),
            f"delta (certified float32 rounding bound of two logits over the box): {report['delta']:.6g}",
@@ -40,8 +46,12 @@ def lines(report: dict[str, Any]) -> list[str]:
     index = 0
     for v in report["verdicts"]:
         has = v["verdict"] == "reachable"
-        out.append(verdict_line(v, report["delta"], report["witness_backends"], index if has else None))
+        out.append(verdict_line(v, report["delta"], report["witness_backends"], index if has else None,
+                                tree=report.get("gate") == "tree"))
         index += has
+    for leaf in report.get("tree", {}).get("leaf_verdicts", []):
+        w = "" if leaf["witness"] is None else " at " + ", ".join(f"{x:.6g}" for x in leaf["witness"])
+        out.append(f"    leaf {leaf['leaf']:>3} -> B{leaf['k']}: {leaf['verdict']}{w}")
     c = report["counts"]
     out.append(f"{len(report['verdicts'])} verdicts in {report['reachability_seconds']:.2f} s "
                f"(limit {report['time_limit_s']:g} s): reachable {c['reachable']}, unreachable {c['unreachable']}, "

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from hcexport import trusted
-from hcexport.analysis import bounds, milp, radii, reach
+from hcexport.analysis import bounds, milp, radii, reach, tree_reach
 from hcexport.analysis import domain as dm
 from hcexport.backends import NumpyPolicy
 from hcexport.errors import BadInput, VerificationFailed
@@ -167,7 +167,8 @@ def check_witnesses(result: reach.Reachability, checks: dict[str, list[int]]) ->
 
 
 def default_backends(src: trusted.Source) -> tuple[str, ...]:
-    names = ["torch"] if src.ckpt is not None else []
+    # a tree-gated policy's torch actor is the neural one it was distilled from: numpy instead
+    names = (["torch"] if src.ckpt is not None else []) if src.policy.tree is None else ["numpy"]
     names.append("onnx")
     if src.art is None or (src.art.c_name is not None and src.art.quant is None):
         names.append("c")
@@ -185,8 +186,14 @@ def run(opts: ProveOptions, json_path: Path | None = None, progress=None) -> dic
         envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
         radii.training_widths(policy)
     t0 = time.monotonic()
-    result = reach.decide(policy, domain, float(opts.time_limit), samples=opts.samples, seed=opts.seed,
-                          progress=progress)
+    leaves = None
+    if policy.tree is not None:  # exact: one box per leaf (hcexport.analysis.tree_reach)
+        result, leaves = tree_reach.decide(policy, domain)
+        for v in result.verdicts if progress else ():
+            progress(v)
+    else:
+        result = reach.decide(policy, domain, float(opts.time_limit), samples=opts.samples, seed=opts.seed,
+                              progress=progress)
     checks = _witness_checks(src, result, names)
     check_witnesses(result, checks)
     report: dict[str, Any] = {
@@ -200,8 +207,12 @@ def run(opts: ProveOptions, json_path: Path | None = None, progress=None) -> dic
         "counts": {name: result.count(name) for name in reach.VERDICTS},
         "reachability_seconds": round(result.seconds, 3),
         "witness_backends": {name: ks for name, ks in checks.items()},
-        "rests_on": rests_on(result),
+        "rests_on": rests_on(result) if leaves is None else tree_rests_on(result),
     }
+    if leaves is not None:
+        assert policy.tree is not None
+        report["gate"] = "tree"
+        report["tree"] = {"depth": policy.tree.depth, "leaves": policy.tree.leaves, "leaf_verdicts": leaves}
     if opts.episodes:
         report["radii"] = noise_radii(policy, opts)
     report["seconds"] = round(time.monotonic() - t0, 3)
@@ -224,6 +235,15 @@ def rests_on(result: reach.Reachability) -> list[str]:
     return out
 
 
+def tree_rests_on(result: reach.Reachability) -> list[str]:
+    """What a tree gate's verdicts assume, in words: only the domain (there is no rounding)."""
+    return [f"the domain: {result.domain.source}; each cos/sin pair on the unit circle within {dm.ON_CIRCLE:g} "
+            "(the physical float32 observations)",
+            "the tree's float32 comparisons: each leaf's observations are exactly a box of float32 intervals, "
+            "so a leaf is reachable iff its box meets the domain (decided exactly, no solver, no rounding bound)",
+            "a witness is a float32 observation in its leaf's box and the domain, checked by the tree itself"]
+
+
 def noise_radii(policy: PiecewiseLinearPolicy, opts: ProveOptions) -> dict[str, Any]:
     """Certified radii over the visited states of opts.episodes deterministic episodes (the float64
     reference drives them), with exact MILP radii on a sample."""
@@ -234,11 +254,16 @@ def noise_radii(policy: PiecewiseLinearPolicy, opts: ProveOptions) -> dict[str, 
                           for e in range(opts.episodes)])
     episodes_s = time.monotonic() - t
     t = time.monotonic()
-    r = radii.certified_radii(policy, obs, width)
+    r = radii.certified_radii(policy, obs, width) if policy.tree is None else tree_reach.exact_radii(policy, obs, width)
     certified_s = time.monotonic() - t
     out: dict[str, Any] = {"episodes": opts.episodes, "task_seeds": [opts.seed, opts.seed + opts.episodes - 1],
                            "noise_model": "independent bounded error per feature, r x (max - min) of its training range",
                            **r.summary(), "episodes_seconds": round(episodes_s, 3), "seconds": round(certified_s, 3)}
+    if policy.tree is not None:  # the tree's radii are exact already: nothing for a MILP to tighten
+        out["exact"] = "exact for a tree gate: the distance to the nearest leaf box of another sub-policy"
+        out["exact_sample"] = []
+        out["exact_seconds"] = 0.0
+        return out
     rng = np.random.default_rng(opts.seed)
     pick = rng.choice(len(obs), size=min(opts.exact_sample, len(obs)), replace=False).tolist()
     gate = bounds.Gate.of(policy)

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from hcexport.analysis import domain as dm
-from hcexport.analysis import reach
+from hcexport.analysis import reach, tree_reach
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import gate_forward
@@ -100,7 +100,7 @@ def reachability(policy: PiecewiseLinearPolicy, time_limit: float = REACH_TIME_L
         return Witnesses(time_limit=time_limit, skipped=str(e))
     t0 = time.perf_counter()
     domain = dm.training_domain(policy, contract.circles(policy.env))
-    r = reach.decide(policy, domain, time_limit=time_limit)
+    r = reach.decide(policy, domain, time_limit=time_limit) if policy.tree is None else tree_reach.decide(policy, domain)[0]
     n = policy.obs_dim
     reachable = [v for v in r.verdicts if v.verdict == "reachable" and v.witness is not None]
     x = np.array([v.witness for v in reachable], np.float32).reshape(-1, n)
@@ -245,6 +245,9 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0,
     k_boundary = choices(policy, boundary)
     seen = set(k_random.tolist()) | set(k_boundary.tolist())
     found: list[np.ndarray] = []
+    if policy.tree is not None:  # every leaf, exactly on its thresholds and one float32 past them
+        found.append(tree_reach.edge_points(policy, low, high))
+        seen = set(range(policy.num_subpolicies))
     for k in range(policy.num_subpolicies):
         if k in seen:
             continue

@@ -18,7 +18,8 @@ def _table(report: dict[str, Any]):
     from rich.table import Table
 
     title = (f"hcexport verify {report['env']}: {report['episodes']} episodes, {report['steps']} steps "
-             f"(torch return {_mean_std(report['reference_returns'])}; sub-policies visited: "
+             f"({report.get('reference_backend', 'torch')} return {_mean_std(report['reference_returns'])}; "
+             "sub-policies visited: "
              f"{len(report['subpolicies_visited'])} of {report['num_subpolicies']})")
     caption = ("flips: the episodes', arbitrated exactly (the probes' are below); closed loop: each backend drives "
                "its own episode; a divergence after the states have drifted apart is chaos, not a policy difference")
@@ -182,6 +183,20 @@ def _reachability(r: dict[str, Any]) -> str:
     return verdicts + f"; every reachable one chosen by every float32 backend at its witness; {other}"
 
 
+def fidelity_lines(report: dict[str, Any]) -> list[str]:
+    """A tree-gated policy's fidelity to the neural gate it was distilled from (reported, not judged)."""
+    f = report.get("fidelity")
+    if not f or f["fidelity"] is None:
+        return []
+    out = [f"tree gate: fidelity to the neural gate it was distilled from {100 * f['fidelity']:.2f} % of the "
+           f"{f['states']} visited states (the tree drives; reported, not a pass/fail check)"]
+    for r in f["leaves"]:
+        if r["steps"]:
+            out.append(f"  leaf {r['leaf']} -> B{r['k']}: {100 * r['share']:.1f} % of steps, fidelity "
+                       f"{100 * r['fidelity']:.1f} %")
+    return out
+
+
 def _mean_std(xs: list[float]) -> str:
     import numpy as np
 
@@ -211,14 +226,16 @@ def run_verify(opts: VerifyOptions, json_path: Path | None, plots_dir: Path | No
         for p in write_plots(opts.env, result.episodes, plots_dir, report["action_names"]):
             console.print(f"wrote {p}")
     console.print(_table(report))
-    for line in _checks(report):
+    for line in _checks(report) + fidelity_lines(report):
         console.print(line, highlight=False, soft_wrap=True)
     summary = failure_summary(report)
     if json_path:
         report["summary"] = summary
         atomic_write_bytes(Path(json_path), (json.dumps(report, indent=2) + "\n").encode())
     if report["passed"]:
-        console.print(f"[bold green]PASS[/]: every backend acts like torch on {opts.env}")
+        ref = report.get("reference_backend", "torch")
+        what = "the numpy tree reference (exactly: a tree gate only compares)" if ref == "numpy" else "torch"
+        console.print(f"[bold green]PASS[/]: every backend acts like {what} on {opts.env}")
         return 0
     console.print(f"[bold red]FAIL[/]: {summary}")
     return 1

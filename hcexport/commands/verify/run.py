@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from hcexport import trusted
-from hcexport.backends import Policy, QuantNumpyPolicy, TorchPolicy
+from hcexport.backends import NumpyPolicy, Policy, QuantNumpyPolicy, TorchPolicy
 from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy
 from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
 from hcexport.commands.verify.probe import Probes, Witnesses, check_witnesses, probes, reachability
@@ -370,7 +370,7 @@ def check_options(opts: VerifyOptions) -> None:
 
 
 def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: PiecewiseLinearPolicy,
-           reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions,
+           reference: PiecewiseLinearPolicy, torch_policy: Policy, backend: Policy, opts: VerifyOptions,
            identity: BitIdentity | None = None, quant: QuantCheck | None = None) -> None:
     """Compare ``backend`` with torch on every probe set, then with each sub-policy forced (and a
     PIL backend with the host C, into ``identity``)."""
@@ -413,7 +413,9 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
     ckpt = checkpoint.load(model)
     _check_model_matches(ckpt, opts.env)
     reference = checkpoint.to_policy(ckpt)
-    torch_policy = TorchPolicy(ckpt)
+    # A tree-gated checkpoint's torch actor is the neural policy it was distilled from; its
+    # reference is the numpy tree (float32 comparisons: every backend must agree exactly).
+    torch_policy: Policy = TorchPolicy(ckpt) if reference.tree is None else NumpyPolicy(reference)
     keys = ckpt.task.observation_keys
     seconds: dict[str, float] = {}
     clock = time.perf_counter()
@@ -552,13 +554,19 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
             "probes": pr.to_json(),
         },
         "backends": backends,
+        "reference_backend": "torch" if reference.tree is None else "numpy",
         "reachability": {**witnesses.to_json(), "backends": at_witness},
         "seconds": seconds,
     }
+    if reference.tree is not None:
+        from hcexport.commands.distill.run import fidelity_record
+
+        report["gate"] = "tree"
+        report["fidelity"] = fidelity_record(reference, visited_obs)
     return VerifyResult(report, episodes)
 
 
-def _at_witnesses(w: Witnesses, torch_policy: TorchPolicy, others: dict[str, Policy]) -> dict[str, dict[str, Any]]:
+def _at_witnesses(w: Witnesses, torch_policy: Policy, others: dict[str, Policy]) -> dict[str, dict[str, Any]]:
     """Every backend's choice at each reachable sub-policy's witness. Required of torch and every
     float32 backend (the witness is certified against float32 rounding in any order: choosing
     otherwise is a fault, whatever --bound-scale says); counted, not required, for int8 ones."""
@@ -587,6 +595,7 @@ def failure_summary(report: dict[str, Any]) -> str:
     if st and st["failed"]:
         return (f"{st['header']} failed {st['failed']} of {st['vectors']} vectors (first: vector "
                 f"{st['first_failure']})")
+    ref = report.get("reference_backend", "torch")
     for name, at in report.get("reachability", {}).get("backends", {}).items():
         if not _witnesses_ok(at):
             m = at["first_miss"]
@@ -616,8 +625,8 @@ def failure_summary(report: dict[str, Any]) -> str:
         if f:
             d = f["first_differing_action"]
             return (f"{name} failed at {_where(f)}: {f['reason']}; sub-policy "
-                    f"torch {f['reference_subpolicy']} vs {name} {f['backend_subpolicy']} (margin {f['margin']:.3g}, "
-                    f"bound {f['bound']:.3g}); action[{d['index']}] torch {d['reference']:.9g} vs {name} {d['backend']:.9g};"
+                    f"{ref} {f['reference_subpolicy']} vs {name} {f['backend_subpolicy']} (margin {f['margin']:.3g}, "
+                    f"bound {f['bound']:.3g}); action[{d['index']}] {ref} {d['reference']:.9g} vs {name} {d['backend']:.9g};"
                     f" observation {np.array2string(np.array(f['observation']), precision=6, max_line_width=10**6)}")
         if b["nonfinite_actions"]:
             return f"{name} produced {b['nonfinite_actions']} non-finite action(s) in closed loop"

@@ -180,7 +180,9 @@ def tables_crc32(policy: PiecewiseLinearPolicy) -> int:
     each gate layer's weight in the panel layout (``panel_layout``) and bias, then (when there are ranges) the
     features' min and max; float32, little-endian."""
     arrays = [policy.coefficients, policy.bias, policy.action_low, policy.action_high, safe_action(policy)]
-    for layer in policy.gate:
+    if policy.tree is not None:  # a tree gate's one table: its thresholds, by split (tree_context)
+        arrays.append(tree_thresholds(policy))
+    for layer in (policy.gate if policy.tree is None else ()):
         arrays += [panel_layout(layer.weight), layer.bias]
     if policy.ranges is not None:
         arrays += [policy.ranges.min, policy.ranges.max]
@@ -190,9 +192,38 @@ def tables_crc32(policy: PiecewiseLinearPolicy) -> int:
     return crc
 
 
+def tree_thresholds(policy: PiecewiseLinearPolicy) -> np.ndarray:
+    """float32 [splits]: a tree gate's thresholds, internal nodes in node order (preorder), the
+    table NAME_tree_threshold the generated comparisons read."""
+    assert policy.tree is not None
+    return policy.tree.threshold[~policy.tree.is_leaf]
+
+
+def tree_context(policy: PiecewiseLinearPolicy, idents: list[str]) -> dict:
+    """A tree gate as the template's recursive macro writes it: nested {"leaf": k} and
+    {"feature", "ident", "split" (index into NAME_tree_threshold), "shown", "name", "left",
+    "right"} nodes, and the rules as comment lines."""
+    tree = policy.tree
+    assert tree is not None
+    split_of = {int(j): i for i, j in enumerate(np.nonzero(~tree.is_leaf)[0])}
+
+    def node(j: int) -> dict:
+        if tree.left[j] < 0:
+            return {"leaf": int(tree.leaf[j])}
+        f = int(tree.feature[j])
+        return {"leaf": None, "feature": f, "ident": idents[f], "split": split_of[j],
+                "shown": f"{float(tree.threshold[j]):.6g}", "name": comment_text(policy.feature_names[f], limit=40),
+                "left": node(int(tree.left[j])), "right": node(int(tree.right[j]))}
+
+    units = [f.unit for f in policy.sensors.features] if policy.sensors is not None else None
+    rules = [comment_text(line, limit=MAX_TEXT) for line in tree.rules(policy.feature_names, units)]
+    return {"root": node(0), "depth": tree.depth, "leaves": tree.leaves, "splits": tree.splits,
+            "thresholds": tree_thresholds(policy).tolist() or [0.0], "table_size": max(1, tree.splits), "rules": rules}
+
+
 def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
     layers = []
-    for index, layer in enumerate(policy.gate):
+    for index, layer in enumerate(policy.gate if policy.tree is None else ()):
         last = index == len(policy.gate) - 1
         layers.append({
             "index": index, "in_dim": layer.in_dim, "out_dim": layer.out_dim, "relu": not last,
@@ -201,7 +232,7 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
             "src": "obs" if index == 0 else f"scratch[{(index - 1) % 2}]",
             "dst": f"scratch[{index % 2}]",
         })
-    max_width = max(layer.out_dim for layer in policy.gate)
+    max_width = max(layer.out_dim for layer in policy.gate) if policy.tree is None else policy.num_subpolicies
     assert policy.scratch_bytes == 2 * 4 * max_width
     sensors, ranges = policy.sensors, policy.ranges
     features = []
@@ -230,7 +261,8 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
         "gate_widths": [policy.obs_dim] + [layer.out_dim for layer in policy.gate],
         "macs": policy.macs_per_step, "weight_bytes": policy.weight_bytes,
         "scratch_bytes": policy.scratch_bytes, "max_width": max_width,
-        "layers": layers, "logits_buffer": f"scratch[{(len(layers) - 1) % 2}]",
+        "layers": layers, "logits_buffer": f"scratch[{(len(layers) - 1) % 2}]" if layers else "scratch[0]",
+        "tree": None if policy.tree is None else tree_context(policy, [str(f["ident"]) for f in features]),
         "features": features, "actions": actions, "table": _coefficient_table(policy),
         "coefficients": policy.coefficients.tolist(), "bias": policy.bias.tolist(),
         "runtime_headers": RUNTIME_HEADERS, "hex": c_float_literal, "dec": c_decimal_literal,
