@@ -15,6 +15,10 @@ gcc -O3 -march=native (always -std=c99 -ffp-contract=off):
   - the L2 floor of the gate: its weight bytes over the read bandwidth of a buffer of that size
     that stays in L2, measured here by 8 independent AVX-512 sums over it
     (gcc -O3 -march=native), best of 9 passes.
+And, for the cartpole gate at gcc -O3 -march=native, base and new, in the same rounds: the same
+build with -ffast-math and with each of its sub-flags alone (-ffp-contract=off still last, so
+no build fuses a multiply-add: what is left is what the sub-flag itself allows), which shows
+which one made -ffast-math twice as fast on the base kernel, and what is left of it on the new.
 """
 
 from __future__ import annotations
@@ -34,6 +38,18 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 BASE_REV = "f5a5b7a"
 FLAGS = {"-O2": ["-O2"], "-O3 -march=native": ["-O3", "-march=native"]}
+NATIVE = FLAGS["-O3 -march=native"]
+# -ffast-math and its sub-flags (gcc 12's list), each on top of -O3 -march=native; -fassociative-math
+# does nothing without -fno-signed-zeros -fno-trapping-math, so it is timed with them.
+FAST_MATH = {"-ffast-math": ["-ffast-math"], "-fno-math-errno": ["-fno-math-errno"],
+             "-ffinite-math-only": ["-ffinite-math-only"], "-fno-signed-zeros": ["-fno-signed-zeros"],
+             "-fno-trapping-math": ["-fno-trapping-math"],
+             "-fassociative-math (+ -fno-signed-zeros -fno-trapping-math)":
+                 ["-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math"],
+             "-freciprocal-math": ["-freciprocal-math"], "-fno-rounding-math": ["-fno-rounding-math"],
+             "-fcx-limited-range": ["-fcx-limited-range"],
+             "-ffinite-math-only -fno-signed-zeros": ["-ffinite-math-only", "-fno-signed-zeros"]}
+CARTPOLE = "cartpole [64,64] n=5 d_G=8"
 TIMER_C = (REPO / "benchmarks" / "bench_c_vs_ort.py").read_text().split('TIMER_C = r"""')[1].split('"""')[0]
 
 STREAM_C = r"""
@@ -141,7 +157,7 @@ def main() -> None:
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), args.base], check=True,
                        capture_output=True)
         try:
-            gates = {"cartpole [64,64] n=5 d_G=8": REPO / "examples" / "cartpole_swingup_hc8.pt",
+            gates = {CARTPOLE: REPO / "examples" / "cartpole_swingup_hc8.pt",
                      "random [256,256] n=24 d_G=64": random_checkpoint(work / "big.pt", obs_dim=24, act_dim=1,
                                                                       num_subpolicies=64, gate_hidden=(256, 256),
                                                                       seed=11)}
@@ -158,9 +174,12 @@ def main() -> None:
                 obs_arrays[g] = obs
                 obs_files[g] = work / f"obs-{tag}.bin"
                 obs_files[g].write_bytes(obs.tobytes())
-                for fl, flags in FLAGS.items():
+                variants = dict(FLAGS)
+                if g == CARTPOLE:
+                    variants.update({f"-O3 -march=native {k}": [*NATIVE, *v] for k, v in FAST_MATH.items()})
+                for v, (fl, flags) in enumerate(variants.items()):
                     for kind, c_dir in (("base", work / f"base-{tag}"), ("new", art)):
-                        exes[(g, fl, kind)] = build(c_dir, flags, work / f"t-{tag}-{kind}-{fl.replace(' ', '')}")
+                        exes[(g, fl, kind)] = build(c_dir, flags, work / f"t-{tag}-{kind}-{v}")
             times: dict = {k: [] for k in exes}
             ort_t: dict = {g: [] for g in gates}
             for _ in range(args.rounds):
@@ -187,6 +206,17 @@ def main() -> None:
                 print(f"  L2 floor: {weight_bytes[g]:,} B at {max(bw):.1f} GB/s (best of 3) "
                       f"(range {min(bw):.1f}-{max(bw):.1f}) = {floor:.1f} ns; new -O3 -march=native / floor "
                       f"{statistics.median(nat) / floor:.2f}x")
+            print(f"\n{CARTPOLE}, gcc -O3 -march=native plus one flag (then -ffp-contract=off): ns per step, and "
+                  "the build without the flag / with it, per round (> 1: the flag makes it faster)")
+            for k in FAST_MATH:
+                cells = []
+                for kind in ("base", "new"):
+                    plain, t = times[(CARTPOLE, "-O3 -march=native", kind)], times[(CARTPOLE, f"-O3 -march=native {k}",
+                                                                                   kind)]
+                    ratios = [x / y for x, y in zip(plain, t)]
+                    cells.append(f"{kind} {spread(t)} {statistics.median(ratios):5.2f}x "
+                                 f"({min(ratios):.2f}-{max(ratios):.2f})")
+                print(f"  {k:58s} {'   '.join(cells)}")
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], check=False,
                            capture_output=True)

@@ -123,13 +123,24 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
  * stores (the tables and buffers are only float-aligned), and may alias float. */
 typedef float hc_vf __attribute__((vector_size(HC_VECTOR_BYTES)));
 typedef float hc_vfu __attribute__((vector_size(HC_VECTOR_BYTES), aligned(4), may_alias));
+typedef int32_t hc_vi __attribute__((vector_size(HC_VECTOR_BYTES)));
 #  define HC_VLOAD(p) (*(const hc_vfu *)(const void *)(p))
 #  define HC_VSTORE(p, v) (*(hc_vfu *)(void *)(p) = (v))
+/* ReLU of every lane, as the scalar (v < 0) ? 0 : v: the lanes where v < 0 (false for NaN and
+ * for -0) are cleared to +0, all others keep their bits (NaN payloads and -0 included). */
+#  define HC_RELU(v) ((hc_vf)((hc_vi)(v) & ~((v) < 0.0f)))
 #else
 #  define HC_LANES 1
 typedef float hc_vf;
 #  define HC_VLOAD(p) (*(p))
 #  define HC_VSTORE(p, v) (*(p) = (v))
+#  define HC_RELU(v) (((v) < 0.0f) ? 0.0f : (v))
+#endif
+
+/* 1: ReLU is applied to the accumulators before their store; 0: by a pass over y after the
+ * blocks (the scalar build's way, whose emulated Cortex-M instruction counts the README quotes). */
+#ifndef HC_RELU_IN_BLOCKS
+#  define HC_RELU_IN_BLOCKS (HC_VECTOR_BYTES > 0)
 #endif
 
 /* Accumulators per block: half the register file (16 vector registers on x86 before AVX-512,
@@ -165,10 +176,10 @@ typedef char hc_block_shape_check[(HC_NACC >= 1 && HC_NACC <= 16 && HC_PANEL % H
  */
 HC_INLINE void hc_dense_block(size_t in_dim, size_t nv, size_t stride, size_t pstride,
                               const float *HC_RESTRICT w, const float *HC_RESTRICT b,
-                              const float *HC_RESTRICT x, float *HC_RESTRICT y)
+                              const float *HC_RESTRICT x, float *HC_RESTRICT y, int relu)
 {
 #define HC_STEP(k) if ((k) < nv) { a##k = a##k + HC_VLOAD(row + HC_ACC_OFFSET(k, pstride)) * xi; }
-#define HC_STORE(k) if ((k) < nv) { HC_VSTORE(y + (k) * HC_LANES, a##k); }
+#define HC_STORE(k) if ((k) < nv) { HC_VSTORE(y + (k) * HC_LANES, relu ? HC_RELU(a##k) : a##k); }
     size_t i;
     /* Every accumulator starts from its bias (those past nv, never used, from a0's). */
     hc_vf a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15;
@@ -189,7 +200,10 @@ HC_INLINE void hc_dense_block(size_t in_dim, size_t nv, size_t stride, size_t ps
 
 /*
  * y = W x + b (then ReLU if relu), W given as wp in the panel layout above. x and y must not
- * overlap. ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does.
+ * overlap. ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does, and -0 a -0.
+ * With vectors it is applied to each block's accumulators before their one store (HC_RELU), not
+ * by a pass over y afterwards (1.02x at -O2 on the bundled gate, README); max(y, 0), which gcc
+ * makes of the pass under -ffinite-math-only -fno-signed-zeros, would give +0 for NaN and -0.
  */
 HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wp,
                         const float *HC_RESTRICT b, const float *HC_RESTRICT x, float *HC_RESTRICT y,
@@ -201,19 +215,20 @@ HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT 
     const size_t r = out_dim - full;                    /* the tail's width */
     const float *HC_RESTRICT tail = wp + full * in_dim;
     const size_t blocked = full - full % group;         /* outputs in full blocks */
+    const int brelu = HC_RELU_IN_BLOCKS && relu;        /* ReLU in the blocks' stores */
     size_t o, rv, i, j;
     for (o = 0; o < blocked; o += group) {
         hc_dense_block(in_dim, HC_NACC, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride + o % HC_PANEL,
-                       b + o, x, y + o);
+                       b + o, x, y + o, brelu);
     }
     o = blocked;
     if (o < full) {  /* fewer whole panels than a block */
         hc_dense_block(in_dim, (full - o) / HC_LANES, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride,
-                       b + o, x, y + o);
+                       b + o, x, y + o, brelu);
     }
     rv = r - r % HC_LANES;  /* the tail's outputs that fill whole vectors */
     if (rv > 0) {
-        hc_dense_block(in_dim, rv / HC_LANES, r, 0, tail, b + full, x, y + full);
+        hc_dense_block(in_dim, rv / HC_LANES, r, 0, tail, b + full, x, y + full, brelu);
     }
     if (rv < r) {  /* fewer than HC_LANES outputs left: the axpy order, in memory */
         for (j = full + rv; j < out_dim; ++j) {
@@ -227,8 +242,8 @@ HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT 
             }
         }
     }
-    if (relu) {
-        for (j = 0; j < out_dim; ++j) {
+    if (relu) {  /* what the blocks did not do */
+        for (j = brelu ? full + rv : 0; j < out_dim; ++j) {
             y[j] = (y[j] < 0.0f) ? 0.0f : y[j];
         }
     }

@@ -29,9 +29,9 @@ def test_runtime_unit_tests(tmp_path, compiler, flags):
     compile_c(compiler, TEST_C, exe, ["-std=c99", *flags, *WARNINGS])
     out = run_exe(exe)
     m = re.search(r"(\d+) checks, (\d+) failed", out)
-    # 68 checks; under -ffast-math the 3 that depend on IEEE sums are skipped (see TEST_C).
+    # 69 checks; under -ffast-math the 4 that depend on IEEE sums and signed zeros are skipped (see TEST_C).
     fast = "-ffast-math" in flags or "-Ofast" in flags
-    assert m and int(m.group(2)) == 0 and int(m.group(1)) == (65 if fast else 68), out
+    assert m and int(m.group(2)) == 0 and int(m.group(1)) == (65 if fast else 69), out
 
 
 def test_runtime_header_is_plain_c99():

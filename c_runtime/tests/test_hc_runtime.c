@@ -94,6 +94,28 @@ static void test_dense(void)
         hc_dense(1, 1, wt2, b2, x2, y2, 1);
         CHECK(hc_is_nonfinite(y2[0]), "relu(NaN) gave %g", (double)y2[0]);
     }
+    {
+        /* ReLU in the blocks (outputs 0..15, one panel) and in the scalar tail (16..18) alike:
+         * -0 stays -0 and NaN stays NaN (the scalar (y < 0) ? 0 : y), a negative becomes +0.
+         * W = 0 and x = -1, so each product is -0 and y is its bias, -0 + -0 = -0 included. */
+        const float wt3[19] = {0.0f};
+        const float x3[1] = {-1.0f};
+        float b3[19], y3[19];
+        size_t j, wrong = 19;
+        for (j = 0; j < 19; ++j) {
+            const uint32_t pattern[4] = {0x80000000u, 0x7fc00001u, 0xbfc00000u, 0x40200000u};
+            b3[j] = from_bits(pattern[j % 4]);
+        }
+        hc_dense(1, 19, wt3, b3, x3, y3, 1);
+        for (j = 19; j > 0; --j) {
+            const uint32_t got = hc_float_bits(y3[j - 1]);
+            const int ok = ((j - 1) % 4 == 0) ? got == 0x80000000u : ((j - 1) % 4 == 1) ? hc_is_nonfinite(y3[j - 1])
+                         : ((j - 1) % 4 == 2) ? got == 0x00000000u : got == 0x40200000u;
+            wrong = ok ? wrong : j - 1;
+        }
+        CHECK(wrong == 19, "relu of output %lu: 0x%08lx", (unsigned long)wrong,
+              (unsigned long)hc_float_bits(y3[wrong < 19 ? wrong : 0]));
+    }
 #endif
 }
 
