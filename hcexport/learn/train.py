@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from hcexport.errors import BadInput
@@ -33,6 +34,8 @@ from hcexport.model import (
     assignment_entropy,
     deployed_action,
     first_argmax_onehot,
+    mlp,
+    orthogonal_init,
 )
 from hcexport.policy import scale_action
 from hcexport.sensors import FeatureRanges
@@ -43,31 +46,39 @@ class Critic(nn.Module):
     """The two Q networks of SAC as one ensemble: layer i of both is one [2, in, out] weight
     and one baddbmm, instead of two Linear calls (and twice the kernel launches) per layer.
     Each network is [obs + act, *hidden, 1] with ReLU between layers, its weights initialised
-    orthogonally and its biases at zero, as two separate mlp()s with orthogonal_init would be.
-    forward returns [2, B, 1]: Q1 and Q2."""
+    orthogonally and its biases at zero. forward returns [2, B, 1]: Q1 and Q2.
+
+    The initial weights are those of two separate mlp()s with orthogonal_init, built here and
+    copied in: the same values from the same seed, and the same draws taken from torch's
+    generator (nn.Linear's own kaiming-uniform initialisation, then the orthogonal one, Q1's
+    layers before Q2's), so every later draw of the run (exploration noise, Gumbel noise) is
+    the one the unbatched critics would have seen too."""
 
     members = 2
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
         super().__init__()
         sizes = [obs_dim + act_dim, *hidden, 1]
+        nets = [mlp(sizes) for _ in range(self.members)]
+        for net in nets:
+            net.apply(orthogonal_init)
+        layers = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
         self.weight = nn.ParameterList()
         self.bias = nn.ParameterList()
-        for a, b in zip(sizes[:-1], sizes[1:]):
-            w = torch.empty(self.members, b, a)  # each member as a Linear's [out, in] weight
-            for m in range(self.members):
-                nn.init.orthogonal_(w[m])
-            self.weight.append(nn.Parameter(w.transpose(1, 2).contiguous()))
-            self.bias.append(nn.Parameter(torch.zeros(self.members, 1, b)))
+        for i in range(len(sizes) - 1):  # a Linear's weight is [out, in]: stored transposed, [2, in, out]
+            w = torch.stack([layers[m][i].weight.detach().T for m in range(self.members)])
+            b = torch.stack([layers[m][i].bias.detach()[None] for m in range(self.members)])
+            self.weight.append(nn.Parameter(w.contiguous()))
+            self.bias.append(nn.Parameter(b.contiguous()))
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         x = torch.cat([obs, act], dim=-1).expand(self.members, -1, -1)
         last = len(self.weight) - 1
         for i, (w, b) in enumerate(zip(self.weight, self.bias)):
-            x = torch.baddbmm(b, x, w)
             if i < last:
-                x = torch.relu(x)
-        return x
+                x = torch.relu(torch.baddbmm(b, x, w))
+        w, b = self.weight[last], self.bias[last]
+        return torch.stack([torch.addmm(b[m], x[m], w[m]) for m in range(self.members)])
 
 
 class Replay:
@@ -128,11 +139,17 @@ def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...])
 
 
 class SAC:
-    """SAC's update, written for a CPU core: the twin critics as one batched ensemble, fused
-    Adam (one kernel per optimiser step, not a dozen per parameter), no critic weight
+    """SAC's update, written for a CPU core: the twin critics as one batched ensemble, one
+    Adam step per optimiser over all its tensors at once (adam_step), no critic weight
     gradients in the actor's backward pass (they were discarded anyway), one exp of log-alpha
-    per update, and losses returned as tensors, read only when an evaluation logs them. The
-    algorithm and its hyperparameters are those of the unbatched version before it."""
+    per update, and losses returned as tensors, read only when an evaluation logs them.
+
+    It computes what the unbatched trainer before it (two nn.Sequential critics and
+    torch.optim.Adam's default step, ca3764c^) computes, bit for bit: the same initial weights
+    and generator draws, the same losses and their reductions (mse of each critic, summed; the
+    elementwise minimum of the two Qs, whose gradient a tie splits in half), the same Adam
+    arithmetic, the same Polyak update. tests/test_train.py holds that trainer as the reference
+    and compares every parameter after a run of updates."""
 
     def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
         self.cfg = cfg
@@ -148,9 +165,11 @@ class SAC:
         others = [p for p in self.actor.parameters() if id(p) not in decayed]
         groups: list[dict[str, Any]] = [{"params": others},
                                         {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}]
-        self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr, fused=True)
-        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.lr, fused=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, fused=True)
+        # torch's Adam holds the hyperparameters and the moments (snapshots save its
+        # state_dict); adam_step applies its default step to them.
+        self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -163,38 +182,79 @@ class SAC:
         with torch.no_grad():
             # Target actions come from the policy as it interacts: no Gumbel noise.
             next_a, next_logp, _ = self.actor.sample(next_obs, gumbel=False)
-            tq = self.critic_target(next_obs, next_a).min(0).values
-            target = rew + not_done * self.cfg.discount * (tq - alpha_now * next_logp[:, None])
+            tq = self.critic_target(next_obs, next_a)
+            target = rew + not_done * self.cfg.discount * (torch.minimum(tq[0], tq[1]) - alpha_now * next_logp[:, None])
         q = self.critic(obs, act)
-        critic_loss = (q - target).pow(2).mean(dim=(1, 2)).sum()  # mse(Q1, y) + mse(Q2, y)
+        critic_loss = F.mse_loss(q[0], target) + F.mse_loss(q[1], target)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_opt.step()
+        adam_step(self.critic_opt)
 
         # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment. The
         # critics' weights take no gradient here: only the action's path through them.
         a, logp, onehot = self.actor.sample(obs, gumbel=True)
         for p in self._critic_params:
             p.requires_grad_(False)
-        q_pi = self.critic(obs, a).min(0).values[:, 0]
+        q_pi = self.critic(obs, a)
         for p in self._critic_params:
             p.requires_grad_(True)
         h_assig = assignment_entropy(onehot)
-        actor_loss = (alpha_now * logp - q_pi).mean() - self.cfg.lambda_assig * h_assig
+        actor_loss = (alpha_now * logp - torch.minimum(q_pi[0], q_pi[1])[:, 0]).mean() - self.cfg.lambda_assig * h_assig
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
-        self.actor_opt.step()
+        adam_step(self.actor_opt)
         alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self.alpha_opt.step()
+        adam_step(self.alpha_opt)
 
         if step % self.cfg.target_update_every == 0:
             with torch.no_grad():  # target <- (1 - tau) target + tau critic, all tensors at once
                 torch._foreach_mul_(self._target_params, 1 - self.cfg.critic_tau)
-                torch._foreach_add_(self._target_params, self._critic_params, alpha=self.cfg.critic_tau)
+                torch._foreach_add_(self._target_params, torch._foreach_mul(self._critic_params, self.cfg.critic_tau))
         return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
+
+
+@torch.no_grad()
+def adam_step(opt: torch.optim.Adam) -> None:
+    """torch.optim.Adam's default step (its single-tensor arithmetic, op for op: L2 weight decay
+    added to the gradient, lerp of the first moment, mul and addcmul of the second, the bias
+    corrections in double precision, addcdiv) on each parameter group at once, without
+    Optimizer.step's per-call bookkeeping. Its state is the optimiser's own ("step",
+    "exp_avg", "exp_avg_sq"), so state_dict and load_state_dict are unchanged. Fused Adam is
+    faster still, but rounds differently, and a trainer that rounds differently learns a
+    different run from the same seed."""
+    for group in opt.param_groups:
+        if any(group.get(k) for k in ("amsgrad", "maximize", "decoupled_weight_decay", "differentiable", "capturable")):
+            raise AssertionError("adam_step implements Adam's default step only")
+        params = [p for p in group["params"] if p.grad is not None]  # as Adam: a parameter without a gradient waits
+        grads = [p.grad for p in params if p.grad is not None]
+        if not params:
+            continue
+        states = [opt.state[p] for p in params]
+        for p, st in zip(params, states):
+            if not st:  # as Adam's _init_group
+                st["step"] = torch.tensor(0.0, dtype=torch.float32)
+                st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        beta1, beta2 = group["betas"]
+        lr, eps, weight_decay = group["lr"], group["eps"], group["weight_decay"]
+        steps = [st["step"] for st in states]
+        exp_avgs = [st["exp_avg"] for st in states]
+        exp_avg_sqs = [st["exp_avg_sq"] for st in states]
+        torch._foreach_add_(steps, 1)
+        if weight_decay != 0:
+            grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+        torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+        torch._foreach_mul_(exp_avg_sqs, beta2)
+        torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
+        counts = [t.item() for t in steps]
+        step_sizes = [-(lr / (1 - beta1 ** n)) for n in counts]
+        denoms = torch._foreach_sqrt(exp_avg_sqs)
+        torch._foreach_div_(denoms, [(1 - beta2 ** n) ** 0.5 for n in counts])
+        torch._foreach_add_(denoms, eps)
+        torch._foreach_addcdiv_(params, exp_avgs, denoms, step_sizes)
 
 
 def _validate(cfg: TrainConfig) -> None:
