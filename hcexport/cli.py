@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--episodes", type=int, default=5, help="data episodes per iteration, on fresh task seeds from 10000")
     ds.add_argument("--select-seed", type=int, default=100,
                     help="first held-out task seed the iterate is chosen on (closed-loop return)")
-    ds.add_argument("--select-episodes", type=int, default=10, help="episodes the iterate is chosen on")
+    ds.add_argument("--select-episodes", type=int, default=30, help="episodes the iterate is chosen on")
     ds.add_argument("--eval-seed", type=int, default=0, help="first task seed of the reported figure (chooses nothing)")
     ds.add_argument("--eval-episodes", type=int, default=10, help="episodes of the reported figure")
     ds.add_argument("--weighting", default="none",  # checked by the library: one line, exit 2

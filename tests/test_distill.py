@@ -417,3 +417,20 @@ def test_a_tree_of_one_leaf_compiles_and_runs(tmp_path):
     x = np.random.default_rng(5).standard_normal((50, 5)).astype(F32)
     assert set(trusted.make_backend("c", t, tmp_path).act(x)[1]) == {6}
     assert trusted.run_selftest(t, tmp_path)["failed"] == 0
+
+
+def test_the_shipped_tree_is_the_bundled_policy_gated_by_a_depth_4_tree_and_keeps_95_percent():
+    path = examples_dir() / "cartpole_swingup_hc8_tree.pt"
+    c, n = checkpoint.load(path), checkpoint.load(BUNDLED)
+    assert c.tree is not None and c.tree.depth <= 4 and c.tree_info["distilled_from"] == n.sha256
+    assert all(torch.equal(c.actor[k], n.actor[k]) for k in n.actor)  # coefficients, bias, neural gate unchanged
+    rec = c.tree_info["distillation"]
+    assert rec["eval_seeds"] == [0, 9] and rec["eval_return"] >= 0.95 * 859.0
+    assert rec["command"] == "hcexport " + (examples_dir() / "cartpole_swingup_hc8_tree.command.txt").read_text(
+    ).split("hcexport ", 1)[1].strip()
+    # the record is what the tree does: seed 0, replayed here
+    from hcexport.sim.rollout import rollout, single
+
+    p = checkpoint.to_policy(c)
+    assert rollout(p.env, 0, single(NumpyPolicy(p)), p.observation_keys).ret == pytest.approx(rec["eval_returns"][0],
+                                                                                               abs=1e-9)

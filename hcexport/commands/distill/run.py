@@ -68,8 +68,10 @@ class DistillOptions:
     episodes: int = 5
     """Data episodes per iteration, on fresh task seeds from DATA_SEED."""
     select_seed: int = 100
-    select_episodes: int = 10
-    """The held-out seeds the iterate is chosen on: select_seed .. + select_episodes - 1."""
+    select_episodes: int = 30
+    """The held-out seeds the iterate is chosen on: select_seed .. + select_episodes - 1 (on the
+    bundled cartpole, 10 chose an iterate that returned 841.1 on seeds 0-9 but 343.6 on one of 50
+    more; 30 chose one that kept at least 831.6 on each of them)."""
     eval_seed: int = 0
     eval_episodes: int = 10
     """The seeds the kept tree's figure is reported on (they choose nothing)."""
