@@ -18,7 +18,7 @@ from hcexport.reference import gate_forward
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.build import CPolicy
 
-from conftest import _AGREEMENT, REPO, record_agreement
+from conftest import REPO, record_agreement, record_line
 from factories import boundary_observations, random_checkpoint, random_observations
 
 BUNDLED = REPO / "examples" / "cartpole_swingup_hc8.pt"
@@ -208,7 +208,7 @@ def arbitrated(label: str, backend: str, stats: BackendStats) -> dict[str, int]:
     a = stats.flips_arbitrated
     flips = stats.flips_within_bound + stats.flips_unexplained
     resolved = a["backend_right"] + a["torch_right"] + a["exact_tie"]
-    _AGREEMENT.append(
+    record_line(
         f"{label:48s} {backend:6s} {flips} flips arbitrated exactly: backend right {a['backend_right']}, "
         f"reference right {a['torch_right']}, exact tie {a['exact_tie']}, neither {a['neither']} "
         f"({100 * resolved / flips if flips else 100:.1f} % resolved, {stats.arbitration_seconds:.2f} s)")
