@@ -95,20 +95,23 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
  * so a block reads each of its panels as one forward stream. The tail (out % 16 outputs) is
  * [in][out % 16] row-major; for out < 16 the whole layout is plain W^T, [in][out].
  *
- * A block is HC_NACC accumulators of HC_LANES floats. With GCC or clang and SIMD in the target
- * (SSE2: 16 bytes; AVX and AVX-512: 32, which measured faster than 64 on the bundled gate, whose
- * 8 logits would leave a 64-byte build scalar; NEON: 16) an accumulator is a GNU vector of
- * HC_VECTOR_BYTES bytes, whose
+ * A block is up to 16 accumulators of L floats. With GCC or clang and SIMD in the target an
+ * accumulator is a GNU vector of HC_VECTOR_BYTES bytes (SSE2: 16; AVX and AVX-512: 32; NEON:
+ * 16), L = HC_VECTOR_BYTES / 4 lanes, and the tail's accumulators are at most 32 bytes wide; the
  * lanes are independent outputs: the same IEEE operations in the same order as scalar code, so
  * the same bits from every width and every compiler (tests/test_c_runtime.py compares the
  * blocked kernel with the axpy one, c_runtime/tests/dense_reference.h, bit for bit). Elsewhere
  * (Cortex-M, MSVC) an accumulator is one float. -DHC_VECTOR_BYTES=0, 16, 32 or 64 and
  * -DHC_NACC=N (1, 2, 4, 8 or 16) override the choice.
+ *
+ * Each block and each dense kernel is written once, as a macro, and made into functions for
+ * each accumulator type below: hc_dense, the build's own, and (x86-64, GCC or clang) the three
+ * kernels of the opt-in run-time dispatch, hc_dense_x86_avx512, _avx2 and _sse2 (see there).
  */
 #define HC_PANEL 16
 
 #ifndef HC_VECTOR_BYTES
-#  if defined(__GNUC__) && defined(__AVX__)  /* AVX-512 too: 64-byte vectors leave 8-wide tails scalar */
+#  if defined(__GNUC__) && defined(__AVX__)
 #    define HC_VECTOR_BYTES 32
 #  elif defined(__GNUC__) && (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ARM_NEON__))
 #    define HC_VECTOR_BYTES 16
@@ -117,30 +120,12 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
 #  endif
 #endif
 
-#if HC_VECTOR_BYTES > 0
-#  define HC_LANES (HC_VECTOR_BYTES / 4)
-/* hc_vf is the accumulator; hc_vfu, the same vector at float alignment, is for loads and
- * stores (the tables and buffers are only float-aligned), and may alias float. */
-typedef float hc_vf __attribute__((vector_size(HC_VECTOR_BYTES)));
-typedef float hc_vfu __attribute__((vector_size(HC_VECTOR_BYTES), aligned(4), may_alias));
-typedef int32_t hc_vi __attribute__((vector_size(HC_VECTOR_BYTES)));
-#  define HC_VLOAD(p) (*(const hc_vfu *)(const void *)(p))
-#  define HC_VSTORE(p, v) (*(hc_vfu *)(void *)(p) = (v))
-/* ReLU of every lane, as the scalar (v < 0) ? 0 : v: the lanes where v < 0 (false for NaN and
- * for -0) are cleared to +0, all others keep their bits (NaN payloads and -0 included). */
-#  define HC_RELU(v) ((hc_vf)((hc_vi)(v) & ~((v) < 0.0f)))
+/* The run-time dispatch needs GNU C's target attribute and __builtin_cpu_supports on x86-64. */
+#if defined(__x86_64__) && ((defined(__clang__) && __clang_major__ >= 6) || \
+                            (!defined(__clang__) && defined(__GNUC__) && __GNUC__ >= 6))
+#  define HC_X86_DISPATCH_AVAILABLE 1
 #else
-#  define HC_LANES 1
-typedef float hc_vf;
-#  define HC_VLOAD(p) (*(p))
-#  define HC_VSTORE(p, v) (*(p) = (v))
-#  define HC_RELU(v) (((v) < 0.0f) ? 0.0f : (v))
-#endif
-
-/* 1: ReLU is applied to the accumulators before their store; 0: by a pass over y after the
- * blocks (the scalar build's way, whose emulated Cortex-M instruction counts the README quotes). */
-#ifndef HC_RELU_IN_BLOCKS
-#  define HC_RELU_IN_BLOCKS (HC_VECTOR_BYTES > 0)
+#  define HC_X86_DISPATCH_AVAILABLE 0
 #endif
 
 /* Accumulators per block: half the register file (16 vector registers on x86 before AVX-512,
@@ -154,100 +139,214 @@ typedef float hc_vf;
 #  endif
 #endif
 
+#define HC_LANES (HC_VECTOR_BYTES > 0 ? HC_VECTOR_BYTES / 4 : 1)
+#define HC_TAIL_LANES (HC_LANES > 8 ? 8 : HC_LANES)  /* a tail is under 16 wide */
+
 /* A block spans whole panels or lies inside one (so a power of two, at most 16 x 16 lanes). */
 typedef char hc_block_shape_check[(HC_NACC >= 1 && HC_NACC <= 16 && HC_PANEL % HC_LANES == 0 &&
                                    ((HC_NACC * HC_LANES) % HC_PANEL == 0 ||
                                     HC_PANEL % (HC_NACC * HC_LANES) == 0)) ? 1 : -1];
 
+/* Loads and stores of an accumulator type T through TU, the same type at float alignment (the
+ * tables and buffers are only float-aligned), which may alias float. */
+#define HC_LOADT(TU, p) (*(const TU *)(const void *)(p))
+#define HC_STORET(TU, p, v) (*(TU *)(void *)(p) = (v))
+/* ReLU as (v < 0) ? 0 : v: v < 0 is false for NaN and -0, which keep their bits. */
+#define HC_RELU_SCALAR(v) (((v) < 0.0f) ? 0.0f : (v))
+/* No barrier (the build's -ffp-contract=off keeps multiply and add apart), or an empty asm
+ * that holds the product in a vector register, so that no -ffp-contract can fuse it. */
+#define HC_KEEP_NONE(v)
+#define HC_KEEP_XMM(v) __asm__("" : "+x"(v));
+#define HC_KEEP_ZMM(v) __asm__("" : "+v"(v));
+
+#if HC_VECTOR_BYTES > 0 || HC_X86_DISPATCH_AVAILABLE
+/* GNU vectors of 4, 8 and 16 floats (16, 32 and 64 bytes), and the integers ReLU masks with. */
+#  define HC_VECTOR_TYPES(L)                                                                   \
+    typedef float hc_v##L##f __attribute__((vector_size(4 * (L))));                            \
+    typedef float hc_v##L##fu __attribute__((vector_size(4 * (L)), aligned(4), may_alias));    \
+    typedef int32_t hc_v##L##i __attribute__((vector_size(4 * (L))));
+HC_VECTOR_TYPES(4)
+HC_VECTOR_TYPES(8)
+HC_VECTOR_TYPES(16)
+/* ReLU of every lane, as HC_RELU_SCALAR: the lanes where v < 0 are cleared to +0. */
+#  define HC_RELU_V4(v) ((hc_v4f)((hc_v4i)(v) & ~((v) < 0.0f)))
+#  define HC_RELU_V8(v) ((hc_v8f)((hc_v8i)(v) & ~((v) < 0.0f)))
+#  define HC_RELU_V16(v) ((hc_v16f)((hc_v16i)(v) & ~((v) < 0.0f)))
+#endif
+
 /* Accumulator k's weight at input 0, from the block's first weight: accumulator k holds outputs
  * k*L .. k*L+L-1 of the block, in panel (k*L) / HC_PANEL at offset (k*L) % HC_PANEL. */
-#define HC_ACC_OFFSET(k, pstride) ((((size_t)(k) * HC_LANES) / HC_PANEL) * (pstride) + \
-                                   ((size_t)(k) * HC_LANES) % HC_PANEL)
+#define HC_ACC_OFFSET(k, pstride, L) ((((size_t)(k) * (L)) / HC_PANEL) * (pstride) + \
+                                      ((size_t)(k) * (L)) % HC_PANEL)
 
-/* Calls M(k) for k = 0..15; M tests k < nv itself, a constant once inlined. */
-#define HC_EACH_ACC(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7) \
-                       M(8) M(9) M(10) M(11) M(12) M(13) M(14) M(15)
-
-/*
- * One block: nv <= HC_NACC accumulators, outputs y[0 .. nv*L), from b[0 .. nv*L). w is the
- * block's first weight; input i of accumulator k is at w[i * stride + HC_ACC_OFFSET(k, pstride)]
- * (stride HC_PANEL in whole panels, pstride = in_dim * HC_PANEL from one panel to the next; in
- * the tail, stride is the tail's width and every accumulator is in panel 0).
- */
-HC_INLINE void hc_dense_block(size_t in_dim, size_t nv, size_t stride, size_t pstride,
-                              const float *HC_RESTRICT w, const float *HC_RESTRICT b,
-                              const float *HC_RESTRICT x, float *HC_RESTRICT y, int relu)
-{
-#define HC_STEP(k) if ((k) < nv) { a##k = a##k + HC_VLOAD(row + HC_ACC_OFFSET(k, pstride)) * xi; }
-#define HC_STORE(k) if ((k) < nv) { HC_VSTORE(y + (k) * HC_LANES, relu ? HC_RELU(a##k) : a##k); }
-    size_t i;
-    /* Every accumulator starts from its bias (those past nv, never used, from a0's). */
-    hc_vf a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15;
-#define HC_INIT(k) a##k = a0; if ((k) < nv) { a##k = HC_VLOAD(b + (k) * HC_LANES); }
-    a0 = HC_VLOAD(b);
-    HC_INIT(1) HC_INIT(2) HC_INIT(3) HC_INIT(4) HC_INIT(5) HC_INIT(6) HC_INIT(7) HC_INIT(8)
-    HC_INIT(9) HC_INIT(10) HC_INIT(11) HC_INIT(12) HC_INIT(13) HC_INIT(14) HC_INIT(15)
-    for (i = 0; i < in_dim; ++i) {
-        const float xi = x[i];
-        const float *HC_RESTRICT row = w + i * stride;
-        HC_EACH_ACC(HC_STEP)
+/* Calls M(k, ...) for k = 0..15; M tests k < nv itself, a constant once inlined. */
+#define HC_EACH_ACC(M, ...) M(0, __VA_ARGS__) M(1, __VA_ARGS__) M(2, __VA_ARGS__) M(3, __VA_ARGS__) \
+    M(4, __VA_ARGS__) M(5, __VA_ARGS__) M(6, __VA_ARGS__) M(7, __VA_ARGS__) M(8, __VA_ARGS__)        \
+    M(9, __VA_ARGS__) M(10, __VA_ARGS__) M(11, __VA_ARGS__) M(12, __VA_ARGS__) M(13, __VA_ARGS__)    \
+    M(14, __VA_ARGS__) M(15, __VA_ARGS__)
+#define HC_BLOCK_INIT(k, TU, L) a##k = a0; if ((k) < nv) { a##k = HC_LOADT(TU, b + (k) * (L)); }
+#define HC_BLOCK_STEP(k, T, TU, L, KEEP)                                 \
+    if ((k) < nv) {                                                      \
+        T p##k = HC_LOADT(TU, row + HC_ACC_OFFSET(k, pstride, L)) * xi; \
+        KEEP(p##k)                                                       \
+        a##k = a##k + p##k;                                              \
     }
-    HC_EACH_ACC(HC_STORE)
-#undef HC_STEP
-#undef HC_STORE
-#undef HC_INIT
-}
+#define HC_BLOCK_STORE(k, TU, L, RELU) if ((k) < nv) { HC_STORET(TU, y + (k) * (L), relu ? RELU(a##k) : a##k); }
 
 /*
- * y = W x + b (then ReLU if relu), W given as wp in the panel layout above. x and y must not
- * overlap. ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does, and -0 a -0.
- * With vectors it is applied to each block's accumulators before their one store (HC_RELU), not
- * by a pass over y afterwards (1.02x at -O2 on the bundled gate, README); max(y, 0), which gcc
- * makes of the pass under -ffinite-math-only -fno-signed-zeros, would give +0 for NaN and -0.
+ * HC_DEFINE_DENSE_BLOCK(NAME, ATTR, T, TU, L, RELU, KEEP) defines NAME, one block: nv <= 16
+ * accumulators of type T (L lanes), outputs y[0 .. nv*L), from b[0 .. nv*L), then RELU(a) if
+ * relu. w is the block's first weight; input i of accumulator k is at
+ * w[i * stride + HC_ACC_OFFSET(k, pstride, L)] (stride HC_PANEL in whole panels, pstride =
+ * in_dim * HC_PANEL from one panel to the next; in the tail, stride is the tail's width and
+ * every accumulator is in panel 0). Each product passes through KEEP before it is added.
  */
-HC_INLINE void hc_dense(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wp,
-                        const float *HC_RESTRICT b, const float *HC_RESTRICT x, float *HC_RESTRICT y,
-                        int relu)
+#define HC_DEFINE_DENSE_BLOCK(NAME, ATTR, T, TU, L, RELU, KEEP)                                    \
+    ATTR HC_INLINE void NAME(size_t in_dim, size_t nv, size_t stride, size_t pstride,                   \
+                        const float *HC_RESTRICT w, const float *HC_RESTRICT b,                    \
+                        const float *HC_RESTRICT x, float *HC_RESTRICT y, int relu)                \
+    {                                                                                              \
+        size_t i;                                                                                  \
+        /* Every accumulator starts from its bias (those past nv, never used, from a0's). */      \
+        T a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15;                    \
+        a0 = HC_LOADT(TU, b);                                                                      \
+        HC_BLOCK_INIT(1, TU, L) HC_BLOCK_INIT(2, TU, L) HC_BLOCK_INIT(3, TU, L)                    \
+        HC_BLOCK_INIT(4, TU, L) HC_BLOCK_INIT(5, TU, L) HC_BLOCK_INIT(6, TU, L)                    \
+        HC_BLOCK_INIT(7, TU, L) HC_BLOCK_INIT(8, TU, L) HC_BLOCK_INIT(9, TU, L)                    \
+        HC_BLOCK_INIT(10, TU, L) HC_BLOCK_INIT(11, TU, L) HC_BLOCK_INIT(12, TU, L)                 \
+        HC_BLOCK_INIT(13, TU, L) HC_BLOCK_INIT(14, TU, L) HC_BLOCK_INIT(15, TU, L)                 \
+        for (i = 0; i < in_dim; ++i) {                                                             \
+            const float xi = x[i];                                                                 \
+            const float *HC_RESTRICT row = w + i * stride;                                         \
+            HC_EACH_ACC(HC_BLOCK_STEP, T, TU, L, KEEP)                                             \
+        }                                                                                          \
+        HC_EACH_ACC(HC_BLOCK_STORE, TU, L, RELU)                                                   \
+    }
+
+/*
+ * HC_DEFINE_DENSE(NAME, ATTR, BLOCK, L, NACC, TAIL, TL, RELU_IN_BLOCKS) defines NAME(in_dim, out_dim,
+ * wp, b, x, y, relu): y = W x + b (then ReLU if relu), W given as wp in the panel layout above,
+ * in blocks of NACC accumulators of L lanes (BLOCK; PART, with PL lanes, where fewer panels
+ * than a block need no more than PMAX of its accumulators), the tail's whole vectors by TAIL (TL
+ * lanes), its last out % 16 % TL outputs in the axpy order in memory, each product through KEEP
+ * (as the blocks'). x and y must not overlap.
+ * ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does, and -0 a -0. Where
+ * RELU_IN_BLOCKS, it is applied to each block's accumulators before their one store, not by a
+ * pass over y afterwards (1.02x at -O2 on the bundled gate, README); max(y, 0), which gcc makes
+ * of the pass under -ffinite-math-only -fno-signed-zeros, would give +0 for NaN and -0.
+ */
+#define HC_DEFINE_DENSE(NAME, ATTR, BLOCK, L, NACC, PART, PL, PMAX, TAIL, TL, KEEP, RELU_IN_BLOCKS)    \
+    ATTR HC_INLINE void NAME(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wp,                     \
+                        const float *HC_RESTRICT b, const float *HC_RESTRICT x, float *HC_RESTRICT y,   \
+                        int relu)                                                                       \
+    {                                                                                                   \
+        const size_t full = out_dim - out_dim % HC_PANEL;  /* outputs in whole panels */                \
+        const size_t group = (size_t)(NACC) * (L);         /* outputs of a full block */                \
+        const size_t pstride = in_dim * HC_PANEL;                                                       \
+        const size_t r = out_dim - full;                   /* the tail's width */                       \
+        const float *HC_RESTRICT tail = wp + full * in_dim;                                             \
+        const size_t blocked = full - full % group;        /* outputs in full blocks */                 \
+        const size_t rv = r - r % (TL);                    /* the tail's outputs in whole vectors */    \
+        const int brelu = (RELU_IN_BLOCKS) && relu;        /* ReLU in the blocks' stores */             \
+        size_t o, i, j;                                                                                 \
+        for (o = 0; o < blocked; o += group) {                                                          \
+            BLOCK(in_dim, NACC, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride + o % HC_PANEL,        \
+                  b + o, x, y + o, brelu);                                                              \
+        }                                                                                               \
+        if (blocked < full && (full - blocked) / (PL) <= (PMAX)) { /* fewer panels than a block */       \
+            PART(in_dim, (full - blocked) / (PL), HC_PANEL, pstride, wp + (blocked / HC_PANEL) * pstride,  \
+                 b + blocked, x, y + blocked, brelu);                                                   \
+        } else if (blocked < full) {                                                                    \
+            BLOCK(in_dim, (full - blocked) / (L), HC_PANEL, pstride, wp + (blocked / HC_PANEL) * pstride, \
+                  b + blocked, x, y + blocked, brelu);                                                  \
+        }                                                                                               \
+        if (rv > 0) {                                                                                   \
+            TAIL(in_dim, rv / (TL), r, 0, tail, b + full, x, y + full, brelu);                          \
+        }                                                                                               \
+        if (rv < r) { /* fewer than TL outputs left: the axpy order, in memory */                       \
+            for (j = full + rv; j < out_dim; ++j) {                                                     \
+                y[j] = b[j];                                                                            \
+            }                                                                                           \
+            for (i = 0; i < in_dim; ++i) {                                                              \
+                const float xi = x[i];                                                                  \
+                const float *HC_RESTRICT row = tail + i * r;                                            \
+                for (j = rv; j < r; ++j) {                                                              \
+                    float p = row[j] * xi;                                                              \
+                    KEEP(p)                                                                             \
+                    y[full + j] += p;                                                                   \
+                }                                                                                       \
+            }                                                                                           \
+        }                                                                                               \
+        if (relu) { /* what the blocks did not do */                                                    \
+            for (j = brelu ? full + rv : 0; j < out_dim; ++j) {                                         \
+                y[j] = HC_RELU_SCALAR(y[j]);                                                            \
+            }                                                                                           \
+        }                                                                                               \
+    }
+
+/* hc_dense: the build's own kernel. The scalar build (Cortex-M) keeps its ReLU pass after the
+ * blocks, so its code is the one whose emulated instruction counts the README quotes. */
+#if HC_VECTOR_BYTES == 0
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_s, , float, float, 1, HC_RELU_SCALAR, HC_KEEP_NONE)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_s, 1, HC_NACC, hc_dense_block_s, 1, 16, hc_dense_block_s, 1, HC_KEEP_NONE, 0)
+#elif HC_VECTOR_BYTES == 16
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v4, , hc_v4f, hc_v4fu, 4, HC_RELU_V4, HC_KEEP_NONE)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v4, 4, HC_NACC, hc_dense_block_v4, 4, 16, hc_dense_block_v4, 4, HC_KEEP_NONE, 1)
+#elif HC_VECTOR_BYTES == 32
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v8, , hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_KEEP_NONE)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v8, 8, HC_NACC, hc_dense_block_v8, 8, 16, hc_dense_block_v8, 8, HC_KEEP_NONE, 1)
+#elif HC_VECTOR_BYTES == 64
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v16, , hc_v16f, hc_v16fu, 16, HC_RELU_V16, HC_KEEP_NONE)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v8, , hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_KEEP_NONE)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v16, 16, HC_NACC, hc_dense_block_v8, 8, 8, hc_dense_block_v8, 8, HC_KEEP_NONE, 1)
+#else
+#  error "HC_VECTOR_BYTES must be 0, 16, 32 or 64"
+#endif
+
+#if HC_X86_DISPATCH_AVAILABLE
+/*
+ * The opt-in x86-64 run-time dispatch (a generated NAME.h uses it when NAME_X86_DISPATCH is
+ * defined): the same kernel for AVX-512 (accumulators of 16 floats, 16 a block; tails of 8),
+ * AVX2 (8 floats, 8 a block) and SSE2 (4 floats, 8 a block), each inlined into a function that
+ * carries HC_X86_AVX512, HC_X86_AVX2 or HC_X86_SSE2, and hc_x86_level() to choose one at run time.
+ * The lanes are independent outputs, so all three give the same bits; and every product passes
+ * through an empty asm (HC_KEEP_ZMM, HC_KEEP_XMM) before it is added, so no clone can fuse a
+ * multiply-add whatever -ffp-contract says (AVX-512F has FMA instructions of its own, and GNU
+ * modes contract by default): tests/test_x86_dispatch.py checks the bits of each clone and the
+ * absence of vfmadd in the assembly.
+ */
+#  define HC_X86_TARGET_AVX512 __attribute__((target("avx512f")))
+#  define HC_X86_TARGET_AVX2 __attribute__((target("avx2")))
+/* What each clone of a generated gate carries (noinline: each is its own function, called once
+ * a step, whose assembly can be found by its name). */
+#  define HC_X86_AVX512 __attribute__((target("avx512f"), noinline))
+#  define HC_X86_AVX2 __attribute__((target("avx2"), noinline))
+#  define HC_X86_SSE2 __attribute__((noinline))
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v16, HC_X86_TARGET_AVX512, hc_v16f, hc_v16fu, 16, HC_RELU_V16, HC_KEEP_ZMM)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v8, HC_X86_TARGET_AVX2, hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_KEEP_XMM)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v4, , hc_v4f, hc_v4fu, 4, HC_RELU_V4, HC_KEEP_XMM)
+HC_DEFINE_DENSE(hc_dense_x86_avx512, HC_X86_TARGET_AVX512, hc_dense_block_x86_v16, 16, 16, hc_dense_block_x86_v8, 8, 8,
+                hc_dense_block_x86_v8, 8, HC_KEEP_XMM, 1)
+HC_DEFINE_DENSE(hc_dense_x86_avx2, HC_X86_TARGET_AVX2, hc_dense_block_x86_v8, 8, 8, hc_dense_block_x86_v8, 8, 8,
+                hc_dense_block_x86_v8, 8, HC_KEEP_XMM, 1)
+HC_DEFINE_DENSE(hc_dense_x86_sse2, , hc_dense_block_x86_v4, 4, 8, hc_dense_block_x86_v4, 4, 8,
+                hc_dense_block_x86_v4, 4, HC_KEEP_XMM, 1)
+
+/*
+ * 2 where the CPU and the OS support AVX-512F, 1 for AVX2, 0 otherwise, as libgcc (or
+ * compiler-rt) found them at start-up; a call before its constructor has run reads 0, the SSE2
+ * kernel, whose bits are the same. -DHC_X86_FORCE_LEVEL=0, 1 or 2 fixes the answer (for tests;
+ * 1 or 2 on a CPU without them would fault).
+ */
+HC_INLINE int hc_x86_level(void)
 {
-    const size_t full = out_dim - out_dim % HC_PANEL;  /* outputs in whole panels */
-    const size_t group = (size_t)HC_NACC * HC_LANES;   /* outputs of a full block */
-    const size_t pstride = in_dim * HC_PANEL;
-    const size_t r = out_dim - full;                    /* the tail's width */
-    const float *HC_RESTRICT tail = wp + full * in_dim;
-    const size_t blocked = full - full % group;         /* outputs in full blocks */
-    const int brelu = HC_RELU_IN_BLOCKS && relu;        /* ReLU in the blocks' stores */
-    size_t o, rv, i, j;
-    for (o = 0; o < blocked; o += group) {
-        hc_dense_block(in_dim, HC_NACC, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride + o % HC_PANEL,
-                       b + o, x, y + o, brelu);
-    }
-    o = blocked;
-    if (o < full) {  /* fewer whole panels than a block */
-        hc_dense_block(in_dim, (full - o) / HC_LANES, HC_PANEL, pstride, wp + (o / HC_PANEL) * pstride,
-                       b + o, x, y + o, brelu);
-    }
-    rv = r - r % HC_LANES;  /* the tail's outputs that fill whole vectors */
-    if (rv > 0) {
-        hc_dense_block(in_dim, rv / HC_LANES, r, 0, tail, b + full, x, y + full, brelu);
-    }
-    if (rv < r) {  /* fewer than HC_LANES outputs left: the axpy order, in memory */
-        for (j = full + rv; j < out_dim; ++j) {
-            y[j] = b[j];
-        }
-        for (i = 0; i < in_dim; ++i) {
-            const float xi = x[i];
-            const float *HC_RESTRICT row = tail + i * r;
-            for (j = rv; j < r; ++j) {
-                y[full + j] += row[j] * xi;
-            }
-        }
-    }
-    if (relu) {  /* what the blocks did not do */
-        for (j = brelu ? full + rv : 0; j < out_dim; ++j) {
-            y[j] = (y[j] < 0.0f) ? 0.0f : y[j];
-        }
-    }
+#  if defined(HC_X86_FORCE_LEVEL)
+    return HC_X86_FORCE_LEVEL;
+#  else
+    return __builtin_cpu_supports("avx512f") ? 2 : (__builtin_cpu_supports("avx2") ? 1 : 0);
+#  endif
 }
+#endif
 
 /*
  * Index of the FIRST maximal element of x[0..n), n >= 1: strict '>' so a later equal value

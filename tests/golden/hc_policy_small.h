@@ -16,6 +16,10 @@
  * (HC_POLICY_SCRATCH_BYTES = 32 bytes) on its own stack, so calls from several
  * threads or an interrupt are safe. Every loop bound is a compile-time constant.
  *
+ * Build with -ffp-contract=off. On x86-64 with GCC or clang, defining HC_POLICY_X86_DISPATCH
+ * builds the gate for AVX-512, AVX2 and SSE2 and picks one at each call from the CPU's
+ * features (the same bits from each); elsewhere the macro changes nothing.
+ *
  * Task: cartpole_swingup
  * Observation keys, concatenated in this order: observations
  *
@@ -361,6 +365,37 @@ HC_POLICY_RODATA_ATTR const char *const hc_policy_action_names[HC_POLICY_ACT_DIM
 typedef char hc_policy_scratch_size_check[
     (sizeof(float[2][HC_POLICY_MAX_WIDTH]) == HC_POLICY_SCRATCH_BYTES) ? 1 : -1];
 
+#if defined(HC_POLICY_X86_DISPATCH) && HC_X86_DISPATCH_AVAILABLE
+/* Defined by the build, on x86-64 with GCC or clang: the gate's layers built for AVX-512, AVX2
+ * and SSE2, one chosen at each call by hc_x86_level() (hc_runtime.h), with the same bits from
+ * each (no multiply-add is fused in any). Elsewhere the macro changes nothing. */
+#define HC_POLICY_X86_DISPATCH_ON 1
+
+HC_X86_AVX512 static void hc_policy_gate_layers_avx512(const float *obs, float scratch[2][HC_POLICY_MAX_WIDTH])
+{
+    hc_dense_x86_avx512(3, 4, hc_policy_gate_weight_t0, hc_policy_gate_bias0,
+                        obs, scratch[0], 1);
+    hc_dense_x86_avx512(4, 3, hc_policy_gate_weight_t1, hc_policy_gate_bias1,
+                        scratch[0], scratch[1], 0);
+}
+
+HC_X86_AVX2 static void hc_policy_gate_layers_avx2(const float *obs, float scratch[2][HC_POLICY_MAX_WIDTH])
+{
+    hc_dense_x86_avx2(3, 4, hc_policy_gate_weight_t0, hc_policy_gate_bias0,
+                      obs, scratch[0], 1);
+    hc_dense_x86_avx2(4, 3, hc_policy_gate_weight_t1, hc_policy_gate_bias1,
+                      scratch[0], scratch[1], 0);
+}
+
+HC_X86_SSE2 static void hc_policy_gate_layers_sse2(const float *obs, float scratch[2][HC_POLICY_MAX_WIDTH])
+{
+    hc_dense_x86_sse2(3, 4, hc_policy_gate_weight_t0, hc_policy_gate_bias0,
+                      obs, scratch[0], 1);
+    hc_dense_x86_sse2(4, 3, hc_policy_gate_weight_t1, hc_policy_gate_bias1,
+                      scratch[0], scratch[1], 0);
+}
+#endif
+
 /* The gate: k >= 0, or an error (then the logits are in scratch[1] only for
  * _ERR_NONFINITE_LOGITS). Inputs are checked first, logits before the argmax. */
 static int hc_policy_gate(const float *obs, float scratch[2][HC_POLICY_MAX_WIDTH])
@@ -368,10 +403,24 @@ static int hc_policy_gate(const float *obs, float scratch[2][HC_POLICY_MAX_WIDTH
     if (hc_any_nonfinite(HC_POLICY_OBS_DIM, obs)) {
         return HC_POLICY_ERR_NONFINITE_INPUT;
     }
+#ifdef HC_POLICY_X86_DISPATCH_ON
+    switch (hc_x86_level()) {
+    case 2:
+        hc_policy_gate_layers_avx512(obs, scratch);
+        break;
+    case 1:
+        hc_policy_gate_layers_avx2(obs, scratch);
+        break;
+    default:
+        hc_policy_gate_layers_sse2(obs, scratch);
+        break;
+    }
+#else
     hc_dense(3, 4, hc_policy_gate_weight_t0, hc_policy_gate_bias0,
              obs, scratch[0], 1);
     hc_dense(4, 3, hc_policy_gate_weight_t1, hc_policy_gate_bias1,
              scratch[0], scratch[1], 0);
+#endif
     if (hc_any_nonfinite(HC_POLICY_NUM_SUBPOLICIES, scratch[1])) {
         return HC_POLICY_ERR_NONFINITE_LOGITS;
     }
