@@ -1,7 +1,7 @@
 """hcexport's SAC trainer against Stable-Baselines3 SAC at the same sizes (issue 14, part 1).
 
     .venv/bin/pip install -e '.[bench]'          # stable-baselines3 and gymnasium, benchmark only
-    .venv/bin/python benchmarks/bench_train.py [--reps 5] [--learn-steps 1500] [--old PATH]
+    .venv/bin/python benchmarks/bench_train.py [--reps 5] [--learn-steps 1500] [--old [NAME=]PATH ...]
 
 Both train on dm_control cartpole_swingup (the real task; for SB3 through a small gymnasium
 wrapper written here) with critics [256, 256], batch 256, one gradient update per environment
@@ -15,10 +15,15 @@ Reported, per trainer, the median and min/max over repetitions of
 * updates/s: gradient updates per second spent in the update itself (sampling the batch
   included), for SB3 the time inside ``SAC.train``;
 * steps/s: environment steps per second of the whole loop after learning starts (acting, the
-  task's step, storing, the update), evaluations excluded.
+  task's step, storing, the update), evaluations excluded;
+* updates per CPU second: the same updates over the CPU time of the thread that ran them
+  (time.thread_time; torch threads 1, so the update runs in that thread), which time spent
+  waiting for a core does not inflate. On a machine that others load, this is the figure that
+  compares the trainers' own cost; updates/s is what a user of an idle machine sees.
 
-``--old PATH`` adds a third trainer: hcexport's trainer as it is in another checkout (PATH/hcexport,
-say a ``git worktree`` of an earlier commit), for updates/s only.
+``--old [NAME=]PATH`` (repeatable) adds a trainer: hcexport's trainer as it is in another checkout
+(PATH/hcexport, say a ``git worktree`` of an earlier commit), measured the same way and in the
+same rotation; its steps/s only where that checkout logs it.
 """
 
 from __future__ import annotations
@@ -38,17 +43,36 @@ SIZES = {"critic_hidden": [256, 256], "batch_size": 256, "threads": 1}
 
 
 def run_hcexport(seed_steps: int, learn_steps: int) -> dict:
+    from hcexport.learn import train as train_module
     from hcexport.learn.config import TrainConfig
-    from hcexport.learn.train import train
 
+    cpu = {"s": 0.0, "updates": 0}
+    real_update, real_sample = train_module.SAC.update, train_module.Replay.sample
+
+    def update(self, batch, step):
+        t = time.thread_time()
+        info = real_update(self, batch, step)
+        cpu["s"] += time.thread_time() - t
+        cpu["updates"] += 1
+        return info
+
+    def sample(self, rng, n):  # drawing the batch is part of the update, as in SB3's train
+        t = time.thread_time()
+        batch = real_sample(self, rng, n)
+        cpu["s"] += time.thread_time() - t
+        return batch
+
+    train_module.SAC.update, train_module.Replay.sample = update, sample
     steps = seed_steps + learn_steps
     cfg = TrainConfig(env="cartpole_swingup", steps=steps, seed=0, seed_steps=seed_steps, eval_every=steps + 1,
                       eval_episodes=1, final_eval_episodes=1, **SIZES)
     if hasattr(cfg, "snapshot_every"):
         cfg.snapshot_every = steps + 1
     with tempfile.TemporaryDirectory() as d:
-        row = train(cfg, Path(d) / "m.pt")
-    return {"updates_per_s": row["updates_per_s"], "steps_per_s": row.get("steps_per_s")}
+        row = train_module.train(cfg, Path(d) / "m.pt")
+    assert cpu["updates"] == learn_steps, cpu
+    return {"updates_per_s": row["updates_per_s"], "steps_per_s": row.get("steps_per_s"),
+            "updates_per_cpu_s": round(learn_steps / cpu["s"], 1)}
 
 
 def run_sb3(seed_steps: int, learn_steps: int) -> dict:
@@ -89,13 +113,14 @@ def run_sb3(seed_steps: int, learn_steps: int) -> dict:
     model = SAC("MlpPolicy", DmControl(), learning_starts=seed_steps, batch_size=SIZES["batch_size"], train_freq=1,
                 gradient_steps=1, buffer_size=steps, device="cpu", seed=0, verbose=0,
                 policy_kwargs={"net_arch": {"pi": [256, 256], "qf": SIZES["critic_hidden"]}})
-    spent = {"train": 0.0, "updates": 0}
+    spent = {"train": 0.0, "cpu": 0.0, "updates": 0}
     real_train = model.train
 
     def timed_train(gradient_steps: int, batch_size: int = 64) -> None:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         real_train(gradient_steps=gradient_steps, batch_size=batch_size)
         spent["train"] += time.perf_counter() - t
+        spent["cpu"] += time.thread_time() - c
         spent["updates"] += gradient_steps
 
     model.train = timed_train  # type: ignore[method-assign]
@@ -113,16 +138,16 @@ def run_sb3(seed_steps: int, learn_steps: int) -> dict:
     end = time.perf_counter()
     assert clock.start is not None and spent["updates"] == learn_steps, spent
     return {"updates_per_s": round(spent["updates"] / spent["train"], 1),
-            "steps_per_s": round(learn_steps / (end - clock.start), 1)}
+            "steps_per_s": round(learn_steps / (end - clock.start), 1),
+            "updates_per_cpu_s": round(spent["updates"] / spent["cpu"], 1)}
 
 
-def measure(which: str, args: argparse.Namespace) -> dict:
-    env = {**os.environ, "MUJOCO_GL": "disable", "PYTHONPATH": str(REPO)}
-    if which == "old":
-        env["PYTHONPATH"] = str(Path(args.old).resolve())
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", "hcexport" if which == "old" else which,
+def measure(which: str, args: argparse.Namespace, olds: dict[str, Path]) -> dict:
+    checkout = olds.get(which, REPO)
+    env = {**os.environ, "MUJOCO_GL": "disable", "PYTHONPATH": str(checkout)}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", "sb3" if which == "sb3" else "hcexport",
            "--seed-steps", str(args.seed_steps), "--learn-steps", str(args.learn_steps)]
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd=REPO if which != "old" else args.old)
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd=checkout)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -131,35 +156,49 @@ def main() -> None:
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--seed-steps", type=int, default=1000)
     p.add_argument("--learn-steps", type=int, default=1500)
-    p.add_argument("--old", help="another checkout whose hcexport trainer to measure too")
+    p.add_argument("--old", action="append", default=[], metavar="[NAME=]PATH",
+                   help="another checkout whose hcexport trainer to measure too (repeatable)")
     p.add_argument("--one", choices=["hcexport", "sb3"], help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.one:
         fn = run_hcexport if args.one == "hcexport" else run_sb3
         print(json.dumps(fn(args.seed_steps, args.learn_steps)))
         return
-    order = ["hcexport", "sb3"] + (["old"] if args.old else [])
+    olds: dict[str, Path] = {}
+    for item in args.old:
+        name, _, path = item.rpartition("=")
+        name = name or ("old" if not olds else f"old{len(olds) + 1}")
+        if name in ("hcexport", "sb3", *olds) or not (Path(path) / "hcexport").is_dir():
+            p.error(f"--old {item!r}: expected [NAME=]PATH of a checkout holding hcexport/, with a new NAME")
+        olds[name] = Path(path).resolve()
+    order = ["hcexport", "sb3", *olds]
     results: dict[str, list[dict]] = {k: [] for k in order}
     for rep in range(args.reps):
         for which in (order if rep % 2 == 0 else order[::-1]):
-            r = measure(which, args)
+            r = measure(which, args, olds)
             results[which].append(r)
             print(f"rep {rep}: {which:8s} {r}", flush=True)
     print(f"\ncartpole_swingup, critics [256, 256], batch 256, 1 update/step, torch threads 1; {args.seed_steps} "
           f"random steps, then {args.learn_steps} learning steps; {args.reps} repetitions, interleaved")
-    print(f"{'trainer':10s} {'updates/s median [min, max]':>30s} {'steps/s median [min, max]':>30s}")
-    med = {}
+    for name, path in olds.items():
+        print(f"{name}: the trainer in {path}")
+    keys = {"updates_per_s": "updates/s", "steps_per_s": "steps/s", "updates_per_cpu_s": "updates per CPU s"}
+    print(f"{'trainer':10s} " + " ".join(f"{label + ' median [min, max]':>34s}" for label in keys.values()))
+    med: dict[str, dict[str, float]] = {k: {} for k in keys}
     for which, rs in results.items():
         cells = []
-        for key in ("updates_per_s", "steps_per_s"):
+        for key in keys:
             v = [r[key] for r in rs if r.get(key) is not None]
             cells.append(f"{statistics.median(v):.1f} [{min(v):.1f}, {max(v):.1f}]" if v else "-")
-            if key == "updates_per_s":
-                med[which] = statistics.median(v)
-        print(f"{which:10s} {cells[0]:>30s} {cells[1]:>30s}")
-    print(f"\nhcexport / SB3 updates/s (medians): {med['hcexport'] / med['sb3']:.2f}x (target >= 1.5x)")
-    if "old" in med:
-        print(f"hcexport / its previous trainer (medians): {med['hcexport'] / med['old']:.2f}x")
+            if v:
+                med[key][which] = statistics.median(v)
+        print(f"{which:10s} " + " ".join(f"{c:>34s}" for c in cells))
+    print()
+    for key in ("updates_per_s", "updates_per_cpu_s"):
+        m = med[key]
+        print(f"hcexport / SB3 {keys[key]} (medians): {m['hcexport'] / m['sb3']:.2f}x (target >= 1.5x)")
+        for name in olds:
+            print(f"hcexport / {name} {keys[key]} (medians): {m['hcexport'] / m[name]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -43,10 +43,12 @@ from hcexport.sim import envs
 
 
 class Critic(nn.Module):
-    """The two Q networks of SAC as one ensemble: layer i of both is one [2, in, out] weight
-    and one baddbmm, instead of two Linear calls (and twice the kernel launches) per layer.
-    Each network is [obs + act, *hidden, 1] with ReLU between layers, its weights initialised
-    orthogonally and its biases at zero. forward returns [2, B, 1]: Q1 and Q2.
+    """The two Q networks of SAC as one ensemble: layer i of both is one [2, in, out] weight,
+    and each hidden layer of both one baddbmm, instead of two Linear calls (and twice the
+    kernel launches). The last layer (one output each) is one addmm per member: there baddbmm
+    sums the products in another order than nn.Linear does, and rounds differently. Each network
+    is [obs + act, *hidden, 1] with ReLU between layers, its weights initialised orthogonally
+    and its biases at zero. forward returns [2, B, 1]: Q1 and Q2.
 
     The initial weights are those of two separate mlp()s with orthogonal_init, built here and
     copied in: the same values from the same seed, and the same draws taken from torch's
@@ -77,8 +79,10 @@ class Critic(nn.Module):
         for i, (w, b) in enumerate(zip(self.weight, self.bias)):
             if i < last:
                 x = torch.relu(torch.baddbmm(b, x, w))
-        w, b = self.weight[last], self.bias[last]
-        return torch.stack([torch.addmm(b[m], x[m], w[m]) for m in range(self.members)])
+        # The last layer member by member; unbind rather than x[m], so that the backward pass
+        # stacks the members' gradients instead of filling a zero tensor for each.
+        parts = zip(x.unbind(0), self.weight[last].unbind(0), self.bias[last].unbind(0))
+        return torch.stack([torch.addmm(bm, xm, wm) for xm, wm, bm in parts])
 
 
 class Replay:
