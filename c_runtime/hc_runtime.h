@@ -96,8 +96,10 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
  * [in][out % 16] row-major; for out < 16 the whole layout is plain W^T, [in][out].
  *
  * A block is up to 16 accumulators of L floats. With GCC or clang and SIMD in the target an
- * accumulator is a GNU vector of HC_VECTOR_BYTES bytes (SSE2: 16; AVX and AVX-512: 32; NEON:
- * 16), L = HC_VECTOR_BYTES / 4 lanes, and the tail's accumulators are at most 32 bytes wide; the
+ * accumulator is a GNU vector of HC_VECTOR_BYTES bytes (SSE2 and NEON: 16; AVX: 32; AVX-512:
+ * 64, a whole panel), L = HC_VECTOR_BYTES / 4 lanes. The tail's accumulators are at most 32
+ * bytes wide, and so are those of a layer of at most 64 outputs in an AVX-512 build: 8 sums of
+ * 8 outputs measured faster there than 4 of 16, which wait on each other's adds. The
  * lanes are independent outputs: the same IEEE operations in the same order as scalar code, so
  * the same bits from every width and every compiler (tests/test_c_runtime.py compares the
  * blocked kernel with the axpy one, c_runtime/tests/dense_reference.h, bit for bit). Elsewhere
@@ -111,7 +113,9 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
 #define HC_PANEL 16
 
 #ifndef HC_VECTOR_BYTES
-#  if defined(__GNUC__) && defined(__AVX__)
+#  if defined(__GNUC__) && defined(__AVX512F__)
+#    define HC_VECTOR_BYTES 64
+#  elif defined(__GNUC__) && defined(__AVX__)
 #    define HC_VECTOR_BYTES 32
 #  elif defined(__GNUC__) && (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ARM_NEON__))
 #    define HC_VECTOR_BYTES 16

@@ -47,10 +47,11 @@ def test_runtime_header_is_plain_c99():
 
 DENSE_MAIN = cgen.c_runtime_dir() / "tests" / "dense_bits_main.c"
 GATE_MAIN = cgen.c_runtime_dir() / "tests" / "gate_bits_main.c"
-# the host's default vector width, AVX2, AVX-512 (where -march=native has it), and scalar
-# accumulators (the Cortex-M path), each with the host's compilers
+# the host's default vector width, AVX2, AVX-512 (where -march=native has it: 64-byte vectors),
+# 32-byte vectors with 32 registers, and scalar accumulators (the Cortex-M path), each with the
+# host's compilers
 KERNEL_BUILDS = [["-O2"], ["-O2", "-mavx2"], ["-O3", "-march=native"],
-                 ["-O3", "-march=native", "-DHC_VECTOR_BYTES=64"], ["-O2", "-DHC_VECTOR_BYTES=0"],
+                 ["-O3", "-march=native", "-DHC_VECTOR_BYTES=32"], ["-O2", "-DHC_VECTOR_BYTES=0"],
                  ["-O2", "-DHC_NACC=2", "-DHC_VECTOR_BYTES=16"]]
 
 
@@ -75,10 +76,11 @@ def hostile_inputs(n: int, dim: int, seed: int) -> np.ndarray:
 @pytest.mark.parametrize("flags", KERNEL_BUILDS, ids=" ".join)
 @pytest.mark.parametrize("compiler", COMPILERS)
 def test_blocked_dense_is_bit_identical_to_the_axpy_kernel(tmp_path, compiler, flags):
-    """Widths 1, 3, 5, 63, 64, 65 (tails shorter than a vector, than a panel, whole panels and
-    one past), at compile-time sizes, with and without ReLU, 2,000 inputs each."""
+    """Widths 1, 3, 5, 63, 64, 65, 144 and 272 (tails shorter than a vector, than a panel,
+    whole panels and one past; partial and full blocks of 64-byte vectors), at compile-time
+    sizes, with and without ReLU, 2,000 inputs each."""
     rng = np.random.default_rng(5)
-    for out_dim in (1, 3, 5, 63, 64, 65):
+    for out_dim in (1, 3, 5, 63, 64, 65, 144, 272):
         for in_dim, relu in ((37, 1), (5, 0)):
             w = rng.standard_normal((out_dim, in_dim)).astype(np.float32)
             w[rng.random(w.shape) < 0.05] = 0.0
