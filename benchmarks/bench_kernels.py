@@ -13,6 +13,10 @@ gcc -O3 -march=native (always -std=c99 -ffp-contract=off):
     AVX-512, AVX2 and SSE2 in one build, one chosen at run time: AVX-512 on this machine);
   - onnxruntime 1 thread, gate.onnx at batch 1 through IOBinding (inputs and outputs bound
     once, copied in place each step: the cheapest way to call it per observation);
+  - emlearn's C MLP (pip emlearn, the `bench` extra) of the same gate at gcc -O2 (-std=c11
+    -ffp-contract=off), its "loadable" code (eml_net_predict over an EmlNet), timed on the gate
+    alone (its argmax class, checked against hcexport's sub-policy): hcexport's step does more
+    (the gate, the argmax, the sub-policy's product and tanh), so the ratio favours emlearn;
   - the L2 floor of the gate: its weight bytes over the read bandwidth of a buffer of that size
     that stays in L2, measured here by 8 independent AVX-512 sums over it
     (gcc -O3 -march=native), best of 9 passes.
@@ -96,6 +100,69 @@ def generate(checkout: Path, ckpt: Path, out: Path) -> None:
     subprocess.run([sys.executable, "-c", code, str(checkout), str(ckpt), str(out)], check=True)
 
 
+EMLEARN_TIMER_C = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "net.h"
+
+static double now(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+int main(int argc, char **argv) {
+    FILE *f = fopen(argv[1], "rb");
+    long n = atol(argv[2]), reps = atol(argv[3]), r, i;
+    const int dim = OBS_DIM;
+    float *obs = malloc(sizeof(float) * (size_t)n * (size_t)dim);
+    volatile long sink = 0;
+    double best = 1e30;
+    (void)argc;
+    if (fread(obs, sizeof(float) * (size_t)dim, (size_t)n, f) != (size_t)n) return 1;
+    if (argc > 4) { /* the class of each observation, to check that this is the same gate */
+        FILE *o = fopen(argv[4], "wb");
+        for (i = 0; i < n; ++i) { int32_t k = PREDICT(obs + i * dim, dim); fwrite(&k, sizeof k, 1, o); }
+        fclose(o);
+    }
+    for (r = 0; r < reps; ++r) {
+        double t0 = now();
+        for (i = 0; i < n; ++i) sink += PREDICT(obs + i * dim, dim);
+        double dt = (now() - t0) / (double)n;
+        if (dt < best) best = dt;
+    }
+    printf("%.1f\n", best * 1e9);
+    return (int)(sink & 0);
+}
+"""
+EMLEARN = ("loadable",)
+"""emlearn's code kinds timed; 0.23.2's "inline" float code cannot be generated (its
+c_generate_layer_data declares the activation name as an int: ValueError)."""
+
+
+def build_emlearn(policy, kind: str, exe: Path) -> Path:
+    """emlearn's C for the gate of ``policy`` (ReLU hidden layers, identity logits; weights
+    [in][out] as emlearn reads them), ``kind`` "loadable" or "inline", with a timing loop."""
+    import emlearn
+    from emlearn import net
+
+    weights = [np.ascontiguousarray(layer.weight.T, np.float32) for layer in policy.gate]
+    biases = [np.asarray(layer.bias, np.float32) for layer in policy.gate]
+    activations = ["relu"] * (len(weights) - 1) + ["identity"]
+    d = exe.parent / f"eml-{exe.name}"
+    d.mkdir()
+    make = net.c_generate_net_loadable if kind == "loadable" else net.c_generate_net_inline
+    (d / "net.h").write_text(make(activations, weights, biases, prefix="gate"))
+    src = d / "timer.c"
+    src.write_text(EMLEARN_TIMER_C)
+    subprocess.run(["gcc", "-std=c11", "-O2", "-ffp-contract=off", f"-DOBS_DIM={policy.obs_dim}",
+                    "-DPREDICT=gate_predict", "-I", str(d),
+                    "-I", emlearn.includedir, str(src), "-o", str(exe), "-lm"], check=True)
+    return exe
+
+
 def build(c_dir: Path, flags: list[str], exe: Path) -> Path:
     src = exe.with_suffix(".c")
     src.write_text(TIMER_C)
@@ -139,6 +206,20 @@ def l2_bandwidth(nbytes: int, work: Path) -> float:
     return float(subprocess.run([str(exe), str(nbytes)], check=True, capture_output=True, text=True).stdout.split()[0])
 
 
+def hcexport_classes(policy, obs: np.ndarray) -> np.ndarray:
+    """The sub-policy the C chooses for each observation (hcexport's own C backend)."""
+    from hcexport.targets.c.build import CPolicy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return CPolicy.for_policy(policy, Path(tmp)).logits_and_k(obs)[1]
+
+
+def emlearn_version() -> str:
+    import emlearn
+
+    return emlearn.__version__
+
+
 def spread(values: list[float]) -> str:
     return f"{statistics.median(values):9.1f} ({min(values):.1f}-{max(values):.1f})"
 
@@ -163,7 +244,7 @@ def main() -> None:
                      "random [256,256] n=24 d_G=64": random_checkpoint(work / "big.pt", obs_dim=24, act_dim=1,
                                                                       num_subpolicies=64, gate_hidden=(256, 256),
                                                                       seed=11)}
-            exes, onnx, obs_files, obs_arrays, weight_bytes = {}, {}, {}, {}, {}
+            exes, onnx, obs_files, obs_arrays, weight_bytes, emlearn_agree = {}, {}, {}, {}, {}, {}
             for g, ckpt in gates.items():
                 tag = "big" if "256" in g else "cp"
                 art = work / f"art-{tag}"
@@ -183,6 +264,14 @@ def main() -> None:
                     for kind, c_dir in (("base", work / f"base-{tag}"), ("new", art)):
                         exes[(g, fl, kind)] = build(c_dir, flags, work / f"t-{tag}-{kind}-{v}")
                 exes[(g, DISPATCH, "new")] = build(art, DISPATCH.split(), work / f"t-{tag}-new-dispatch")
+                for kind in EMLEARN:
+                    exe = build_emlearn(policy, kind, work / f"t-{tag}-eml-{kind}")
+                    exes[(g, "-O2", f"emlearn {kind}")] = exe
+                    classes = work / f"classes-{tag}-{kind}.bin"
+                    subprocess.run([str(exe), str(obs_files[g]), str(len(obs)), "1", str(classes)], check=True,
+                                   capture_output=True)
+                    same = np.fromfile(classes, np.int32) == hcexport_classes(policy, obs)
+                    emlearn_agree[(g, kind)] = f"{int(same.sum())} of {len(obs)}"
             times: dict = {k: [] for k in exes}
             ort_t: dict = {g: [] for g in gates}
             for _ in range(args.rounds):
@@ -199,6 +288,12 @@ def main() -> None:
                     ratios = [x / y for x, y in zip(b, n)]
                     print(f"  gcc {fl:18s} base {spread(b)}   new {spread(n)}   base/new "
                           f"{statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f})")
+                for kind in EMLEARN:
+                    e = times[(g, "-O2", f"emlearn {kind}")]
+                    ratios = [x / y for x, y in zip(e, times[(g, "-O2", "new")])]
+                    print(f"  emlearn {emlearn_version()} {kind:8s} gcc -O2 (gate and argmax only): {spread(e)}   "
+                          f"emlearn / new -O2 {statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f}); "
+                          f"its class is hcexport's sub-policy on {emlearn_agree[(g, kind)]} observations")
                 d = times[(g, DISPATCH, "new")]
                 ratios = [x / y for x, y in zip(times[(g, "-O2", "new")], d)]
                 print(f"  gcc {DISPATCH} (new only): {spread(d)}   new -O2 / this "
