@@ -12,8 +12,9 @@
  *     promoted to double. tanh is this file's own hc_tanhf (no libm, no errno); the C library's
  *     tanhf, never tanh, is called only by hc_tanh_action_libm, for builds that ask for it.
  *   - Multiply-adds are never fused where it would change bits: hc_tanhf guards itself against
- *     contraction and -ffast-math (hc_keep); the other kernels need -ffp-contract=off, which
- *     hcexport passes, because GCC in its GNU modes fuses across statements by default.
+ *     contraction and -ffast-math (hc_keep), and so do the dense kernels of the x86 dispatch
+ *     (HC_KEEP_XMM, HC_KEEP_ZMM); the other kernels need -ffp-contract=off, which hcexport
+ *     passes, because GCC in its GNU modes fuses across statements by default.
  *   - No sum is reordered. hc_dense sums each output from its bias, inputs in ascending order
  *     (the rounding of a sequential dot product), but keeps a block of independent outputs in
  *     registers across the input loop, so it vectorises over outputs, without -ffast-math, at
@@ -400,7 +401,8 @@ HC_INLINE float hc_dot(size_t n, const float *HC_RESTRICT w, const float *HC_RES
  * and Cortex-M0, and compares the bits. A compiler without GNU inline asm gets no barrier: there
  * the bits are hc_tanhf's only if it does not contract across statements or reassociate (ISO C
  * does neither; with GCC-like options, -ffp-contract=off and no -ffast-math). The other kernels
- * in this file are not guarded: their bits need -ffp-contract=off whatever the compiler.
+ * in this file, but for the x86 dispatch's dense kernels, are not guarded: their bits need
+ * -ffp-contract=off whatever the compiler.
  */
 HC_INLINE float hc_keep(float v)
 {
