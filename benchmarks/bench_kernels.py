@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_kernels.py [--base REV] [--rounds 7]
 
 One run, interleaved: each round times every build once (a C loop over the same observations,
-best of 5 passes, ns per NAME_act step), so the machine's noise falls on all of them alike; the
+best of 20 passes, ns per NAME_act step), so the machine's noise falls on all of them alike; the
 figures are medians over the rounds, with the range. Builds, for each gate (the bundled cartpole
 [64, 64] n=5 d_G=8, and a random [256, 256] n=24 d_G=64) and each of gcc -O2 and
 gcc -O3 -march=native (always -std=c99 -ffp-contract=off):
@@ -19,7 +19,7 @@ gcc -O3 -march=native (always -std=c99 -ffp-contract=off):
     (the gate, the argmax, the sub-policy's product and tanh), so the ratio favours emlearn;
   - the L2 floor of the gate: its weight bytes over the read bandwidth of a buffer of that size
     that stays in L2, measured here by 8 independent AVX-512 sums over it
-    (gcc -O3 -march=native), best of 9 passes.
+    (gcc -O3 -march=native), best of 7 runs of 9 passes.
 And, for the cartpole gate at gcc -O3 -march=native, base and new, in the same rounds: the same
 build with -ffast-math and with each of its sub-flags alone (-ffp-contract=off still last, so
 no build fuses a multiply-add: what is left is what the sub-flag itself allows), which shows
@@ -55,6 +55,7 @@ FAST_MATH = {"-ffast-math": ["-ffast-math"], "-fno-math-errno": ["-fno-math-errn
              "-fcx-limited-range": ["-fcx-limited-range"],
              "-ffinite-math-only -fno-signed-zeros": ["-ffinite-math-only", "-fno-signed-zeros"]}
 CARTPOLE = "cartpole [64,64] n=5 d_G=8"
+PASSES = 20  # per timing: the best of 20 passes over the 2,000 observations (noise only slows a pass)
 DISPATCH = "-O2 -DHC_POLICY_X86_DISPATCH"  # the run-time choice of the AVX-512, AVX2 or SSE2 kernels
 TIMER_C = (REPO / "benchmarks" / "bench_c_vs_ort.py").read_text().split('TIMER_C = r"""')[1].split('"""')[0]
 
@@ -172,7 +173,7 @@ def build(c_dir: Path, flags: list[str], exe: Path) -> Path:
 
 
 def run(exe: Path, obs_file: Path, n: int) -> float:
-    return float(subprocess.run([str(exe), str(obs_file), str(n), "5"], check=True, capture_output=True,
+    return float(subprocess.run([str(exe), str(obs_file), str(n), str(PASSES)], check=True, capture_output=True,
                                 text=True).stdout)
 
 
@@ -304,9 +305,9 @@ def main() -> None:
                     ratio = [x / y for x, y in zip(o, times[(g, fl, "new")])]
                     cells.append(f"ort / new {fl} {statistics.median(ratio):.2f}x ({min(ratio):.2f}-{max(ratio):.2f})")
                 print(f"  onnxruntime IOBinding batch 1, 1 thread: {spread(o)}   {';  '.join(cells)}")
-                bw = [l2_bandwidth(weight_bytes[g], work) for _ in range(3)]
+                bw = [l2_bandwidth(weight_bytes[g], work) for _ in range(7)]
                 floor = weight_bytes[g] / max(bw)  # bytes / (GB/s) = ns; the best pass: noise only slows it
-                print(f"  L2 floor: {weight_bytes[g]:,} B at {max(bw):.1f} GB/s (best of 3) "
+                print(f"  L2 floor: {weight_bytes[g]:,} B at {max(bw):.1f} GB/s (best of 7) "
                       f"(range {min(bw):.1f}-{max(bw):.1f}) = {floor:.1f} ns")
                 for fl in ("-O3 -march=native", DISPATCH):
                     t = times[(g, fl, "new")]
