@@ -32,9 +32,9 @@ pytestmark = pytest.mark.skipif(platform.machine() != "x86_64", reason="the disp
 MAIN = cgen.c_runtime_dir() / "tests" / "dispatch_bits_main.c"
 DISPATCH = "-DHC_POLICY_X86_DISPATCH"
 # the bundled cartpole (64-wide layers, 8 logits) and a gate whose layers take every path of the
-# clones: 256 outputs (one full AVX-512 block), 144 (9 panels, a partial block of zmm), 13 logits
+# clones: 256 outputs (one full AVX-512 block), 80 (5 panels, a partial block of zmm), 13 logits
 # (a tail of 8 and 5 left over, 3 vectors and 1 left over for SSE2)
-GATES = {"cartpole": 100_000, "random_256_144": 30_000}
+GATES = {"cartpole": 100_000, "random_256_80": 30_000}
 # gcc's GNU modes fuse across statements by default; clang needs to be told
 FUSING = ["-std=gnu11", "-O2", "-ffp-contract=fast"]
 
@@ -53,7 +53,7 @@ def gates(tmp_path_factory) -> dict[str, tuple[Path, Path]]:
     """{gate: (folder with hc_policy.h and hc_runtime.h, observations file)}."""
     root = tmp_path_factory.mktemp("dispatch")
     policies = {"cartpole": checkpoint.to_policy(checkpoint.load(REPO / "examples" / "cartpole_swingup_hc8.pt")),
-                "random_256_144": make_policy(obs_dim=24, act_dim=2, num_subpolicies=13, hidden=(256, 144), seed=4)}
+                "random_256_80": make_policy(obs_dim=24, act_dim=2, num_subpolicies=13, hidden=(256, 80), seed=4)}
     out = {}
     for gate, policy in policies.items():
         c_dir = root / gate
@@ -136,7 +136,7 @@ def clone_assembly(compiler: str, c_dir: Path, work: Path, flags: list[str]) -> 
 def test_no_clone_fuses_a_multiply_add(gates, tmp_path, compiler):
     """No vfmadd anywhere, with -ffp-contract=off and =fast; and each clone is what its name
     says: AVX-512 multiplies zmm, AVX2 ymm and no zmm, SSE2 xmm only."""
-    c_dir, _ = gates["random_256_144"]
+    c_dir, _ = gates["random_256_80"]
     for flags in (["-std=c99", "-O2", "-ffp-contract=off"], FUSING, [*FUSING, "-O3"]):
         asm = clone_assembly(compiler, c_dir, tmp_path, flags)
         assert "vfmadd" not in asm["all"] and "vfnmadd" not in asm["all"], flags
@@ -163,7 +163,7 @@ def test_a_clone_that_may_fuse_is_caught(gates, tmp_path, compiler):
     """Planted: without the barrier, -ffp-contract=fast fuses the AVX-512 clone's multiply-adds
     (vfmadd in its assembly), and its bits differ from the default build's. (On the random gate: gcc's
     avx512f fuses only 512-bit vectors, and cartpole's 64-wide layers take 256-bit ones.)"""
-    c_dir, obs = gates["random_256_144"]
+    c_dir, obs = gates["random_256_80"]
     planted = planted_runtime(c_dir, tmp_path)
     asm = clone_assembly(compiler, planted, tmp_path, FUSING)
     assert "vfmadd" in asm["avx512"]
@@ -178,20 +178,20 @@ def test_a_clone_that_may_fuse_is_caught(gates, tmp_path, compiler):
 def test_a_clone_with_a_perturbed_weight_is_caught(gates, tmp_path):
     """Planted: the AVX2 clone reads layer 1's weights from a copy with one weight 1 ulp up; the
     forced AVX2 build differs from the default, the SSE2 one does not."""
-    c_dir, obs = gates["random_256_144"]
+    c_dir, obs = gates["random_256_80"]
     planted = tmp_path / "perturbed"
     shutil.copytree(c_dir, planted)
     header = planted / "hc_policy.h"
     text = header.read_text()
     body = re.search(r"HC_X86_AVX2 static void hc_policy_gate_layers_avx2\(.*?\n}\n", text, re.DOTALL)
     assert body
-    table = re.search(r"const float hc_policy_gate_weight_t1\[256 \* 144\] = \{\n(.*?)\n\};",
+    table = re.search(r"const float hc_policy_gate_weight_t1\[256 \* 80\] = \{\n(.*?)\n\};",
                       text[text.index("#else\n", text.index("#ifdef HC_POLICY_IMPLEMENTATION")):], re.DOTALL)
     literals = re.findall(r"-?0x[0-9a-f.]+p[+-]\d+f|-?0\.0f", table.group(1))
-    assert len(literals) == 256 * 144
+    assert len(literals) == 256 * 80
     value = np.float32(float.fromhex(literals[1000][:-1]))
     literals[1000] = cgen.c_float_literal(np.nextafter(value, np.float32(np.inf)))
-    copy = f"static const float planted_t1[256 * 144] = {{\n{', '.join(literals)}\n}};\n\n"
+    copy = f"static const float planted_t1[256 * 80] = {{\n{', '.join(literals)}\n}};\n\n"
     clone = body.group(0).replace("hc_policy_gate_weight_t1", "planted_t1")
     header.write_text(text[:body.start()] + copy + clone + text[body.end():])
     base = ["-std=c99", "-O2", "-ffp-contract=off"]
