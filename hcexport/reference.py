@@ -100,18 +100,31 @@ class GateForward:
 
 def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
     """Float64 logits of float32 observations, with the per-logit rounding bound."""
+    logits, err = _forward(policy, obs, bound=True)
+    assert err is not None
+    return GateForward(logits=logits, error_bound=err)
+
+
+def reference_k(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> np.ndarray:
+    """``gate_forward(policy, obs).reference_k`` without the bound (a third of the arithmetic):
+    the same float64 logits, bit for bit, and their first maximum."""
+    return np.argmax(_forward(policy, obs, bound=False)[0], axis=1)
+
+
+def _forward(policy: PiecewiseLinearPolicy, obs: np.ndarray, bound: bool) -> tuple[np.ndarray, np.ndarray | None]:
     h = np.asarray(obs, dtype=np.float32).astype(np.float64)
     if h.ndim == 1:
         h = h[None]
-    err = np.zeros_like(h)
+    err = np.zeros_like(h) if bound else None
     last = len(policy.gate) - 1
     for i, (w, b, m) in enumerate(_layers64(policy)):
         y = h @ w.T + b
-        _, err = _rounded(np.abs(h), err, w, b, m)
+        if err is not None:
+            _, err = _rounded(np.abs(h), err, w, b, m)
         if i < last:
             y = np.maximum(y, 0.0)
         h = y
-    return GateForward(logits=h, error_bound=err)
+    return h, err
 
 
 def _layers64(policy: PiecewiseLinearPolicy) -> list[tuple[np.ndarray, np.ndarray, int]]:

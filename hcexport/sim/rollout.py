@@ -1,21 +1,31 @@
 """One rollout: a deterministic episode of a dm_control task driven by any backend.
 
     rollout(task, seed, single(policy), keys)  ->  Episode(obs, k, actions, rewards)
+    rollouts(task, seed, [act_a, act_b], keys) ->  [Episode, Episode]   (one model loaded)
 
 ``single`` adapts a batched backend (hcexport.backends.Policy) to one observation at a time.
 A non-finite action is replaced by 0 before it reaches the physics (and is still recorded, so
 the caller sees it).
+
+``rollouts`` runs several episodes from the same task seed in one loaded environment: loading
+compiles the task's MJCF model, which for cartpole takes longer than stepping a 1000-step
+episode. Before each episode the task's random state is seeded again and the environment
+reset (mj_resetData: every state variable back to the model's defaults), so each episode is
+bit for bit the one ``rollout`` gives in a freshly loaded environment
+(tests/test_rollout.py checks this on several tasks).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from hcexport.sim import envs
+
+Act = Callable[[np.ndarray], tuple[np.ndarray, int]]
 
 
 @dataclass
@@ -38,7 +48,7 @@ class _Batched(Protocol):
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
-def single(policy: _Batched) -> Callable[[np.ndarray], tuple[np.ndarray, int]]:
+def single(policy: _Batched) -> Act:
     """One float32 observation in, (action, k) out, through a batched backend."""
     def act(x: np.ndarray) -> tuple[np.ndarray, int]:
         a, k = policy.act(x[None])
@@ -46,10 +56,27 @@ def single(policy: _Batched) -> Callable[[np.ndarray], tuple[np.ndarray, int]]:
     return act
 
 
-def rollout(env_name: str, seed: int, act: Callable[[np.ndarray], tuple[np.ndarray, int]],
-            keys: tuple[str, ...], max_steps: int | None = None) -> Episode:
+def rollout(env_name: str, seed: int, act: Act, keys: tuple[str, ...], max_steps: int | None = None) -> Episode:
     """One episode driven by ``act`` (one float32 observation in, action and k out)."""
+    return _episode(envs.load(env_name, seed=seed), act, keys, max_steps)
+
+
+def rollouts(env_name: str, seed: int, acts: Sequence[Act], keys: tuple[str, ...],
+             max_steps: int | None = None) -> list[Episode]:
+    """One episode per ``act``, each from task seed ``seed``: the episodes ``rollout`` gives,
+    stepped in one loaded environment."""
+    if not acts:
+        return []
     env = envs.load(env_name, seed=seed)
+    out = []
+    for i, act in enumerate(acts):
+        if i:
+            env.task.random.seed(seed)  # what envs.load(seed=seed) starts from: RandomState(seed)
+        out.append(_episode(env, act, keys, max_steps))
+    return out
+
+
+def _episode(env: Any, act: Act, keys: tuple[str, ...], max_steps: int | None) -> Episode:
     ts = env.reset()
     obs: list[np.ndarray] = []
     ks: list[int] = []

@@ -41,7 +41,7 @@ from hcexport.analysis import domain as dm
 from hcexport.analysis import reach
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.reference import gate_forward
+from hcexport.reference import reference_k
 from hcexport.sim import contract, envs
 
 RANDOM = 4000
@@ -151,18 +151,18 @@ def bisect(policy: PiecewiseLinearPolicy, a: np.ndarray, b: np.ndarray, iteratio
     """Points on the segments a[i] -> b[i] where the float64 choice changes (a and b must choose
     differently): bisected ``iterations`` times, keeping the end that chooses a's sub-policy."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    ka = gate_forward(policy, a).reference_k
+    ka = reference_k(policy, a)
     lo, hi = np.zeros(len(a)), np.ones(len(a))
     for _ in range(iterations):
         mid = (lo + hi) / 2
-        same = gate_forward(policy, a + mid[:, None] * (b - a)).reference_k == ka
+        same = reference_k(policy, a + mid[:, None] * (b - a)) == ka
         lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
     return (a + lo[:, None] * (b - a)).astype(np.float32)
 
 
 def choices(policy: PiecewiseLinearPolicy, x: np.ndarray) -> np.ndarray:
     """The float64 reference's sub-policy for every row of x (empty for no rows)."""
-    return gate_forward(policy, x).reference_k if len(x) else np.zeros(0, np.int64)
+    return reference_k(policy, x) if len(x) else np.zeros(0, np.int64)
 
 
 def boundary_pairs(policy: PiecewiseLinearPolicy, x: np.ndarray, k: np.ndarray, n: int,
@@ -211,7 +211,7 @@ def search(policy: PiecewiseLinearPolicy, k: int, low: np.ndarray, high: np.ndar
     found = np.zeros(len(x), bool)
     for t in range(SEARCH_STEPS):
         margin, g = margin_gradient(policy, x, k)
-        found |= (margin > 0) & (gate_forward(policy, x).reference_k == k)
+        found |= (margin > 0) & (reference_k(policy, x) == k)
         if found.all():
             break
         g = g * width  # step in box-relative units
@@ -222,7 +222,7 @@ def search(policy: PiecewiseLinearPolicy, k: int, low: np.ndarray, high: np.ndar
         step = 0.1 * (1.0 - t / SEARCH_STEPS) * width * g / np.maximum(norm, 1e-300)
         x = np.where(found[:, None], x, np.clip(x + step, low, high))
     x32 = x.astype(np.float32)
-    ok = found & (gate_forward(policy, x32).reference_k == k)
+    ok = found & (reference_k(policy, x32) == k)
     return x32[ok], start[ok].astype(np.float32)
 
 
@@ -251,7 +251,7 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0,
         pts, starts = search(policy, k, low, high, rng)
         if len(pts):
             pts, starts = pts[:16], starts[:16]
-            differ = gate_forward(policy, starts).reference_k != k
+            differ = reference_k(policy, starts) != k
             found += [pts, bisect(policy, pts[differ], starts[differ])]
     searched = np.concatenate(found) if found else np.zeros((0, n), np.float32)
     sets = {"random": random, "boundary": boundary, "searched": searched}

@@ -54,6 +54,7 @@ from hcexport import trusted
 from hcexport.backends import Policy, QuantNumpyPolicy, TorchPolicy
 from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy
 from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
+from hcexport.commands.verify.parallel import available_cores, forked, one_blas_thread
 from hcexport.commands.verify.probe import Probes, Witnesses, check_witnesses, probes, reachability
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
@@ -65,7 +66,7 @@ from hcexport.resources import examples_dir
 from hcexport.sim import contract, envs
 from hcexport.sim import ranges as measured_ranges
 from hcexport.sim.envs import check_seeds
-from hcexport.sim.rollout import Episode, rollout, single
+from hcexport.sim.rollout import Episode, rollout, rollouts, single
 from hcexport.targets.c_fixed.build import QuantCPolicy
 from hcexport.targets.firmware import boards, pil
 from hcexport.targets.firmware import build as firmware_build
@@ -88,6 +89,9 @@ class VerifyOptions:
     """Multiplies the certified rounding bound that explains a sub-policy flip (1: as certified)."""
     max_steps: int | None = None
     """Truncate episodes (tests); None runs the task's full episodes."""
+    workers: int | None = None
+    """Processes that run the episodes (1: this one, in a loop); None: one per available core.
+    The report is the same for any number."""
 
 
 def default_model(env: str) -> Path:
@@ -153,23 +157,45 @@ def check_contract(path: Path, reference: PiecewiseLinearPolicy, deployed: Piece
     return f"measured again ({r.source}, seed {r.seed}): identical"
 
 
+@dataclass(frozen=True)
+class RefCheck:
+    """What compare_act needs from torch's side of one observation set, computed once for every
+    backend compared on it: the rows a range-guarded controller must refuse, and on the others
+    the certified gate rounding bound and the sub-policy stage's action bound at torch's k."""
+
+    refused: np.ndarray
+    gf: GateForward
+    bound: np.ndarray
+
+
+def reference_check(deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy, x: np.ndarray,
+                    ref_k: np.ndarray) -> RefCheck:
+    refused = deployed.out_of_range(x) if deployed.range_guard else np.zeros(len(x), bool)
+    xk = x[~refused]
+    return RefCheck(refused, gate_forward(reference, xk), action_bound(reference, xk, ref_k[~refused]))
+
+
 def compare_act(stats: BackendStats, deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy,
                 x: np.ndarray, ref_k: np.ndarray, ref_actions: np.ndarray, backend: Policy, opts: VerifyOptions,
-                where: dict[str, Any], quant: QuantCheck | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                where: dict[str, Any], quant: QuantCheck | None = None,
+                ref: RefCheck | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Compare ``backend.act`` with torch's on the observations ``x``. With the deployed
     controller's range guard on, the observations outside its ranges must be refused
     (fold_guarded) and the others agree with torch (fold). An int8 backend (``quant``) is
-    judged by the quantisation bounds instead of float32's (QuantCheck). Returns the backend's
+    judged by the quantisation bounds instead of float32's (QuantCheck). ``ref``: the
+    reference_check of ``x``, when the caller shares it between backends. Returns the backend's
     (actions, k, logits)."""
+    if ref is None:
+        ref = reference_check(deployed, reference, x, ref_k)
     actions, k = backend.act(x)
     logits = backend.logits(x)
-    refused = deployed.out_of_range(x) if deployed.range_guard else np.zeros(len(x), bool)
+    refused = ref.refused
     if refused.any():
         fold_guarded(stats, refused, x, k, actions, deployed.safe_action, ERR_OUT_OF_RANGE, where)
     keep = ~refused
     xk = x[keep]
-    gf = gate_forward(reference, xk) if quant is None else quant.gate(reference, xk)
-    bound = action_bound(reference, xk, ref_k[keep])
+    gf = ref.gf if quant is None else quant.gate(reference, xk, ref.gf)
+    bound = ref.bound
     if quant is not None:
         bound = bound + quant.action(reference, xk, ref_k[keep])
     fold(stats, gf, xk, ref_k[keep], ref_actions[keep], k[keep], actions[keep],
@@ -196,8 +222,10 @@ class QuantCheck:
     violations: int = 0
     steps: int = 0
 
-    def gate(self, reference: PiecewiseLinearPolicy, x: np.ndarray) -> GateForward:
-        gf = gate_forward(reference, x)
+    def gate(self, reference: PiecewiseLinearPolicy, x: np.ndarray, gf: GateForward | None = None) -> GateForward:
+        """torch's float32 bound on ``x`` (``gf``: gate_forward(reference, x), if already computed)
+        widened by the quantisation bound."""
+        gf = gate_forward(reference, x) if gf is None else gf
         if not len(x):
             return gf
         c = qcal.error_bound(reference, self.qp, x)
@@ -364,37 +392,70 @@ def check_options(opts: VerifyOptions) -> None:
         raise BadInput("nothing to compare: torch is the reference; give at least one of numpy, onnx, c in --backends")
     if not 0 <= opts.action_tol < np.inf or not 0 <= opts.bound_scale < np.inf:
         raise BadInput("--action-tol and --bound-scale must be finite and >= 0")
+    if opts.workers is not None and (isinstance(opts.workers, bool) or not isinstance(opts.workers, int)
+                                     or opts.workers < 1):
+        raise BadInput(f"workers is {opts.workers!r}, expected an integer >= 1")
     if opts.max_steps is not None and (isinstance(opts.max_steps, bool) or not isinstance(opts.max_steps, int)
                                        or opts.max_steps < 1):
         raise BadInput(f"--max-steps is {opts.max_steps!r}, expected an integer >= 1")
 
 
-def _probe(stats: BackendStats, forced: BackendStats, pr: Probes, deployed: PiecewiseLinearPolicy,
-           reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy, backend: Policy, opts: VerifyOptions,
-           identity: BitIdentity | None = None, quant: QuantCheck | None = None) -> None:
-    """Compare ``backend`` with torch on every probe set, then with each sub-policy forced (and a
-    PIL backend with the host C, into ``identity``)."""
+def _probe(stats: dict[str, BackendStats], forced: dict[str, BackendStats], pr: Probes,
+           deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy, torch_policy: TorchPolicy,
+           backends: dict[str, Policy], opts: VerifyOptions, identity: dict[str, BitIdentity],
+           quant: dict[str, QuantCheck]) -> None:
+    """Compare every backend with torch on every probe set, then with each sub-policy forced (and
+    a PIL backend with the host C, into ``identity``). Torch's side of each set (its actions, the
+    bound) is computed once and shared; each backend's stats fold the sets in the same order."""
     for set_name, x in pr.sets.items():
         if not len(x):
             continue
         ref_actions, ref_k = torch_policy.act(x)
+        ref = reference_check(deployed, reference, x, ref_k)
         where: dict[str, Any] = {"probe_set": set_name}
-        actions, k, logits = compare_act(stats, deployed, reference, x, ref_k, ref_actions, backend, opts, where, quant)
-        if identity is not None and isinstance(backend, PilPolicy):
-            check_identical(identity, backend, "probes", where, x, actions, k, logits)
+        for name, backend in backends.items():
+            actions, k, logits = compare_act(stats[name], deployed, reference, x, ref_k, ref_actions, backend, opts,
+                                             where, quant.get(name), ref)
+            if name in identity and isinstance(backend, PilPolicy):
+                check_identical(identity[name], backend, "probes", where, x, actions, k, logits)
     x = pr.forced
     gf = gate_forward(reference, x)
     for j in range(reference.num_subpolicies):
         ref_actions, ref_k = torch_policy.act_subpolicy(j, x)
-        actions, k = backend.act_subpolicy(j, x)
-        bound = action_bound(reference, x, ref_k)
-        if quant is not None:
-            bound = bound + quant.action(reference, x, j)
-        fold(forced, gf, x, ref_k, ref_actions, k, actions, opts.action_tol, {"forced_subpolicy": j},
-             action_bound=bound)
-        if identity is not None and isinstance(backend, PilPolicy):
-            host_actions, host_k = backend.host.act_subpolicy(j, x)
-            identity.fold("forced", {"forced_subpolicy": j}, x, host_k, host_actions, k, actions)
+        ref_bound = action_bound(reference, x, ref_k)
+        for name, backend in backends.items():
+            actions, k = backend.act_subpolicy(j, x)
+            q = quant.get(name)
+            bound = ref_bound if q is None else ref_bound + q.action(reference, x, j)
+            fold(forced[name], gf, x, ref_k, ref_actions, k, actions, opts.action_tol, {"forced_subpolicy": j},
+                 action_bound=bound)
+            if name in identity and isinstance(backend, PilPolicy):
+                host_actions, host_k = backend.host.act_subpolicy(j, x)
+                identity[name].fold("forced", {"forced_subpolicy": j}, x, host_k, host_actions, k, actions)
+
+
+@dataclass(frozen=True)
+class SeedEpisodes:
+    """The episodes of one task seed that need no process of their own: torch's open-loop episode
+    and the closed-loop episode of every backend in ``backends`` (a PIL board talks to one qemu,
+    so its episodes stay in the process that started it). They are stepped in one loaded
+    environment (sim.rollout.rollouts: each the episode a fresh one gives)."""
+
+    env: str
+    keys: tuple[str, ...]
+    max_steps: int | None
+    torch_policy: TorchPolicy
+    backends: dict[str, Policy]
+
+    def __call__(self, seed: int) -> tuple[Episode, dict[str, Episode]]:
+        acts = [single(self.torch_policy), *(single(b) for b in self.backends.values())]
+        ref, *own = rollouts(self.env, seed, acts, self.keys, self.max_steps)
+        return ref, dict(zip(self.backends, own))
+
+
+def workers(opts: VerifyOptions) -> int:
+    """How many processes run the episodes: ``opts.workers``, else one per core this process may use."""
+    return opts.workers if opts.workers is not None else available_cores()
 
 
 @dataclass
@@ -406,8 +467,13 @@ class VerifyResult:
 
 
 def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> VerifyResult:
-    """Run the checks and the episodes."""
+    """Run the checks and the episodes (numpy's BLAS on one thread meanwhile: parallel.one_blas_thread)."""
     check_options(opts)
+    with one_blas_thread():
+        return _run(opts, progress)
+
+
+def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> VerifyResult:
     envs.resolve(opts.env)
     model = Path(opts.model) if opts.model else default_model(opts.env)
     ckpt = checkpoint.load(model)
@@ -424,7 +490,10 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         seconds[name] = round(now - clock, 3)
         clock = now
 
-    with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp, contextlib.ExitStack() as boards_open:
+    with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp, contextlib.ExitStack() as boards_open, \
+            forked(lambda _: reachability(reference), [None], workers(opts),
+                   lambda _: "the reachability verdicts") as reach:
+        # with workers, the verdicts are computed in a process of their own from here on
         wants_int8 = any(b in INT8_BACKENDS for b in opts.backends)
         art = (open_artifact(opts.artifact, ckpt, reference, int8=True) if wants_int8
                else open_artifact(opts.artifact, ckpt, reference))
@@ -442,45 +511,50 @@ def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None)
         q_ref = QuantNumpyPolicy(art.quant) if c_int8 is not None and art.quant is not None else None
         q_identity = BitIdentity()
         lap("build")
-        selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
-        lap("selftest")
-        stats = {name: BackendStats() for name in others}
-        ref_returns: list[float] = []
-        episodes: dict[str, list[Episode]] = {"torch": []}
-        for e in range(opts.episodes):
-            seed = opts.seed + e
-            ref = rollout(opts.env, seed, single(torch_policy), keys, opts.max_steps)
-            ref_returns.append(ref.ret)
-            episodes["torch"].append(ref)
-            for name, backend in others.items():  # one batched call per episode
-                actions, k, logits = compare_act(stats[name], art.policy, reference, ref.obs, ref.k, ref.actions,
-                                                 backend, opts, {"episode": e}, quant.get(name))
-                own = rollout(opts.env, seed, single(backend), keys, opts.max_steps)
-                if backend is c_int8 and q_ref is not None:
-                    int8_identity(q_identity, backend, q_ref, "open_loop", {"episode": e}, ref.obs)
-                    int8_identity(q_identity, backend, q_ref, "closed_loop", {"episode": e}, own.obs,
-                                  own.actions, own.k)
-                if isinstance(backend, PilPolicy):
-                    check_identical(identity[name], backend, "open_loop", {"episode": e}, ref.obs, actions, k, logits)
-                    check_identical(identity[name], backend, "closed_loop", {"episode": e}, own.obs,
-                                    own.actions.astype(np.float32), own.k)
-                episodes.setdefault(name, []).append(own)
-                stats[name].returns.append(own.ret)
-                stats[name].nonfinite_actions += int((~np.isfinite(own.actions).all(axis=1)).sum())
-                stats[name].first_divergence.append(first_divergence(ref, own, reference))
-            if progress:
-                progress(e + 1, opts.episodes)
+        pooled = {name: b for name, b in others.items() if not isinstance(b, PilPolicy)}
+        job = SeedEpisodes(opts.env, keys, opts.max_steps, torch_policy, pooled)
+        seeds = [opts.seed + e for e in range(opts.episodes)]
+        with forked(job, seeds, workers(opts), lambda s: f"the episodes of task seed {s}") as pending:
+            # with workers, the episodes run while the self-test runs here
+            selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
+            lap("selftest")
+            witnesses = next(reach)
+            lap("reachability")
+            stats = {name: BackendStats() for name in others}
+            ref_returns: list[float] = []
+            episodes: dict[str, list[Episode]] = {"torch": []}
+            for e, (ref, closed) in enumerate(pending):
+                seed = opts.seed + e
+                ref_returns.append(ref.ret)
+                episodes["torch"].append(ref)
+                shared = reference_check(art.policy, reference, ref.obs, ref.k)
+                for name, backend in others.items():  # one batched call per episode
+                    actions, k, logits = compare_act(stats[name], art.policy, reference, ref.obs, ref.k, ref.actions,
+                                                     backend, opts, {"episode": e}, quant.get(name), shared)
+                    own = closed[name] if name in closed else rollout(opts.env, seed, single(backend), keys,
+                                                                      opts.max_steps)
+                    if backend is c_int8 and q_ref is not None:
+                        int8_identity(q_identity, backend, q_ref, "open_loop", {"episode": e}, ref.obs)
+                        int8_identity(q_identity, backend, q_ref, "closed_loop", {"episode": e}, own.obs,
+                                      own.actions, own.k)
+                    if isinstance(backend, PilPolicy):
+                        check_identical(identity[name], backend, "open_loop", {"episode": e}, ref.obs, actions, k,
+                                        logits)
+                        check_identical(identity[name], backend, "closed_loop", {"episode": e}, own.obs,
+                                        own.actions.astype(np.float32), own.k)
+                    episodes.setdefault(name, []).append(own)
+                    stats[name].returns.append(own.ret)
+                    stats[name].nonfinite_actions += int((~np.isfinite(own.actions).all(axis=1)).sum())
+                    stats[name].first_divergence.append(first_divergence(ref, own, reference))
+                if progress:
+                    progress(e + 1, opts.episodes)
         lap("episodes")
         instructions = {name: list(b.step_instructions) for name, b in pils.items()}
         visited_obs = np.concatenate([ep.obs for ep in episodes["torch"]])
-        witnesses = reachability(reference)
-        lap("reachability")
         pr = probes(reference, visited_obs, seed=opts.seed, witnesses=witnesses)
         probe_stats = {name: BackendStats() for name in others}
         forced_stats = {name: BackendStats() for name in others}
-        for name, backend in others.items():
-            _probe(probe_stats[name], forced_stats[name], pr, art.policy, reference, torch_policy, backend, opts,
-                   identity.get(name), quant.get(name))
+        _probe(probe_stats, forced_stats, pr, art.policy, reference, torch_policy, others, opts, identity, quant)
         if c_int8 is not None and q_ref is not None:
             for set_name, x in pr.sets.items():
                 if len(x):
