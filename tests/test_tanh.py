@@ -240,7 +240,9 @@ def planted(tmp_path: Path, changes: list[tuple[str, str]]) -> Path:
     return tmp_path / "fault"
 
 
-NO_BARRIER = [('__asm__("" : "+x"(v));', "(void)0;"), ('__asm__("" : "+t"(v));', "(void)0;")]
+NO_BARRIER = [('    __asm__("" : "+x"(v));\n#elif defined(__GNUC__) && defined(__aarch64__)',
+               '    (void)0;\n#elif defined(__GNUC__) && defined(__aarch64__)'),
+              ('__asm__("" : "+t"(v));', "(void)0;")]
 """The planted fault for the cross-build checks: hc_keep's barrier gone (x86 and Arm with FPU)."""
 
 
