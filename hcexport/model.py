@@ -13,47 +13,12 @@ The linear map's own bias c is folded into the coefficients: coefficients[k] = W
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-@dataclass(frozen=True)
-class Architecture:
-    """Shape of an HC actor; stored in every checkpoint."""
-
-    obs_dim: int
-    act_dim: int
-    num_subpolicies: int
-    gate_hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of the Gumbel MLP. (64, 64) is 20 KiB of float32 for cartpole."""
-    logstd_hidden: tuple[int, ...] = (256, 256)
-    """Hidden widths of the log-sigma MLP (training only; never exported)."""
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
-    temperature: float = 1.0
-    """Gumbel-softmax temperature tau, used during the actor update only."""
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["gate_hidden"] = list(self.gate_hidden)
-        d["logstd_hidden"] = list(self.logstd_hidden)
-        return d
-
-    @staticmethod
-    def from_dict(d: dict) -> Architecture:
-        return Architecture(
-            obs_dim=int(d["obs_dim"]),
-            act_dim=int(d["act_dim"]),
-            num_subpolicies=int(d["num_subpolicies"]),
-            gate_hidden=tuple(int(w) for w in d["gate_hidden"]),
-            logstd_hidden=tuple(int(w) for w in d["logstd_hidden"]),
-            log_std_min=float(d["log_std_min"]),
-            log_std_max=float(d["log_std_max"]),
-            temperature=float(d["temperature"]),
-        )
+from hcexport.policy import Architecture  # noqa: F401  (the actor's shape, plain data: read without torch)
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:

@@ -16,7 +16,7 @@ action bounds) with the one validating reader that checkpoints and artifacts sha
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -224,6 +224,43 @@ class TaskContract:
         return cls(env=d["env"], observation_keys=names("observation_keys", None),
                    feature_names=names("feature_names", obs_dim), action_names=action_names,
                    action_low=np.asarray(low), action_high=np.asarray(high))
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """Shape of an HC actor; stored in every checkpoint. Plain data (hcexport.model builds the
+    torch actor from it), so a checkpoint is read and checked without torch."""
+
+    obs_dim: int
+    act_dim: int
+    num_subpolicies: int
+    gate_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the Gumbel MLP. (64, 64) is 20 KiB of float32 for cartpole."""
+    logstd_hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the log-sigma MLP (training only; never exported)."""
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    temperature: float = 1.0
+    """Gumbel-softmax temperature tau, used during the actor update only."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["gate_hidden"] = list(self.gate_hidden)
+        d["logstd_hidden"] = list(self.logstd_hidden)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> Architecture:
+        return Architecture(
+            obs_dim=int(d["obs_dim"]),
+            act_dim=int(d["act_dim"]),
+            num_subpolicies=int(d["num_subpolicies"]),
+            gate_hidden=tuple(int(w) for w in d["gate_hidden"]),
+            logstd_hidden=tuple(int(w) for w in d["logstd_hidden"]),
+            log_std_min=float(d["log_std_min"]),
+            log_std_max=float(d["log_std_max"]),
+            temperature=float(d["temperature"]),
+        )
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ import sys
 import warnings
 import zipfile
 
+import numpy as np
 import pytest
 import torch
 
@@ -34,7 +35,7 @@ def good(tmp_path):
 def test_round_trip(good):
     ckpt = checkpoint.load(good)
     assert ckpt.arch.num_subpolicies == 8 and ckpt.task.env == "cartpole_swingup"
-    assert all(t.dtype == torch.float32 for t in ckpt.actor.values())
+    assert all(t.dtype == np.float32 and t.flags.c_contiguous for t in ckpt.actor.values())
     actor = checkpoint.build_actor(ckpt)
     assert actor.piecewise_linear()[0].shape == (8, 1, 5)
     assert len(ckpt.sha256) == 64
@@ -74,7 +75,8 @@ def test_code_carrying_pickle_is_refused_with_force_no_weights_only(tmp_path, go
 
 
 def test_weights_only_is_the_second_line_of_defence(tmp_path, good, monkeypatch):
-    """Even if the static scan let a global through, torch's weights-only unpickler refuses it."""
+    """Even if the static scan let a global through, hcexport's weights-only unpickler refuses it
+    (its allow-list is its own, not the scan's _check_global)."""
     marker = tmp_path / "pwned"
     data = raw(good)
     data["evaluation"] = Evil(marker)
@@ -187,8 +189,9 @@ def test_save_is_atomic(tmp_path, good, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["good.pt"]
 
 
-# -- the scan's own mutants: with the allow-list disabled, torch's weights-only unpickler must
-# still refuse every code-carrying payload, in one line, without advising weights_only=False.
+# -- the scan's own mutants: with the allow-list disabled, the weights-only unpicklers (hcexport's,
+# and torch's where it runs) must still refuse every code-carrying payload, in one line, without
+# advising weights_only=False.
 
 def _payloads():
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent / "hostile"))
@@ -199,7 +202,7 @@ def _payloads():
 
 @pytest.mark.parametrize("name", ["reduce_protocol2", "reduce_protocol4", "memo_decoy", "short_binstring",
                                   "dup_names", "torch_internal"])
-def test_with_the_scan_disabled_torch_still_refuses_in_one_line(tmp_path, good, monkeypatch, capfd, name):
+def test_with_the_scan_disabled_the_unpickler_still_refuses_in_one_line(tmp_path, good, monkeypatch, capfd, name):
     payloads = _payloads()
     canary = tmp_path / "CANARY"
     bad = payloads.with_pickle(good, tmp_path / "bad.pt", payloads.PICKLES[name](canary))
@@ -265,15 +268,28 @@ def test_the_scan_alone_refuses_every_code_carrying_payload(tmp_path, name):
 
 
 @pytest.mark.parametrize("name", CODE_CARRYING)
-def test_a_code_carrying_pickle_never_reaches_torch(tmp_path, good, monkeypatch, name):
-    """The scan is the first line: torch.load is not even called on a refused checkpoint."""
+def test_a_code_carrying_pickle_never_reaches_an_unpickler(tmp_path, good, monkeypatch, name):
+    """The scan is the first line: neither hcexport's unpickler nor torch.load is even called on a
+    refused checkpoint."""
     payloads = _payloads()
     bad = payloads.with_pickle(good, tmp_path / "bad.pt", payloads.PICKLES[name](tmp_path / "CANARY"))
     calls = []
-    monkeypatch.setattr(checkpoint.torch, "load", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(torch, "load", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(checkpoint, "_unpickle", lambda *a, **k: calls.append(a))
     with pytest.raises(BadCheckpoint):
         checkpoint.load(bad)
     assert calls == [] and not (tmp_path / "CANARY").exists()
+
+
+def test_with_the_scan_disabled_torch_refuses_too(tmp_path, good, monkeypatch):
+    """Where torch reads the bytes (snapshots, with_ranges, the torch backend), its own
+    weights-only unpickler is a line of its own."""
+    payloads = _payloads()
+    bad = payloads.with_pickle(good, tmp_path / "bad.pt", payloads.PICKLES["reduce_protocol2"](tmp_path / "CANARY"))
+    monkeypatch.setattr(checkpoint, "_scan_pickle", lambda path, data: None)
+    with pytest.raises(BadCheckpoint, match="torch's weights-only unpickler"):
+        checkpoint.read_plain(bad)
+    assert not (tmp_path / "CANARY").exists()
 
 
 def test_a_damaged_zip_is_always_one_line(good, monkeypatch):

@@ -43,6 +43,24 @@ def test_help_imports_no_torch_onnx_or_dm_control():
         assert heavy == [], (argv, heavy[:5])
 
 
+def test_compile_of_a_bundled_checkpoint_imports_no_torch_onnx_or_dm_control(tmp_path):
+    """Reading the checkpoint (hcexport's own weights-only unpickler), writing gate.onnx (the
+    protobuf written field by field) and the sensor contract (hcexport.sim.recorded) need none
+    of them; the artifact is still what verify regenerates (tests/test_recorded_contracts.py,
+    tests/test_onnx_export.py)."""
+    from conftest import REPO
+
+    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "hcexport", "compile",
+                        str(REPO / "examples" / "cartpole_swingup_hc8.pt"), "--target", "c", "-o", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    modules = {line.rsplit("|", 1)[-1].strip() for line in r.stderr.splitlines() if line.startswith("import time:")}
+    heavy = sorted(m for m in modules if m.split(".")[0] in ("torch", "onnx", "onnxruntime", "dm_control", "mujoco",
+                                                             "scipy", "ml_dtypes"))
+    assert heavy == [], heavy[:5]
+    assert (tmp_path / "o" / "gate.onnx").is_file()
+
+
 def test_every_flag_of_every_command_shows_a_help_text():
     from hcexport.cli import build_parser
 

@@ -186,3 +186,57 @@ def test_read_gate_refuses_external_data(tmp_path):
     ext = onnx.load_model(tmp_path / "gate.onnx", load_external_data=False)
     with pytest.raises(BadArtifact, match="gate.onnx: tensor 'gate.0.weight' uses external data"):
         read_gate(ext)
+
+
+# -- model_bytes: the default opset's protobuf written field by field, without onnx ---------------
+
+SHAPES = [dict(obs_dim=1, act_dim=1, num_subpolicies=1, hidden=()), dict(obs_dim=5, num_subpolicies=8, hidden=(64, 64)),
+          dict(obs_dim=24, act_dim=6, num_subpolicies=16, hidden=(256, 256)), dict(obs_dim=300, num_subpolicies=2,
+                                                                                    hidden=(3, 200, 17, 1))]
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: f"n{s['obs_dim']}-h{'x'.join(map(str, s['hidden']))}")
+def test_model_bytes_are_onnx_helpers_bytes(shape):
+    """Byte for byte what onnx.helper builds and SerializeToString writes (which passes the full
+    checker in gate_model), for gates of every depth and width, lengths past one varint byte,
+    and special float values: -0, subnormals, the largest float (raw_data is copied, never converted)."""
+    from hcexport.formats.onnx_gate import IR_VERSION, model_bytes
+
+    p = numpy_policy(**shape)
+    w = p.gate[0].weight.copy()
+    w.flat[: min(4, w.size)] = [-0.0, 1e-45, 3.4028235e38, -1.1754942e-38][: min(4, w.size)]
+    p = dataclasses.replace(p, gate=(DenseLayer(w, p.gate[0].bias), *p.gate[1:]))
+    assert model_bytes(p) == gate_model(p).SerializeToString()
+    assert IR_VERSION == onnx.helper.find_min_ir_version_for([onnx.helper.make_opsetid("", ONNX_OPSET)])
+
+
+@pytest.mark.parametrize("env,sha", [("cartpole_swingup", "00" * 32), ("ünïcode ✓ " * 40, "f" * 64),
+                                     ("a\nb\x00c", "")])
+def test_model_bytes_with_any_text(env, sha):
+    from hcexport.formats.onnx_gate import model_bytes
+
+    p = numpy_policy()
+    p = dataclasses.replace(p, task=dataclasses.replace(p.task, env=env), source_sha256=sha)
+    assert model_bytes(p) == gate_model(p).SerializeToString()
+
+
+def test_model_bytes_at_other_opsets_go_through_onnx():
+    from hcexport.formats.onnx_gate import model_bytes
+
+    p = numpy_policy()
+    for opset in (12, 16, 18):
+        assert model_bytes(p, opset) == gate_model(p, opset).SerializeToString()
+    with pytest.raises(BadInput, match="not supported"):
+        model_bytes(p, 99)
+
+
+def test_a_planted_encoder_fault_is_seen(monkeypatch):
+    """The comparison above can fail: attributes in another order, or one varint wrong."""
+    from hcexport.formats import onnx_gate
+
+    p = numpy_policy()
+    good = onnx_gate.model_bytes(p)
+    monkeypatch.setattr(onnx_gate, "_ARGMAX_ATTRS", {"select_last_index": 0, "keepdims": 0, "axis": 1})
+    assert onnx_gate.model_bytes(p) == good  # make_node sorts by name; so does the encoder
+    monkeypatch.setattr(onnx_gate, "IR_VERSION", 7)
+    assert onnx_gate.model_bytes(p) != gate_model(p).SerializeToString()

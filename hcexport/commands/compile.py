@@ -36,10 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from hcexport import trusted
-from hcexport.analysis import reach
-from hcexport.analysis.domain import training_domain
 from hcexport.backends import NumpyPolicy, QuantNumpyPolicy
-from hcexport.commands.verify.probe import boundary_pairs
 from hcexport.errors import BadInput
 from hcexport.formats import artifact
 from hcexport.formats.artifact import RANGE_GUARDS
@@ -47,10 +44,12 @@ from hcexport.formats.fsutil import atomic_dir
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.quant import calibrate as qcal
 from hcexport.quant.scheme import QuantizedPolicy
-from hcexport.sim import contract, envs
-from hcexport.sim import ranges as measured_ranges
-from hcexport.sim.rollout import rollout, single
+from hcexport.sim import recorded
 from hcexport.targets.render import DEFAULT_NAME, check_options, render_files
+
+# dm_control and MuJoCo (hcexport.sim.envs, .contract, .rollout, .ranges, and verify's probes) are
+# imported where episodes are run or a contract is derived, not here: compiling a checkpoint of a
+# bundled task needs neither (its contract is hcexport.sim.recorded's), nor torch, nor onnx.
 
 PRECISIONS = artifact.PRECISIONS
 CALIBRATION_SEEDS = tuple(range(1000, 1005))
@@ -82,6 +81,8 @@ def check_precision(precision: str) -> None:
 
 def visited_states(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...]) -> np.ndarray:
     """float32 [N, n]: the observations of the float controller's deterministic episodes."""
+    from hcexport.sim.rollout import rollout, single
+
     act = single(NumpyPolicy(policy))
     return np.concatenate([rollout(policy.env, s, act, policy.observation_keys).obs for s in seeds])
 
@@ -91,6 +92,8 @@ def calibrate_policy(policy: PiecewiseLinearPolicy, seeds: tuple[int, ...] = CAL
     """The integer controller of ``policy`` (hcexport.quant.calibrate.calibrate on the training ranges
     and the visited states of the episodes on task ``seeds``): deterministic, so verify runs it
     again and requires the same integers."""
+    from hcexport.sim import envs
+
     policy.need_ranges("--precision int8 (calibration)")
     if policy.env not in envs.TASKS:
         raise BadInput(f"--precision int8 calibrates on episodes of the task, and {policy.env[:40]!r} is not a task "
@@ -104,6 +107,8 @@ def return_record(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy,
     """The closed-loop return the integer controller keeps: deterministic episodes on task
     ``seeds``, the float controller (numpy) and the integer one (numpy-int8, which NAME_act
     matches bit for bit, as verify checks) each driving its own."""
+    from hcexport.sim.rollout import rollout, single
+
     f = [rollout(policy.env, s, single(NumpyPolicy(policy)), policy.observation_keys).ret for s in seeds]
     q = [rollout(policy.env, s, single(QuantNumpyPolicy(qp)), policy.observation_keys).ret for s in seeds]
     consecutive = seeds == tuple(range(seeds[0], seeds[-1] + 1))
@@ -117,6 +122,8 @@ def return_record(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy,
 
 def quant_report(policy: PiecewiseLinearPolicy, qp: QuantizedPolicy) -> qcal.QuantReport:
     """Agreement with the float policy on held-out visited, random-in-range and boundary sets."""
+    from hcexport.commands.verify.probe import boundary_pairs
+
     r = policy.need_ranges("the int8 report")
     rng = np.random.default_rng(REPORT_SEED)
     lo, hi = r.min.astype(np.float64), r.max.astype(np.float64)
@@ -137,6 +144,10 @@ WITNESS_TIME_LIMIT = 20.0
 def reachability_witnesses(policy: PiecewiseLinearPolicy) -> np.ndarray:
     """float32 [W, n]: one certified witness per sub-policy proven reachable over the training box
     (analysis.reach, as `hcexport prove` finds them), where the float gate must choose it."""
+    from hcexport.analysis import reach
+    from hcexport.analysis.domain import training_domain
+    from hcexport.sim import contract, envs
+
     circles = contract.circles(policy.env) if policy.env in envs.TASKS else ()
     return reach.decide(policy, training_domain(policy, circles), WITNESS_TIME_LIMIT).witnesses()
 
@@ -201,8 +212,10 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
     if safe_action is not None:
         policy = dataclasses.replace(policy, chosen_safe_action=np.asarray(safe_action, np.float64))
     if policy.sensors is None:
-        policy = dataclasses.replace(policy, sensors=contract.for_policy(policy))
+        policy = dataclasses.replace(policy, sensors=recorded.for_policy(policy))
     if ranges_from_episodes is not None:
+        from hcexport.sim import ranges as measured_ranges
+
         policy = dataclasses.replace(policy, ranges=measured_ranges.measure(policy, ranges_from_episodes))
     notices = []
     if policy.sensors is None:

@@ -31,8 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import onnx
-from google.protobuf.message import DecodeError
 
 from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
@@ -317,6 +315,9 @@ def _load_npy(path: Path, data: bytes, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _load_gate(path: Path, data: bytes, opset: int):
+    import onnx  # here, not at the top: compile writes gate.onnx without it (onnx_gate.model_bytes)
+    from google.protobuf.message import DecodeError
+
     try:
         model = onnx.load_model_from_string(data)
     except (DecodeError, ValueError) as e:

@@ -11,36 +11,48 @@ strings, lists and dicts only:
     training        config (dict), seed (int), steps (int)
     evaluation      returns (list of float), seeds (list of int)
 
-Loading never runs code. The file is read once; those bytes are checked as a zip (one pickle,
-at the name torch's reader will use, no names equal up to case, CRCs), the pickle is scanned
-statically with a model of the unpickler's stack and memo, and any global outside a short
-allow-list is refused; then torch.load(..., weights_only=True) runs on the same bytes, with
-weights_only passed explicitly, which TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override. The
+Loading never runs code, and needs no torch. The file is read once; those bytes are checked as
+a zip (one pickle, at the name torch's reader will use, no names equal up to case, CRCs), the
+pickle is scanned statically with a model of the unpickler's stack and memo, and any global
+outside a short allow-list is refused. Then hcexport's own weights-only unpickler
+(``_unpickle``) reads it: an interpreter of the pickle opcodes torch.save writes, nothing else,
+whose only globals are stand-ins for the tensor rebuilds (and OrderedDict); a tensor is built
+from its storage's zip entry after its dtype, size, offset and strides are checked against the
+entry, as the same values torch.load gives, bit for bit (tests/test_checkpoint_reader.py). The
 sha256 that becomes the policy's ``source_sha256`` is of those bytes too.
+
+Where torch is needed anyway (``build_actor``: the torch backend and ``evaluate``; snapshots;
+``with_ranges``) torch.load(..., weights_only=True) also reads the same bytes, with weights_only
+passed explicitly, which TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD cannot override; ``build_actor``
+requires its tensors to be the ones this reader gave, bit for bit.
 """
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import io
 import math
 import pickle
 import pickletools
 import re
+import struct
 import warnings
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
+import numpy as np
 
 from hcexport import __version__
 from hcexport.errors import BadCheckpoint, BadInput, short_repr
 from hcexport.formats.fsutil import atomic_write_bytes
-from hcexport.model import Architecture, HCActor
-from hcexport.policy import VERSION_RE, DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
+from hcexport.policy import VERSION_RE, Architecture, DenseLayer, PiecewiseLinearPolicy, TaskContract, text_problem
 from hcexport.sensors import FeatureRanges
+
+if TYPE_CHECKING:
+    from hcexport.model import HCActor
 
 FORMAT = "hcexport-checkpoint/1"
 FORMAT_PREFIX = "hcexport-checkpoint/"
@@ -73,18 +85,32 @@ _ALLOWED_GLOBALS = {
 }
 
 
+@dataclass(frozen=True, eq=False)
+class Tensor:
+    """A tensor as the file holds it: torch's dtype name ("float32", "float16", "bfloat16",
+    "int64", ...), its shape, and its values as a C-contiguous numpy array (for bfloat16, which
+    numpy has no type for, the raw 16-bit words)."""
+
+    dtype: str
+    shape: tuple[int, ...]
+    values: np.ndarray
+
+
 @dataclass(frozen=True)
 class Checkpoint:
     path: Path
     sha256: str
     arch: Architecture
-    actor: dict[str, torch.Tensor]
+    actor: dict[str, np.ndarray]
+    """float32, C-contiguous, read-only: the tensors the file holds, bit for bit."""
     task: TaskContract
     training: dict[str, Any]
     evaluation: dict[str, Any]
     hcexport_version: str
     ranges: FeatureRanges | None = None
     """training.observation_ranges, checked; None when the checkpoint has none."""
+    raw: bytes = field(default=b"", repr=False, compare=False)
+    """The bytes that were checked and read (torch reads these again in build_actor)."""
 
 
 def expected_actor_shapes(arch: Architecture) -> dict[str, tuple[int, ...]]:
@@ -107,18 +133,25 @@ def expected_actor_shapes(arch: Architecture) -> dict[str, tuple[int, ...]]:
 
 def save(
     path: Path,
-    actor_state: dict[str, torch.Tensor],
+    actor_state: dict[str, Any],
     arch: Architecture,
     task: TaskContract,
     training: dict[str, Any],
     evaluation: dict[str, Any],
 ) -> None:
-    """Write a checkpoint atomically (temporary file, then rename)."""
+    """Write a checkpoint atomically (temporary file, then rename). ``actor_state``: torch
+    tensors (a state dict) or numpy arrays (a loaded Checkpoint's actor)."""
+    import torch
+
+    def tensor(v: Any) -> torch.Tensor:
+        t = torch.from_numpy(np.array(v)) if isinstance(v, np.ndarray) else v.detach()
+        return t.to(torch.float32).cpu().clone()
+
     payload = {
         "format": FORMAT,
         "hcexport_version": __version__,
         "architecture": arch.to_dict(),
-        "actor": {k: v.detach().to(torch.float32).cpu().clone() for k, v in actor_state.items()},
+        "actor": {k: tensor(v) for k, v in actor_state.items()},
         "task": task.to_dict(),
         "training": training,
         "evaluation": evaluation,
@@ -160,8 +193,22 @@ def _read_bytes(path: Path, limit: int = MAX_FILE_BYTES) -> bytes:
     return data
 
 
+@dataclass(frozen=True)
+class _Archive:
+    pickle: bytes
+    """PREFIX/data.pkl, the one pickle."""
+    prefix: str
+    entries: dict[str, bytes]
+    """Every entry's bytes by its name folded to lower case (torch's reader ignores case)."""
+
+
 def _check_container(path: Path, data: bytes, limit: int = MAX_FILE_BYTES) -> bytes:
-    """Zip-level checks; returns the one pickle that torch will read (its bytes).
+    """Zip-level checks; returns the one pickle that torch will read (its bytes)."""
+    return _archive(path, data, limit).pickle
+
+
+def _archive(path: Path, data: bytes, limit: int = MAX_FILE_BYTES) -> _Archive:
+    """Zip-level checks, and every entry read (its CRC-32 checked) before any of it is used.
 
     torch's zip reader (miniz) looks names up without regard to case and takes the archive
     prefix from the first entry, so the scanned pickle must be the one entry whose name is
@@ -207,10 +254,14 @@ def _check_container(path: Path, data: bytes, limit: int = MAX_FILE_BYTES) -> by
             target = f"{prefix}/data.pkl"
             if pickles != [n for n in names if n.casefold() == target.casefold()] or len(pickles) != 1:
                 raise _fail(path, f"holds the pickle entries {pickles[:4]}; expected exactly one, {target!r}")
-            bad = z.testzip()  # every entry's CRC-32 and local header, before any of it is used
-            if bad is not None:
-                raise _fail(path, f"entry {bad[:80]!r} fails its CRC-32 or local-header check (the file is corrupt)")
-            pickle_bytes = z.read(pickles[0])
+            entries: dict[str, bytes] = {}
+            for info in infos:  # every entry's CRC-32 and local header, before any of it is used
+                try:
+                    entries[info.filename.casefold()] = z.read(info)
+                except zipfile.BadZipFile:
+                    raise _fail(path, f"entry {info.filename[:80]!r} fails its CRC-32 or local-header check (the "
+                                      "file is corrupt)") from None
+            _central_directory_as_torch_reads_it(path, data, infos)
     except BadCheckpoint:
         raise
     # What zipfile raises on a damaged archive read from memory, each met by a test: BadZipFile (bad
@@ -220,7 +271,45 @@ def _check_container(path: Path, data: bytes, limit: int = MAX_FILE_BYTES) -> by
     # can seek) in the corpus case checkpoint-file_zip64_offset_overflow.
     except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError, OverflowError) as e:
         raise _fail(path, f"is a corrupt zip file ({_first_line(e)})") from None
-    return pickle_bytes
+    return _Archive(entries[pickles[0].casefold()], prefix, entries)
+
+
+def _central_directory_as_torch_reads_it(path: Path, data: bytes, infos: list[zipfile.ZipInfo]) -> None:
+    """The end record and central directory checks of torch's zip reader (miniz's
+    mz_zip_reader_read_central_dir), which Python's zipfile does not make: every archive torch
+    refuses is refused here too, in miniz's words (a multidisk end record is the corpus case
+    checkpoint-zip_spans_disks)."""
+    def refuse(why: str) -> BadCheckpoint:
+        return _fail(path, f"is a zip file torch's reader refuses ({why})")
+
+    corrupt = "invalid header or archive is corrupted"
+    eocd = data.rfind(b"PK\x05\x06", max(0, len(data) - 65557))  # miniz takes the last signature
+    if eocd < 0 or eocd + 22 > len(data):
+        raise refuse(corrupt)
+    disk, cdir_disk, on_disk, total, cdir_size, cdir_ofs = struct.unpack_from("<HHHHII", data, eocd + 4)
+    locator = eocd - 20
+    if locator >= 0 and data[locator:locator + 4] == b"PK\x06\x07":  # zip64: its record overrides
+        (z64_ofs,) = struct.unpack_from("<Q", data, locator + 8)
+        (disks,) = struct.unpack_from("<I", data, locator + 16)
+        if z64_ofs > len(data) - 56 or data[z64_ofs:z64_ofs + 4] != b"PK\x06\x06":
+            raise refuse(corrupt)
+        if disks != 1:
+            raise refuse("unsupported multidisk archive")
+        disk, cdir_disk, on_disk, total, cdir_size, cdir_ofs = struct.unpack_from("<IIQQQQ", data, z64_ofs + 16)
+    if total != on_disk or ((disk | cdir_disk) != 0 and (disk, cdir_disk) != (1, 1)):
+        raise refuse("unsupported multidisk archive")
+    if cdir_size < total * 46 or cdir_ofs + cdir_size > len(data) or eocd < cdir_ofs + cdir_size:
+        raise refuse(corrupt)
+    for info in infos:
+        if (info.compress_type == zipfile.ZIP_STORED and info.compress_size != info.file_size) or \
+                (info.file_size and not info.compress_size):
+            raise refuse(corrupt)
+        if info.volume == 0xFFFF or (info.volume != disk and info.volume != 1):
+            raise refuse("unsupported multidisk archive")
+        if info.header_offset + 30 + info.compress_size > len(data):
+            raise refuse(corrupt)
+        if info.flag_bits & 0x2000:  # the local directory is masked (encrypted central directory)
+            raise refuse("unsupported encryption")
 
 
 def _first_line(e: BaseException, limit: int = 200) -> str:
@@ -311,12 +400,278 @@ def _check_global(path: Path, module: str, name: str) -> None:
                           "code; refused without loading")
 
 
+# -- hcexport's weights-only unpickler ------------------------------------------------------
+
+_STORAGE_DTYPES = {
+    "FloatStorage": ("float32", "<f4"), "DoubleStorage": ("float64", "<f8"), "HalfStorage": ("float16", "<f2"),
+    "BFloat16Storage": ("bfloat16", "<u2"), "LongStorage": ("int64", "<i8"), "IntStorage": ("int32", "<i4"),
+    "ShortStorage": ("int16", "<i2"), "CharStorage": ("int8", "i1"), "ByteStorage": ("uint8", "u1"),
+    "BoolStorage": ("bool", "?"),
+}
+"""torch's storage classes: the tensor dtype each holds and its little-endian numpy layout."""
+MAX_DIMS = 64
+MAX_VERSION = 10
+"""The newest torch.save archive version torch's reader accepts (caffe2 kMaxSupportedFileFormatVersion)."""
+
+
+@dataclass(frozen=True)
+class _Global:
+    """What a GLOBAL of the allow-list stands for here: never the object it names."""
+
+    module: str
+    name: str
+
+
+_GLOBALS = {(m, n): _Global(m, n) for m, n in (
+    ("collections", "OrderedDict"), ("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_parameter"),
+    *(("torch", name) for name in _STORAGE_DTYPES))}
+
+
+@dataclass(frozen=True)
+class _Storage:
+    """A storage a tensor points into: its zip entry's values, as the dtype its class names."""
+
+    key: str
+    dtype: str
+    values: np.ndarray
+
+
+class _Refused(Exception):
+    """The unpickler refuses the pickle (its text says why)."""
+
+
+class _Unreadable(Exception):
+    """The pickle is well formed but what it describes cannot be (a storage that does not fit)."""
+
+
+_SCALARS = (str, int, float, bool, type(None), bytes)
+
+
+class _Unpickler:
+    """An interpreter of the pickle opcodes torch.save writes (protocol 2, and the binary opcodes
+    of protocols 3-5 that plain data needs), over pickletools.genops's decoding. It executes
+    nothing: every value it makes is a str, bytes, number, bool, None, tuple, list, dict,
+    OrderedDict or Tensor. A GLOBAL is one of the stand-ins of _GLOBALS or refused; REDUCE calls
+    only the three rebuilds below, with their arguments checked; BINPERSID only names a storage
+    of the archive. Every other opcode (BUILD, NEWOBJ, INST, OBJ, EXT, sets, the text protocol,
+    out-of-band buffers) is refused. There is no recursion: nesting costs no stack."""
+
+    def __init__(self, archive: _Archive) -> None:
+        self.archive = archive
+        self.storages: dict[str, _Storage] = {}
+
+    def load(self, data: bytes) -> Any:
+        stack: list[Any] = []
+        marks: list[list[Any]] = []
+        memo: dict[int, Any] = {}
+
+        def pop(n: int) -> list[Any]:
+            if n > len(stack):
+                raise _Refused("stack underflow")
+            taken = stack[len(stack) - n:]
+            del stack[len(stack) - n:]
+            return taken
+
+        def to_mark() -> list[Any]:
+            nonlocal stack
+            if not marks:
+                raise _Refused("no MARK")
+            items, stack = stack, marks.pop()
+            return items
+
+        for op, arg_, _ in pickletools.genops(data):
+            name = op.name
+            arg: Any = arg_
+            if name in ("PROTO", "FRAME"):
+                continue
+            if name == "STOP":
+                if len(stack) != 1 or marks:
+                    raise _Refused("STOP with a stack that is not one value")
+                return stack[0]
+            if name in ("NONE", "NEWTRUE", "NEWFALSE"):
+                stack.append({"NONE": None, "NEWTRUE": True, "NEWFALSE": False}[name])
+            elif name in ("BININT", "BININT1", "BININT2", "LONG1", "LONG4", "BINFLOAT", "BINUNICODE",
+                          "SHORT_BINUNICODE", "BINUNICODE8", "BINBYTES", "SHORT_BINBYTES", "BINBYTES8"):
+                stack.append(arg)
+            elif name == "MARK":
+                marks.append(stack)
+                stack = []
+            elif name == "POP":
+                pop(1)
+            elif name == "POP_MARK":
+                to_mark()
+            elif name == "DUP":
+                stack.append(pop(1)[0])
+                stack.append(stack[-1])
+            elif name in ("EMPTY_LIST", "EMPTY_DICT", "EMPTY_TUPLE"):
+                stack.append({"EMPTY_LIST": [], "EMPTY_DICT": {}, "EMPTY_TUPLE": ()}[name])
+            elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
+                stack.append(tuple(pop(int(name[-1]))))
+            elif name in ("TUPLE", "LIST"):
+                items = to_mark()  # (before ``stack.append`` is looked up: to_mark rebinds the stack)
+                stack.append(tuple(items) if name == "TUPLE" else items)
+            elif name in ("DICT", "SETITEMS"):
+                items = to_mark()
+                if len(items) % 2:
+                    raise _Refused(f"{name} with an odd number of items")
+                if name == "DICT":
+                    stack.append({})
+                if not stack:
+                    raise _Refused("stack underflow")
+                self._set_items(stack[-1], items)
+            elif name == "SETITEM":
+                key, value = pop(2)
+                if not stack:
+                    raise _Refused("stack underflow")
+                self._set_items(stack[-1], [key, value])
+            elif name in ("APPEND", "APPENDS"):
+                items = pop(1) if name == "APPEND" else to_mark()
+                if not stack or type(stack[-1]) is not list:
+                    raise _Refused(f"{name} to something that is not a list")
+                stack[-1].extend(items)
+            elif name in ("BINPUT", "LONG_BINPUT", "MEMOIZE"):
+                if not stack:
+                    raise _Refused("memo write on an empty stack")
+                memo[len(memo) if name == "MEMOIZE" else int(arg)] = stack[-1]
+            elif name in ("BINGET", "LONG_BINGET"):
+                if int(arg) not in memo:
+                    raise _Refused(f"memo entry {arg} read before it was written")
+                stack.append(memo[int(arg)])
+            elif name == "GLOBAL":
+                module, _, attr = str(arg).partition(" ")
+                stack.append(self._global(module, attr))
+            elif name == "STACK_GLOBAL":
+                module, attr = pop(2)
+                if not (type(module) is str and type(attr) is str):
+                    raise _Refused("STACK_GLOBAL of a computed name")
+                stack.append(self._global(module, attr))
+            elif name == "BINPERSID":
+                stack.append(self._storage(pop(1)[0]))
+            elif name == "REDUCE":
+                func, args = pop(2)
+                stack.append(self._reduce(func, args))
+            else:
+                raise _Refused(f"Unsupported operand {name}")
+        raise _Refused("no STOP")
+
+    def _set_items(self, d: Any, items: list[Any]) -> None:
+        if type(d) not in (dict, collections.OrderedDict):
+            raise _Refused("SETITEM on something that is not a dict")
+        for key, value in zip(items[::2], items[1::2]):
+            # keys are scalars or tuples of scalars, so hashing one is shallow
+            if not (isinstance(key, _SCALARS) or (type(key) is tuple and all(isinstance(k, _SCALARS) for k in key))):
+                raise _Refused(f"a dict key of type {type(key).__name__}")
+            d[key] = value
+
+    def _global(self, module: str, name: str) -> _Global:
+        g = _GLOBALS.get((module, name))
+        if g is None:
+            raise _Refused(f"Unsupported global: {module[:80]}.{name[:80]}")
+        return g
+
+    def _storage(self, pid: Any) -> _Storage:
+        """('storage', torch.XStorage, key, location, numel): the entry PREFIX/data/KEY as X's dtype."""
+        if not (type(pid) is tuple and len(pid) == 5 and pid[0] == "storage" and isinstance(pid[1], _Global)
+                and pid[1].module == "torch" and pid[1].name in _STORAGE_DTYPES and type(pid[2]) is str
+                and type(pid[3]) is str and type(pid[4]) is int and pid[4] >= 0):
+            raise _Refused("a persistent id that is not ('storage', torch.XStorage, key, location, numel)")
+        kind, key, numel = pid[1].name, pid[2], pid[4]
+        dtype, layout = _STORAGE_DTYPES[kind]
+        entry = f"{self.archive.prefix}/data/{key}"
+        raw = self.archive.entries.get(entry.casefold())
+        if raw is None:
+            raise _Unreadable(f"its pickle names the storage {entry!r}, which the archive does not hold")
+        width = np.dtype(layout).itemsize
+        if len(raw) != numel * width:
+            raise _Unreadable(f"storage {entry!r} holds {len(raw)} bytes; its pickle says {numel} {dtype} values "
+                              f"({numel * width} bytes)")
+        known = self.storages.get(key)
+        if known is not None:
+            if known.dtype != dtype:
+                raise _Unreadable(f"storage {entry!r} is named as {known.dtype} and as {dtype}")
+            return known
+        values = np.frombuffer(raw, dtype=layout)
+        if dtype == "bool" and (values.view(np.uint8) > 1).any():
+            raise _Unreadable(f"storage {entry!r} holds bytes other than 0 and 1 for bool values")
+        self.storages[key] = st = _Storage(key, dtype, values)
+        return st
+
+    def _reduce(self, func: Any, args: Any) -> Any:
+        if not isinstance(func, _Global) or type(args) is not tuple:
+            raise _Refused(f"REDUCE of {type(func).__name__ if not isinstance(func, _Global) else 'it'}, which is "
+                           "not a tensor rebuild")
+        if (func.module, func.name) == ("collections", "OrderedDict"):
+            if args == ():
+                return collections.OrderedDict()
+            raise _Refused("OrderedDict with arguments")
+        if func.name == "_rebuild_parameter":
+            if len(args) == 3 and isinstance(args[0], Tensor) and type(args[1]) is bool and _no_hooks(args[2]):
+                return args[0]
+            raise _Refused("_rebuild_parameter with arguments other than (tensor, requires_grad, {})")
+        if func.name == "_rebuild_tensor_v2":
+            return self._tensor(args)
+        raise _Refused(f"REDUCE of torch.{func.name}, which is not callable here")
+
+    def _tensor(self, args: tuple) -> Tensor:
+        """_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, backward_hooks[, metadata])."""
+        if not (len(args) in (6, 7) and isinstance(args[0], _Storage) and type(args[1]) is int
+                and type(args[2]) is tuple and type(args[3]) is tuple and type(args[4]) is bool
+                and _no_hooks(args[5]) and (len(args) == 6 or args[6] is None)):
+            raise _Refused("_rebuild_tensor_v2 with arguments other than (storage, offset, size, stride, "
+                           "requires_grad, {})")
+        st, offset, size, stride = args[0], args[1], args[2], args[3]
+        if not (len(size) == len(stride) <= MAX_DIMS and all(type(v) is int and v >= 0 for v in (*size, *stride))):
+            raise _Unreadable(f"a tensor of size {short_repr(size)} and stride {short_repr(stride)}")
+        n = len(st.values)
+        numel = math.prod(size)
+        last = offset + sum((d - 1) * s for d, s in zip(size, stride)) if numel else offset - 1
+        if offset < 0 or (numel and last >= n) or offset > n:
+            raise _Unreadable(f"a tensor of size {list(size)} at offset {offset} with stride {list(stride)} reaches "
+                              f"past its storage of {n} values")
+        width = st.values.itemsize
+        view = np.lib.stride_tricks.as_strided(st.values[offset:] if numel else st.values[:0], shape=size,
+                                               strides=tuple(s * width for s in stride), writeable=False)
+        values = np.ascontiguousarray(view)
+        values.flags.writeable = False
+        return Tensor(st.dtype, tuple(size), values)
+
+
+def _no_hooks(h: Any) -> bool:
+    return type(h) in (dict, collections.OrderedDict) and not h
+
+
+def _unpickle(path: Path, archive: _Archive) -> Any:
+    """The checkpoint's object, read by _Unpickler from the checked archive."""
+    version = archive.entries.get(f"{archive.prefix}/.data/version".casefold(),
+                                  archive.entries.get(f"{archive.prefix}/version".casefold()))
+    if version is None:
+        raise _fail(path, "could not be read (the archive holds no version record; torch.save writes one)")
+    text = version.decode("ascii", "replace").strip()
+    if not (text.isdigit() and 1 <= int(text) <= MAX_VERSION):
+        raise _fail(path, f"could not be read (archive version {text[:20]!r}; expected 1..{MAX_VERSION})")
+    order = archive.entries.get(f"{archive.prefix}/byteorder".casefold(), b"little")
+    if order != b"little":
+        raise _fail(path, f"could not be read (its storages are {order[:20]!r}-endian; expected little-endian)")
+    try:
+        return _Unpickler(archive).load(archive.pickle)
+    except _Refused as e:
+        raise _fail(path, f"refused by hcexport's weights-only unpickler ({str(e)[:160]})") from None
+    except _Unreadable as e:
+        raise _fail(path, f"could not be read ({str(e)[:200]})") from None
+    except BadCheckpoint:
+        raise
+    except Exception as e:  # pickletools on garbage (ValueError and others), a key that cannot be hashed
+        raise _fail(path, f"has a corrupt pickle ({type(e).__name__}: {_first_line(e)})") from None
+
+
 _TORCH_REASON = re.compile(r"(Unsupported (?:global|operand|class)[^.\n]*|Trying to [^.\n]*)")
 
 
 def _torch_load(path: Path, data: bytes) -> Any:
     """torch.load of the bytes that were scanned. torch's own text is not passed on whole: it
     advises re-running with weights_only=False, which a tool for safe loading must never say."""
+    import torch
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # one line on stderr: the refusal, if any, is ours
@@ -403,7 +758,7 @@ def _check_architecture(path: Path, d: Any) -> Architecture:
     return Architecture.from_dict(d)
 
 
-def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, torch.Tensor]:
+def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, np.ndarray]:
     expected = expected_actor_shapes(arch)
     if not isinstance(actor, dict):
         raise _fail(path, f"actor is a {type(actor).__name__}, expected a dict of tensors")
@@ -413,19 +768,19 @@ def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, torch.
     extra = sorted(str(k) for k in actor if k not in expected)
     if extra:
         raise _fail(path, f"unexpected key actor.{extra[0]}")
-    out: dict[str, torch.Tensor] = {}
+    out: dict[str, np.ndarray] = {}
     for key, shape in expected.items():
         t = actor[key]
-        if not isinstance(t, torch.Tensor):
+        if not isinstance(t, Tensor):
             raise _fail(path, f"actor.{key} is a {type(t).__name__}, expected a tensor")
-        if t.dtype != torch.float32:
-            raise _fail(path, f"actor.{key} has dtype {str(t.dtype).replace('torch.', '')}, expected float32")
-        if tuple(t.shape) != shape:
+        if t.dtype != "float32":
+            raise _fail(path, f"actor.{key} has dtype {t.dtype}, expected float32")
+        if t.shape != shape:
             raise _fail(path, f"actor.{key} has shape {list(t.shape)}, expected {list(shape)} from the architecture")
-        if not torch.isfinite(t).all():
-            bad = int((~torch.isfinite(t)).sum())
-            raise _fail(path, f"actor.{key} holds {bad} non-finite value(s) (NaN or Inf)")
-        out[key] = t.contiguous()
+        finite = np.isfinite(t.values)
+        if not finite.all():
+            raise _fail(path, f"actor.{key} holds {int((~finite).sum())} non-finite value(s) (NaN or Inf)")
+        out[key] = t.values
     return out
 
 
@@ -451,8 +806,9 @@ def load(path: str | Path) -> Checkpoint:
     """Read and validate a checkpoint; every problem is one BadCheckpoint line."""
     path = Path(path)
     raw = _read_bytes(path)
-    _scan_pickle(path, _check_container(path, raw))
-    data = _torch_load(path, raw)
+    archive = _archive(path, raw)
+    _scan_pickle(path, archive.pickle)
+    data = _unpickle(path, archive)
     if not isinstance(data, dict):
         raise _fail(path, f"holds a {type(data).__name__}, expected an hcexport checkpoint dict")
     fmt = data.get("format")
@@ -489,6 +845,7 @@ def load(path: str | Path) -> Checkpoint:
         evaluation=data["evaluation"],
         hcexport_version=version,
         ranges=ranges,
+        raw=raw,
     )
 
 
@@ -504,32 +861,56 @@ def with_ranges(path: str | Path, ranges: FeatureRanges, out: str | Path) -> Non
     if hashlib.sha256(raw).hexdigest() != ckpt.sha256:
         raise _fail(Path(path), "changed while it was being read")
     payload["training"] = {**payload["training"], RANGES_KEY: ranges.to_dict()}
+    import torch
+
     buf = io.BytesIO()
     torch.save(payload, buf)
     atomic_write_bytes(Path(out), buf.getvalue())
 
 
 def build_actor(ckpt: Checkpoint) -> HCActor:
-    """The trained actor, in eval mode."""
-    actor = HCActor(ckpt.arch)
-    actor.load_state_dict(ckpt.actor)
+    """The trained actor, in eval mode: torch.load(weights_only=True) reads the checkpoint's
+    bytes again (torch's own reader, where torch runs anyway), and its tensors must be the ones
+    hcexport's reader gave, bit for bit."""
+    import torch
+
+    from hcexport.model import HCActor
+
+    data = _torch_load(ckpt.path, ckpt.raw) if ckpt.raw else None
+    state = data.get("actor") if isinstance(data, dict) else None
+    if not isinstance(state, dict) or set(state) != set(ckpt.actor):
+        raise _fail(ckpt.path, "torch.load reads another actor than hcexport's reader (refused)")
+    for key, values in ckpt.actor.items():
+        t = state[key]
+        if not (isinstance(t, torch.Tensor) and t.dtype == torch.float32 and tuple(t.shape) == values.shape
+                and t.contiguous().numpy().tobytes() == values.tobytes()):
+            raise _fail(ckpt.path, f"torch.load reads actor.{key} differently from hcexport's reader (refused)")
+    # Built on the meta device, so no initial weights are drawn (the orthogonal init's QRs cost more
+    # than the rest of this function, and would consume torch's global random state), then given
+    # storage and every parameter from the checkpoint (load_state_dict is strict: all of them).
+    with torch.device("meta"):
+        actor = HCActor(ckpt.arch)
+    actor = actor.to_empty(device="cpu")
+    actor.load_state_dict({k: state[k].contiguous() for k in ckpt.actor})
     actor.eval()
     return actor
 
 
 def to_policy(ckpt: Checkpoint) -> PiecewiseLinearPolicy:
     """The frozen piecewise-linear description of a loaded checkpoint: the gate's layers as
-    they are, the coefficients with the linear map's bias folded in (HCActor.piecewise_linear).
-    After this nothing reaches back into torch."""
-    actor = build_actor(ckpt)
-    coefficients, bias = actor.piecewise_linear()
-    layers = [m for m in actor.gate if isinstance(m, torch.nn.Linear)]
-    gate = tuple(DenseLayer(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in layers)
+    they are, the coefficients with the linear map's bias folded in, in float32 as
+    HCActor.piecewise_linear computes them (coefficients[k] = W[:, k] + c, one rounding per
+    element, so the same bits; tested). No torch: the arrays are the checkpoint's."""
+    a = ckpt.actor
+    n_layers = len(ckpt.arch.gate_hidden) + 1
+    gate = tuple(DenseLayer(a[f"gate.{2 * i}.weight"], a[f"gate.{2 * i}.bias"]) for i in range(n_layers))
+    w, c = a["coef_map.weight"], a["coef_map.bias"]  # [|A| n, d_G]: column k is theta_k minus c
+    coefficients = (w.T + c).reshape(ckpt.arch.num_subpolicies, ckpt.arch.act_dim, ckpt.arch.obs_dim)
     return PiecewiseLinearPolicy(
         task=ckpt.task,
         gate=gate,
-        coefficients=coefficients.numpy(),
-        bias=bias.numpy(),
+        coefficients=coefficients,
+        bias=a["bias"].copy(),
         source_sha256=ckpt.sha256,
         provenance={"training": {k: v for k, v in ckpt.training.items() if k != RANGES_KEY},
                     "evaluation": ckpt.evaluation, "checkpoint_hcexport_version": ckpt.hcexport_version},

@@ -20,25 +20,48 @@ loaded artifact cannot smuggle in another graph under the same file name.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
-import onnx
-from onnx import TensorProto, helper, numpy_helper
 
 from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy
 
+if TYPE_CHECKING:
+    import onnx
+
 ONNX_OPSET = 17
 MIN_OPSET = 12
 """ArgMax's select_last_index attribute first appeared in opset 12."""
+IR_VERSION = 8
+"""The oldest IR version that can carry opset 17 (onnx.helper.find_min_ir_version_for; tested)."""
 
 TIE_RULE = "first maximal logit (ArgMax select_last_index=0)"
 _ARGMAX_ATTRS = {"axis": 1, "keepdims": 0, "select_last_index": 0}
+_FLOAT, _INT64 = 1, 7
+"""TensorProto.DataType FLOAT and INT64."""
+_ATTR_INT = 2
+"""AttributeProto.AttributeType INT."""
+
+
+def _doc(policy: PiecewiseLinearPolicy) -> str:
+    return (f"Gate of an hcexport piecewise-linear policy for {policy.env!r}, from "
+            f"checkpoint sha256 {policy.source_sha256}. The deployed sub-policy is the "
+            f"{TIE_RULE}; action = low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 "
+            f"* (high - low), with coefficients.npy and bias.npy beside this file.")
+
+
+def _props(policy: PiecewiseLinearPolicy) -> dict[str, str]:
+    return {"hcexport_version": __version__, "source_sha256": policy.source_sha256, "env": policy.env}
 
 
 def gate_model(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> onnx.ModelProto:
-    """Build the gate graph of ``policy``; it passes ``onnx.checker`` with ``full_check``."""
+    """Build the gate graph of ``policy`` with onnx.helper; it passes ``onnx.checker`` with
+    ``full_check``. (``model_bytes`` writes the same bytes for the default opset without onnx.)"""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
     if not MIN_OPSET <= opset <= onnx.defs.onnx_opset_version():
         raise BadInput(f"ONNX opset {opset} is not supported; expected {MIN_OPSET}.."
                        f"{onnx.defs.onnx_opset_version()}")
@@ -68,20 +91,91 @@ def gate_model(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> onnx.M
         graph, opset_imports=opsets, producer_name="hcexport", producer_version=__version__,
         # The oldest IR version that can carry this opset, so older runtimes can load it too.
         ir_version=helper.find_min_ir_version_for(opsets),
-        doc_string=(f"Gate of an hcexport piecewise-linear policy for {policy.env!r}, from "
-                    f"checkpoint sha256 {policy.source_sha256}. The deployed sub-policy is the "
-                    f"{TIE_RULE}; action = low + (tanh(coefficients[k] @ obs + bias) + 1) / 2 "
-                    f"* (high - low), with coefficients.npy and bias.npy beside this file."),
+        doc_string=_doc(policy),
     )
-    helper.set_model_props(model, {"hcexport_version": __version__,
-                                   "source_sha256": policy.source_sha256, "env": policy.env})
+    helper.set_model_props(model, _props(policy))
     onnx.checker.check_model(model, full_check=True)
     return model
 
 
 def model_bytes(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> bytes:
-    """The serialized gate: one self-contained protobuf, never external data."""
-    return gate_model(policy, opset).SerializeToString()
+    """The serialized gate: one self-contained protobuf, never external data.
+
+    For the default opset the bytes are written here, field by field in the order protobuf
+    serializes them (field number order; every field gate_model sets, and only those), without
+    importing onnx, which costs more than the rest of compile. tests/test_onnx_export.py checks
+    that they equal gate_model(policy).SerializeToString() byte for byte (so they pass the checker
+    gate_model runs) on gates of many shapes and names; verify reads every gate.onnx back through
+    onnx.checker. Any other opset goes through onnx.helper."""
+    if opset != ONNX_OPSET:
+        return gate_model(policy, opset).SerializeToString()
+    nodes, inits = [], []
+    x = "obs"
+    last = len(policy.gate) - 1
+    for i, layer in enumerate(policy.gate):
+        w, b = f"gate.{i}.weight", f"gate.{i}.bias"
+        inits += [_tensor(w, layer.weight), _tensor(b, layer.bias)]
+        y = "logits" if i == last else f"gemm_{i}"
+        nodes.append(_node("Gemm", [x, w, b], [y], f"gemm_{i}", {"transB": 1}))
+        if i != last:
+            x = f"relu_{i}"
+            nodes.append(_node("Relu", [y], [x], f"relu_{i}", {}))
+    nodes.append(_node("ArgMax", ["logits"], ["subpolicy"], "argmax", _ARGMAX_ATTRS))
+    d = policy.num_subpolicies
+    graph = (b"".join(_msg(1, n) for n in nodes) + _str(2, "hcexport_gate") + b"".join(_msg(5, t) for t in inits)
+             + _msg(11, _value_info("obs", _FLOAT, ["N", policy.obs_dim]))
+             + _msg(12, _value_info("logits", _FLOAT, ["N", d])) + _msg(12, _value_info("subpolicy", _INT64, ["N"])))
+    props = b"".join(_msg(14, _str(1, k) + _str(2, v)) for k, v in _props(policy).items())
+    return (_int(1, IR_VERSION) + _str(2, "hcexport") + _str(3, __version__) + _str(6, _doc(policy))
+            + _msg(7, graph) + _msg(8, _str(1, "") + _int(2, opset)) + props)
+
+
+# -- protobuf wire format (https://protobuf.dev/programming-guides/encoding/) ----------------
+
+def _varint(v: int) -> bytes:
+    if v < 0:
+        v += 1 << 64  # int64 as two's complement, ten bytes
+    out = bytearray()
+    while True:
+        byte, v = v & 0x7F, v >> 7
+        out.append(byte | (0x80 if v else 0))
+        if not v:
+            return bytes(out)
+
+
+def _int(field: int, v: int) -> bytes:
+    return _varint(field << 3) + _varint(v)
+
+
+def _bytes(field: int, data: bytes) -> bytes:
+    return _varint(field << 3 | 2) + _varint(len(data)) + data
+
+
+def _str(field: int, text: str) -> bytes:
+    return _bytes(field, text.encode("utf-8"))
+
+
+_msg = _bytes
+
+
+def _tensor(name: str, a: np.ndarray) -> bytes:
+    """TensorProto as numpy_helper.from_array writes a float32 array: dims, data_type, name, raw_data."""
+    a = np.ascontiguousarray(a, dtype="<f4")
+    return (b"".join(_int(1, d) for d in a.shape) + _int(2, _FLOAT) + _str(8, name)
+            + _bytes(9, a.tobytes()))
+
+
+def _node(op: str, inputs: list[str], outputs: list[str], name: str, attrs: dict[str, int]) -> bytes:
+    """NodeProto as helper.make_node writes it, integer attributes sorted by name."""
+    return (b"".join(_str(1, i) for i in inputs) + b"".join(_str(2, o) for o in outputs) + _str(3, name)
+            + _str(4, op) + b"".join(_msg(5, _str(1, k) + _int(3, v) + _int(20, _ATTR_INT))
+                                     for k, v in sorted(attrs.items())))
+
+
+def _value_info(name: str, elem: int, shape: list[str | int]) -> bytes:
+    """ValueInfoProto of a tensor, as helper.make_tensor_value_info writes it."""
+    dims = b"".join(_msg(1, _str(2, d) if isinstance(d, str) else _int(1, d)) for d in shape)
+    return _str(1, name) + _msg(2, _msg(1, _int(1, elem) + _msg(2, dims)))
 
 
 def tensors(graph: onnx.GraphProto) -> Iterator[onnx.TensorProto]:
@@ -103,6 +197,8 @@ def tensors(graph: onnx.GraphProto) -> Iterator[onnx.TensorProto]:
 def refuse_external_data(model: onnx.ModelProto, source: str = "gate.onnx") -> None:
     """Raise BadArtifact if any tensor points at data outside the file (checked before anything
     else touches the model, so no path in it is ever opened)."""
+    from onnx import TensorProto
+
     for t in tensors(model.graph):
         if t.data_location == TensorProto.EXTERNAL or len(t.external_data):
             raise BadArtifact(f"{source}: tensor {t.name!r} uses external data; "
@@ -116,6 +212,8 @@ def read_gate(model: onnx.ModelProto, source: str = "gate.onnx") -> tuple[DenseL
     names, dtypes and initializers ``gate_model`` writes; anything else is a BadArtifact
     naming ``source``.
     """
+    from onnx import helper
+
     def bad(what: str) -> BadArtifact:
         return BadArtifact(f"{source}: {what}")
 
@@ -174,6 +272,8 @@ def read_gate(model: onnx.ModelProto, source: str = "gate.onnx") -> tuple[DenseL
 
 
 def _float32(inits: dict, name: str, bad) -> np.ndarray:
+    from onnx import TensorProto, numpy_helper
+
     if name not in inits:
         raise bad(f"Gemm input {name!r} is not an initializer")
     t = inits[name]
@@ -185,6 +285,8 @@ def _float32(inits: dict, name: str, bad) -> np.ndarray:
 
 def _check_io(g: onnx.GraphProto, layers: list[DenseLayer], bad) -> None:
     """The declared input and output types must match the layers: [N, n] -> [N, d_G], [N]."""
+    from onnx import TensorProto
+
     expected = {"obs": (TensorProto.FLOAT, [None, layers[0].in_dim]),
                 "logits": (TensorProto.FLOAT, [None, layers[-1].out_dim]),
                 "subpolicy": (TensorProto.INT64, [None])}

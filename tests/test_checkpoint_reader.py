@@ -1,0 +1,290 @@
+"""hcexport's weights-only unpickler (formats/checkpoint._unpickle): the same values as torch.load,
+bit for bit, on real checkpoints and on torch.save files of every storage type and layout; and a
+one-line refusal of everything else (globals and callables off the list, opcodes that build
+objects, storages that do not fit their entries), with nothing executed."""
+
+import collections
+import io
+import pickle
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from hcexport.cli import main
+from hcexport.errors import BadCheckpoint
+from hcexport.formats import checkpoint
+
+from conftest import REPO
+from factories import random_checkpoint
+
+BUNDLED = [REPO / "examples" / "cartpole_swingup_hc8.pt", REPO / "examples" / "walker_walk_hc8.pt"]
+
+
+def read(path):
+    """What checkpoint.load reads before its schema checks: the zip, the scan, the unpickler."""
+    archive = checkpoint._archive(path, path.read_bytes())
+    checkpoint._scan_pickle(path, archive.pickle)
+    return checkpoint._unpickle(path, archive)
+
+
+def same(ours, theirs, where="top"):
+    """``ours`` (hcexport's reader) is ``theirs`` (torch.load): the same structure, and every tensor
+    the same dtype, shape and bytes."""
+    if isinstance(theirs, torch.Tensor):
+        assert isinstance(ours, checkpoint.Tensor), where
+        assert ours.dtype == str(theirs.dtype).replace("torch.", ""), where
+        assert ours.shape == tuple(theirs.shape), where
+        t = theirs.detach().contiguous()
+        if t.dtype == torch.bfloat16:
+            t = t.view(torch.int16)
+        assert ours.values.tobytes() == t.numpy().tobytes(), where
+        assert ours.values.flags.c_contiguous and not ours.values.flags.writeable, where
+    elif isinstance(theirs, dict):
+        assert type(ours) is type(theirs) and list(ours) == list(theirs), where
+        for k in theirs:
+            same(ours[k], theirs[k], f"{where}.{k}")
+    elif isinstance(theirs, (list, tuple)):
+        assert type(ours) is type(theirs) and len(ours) == len(theirs), where
+        for i, (a, b) in enumerate(zip(ours, theirs)):
+            same(a, b, f"{where}[{i}]")
+    else:
+        assert type(ours) is type(theirs) and (ours == theirs or (ours != ours and theirs != theirs)), where
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=lambda p: p.name)
+def test_the_bundled_checkpoints_read_as_torch_reads_them(path):
+    same(read(path), torch.load(path, weights_only=True))
+    ckpt = checkpoint.load(path)
+    loaded = torch.load(path, weights_only=True)["actor"]
+    for key, values in ckpt.actor.items():
+        assert values.tobytes() == loaded[key].numpy().tobytes(), key
+
+
+def test_a_fresh_checkpoint_and_its_actor(tmp_path):
+    path = random_checkpoint(tmp_path / "r.pt", seed=11)
+    same(read(path), torch.load(path, weights_only=True))
+    # build_actor's torch reads the same values, and the policy is the one torch's piecewise form gives
+    ckpt = checkpoint.load(path)
+    actor = checkpoint.build_actor(ckpt)
+    coefficients, bias = actor.piecewise_linear()
+    policy = checkpoint.to_policy(ckpt)
+    assert policy.coefficients.tobytes() == coefficients.numpy().tobytes()
+    assert policy.bias.tobytes() == bias.numpy().tobytes()
+    layers = [m for m in actor.gate if isinstance(m, torch.nn.Linear)]
+    for got, m in zip(policy.gate, layers):
+        assert got.weight.tobytes() == m.weight.detach().numpy().tobytes()
+        assert got.bias.tobytes() == m.bias.detach().numpy().tobytes()
+
+
+def saved(tmp_path, obj, name="x.pt"):
+    p = tmp_path / name
+    torch.save(obj, p)
+    return p
+
+
+def test_every_storage_type_and_layout(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    base = torch.randn(6, 8, generator=g)
+    shared = torch.arange(24, dtype=torch.float32)
+    obj = {
+        "dtypes": {str(dt): (base * 7).to(dt) for dt in (torch.float32, torch.float64, torch.float16, torch.bfloat16,
+                                                         torch.int64, torch.int32, torch.int16, torch.int8,
+                                                         torch.uint8, torch.bool)},
+        "special": torch.tensor([float("nan"), float("inf"), -0.0, 1e-45, -3.4e38]),
+        "views": [base[1:, ::2], base.t(), base[2], base[:, 3:4], base.expand(3, 6, 8)[1], base[4:4]],
+        "shared": (shared[2:10], shared.view(4, 6)[1:, 2:]),
+        "scalar": torch.tensor(2.5), "empty": torch.zeros(0, 3), "ordered": collections.OrderedDict(a=base[0]),
+        "parameter": torch.nn.Parameter(base[:2].clone()), "plain": [1, -2**70, 2.5, True, None, "é"],
+        "nested": {(1, "k"): [[[]]], 3: {}},
+    }
+    path = saved(tmp_path, obj)
+    same(read(path), torch.load(path, weights_only=True))
+
+
+def test_a_deeply_nested_list_reads_without_recursion(tmp_path):
+    """100,000 lists deep (torch.save itself cannot write that; the pickle is built by hand)."""
+    depth = 100_000
+    path = archive(tmp_path, None)
+    rewrite(path, b"\x80\x02" + b"]" * depth + b"a" * (depth - 1) + b".")
+    got = read(path)
+    for _ in range(depth - 1):
+        got = got[0]
+    assert got == []
+
+
+# -- what it refuses --------------------------------------------------------------------------
+
+class Storage:
+    """A persistent id, as torch.save writes one for each storage."""
+
+    def __init__(self, kind="FloatStorage", key="0", numel=4, location="cpu"):
+        self.pid = ("storage", getattr(torch, kind), key, location, numel)
+
+
+class Rebuild:
+    def __init__(self, *args, fn=torch._utils._rebuild_tensor_v2):
+        self.args, self.fn = args, fn
+
+    def __reduce__(self):
+        return (self.fn, self.args)
+
+
+class Pickler(pickle.Pickler):
+    def persistent_id(self, obj):
+        return obj.pid if isinstance(obj, Storage) else None
+
+
+def archive(tmp_path, obj, storages=None, extra=(), drop=(), name="bad.pt"):
+    """A torch.save-shaped zip holding ``obj`` pickled (protocol 2) and the storages' bytes."""
+    buf = io.BytesIO()
+    Pickler(buf, protocol=2).dump(obj)
+    items = [("archive/data.pkl", buf.getvalue()), ("archive/byteorder", b"little"), ("archive/version", b"3\n"),
+             *((f"archive/data/{k}", v) for k, v in (storages or {"0": np.arange(4, dtype="<f4").tobytes()}).items())]
+    path = tmp_path / name
+    with zipfile.ZipFile(path, "w") as z:
+        for n, d in [*(i for i in items if i[0] not in drop), *extra]:
+            z.writestr(n, d)
+    return path
+
+
+def rewrite(path, data):
+    """Replace the archive's data.pkl with ``data``."""
+    with zipfile.ZipFile(path) as z:
+        raw = {n: z.read(n) for n in z.namelist()}
+    with zipfile.ZipFile(path, "w") as z:
+        for n, d in raw.items():
+            z.writestr(n, data if n == "archive/data.pkl" else d)
+
+
+def tensor(storage=None, offset=0, size=(4,), stride=(1,), hooks=None):
+    return Rebuild(storage or Storage(), offset, size, stride, False,
+                   collections.OrderedDict() if hooks is None else hooks)
+
+
+def test_the_planted_archive_builder_writes_what_torch_reads(tmp_path):
+    """The builder below is faithful: its well-formed file reads as torch reads it."""
+    path = archive(tmp_path, {"t": tensor(offset=1, size=(3,))})
+    same(read(path), torch.load(path, weights_only=True))
+    assert read(path)["t"].values.tolist() == [1.0, 2.0, 3.0]
+
+
+BAD = {
+    "offset_beyond_entry": (lambda: {"t": tensor(offset=2, size=(3,))}, {}, r"reaches past its storage of 4 values"),
+    "stride_beyond_entry": (lambda: {"t": tensor(size=(2, 2), stride=(3, 1))}, {}, "reaches past its storage"),
+    "negative_stride": (lambda: {"t": tensor(size=(2,), stride=(-1,))}, {}, r"stride \(-1,\)"),
+    "truncated_storage": (lambda: {"t": tensor()}, {"0": b"\0" * 12},
+                          r"holds 12 bytes; its pickle says 4 float32 values \(16 bytes\)"),
+    "mismatched_dtype": (lambda: {"t": tensor(Storage("DoubleStorage"))}, {},
+                         r"holds 16 bytes; its pickle says 4 float64 values \(32 bytes\)"),
+    "one_storage_two_dtypes": (lambda: {"a": tensor(), "b": tensor(Storage("IntStorage"))}, {},
+                               "is named as float32 and as int32"),
+    "missing_storage": (lambda: {"t": tensor(Storage(key="9"))}, {}, r"names the storage 'archive/data/9'"),
+    "bool_bytes": (lambda: {"t": tensor(Storage("BoolStorage"))}, {"0": bytes([0, 1, 2, 1])}, "other than 0 and 1"),
+    "hooks": (lambda: {"t": tensor(hooks=collections.OrderedDict(h=1))}, {}, "_rebuild_tensor_v2 with arguments"),
+    "reduce_of_a_storage_class": (lambda: {"t": Rebuild(fn=torch.FloatStorage)}, {}, "not callable here"),
+    "reduce_of_a_listed_call_with_other_arguments": (lambda: {"t": Rebuild([("a", 1)], fn=collections.OrderedDict)},
+                                                     {}, "OrderedDict with arguments"),
+    "parameter_of_a_number": (lambda: {"t": Rebuild(1.0, False, collections.OrderedDict(),
+                                                    fn=torch._utils._rebuild_parameter)}, {}, "_rebuild_parameter"),
+    "pid_not_a_storage": (lambda: {"s": Storage(key=3)}, {}, "persistent id"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_malformed_tensors_are_refused_in_one_line(tmp_path, name, capsys):
+    make, storages, says = BAD[name]
+    path = archive(tmp_path, make(), storages or None)
+    with pytest.raises(BadCheckpoint, match=says) as e:
+        read(path)
+    assert "\n" not in str(e.value) and "bad.pt" in str(e.value)
+    # through the command line: exit 2, one line, nothing written
+    assert main(["compile", str(path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_a_reduce_of_an_unlisted_callable_runs_nothing(tmp_path, monkeypatch):
+    """os.system and eval (GLOBAL), with the static scan switched off: the unpickler's own
+    allow-list refuses them, and nothing runs."""
+    import os
+
+    canary = tmp_path / "CANARY"
+    for fn, arg in ((os.system, f"touch {canary}"), (eval, f"open({str(canary)!r}, 'w')")):
+        path = archive(tmp_path, {"t": Rebuild(arg, fn=fn)})
+        monkeypatch.setattr(checkpoint, "_scan_pickle", lambda path, data: None)
+        with pytest.raises(BadCheckpoint, match=r"hcexport's weights-only unpickler \(Unsupported global: "
+                                                r"(posix\.system|__builtin__\.eval)\)"):
+            read(path)
+        assert not canary.exists()
+
+
+@pytest.mark.parametrize("op,says", [
+    (b"(c" + b"collections\nOrderedDict\n" + b")\x81", "Unsupported operand NEWOBJ"),
+    (b"ccollections\nOrderedDict\n)R}b", "Unsupported operand BUILD"),
+    (b"\x8f", "Unsupported operand EMPTY_SET"),
+    (b"I1\n", "Unsupported operand INT"),
+    (b"\x97", "Unsupported operand NEXT_BUFFER"),
+])
+def test_opcodes_that_build_objects_are_refused(tmp_path, monkeypatch, op, says):
+    """Opcodes outside what torch.save writes, even where the static scan would let them by."""
+    monkeypatch.setattr(checkpoint, "_scan_pickle", lambda path, data: None)
+    path = archive(tmp_path, None)
+    rewrite(path, b"\x80\x05" + op + b".")
+    with pytest.raises(BadCheckpoint, match=says):
+        read(path)
+
+
+@pytest.mark.parametrize("change,says", [
+    ({"drop": ("archive/version",)}, "no version record"),
+    ({"extra": (("archive/version", b"99\n"),), "drop": ("archive/version",)}, r"archive version '99'"),
+    ({"extra": (("archive/byteorder", b"big"),), "drop": ("archive/byteorder",)}, "b'big'-endian"),
+])
+def test_archive_records_torch_checks_are_checked(tmp_path, change, says):
+    path = archive(tmp_path, {"t": tensor()}, **change)
+    with pytest.raises(BadCheckpoint, match=says):
+        read(path)
+
+
+def test_a_bundled_checkpoint_with_a_storage_cut_short(tmp_path, capsys):
+    """A real checkpoint whose largest storage lost its last float: refused in one line."""
+    src = BUNDLED[0]
+    with zipfile.ZipFile(src) as z:
+        items = {i.filename: z.read(i) for i in z.infolist()}
+    big = max((n for n in items if "/data/" in n), key=lambda n: len(items[n]))
+    items[big] = items[big][:-4]
+    path = tmp_path / "cut.pt"
+    with zipfile.ZipFile(path, "w") as z:
+        for n, d in items.items():
+            z.writestr(n, d)
+    with pytest.raises(BadCheckpoint, match=r"holds 262140 bytes; its pickle says 65536 float32 values"):
+        checkpoint.load(path)
+    with pytest.raises(RuntimeError):  # torch refuses it too, in its own words
+        torch.load(path, weights_only=True)
+
+
+@pytest.mark.parametrize("record,at,value,says", [
+    ("end", 4, b"\x01\x00", "unsupported multidisk archive"),        # this disk's number
+    ("end", 8, b"\x01\x00", "unsupported multidisk archive"),        # entries on this disk != entries
+    ("central", 34, b"\x02\x00", "unsupported multidisk archive"),   # an entry starts on disk 2
+    ("central", 8, b"\x00\x20", "unsupported encryption"),           # the masked-local-directory flag
+])
+def test_what_torchs_zip_reader_refuses_is_refused(tmp_path, record, at, value, says):
+    """Archives Python's zipfile reads but torch's (miniz) refuses: refused here too, in miniz's
+    words, although this reader never calls torch."""
+    path = random_checkpoint(tmp_path / "good.pt", seed=2)
+    with zipfile.ZipFile(path) as z:
+        items = [(i.filename, z.read(i)) for i in z.infolist()]
+    bad = tmp_path / "bad.pt"
+    with zipfile.ZipFile(bad, "w") as z:  # Python's writer: no zip64 records, one end record
+        for n, d in items:
+            z.writestr(n, d)
+    raw = bytearray(bad.read_bytes())
+    base = raw.rfind(b"PK\x05\x06") if record == "end" else raw.find(b"PK\x01\x02")
+    raw[base + at:base + at + len(value)] = value
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(RuntimeError):
+        torch.load(bad, weights_only=True)
+    with pytest.raises(BadCheckpoint, match=f"is a zip file torch's reader refuses \\({says}\\)"):
+        checkpoint.load(bad)
