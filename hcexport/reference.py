@@ -105,18 +105,34 @@ def gate_forward(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> GateForward:
     if policy.tree is not None:
         z, _ = policy.tree.one_hot(as_batch(obs, policy.obs_dim), policy.num_subpolicies)
         return GateForward(logits=z, error_bound=np.zeros_like(z))
+    logits, err = _forward(policy, obs, bound=True)
+    assert err is not None
+    return GateForward(logits=logits, error_bound=err)
+
+
+def reference_k(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> np.ndarray:
+    """``gate_forward(policy, obs).reference_k`` without the bound (a third of the arithmetic):
+    the same float64 logits, bit for bit, and their first maximum (a tree gate: its choice's
+    one-hot scores, as gate_forward gives them)."""
+    if policy.tree is not None:
+        return gate_forward(policy, obs).reference_k
+    return np.argmax(_forward(policy, obs, bound=False)[0], axis=1)
+
+
+def _forward(policy: PiecewiseLinearPolicy, obs: np.ndarray, bound: bool) -> tuple[np.ndarray, np.ndarray | None]:
     h = np.asarray(obs, dtype=np.float32).astype(np.float64)
     if h.ndim == 1:
         h = h[None]
-    err = np.zeros_like(h)
+    err = np.zeros_like(h) if bound else None
     last = len(policy.gate) - 1
     for i, (w, b, m) in enumerate(_layers64(policy)):
         y = h @ w.T + b
-        _, err = _rounded(np.abs(h), err, w, b, m)
+        if err is not None:
+            _, err = _rounded(np.abs(h), err, w, b, m)
         if i < last:
             y = np.maximum(y, 0.0)
         h = y
-    return GateForward(logits=h, error_bound=err)
+    return h, err
 
 
 def _layers64(policy: PiecewiseLinearPolicy) -> list[tuple[np.ndarray, np.ndarray, int]]:

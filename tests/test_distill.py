@@ -42,6 +42,11 @@ SWING = ("split", 1, F32(0.9), ("split", 4, F32(-1.5), ("leaf", 3), ("split", 2,
          ("leaf", 1))
 
 
+def same_bits(a, b) -> bool:
+    """The same dtype, shape and bytes: equal bit for bit."""
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
 def swing_tree() -> TreeGate:
     return from_nested(SWING)
 
@@ -191,7 +196,7 @@ def test_a_tree_checkpoint_keeps_the_actor_and_records_its_source(tree_ckpt):
     c = checkpoint.load(tree_ckpt)
     n = checkpoint.load(BUNDLED)
     assert c.tree_info["distilled_from"] == n.sha256
-    assert all(torch.equal(c.actor[k], n.actor[k]) for k in n.actor)
+    assert all(same_bits(c.actor[k], n.actor[k]) for k in n.actor)
     with pytest.raises(BadInput, match="already a distilled"):
         checkpoint.save_tree(tree_ckpt, swing_tree(), {}, tree_ckpt.parent / "again.pt")
 
@@ -423,7 +428,7 @@ def test_the_shipped_tree_is_the_bundled_policy_gated_by_a_depth_4_tree_and_keep
     path = examples_dir() / "cartpole_swingup_hc8_tree.pt"
     c, n = checkpoint.load(path), checkpoint.load(BUNDLED)
     assert c.tree is not None and c.tree.depth <= 4 and c.tree_info["distilled_from"] == n.sha256
-    assert all(torch.equal(c.actor[k], n.actor[k]) for k in n.actor)  # coefficients, bias, neural gate unchanged
+    assert all(same_bits(c.actor[k], n.actor[k]) for k in n.actor)  # coefficients, bias, neural gate unchanged
     rec = c.tree_info["distillation"]
     assert rec["eval_seeds"] == [0, 9] and rec["eval_return"] >= 0.95 * 859.0
     assert rec["command"] == "hcexport " + (examples_dir() / "cartpole_swingup_hc8_tree.command.txt").read_text(
