@@ -34,7 +34,6 @@ import numpy as np
 
 from hcexport import __version__
 from hcexport.errors import BadArtifact, BadInput
-from hcexport.formats import onnx_tree
 from hcexport.formats.onnx_gate import ONNX_OPSET, TIE_RULE, model_bytes, read_gate, refuse_external_data
 from hcexport.policy import ACTION_FORMULA, VERSION_RE, PiecewiseLinearPolicy, TaskContract, safe_action_problem
 from hcexport.quant import scheme
@@ -96,6 +95,8 @@ def array_files(policy: PiecewiseLinearPolicy, opset: int = ONNX_OPSET) -> dict[
     """The bytes of gate.onnx, coefficients.npy and bias.npy (and, for a tree gate, tree.json
     and neural_gate.onnx)."""
     if policy.tree is not None:
+        from hcexport.formats import onnx_tree  # here: an MLP artifact is written without onnx
+
         return {GATE: onnx_tree.model_bytes(policy, opset), TREE: tree_bytes(policy.tree, policy.feature_names),
                 NEURAL_GATE: model_bytes(policy.neural(), opset),
                 COEFFICIENTS: _npy_bytes(policy.coefficients), BIAS: _npy_bytes(policy.bias)}
@@ -498,6 +499,8 @@ def _check_tree_onnx(path: Path, data: bytes, policy: PiecewiseLinearPolicy, ops
     checked before anything else reads it)."""
     import onnx
     from google.protobuf.message import DecodeError
+
+    from hcexport.formats import onnx_tree
 
     try:
         model = onnx.load_model_from_string(data)
