@@ -45,8 +45,8 @@ def test_the_report_does_not_depend_on_the_number_of_workers(model):
 
 
 def test_with_reachability_verdicts_too():
-    """The bundled cartpole has training ranges: its verdicts are computed in a process of their
-    own with workers, and the report is still the serial one."""
+    """The bundled cartpole has training ranges and reachability verdicts (computed while the
+    workers step the episodes): the report is still the serial one."""
     from hcexport.commands.verify.run import default_model
 
     model = default_model("cartpole_swingup")
@@ -57,30 +57,38 @@ def test_with_reachability_verdicts_too():
 
 
 def test_a_failed_run_ends_its_workers(model, tmp_path, monkeypatch):
-    """An artifact refused before the episodes: the process computing the verdicts is ended, not
-    waited for (it would write ``done`` after 20 s)."""
+    """The self-test fails while the workers are still stepping episodes: they are ended, not
+    waited for (each would write ``done`` after 20 s)."""
     import time
 
-    from hcexport.commands.verify import probe
+    from hcexport import trusted
+    from hcexport.errors import CompileError
+    from hcexport.targets.c.build import CPolicy
 
     started, done = tmp_path / "started", tmp_path / "done"
+    parent = os.getpid()
+    real = CPolicy.act
 
-    def slow(policy):
-        started.write_text(str(os.getpid()))
-        time.sleep(20)
-        done.write_text("waited for")
-        return probe.Witnesses(skipped="never")
+    slept: list[int] = []
 
-    def refused(path, ckpt, reference):
+    def slow(self, obs):
+        if os.getpid() != parent and os.getpid() not in slept:  # once in each worker
+            slept.append(os.getpid())
+            started.write_text(str(os.getpid()))
+            time.sleep(20)
+            done.write_text("waited for")
+        return real(self, obs)
+
+    def failing(art, workdir):
         while not started.exists():
             time.sleep(0.01)
-        raise VerificationFailed("planted: refused")
+        raise CompileError("planted: the self-test failed")
 
-    monkeypatch.setattr(verify, "reachability", slow)
-    monkeypatch.setattr(verify, "open_artifact", refused)
-    with pytest.raises(VerificationFailed, match="planted"):
+    monkeypatch.setattr(CPolicy, "act", slow)
+    monkeypatch.setattr(trusted, "run_selftest", failing)
+    with pytest.raises(CompileError, match="planted"):
         report(model, 2)
-    assert int(started.read_text()) != os.getpid()
+    assert int(started.read_text()) != parent
     with pytest.raises(ProcessLookupError):
         os.kill(int(started.read_text()), 0)
     assert not done.exists()

@@ -1,17 +1,16 @@
 """The independent parts of a verify run in forked worker processes.
 
 verify steps three episodes per task seed (torch's open loop and one closed loop per exported
-backend) and decides the reachability of every sub-policy; none of these depends on another.
-``forked(job, args, n)`` runs ``job(a)`` for every ``a`` in ``n`` worker processes forked from
-this one when it is entered, so the caller goes on with other work (the self-test, the
-comparisons) and reads the results, in the order of ``args``, when it needs them.
+backend), and no seed's episodes depend on another's. ``forked(job, args, n)`` runs ``job(a)``
+for every ``a`` in ``n`` worker processes forked from this one when it is entered, so the caller
+goes on with other work (the self-test, the reachability verdicts, the comparisons) and reads the
+results, in the order of ``args``, when it needs them.
 
 A worker is a fork: it inherits what this process built (the ctypes library of the checked C,
 the onnxruntime session, torch's actor, any test's monkeypatches), so nothing but the argument
 and the result is pickled. Each job is a deterministic function of its argument, so the results
 are those of the serial loop whatever the number of workers (tests/test_verify_parallel.py);
-with ``n`` = 1 nothing is forked and each job runs when its result is read (one job with
-``n`` > 1 gets a process of its own). A worker that dies
+with ``n`` = 1 nothing is forked and each job runs when its result is read. A worker that dies
 (a crashing backend) is one line naming its job (VerificationFailed), never a wait. Leaving the
 block cancels the jobs that have not started; leaving it on an error ends the workers.
 """

@@ -490,10 +490,7 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         seconds[name] = round(now - clock, 3)
         clock = now
 
-    with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp, contextlib.ExitStack() as boards_open, \
-            forked(lambda _: reachability(reference), [None], workers(opts),
-                   lambda _: "the reachability verdicts") as reach:
-        # with workers, the verdicts are computed in a process of their own from here on
+    with tempfile.TemporaryDirectory(prefix="hcexport-verify-") as tmp, contextlib.ExitStack() as boards_open:
         wants_int8 = any(b in INT8_BACKENDS for b in opts.backends)
         art = (open_artifact(opts.artifact, ckpt, reference, int8=True) if wants_int8
                else open_artifact(opts.artifact, ckpt, reference))
@@ -515,10 +512,10 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         job = SeedEpisodes(opts.env, keys, opts.max_steps, torch_policy, pooled)
         seeds = [opts.seed + e for e in range(opts.episodes)]
         with forked(job, seeds, workers(opts), lambda s: f"the episodes of task seed {s}") as pending:
-            # with workers, the episodes run while the self-test runs here
+            # with workers, the episodes run while the self-test and the reachability verdicts are computed here
             selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
             lap("selftest")
-            witnesses = next(reach)
+            witnesses = reachability(reference)
             lap("reachability")
             stats = {name: BackendStats() for name in others}
             ref_returns: list[float] = []
