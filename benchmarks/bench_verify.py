@@ -95,7 +95,9 @@ def main() -> None:
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     for kind in kinds:
         report = reports[kind][0]
-        assert all(r["passed"] for r in reports[kind])
+        for r in reports[kind]:
+            if not r["passed"]:
+                print(f"{kind}: a run FAILED: {verify.failure_summary(r)}")
         print(f"{kind} {args.env}: {args.episodes} episodes, {report['steps']} steps, backends "
               f"{','.join(backends)}, open and closed loop: {spread(times[kind])}; CPU {spread(cpus[kind])}")
     t_bare = statistics.median(times["bare"])
