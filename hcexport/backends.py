@@ -17,6 +17,8 @@ hcexport.trusted.make_backend.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Protocol
 
@@ -62,7 +64,13 @@ class NumpyPolicy:
 
 
 class TorchPolicy:
-    """The trained actor itself, deterministic: what the checkpoint does in PyTorch."""
+    """The trained actor itself, deterministic: what the checkpoint does in PyTorch.
+
+    Every call runs on one intra-op thread. With two, torch splits a batch between threads,
+    and the first call in a process sometimes computed tanh on the second half about 1e-4
+    off (9.07e-5 at most on 10^4 observations, seen in CI and reproduced here under load;
+    never with one thread): the reference must be the same function on every call.
+    """
 
     name = "torch"
 
@@ -78,15 +86,27 @@ class TorchPolicy:
         self._high = torch.from_numpy(np.array(ckpt.task.action_high, np.float32))
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
-        with self._torch.inference_mode():  # no autograd bookkeeping: a third off a batch-1 step
+        with self._one_thread(), self._torch.inference_mode():  # no autograd: a third off a batch-1 step
             return self.actor.logits(self._torch.from_numpy(as_batch(obs, self.obs_dim))).numpy()
+
+    @contextlib.contextmanager
+    def _one_thread(self) -> Iterator[None]:
+        """torch on one intra-op thread for the call, the caller's count restored after."""
+        before = self._torch.get_num_threads()
+        if before != 1:
+            self._torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            if before != 1:
+                self._torch.set_num_threads(before)
 
     def _act(self, x: np.ndarray, k: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         from hcexport.model import deployed_action as torch_action
         from hcexport.model import first_argmax_onehot
 
         torch = self._torch
-        with torch.inference_mode():
+        with self._one_thread(), torch.inference_mode():
             xt = torch.from_numpy(as_batch(x, self.obs_dim))
             if k is None:
                 onehot = first_argmax_onehot(self.actor.logits(xt))
