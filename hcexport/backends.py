@@ -17,8 +17,6 @@ hcexport.trusted.make_backend.
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Protocol
 
@@ -78,43 +76,54 @@ class TorchPolicy:
         import torch
 
         from hcexport.formats.checkpoint import build_actor
+        from hcexport.model import deployed_action
 
         self._torch = torch
+        self._action = deployed_action
         self.actor = build_actor(ckpt)
         self.obs_dim = ckpt.arch.obs_dim
+        self._d_g = ckpt.arch.num_subpolicies
         self._low = torch.from_numpy(np.array(ckpt.task.action_low, np.float32))
         self._high = torch.from_numpy(np.array(ckpt.task.action_high, np.float32))
 
     def logits(self, obs: np.ndarray) -> np.ndarray:
-        with self._one_thread(), self._torch.inference_mode():  # no autograd: a third off a batch-1 step
-            return self.actor.logits(self._torch.from_numpy(as_batch(obs, self.obs_dim))).numpy()
+        before = self._one_thread()
+        try:
+            with self._torch.inference_mode():  # no autograd bookkeeping: a third off a batch-1 step
+                return self.actor.logits(self._torch.from_numpy(as_batch(obs, self.obs_dim))).numpy()
+        finally:
+            self._restore(before)
 
-    @contextlib.contextmanager
-    def _one_thread(self) -> Iterator[None]:
-        """torch on one intra-op thread for the call, the caller's count restored after."""
+    def _one_thread(self) -> int:
+        """torch on one intra-op thread; returns the count to give back to ``_restore``."""
         before = self._torch.get_num_threads()
         if before != 1:
             self._torch.set_num_threads(1)
-        try:
-            yield
-        finally:
-            if before != 1:
-                self._torch.set_num_threads(before)
+        return before
+
+    def _restore(self, before: int) -> None:
+        if before != 1:
+            self._torch.set_num_threads(before)
 
     def _act(self, x: np.ndarray, k: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        from hcexport.model import deployed_action as torch_action
-        from hcexport.model import first_argmax_onehot
-
+        """The actor's deterministic action: the one-hot of the first maximal logit
+        (hcexport.model.first_argmax_onehot, whose two steps are spelled out here so that k
+        comes without a second argmax), or of the forced ``k``. A batch-1 call is one control
+        step, so this is written for the per-op overhead: no imports or generators per call."""
         torch = self._torch
-        with self._one_thread(), torch.inference_mode():
-            xt = torch.from_numpy(as_batch(x, self.obs_dim))
-            if k is None:
-                onehot = first_argmax_onehot(self.actor.logits(xt))
-            else:
-                kk = torch.from_numpy(np.broadcast_to(np.asarray(k, np.int64), (len(xt),)).copy())
-                onehot = torch.nn.functional.one_hot(kk, self.actor.arch.num_subpolicies).to(torch.float32)
-            pre = self.actor.pre_activation(xt, onehot)
-            return torch_action(pre, self._low, self._high).numpy(), onehot.argmax(-1).numpy()
+        before = self._one_thread()
+        try:
+            with torch.inference_mode():
+                xt = torch.from_numpy(as_batch(x, self.obs_dim))
+                if k is None:
+                    kk = torch.argmax(self.actor.logits(xt), dim=-1)
+                else:
+                    kk = torch.from_numpy(np.broadcast_to(np.asarray(k, np.int64), (len(xt),)).copy())
+                onehot = torch.nn.functional.one_hot(kk, self._d_g).to(torch.float32)
+                pre = self.actor.pre_activation(xt, onehot)
+                return self._action(pre, self._low, self._high).numpy(), kk.numpy()
+        finally:
+            self._restore(before)
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self._act(obs, None)
