@@ -278,6 +278,33 @@ def test_backends_agree_on_the_bundled_controller(tmp_path):
         assert witness_misses(chosen[name][-len(witness_k):], witness_k) == [], name
 
 
+
+
+def test_torch_reference_runs_on_one_thread_and_gives_the_count_back(tmp_path):
+    """The torch reference computes on one intra-op thread (CI saw its first two-thread call in a
+    process give tanh 9.07e-5 off on the second half of a batch), and leaves the caller's count
+    as it was. Planted: the caller's two threads left on inside the call."""
+    import torch
+
+    ckpt = checkpoint.load(BUNDLED)
+    policy = TorchPolicy(ckpt)
+    seen: list[int] = []
+    policy.actor.gate.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    policy.actor.coef_map.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    obs = random_observations(5, 100, seed=3)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        policy.act(obs)
+        policy.act_subpolicy(3, obs)
+        policy.logits(obs)
+        assert seen == [1, 1, 1, 1] and torch.get_num_threads() == 2
+        seen.clear()
+        policy._one_thread = lambda: torch.get_num_threads()  # the fault: no switch to one thread
+        policy.act(obs)
+        assert seen == [2, 2]
+    finally:
+        torch.set_num_threads(before)
 # -- planted faults -------------------------------------------------------------------------
 
 
