@@ -32,6 +32,13 @@ from hcexport.policy import PiecewiseLinearPolicy
 
 SLACK = 1e-9
 
+FORWARD_ROWS = 4096
+"""Rows per pass of Gate.forward. The 100,000 samples of a reachability run, in one pass, made
+hidden activations of 51 MB per layer for the [64, 64] gate; in verify the kernel's first-touch
+page faults on them took 1.0-1.9 s of system time against 0.11 s of arithmetic (measured with
+getrusage on this machine). 4,096 rows keep every temporary near 2 MB, reused pass after pass,
+and each row is computed as before: the same float64 products and sums, one row at a time."""
+
 
 @dataclass(frozen=True)
 class Gate:
@@ -50,8 +57,10 @@ class Gate:
         return self.weights[-1].shape[0]
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        """float64 logits [N, d_G] of float64 inputs [N, n]."""
+        """float64 logits [N, d_G] of float64 inputs [N, n], FORWARD_ROWS rows at a time."""
         h = np.asarray(x, np.float64)
+        if len(h) > FORWARD_ROWS:
+            return np.concatenate([self.forward(h[i:i + FORWARD_ROWS]) for i in range(0, len(h), FORWARD_ROWS)])
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             h = h @ w.T + b
