@@ -439,3 +439,22 @@ def test_the_shipped_tree_is_the_bundled_policy_gated_by_a_depth_4_tree_and_keep
     p = checkpoint.to_policy(c)
     assert rollout(p.env, 0, single(NumpyPolicy(p)), p.observation_keys).ret == pytest.approx(rec["eval_returns"][0],
                                                                                                abs=1e-9)
+
+
+def test_the_shipped_walker_tree_keeps_90_percent_at_depth_6():
+    """The README's walker figure: depth 6, 51 leaves, 691.3 over task seeds 0-9 against the neural
+    policy's 747.5 in the same run (92.5 %), the coefficients and neural gate bit for bit."""
+    path = examples_dir() / "walker_walk_hc8_tree.pt"
+    c, n = checkpoint.load(path), checkpoint.load(examples_dir() / "walker_walk_hc8.pt")
+    assert c.tree is not None and c.tree.depth == 6 and c.tree.leaves == 51
+    assert c.tree_info["distilled_from"] == n.sha256
+    assert all(same_bits(c.actor[k], n.actor[k]) for k in n.actor)
+    rec = c.tree_info["distillation"]
+    assert rec["eval_seeds"] == [0, 9] and rec["eval_return"] >= 0.9 * rec["neural_eval_return"]
+    assert (round(rec["eval_return"], 1), round(rec["neural_eval_return"], 1)) == (691.3, 747.5)
+    assert rec["command"] == (examples_dir() / "walker_walk_hc8_tree.command.txt").read_text().strip()
+    from hcexport.sim.rollout import rollout, single
+
+    p = checkpoint.to_policy(c)
+    assert rollout(p.env, 0, single(NumpyPolicy(p)), p.observation_keys).ret == pytest.approx(rec["eval_returns"][0],
+                                                                                               abs=1e-9)
