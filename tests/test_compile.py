@@ -278,8 +278,6 @@ def test_backends_agree_on_the_bundled_controller(tmp_path):
         assert witness_misses(chosen[name][-len(witness_k):], witness_k) == [], name
 
 
-
-
 def test_torch_reference_runs_on_one_thread_and_gives_the_count_back(tmp_path):
     """The torch reference computes on one intra-op thread (CI saw its first two-thread call in a
     process give tanh 9.07e-5 off on the second half of a batch), and leaves the caller's count
@@ -305,6 +303,8 @@ def test_torch_reference_runs_on_one_thread_and_gives_the_count_back(tmp_path):
         assert seen == [2, 2]
     finally:
         torch.set_num_threads(before)
+
+
 # -- planted faults -------------------------------------------------------------------------
 
 

@@ -188,6 +188,23 @@ def test_crown_bounds_hold_on_random_boxes(cartpole):
             assert (y >= lo_i[r]).all() and (y <= hi_i[r]).all()
 
 
+def test_the_gate_pass_in_row_blocks_is_the_one_pass_to_float64_rounding(cartpole, monkeypatch):
+    """Gate.forward runs FORWARD_ROWS rows at a time; the logits are those of one pass over all
+    rows, a partial last block included, to float64 rounding (OpenBLAS's summation order
+    depends on a block's row count: a 7-row block differs in the last bits). Planted: a
+    blocking that drops the tail."""
+    x = np.random.default_rng(11).standard_normal((10_007, 5)) * 3
+    g = bounds.Gate.of(cartpole)
+    monkeypatch.setattr(bounds, "FORWARD_ROWS", 10**9)
+    whole = g.forward(x)
+    monkeypatch.setattr(bounds, "FORWARD_ROWS", 1000)
+    blocked = g.forward(x)
+    assert blocked.shape == whole.shape
+    assert np.abs(blocked - whole).max() <= 1e-12 * (1.0 + np.abs(whole).max())
+    dropped = np.concatenate([g.forward(x[i:i + 1000]) for i in range(0, 10_000, 1000)])
+    assert dropped.shape != whole.shape
+
+
 def test_a_wrong_bound_is_caught():
     """Control for the test above: a relaxation with the upper ReLU line dropped (relu <= 0) is
     not sound, and the sampled check sees it."""

@@ -36,8 +36,10 @@ FORWARD_ROWS = 4096
 """Rows per pass of Gate.forward. The 100,000 samples of a reachability run, in one pass, made
 hidden activations of 51 MB per layer for the [64, 64] gate; in verify the kernel's first-touch
 page faults on them took 1.0-1.9 s of system time against 0.11 s of arithmetic (measured with
-getrusage on this machine). 4,096 rows keep every temporary near 2 MB, reused pass after pass,
-and each row is computed as before: the same float64 products and sums, one row at a time."""
+getrusage on this machine). 4,096 rows keep every temporary near 2 MB, reused pass after pass.
+The logits are those of one pass to float64 rounding, not always bit for bit: OpenBLAS's
+summation order depends on a block's row count (tests/test_prove.py). Nothing here needs more:
+a sampled witness is certified against the rounding bound before it is kept."""
 
 
 @dataclass(frozen=True)
