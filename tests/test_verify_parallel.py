@@ -74,7 +74,8 @@ def test_a_failed_run_ends_its_workers(model, tmp_path, monkeypatch):
     def slow(self, obs):
         if os.getpid() != parent and os.getpid() not in slept:  # once in each worker
             slept.append(os.getpid())
-            started.write_text(str(os.getpid()))
+            (tmp_path / "started.part").write_text(str(os.getpid()))
+            os.replace(tmp_path / "started.part", started)  # whole, or not there: the parent reads it at once
             time.sleep(20)
             done.write_text("waited for")
         return real(self, obs)
