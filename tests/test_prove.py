@@ -191,18 +191,22 @@ def test_crown_bounds_hold_on_random_boxes(cartpole):
 def test_the_gate_pass_in_row_blocks_is_the_one_pass_to_float64_rounding(cartpole, monkeypatch):
     """Gate.forward runs FORWARD_ROWS rows at a time; the logits are those of one pass over all
     rows, a partial last block included, to float64 rounding (OpenBLAS's summation order
-    depends on a block's row count: a 7-row block differs in the last bits). Planted: a
-    blocking that drops the tail."""
+    depends on a block's row count: a 7-row block differs in the last bits). Planted, through
+    the same check: a blocking that drops the tail, and one logit off by 1e-9 relative."""
     x = np.random.default_rng(11).standard_normal((10_007, 5)) * 3
     g = bounds.Gate.of(cartpole)
     monkeypatch.setattr(bounds, "FORWARD_ROWS", 10**9)
     whole = g.forward(x)
+
+    def same_logits(got: np.ndarray) -> bool:
+        return got.shape == whole.shape and float(np.abs(got - whole).max()) <= 1e-12 * (1.0 + np.abs(whole).max())
+
     monkeypatch.setattr(bounds, "FORWARD_ROWS", 1000)
-    blocked = g.forward(x)
-    assert blocked.shape == whole.shape
-    assert np.abs(blocked - whole).max() <= 1e-12 * (1.0 + np.abs(whole).max())
-    dropped = np.concatenate([g.forward(x[i:i + 1000]) for i in range(0, 10_000, 1000)])
-    assert dropped.shape != whole.shape
+    assert same_logits(g.forward(x))
+    assert not same_logits(np.concatenate([g.forward(x[i:i + 1000]) for i in range(0, 10_000, 1000)]))
+    off = whole.copy()
+    off[10_003, 4] *= 1 + 1e-9
+    assert not same_logits(off)
 
 
 def test_a_wrong_bound_is_caught():
