@@ -122,6 +122,9 @@ def main() -> None:
         print(f"{n:>10s}: mean {statistics.mean(v):.1f}, std {statistics.stdev(v) if len(v) > 1 else 0.0:.1f} "
               f"over {len(v)} seeds")
     for n in names[1:]:
+        if len(seeds) < 2:
+            print(f"{n} - new: Welch's t needs two seeds or more")
+            continue
         t, df, pval = welch([final[n][s] for s in seeds], [final["new"][s] for s in seeds])
         print(f"{n} - new: Welch t {t:.2f} (df {df:.1f}), two-sided p {pval:.3f}")
 

@@ -71,7 +71,11 @@ class HCActor(nn.Module):
 
     def log_std(self, x: torch.Tensor) -> torch.Tensor:
         """Eq. (2): t(u) = log_min + (log_max - log_min) (u + 1) / 2, with u = tanh(MLP(x))."""
-        u = torch.tanh(self.logstd_net(x))
+        return self.log_std_of(self.logstd_net(x))
+
+    def log_std_of(self, net_out: torch.Tensor) -> torch.Tensor:
+        """log_std from the log-sigma MLP's output."""
+        u = torch.tanh(net_out)
         lo, hi = self.arch.log_std_min, self.arch.log_std_max
         return lo + (hi - lo) * (u + 1.0) / 2.0
 
@@ -91,13 +95,19 @@ class HCActor(nn.Module):
         forward pass is one-hot and the gradient is that of the soft sample. ``gumbel=False``
         is exploration in the environment: no Gumbel noise, the first maximal logit.
         """
-        logits = self.logits(x)
+        return self.sample_from(x, self.logits(x), self.logstd_net(x), gumbel)
+
+    def sample_from(
+        self, x: torch.Tensor, logits: torch.Tensor, logstd_out: torch.Tensor, gumbel: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``sample``, given the gate's logits and the log-sigma MLP's output at x (the trainer
+        computes both networks its own way, learn/passes)."""
         if gumbel:
             onehot = F.gumbel_softmax(logits, tau=self.arch.temperature, hard=True)
         else:
             onehot = first_argmax_onehot(logits)
         mu = self.pre_activation(x, onehot)
-        std = self.log_std(x).exp()
+        std = self.log_std_of(logstd_out).exp()
         u = mu + std * torch.randn_like(mu)
         action = torch.tanh(u)
         # log N(u; mu, std) minus log|d tanh/du|, in the numerically stable softplus form.

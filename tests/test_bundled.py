@@ -33,8 +33,11 @@ def test_bundled_walker_walks_as_the_readme_says():
     assert (ckpt.arch.obs_dim, ckpt.arch.act_dim, ckpt.arch.num_subpolicies) == (24, 6, 8)
     assert len(ckpt.evaluation["returns"]) == 10
     returns, counts = evaluate(checkpoint.build_actor(ckpt), "walker_walk", list(range(10)), ckpt.task.observation_keys)
-    # the README's figures: 748.6 +- 48.4 over task seeds 0-9, all 8 sub-policies in use
-    assert round(float(np.mean(returns)), 1) == 748.6 and round(float(np.std(returns)), 1) == 48.4, returns
+    # The README's figures: 748.6 +- 48.4 over task seeds 0-9, all 8 sub-policies in use, as
+    # measured where it was trained. MKL's float32 matmuls round otherwise on other processors,
+    # and 1,000 steps of a walker amplify that: an AMD EPYC gives 747.5 +- 49.9 from the same
+    # weights. A broken policy falls far outside (sub-policies 0 and 1 swapped: 52.2).
+    assert abs(float(np.mean(returns)) - 748.6) <= 0.01 * 748.6 and abs(float(np.std(returns)) - 48.4) <= 5.0, returns
     assert (counts > 0).all()
     assert ckpt.task.action_names[0] == "right_hip"
     assert (EXAMPLES / "walker_walk_hc8.command.txt").read_text().startswith("hcexport train")

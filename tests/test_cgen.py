@@ -351,6 +351,8 @@ def test_wide_observations_split_the_table():
 # -- golden file -------------------------------------------------------------------------------
 
 def golden_policy(tmp_path: Path) -> PiecewiseLinearPolicy:
+    import numpy as np
+
     from hcexport.formats import checkpoint
     from hcexport.formats.checkpoint import to_policy
 
@@ -358,6 +360,14 @@ def golden_policy(tmp_path: Path) -> PiecewiseLinearPolicy:
 
     path = random_checkpoint(tmp_path / "small.pt", obs_dim=3, act_dim=2, num_subpolicies=3, gate_hidden=(4,),
                              seed=7)
+    ckpt = checkpoint.load(path)
+    # Every weight replaced by a multiple of 1/64 drawn from numpy's integer stream: the same
+    # on every machine. The orthogonal initialisation's QR (MKL's LAPACK) rounds otherwise on
+    # an AMD EPYC than on the Intel cores that first wrote this file, which is not what this
+    # test is about.
+    rng = np.random.default_rng(7)
+    actor = {k: (rng.integers(-64, 65, np.shape(v)) / 64.0).astype(np.float32) for k, v in ckpt.actor.items()}
+    checkpoint.save(path, actor, ckpt.arch, ckpt.task, ckpt.training, ckpt.evaluation)
     return to_policy(checkpoint.load(path))
 
 

@@ -55,11 +55,17 @@ def test_every_config_field_has_a_validation_rule(monkeypatch):
         train_module._validate(Planted())
 
 
-# -- the optimised update against the trainer before it ------------------------------------
-# The unbatched SAC of ca3764c^ (hcexport/learn/train.py there), kept verbatim as the reference:
-# two nn.Sequential critics, torch.optim.Adam's default step, a Polyak loop over tensors. The
-# optimised trainer must compute what it computes, bit for bit: then a same-seed run learns the
-# same run, which no comparison of returns over a few seeds could show as surely.
+# -- the optimised update against the trainers before it ------------------------------------
+# Two references, kept verbatim:
+# - EnsembleSAC, the trainer of 3cf1e0b (hcexport/learn/train.py there): the same ensemble
+#   critics, differentiated by autograd, and Adam's default step over per-tensor lists. The
+#   trainer now runs the same kernels by hand on reused buffers (learn/passes), so it must
+#   compute what EnsembleSAC computes bit for bit, on any machine: then a same-seed run learns
+#   the same run, which no comparison of returns over a few seeds could show as surely.
+# - RefSAC, the unbatched SAC of ca3764c^: two nn.Sequential critics, torch.optim.Adam. The
+#   ensemble's batched matmuls (bmm, where RefSAC calls mm) sum in an order that MKL chooses per
+#   processor: on some the two agree bit for bit, on others (this AMD EPYC, say) in the last
+#   bits of float32 only. The trainer must match it to float32 rounding.
 
 import copy  # noqa: E402
 import math  # noqa: E402
@@ -71,6 +77,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
+from hcexport.learn import passes  # noqa: E402
 from hcexport.learn import train as train_module  # noqa: E402
 from hcexport.learn.config import TrainConfig  # noqa: E402
 from hcexport.model import Architecture, HCActor, assignment_entropy, mlp, orthogonal_init  # noqa: E402
@@ -137,16 +144,111 @@ class RefSAC:
                 "assignment_entropy": h_assig.item()}
 
 
-def _stacked(critic: RefCritic) -> list[torch.Tensor]:
-    """The reference critics' tensors in the ensemble's order and layout ([2, in, out], [2, 1, out])."""
+class EnsembleCritic(train_module.Critic):
+    def forward(self, obs, act):
+        x = torch.cat([obs, act], dim=-1).expand(self.members, -1, -1)
+        last = len(self.weight) - 1
+        for i, (w, b) in enumerate(zip(self.weight, self.bias)):
+            if i < last:
+                x = torch.relu(torch.baddbmm(b, x, w))
+        parts = zip(x.unbind(0), self.weight[last].unbind(0), self.bias[last].unbind(0))
+        return torch.stack([torch.addmm(bm, xm, wm) for xm, wm, bm in parts])
+
+
+@torch.no_grad()
+def ensemble_adam_step(opt):
+    for group in opt.param_groups:
+        params = [p for p in group["params"] if p.grad is not None]
+        grads = [p.grad for p in params if p.grad is not None]
+        if not params:
+            continue
+        states = [opt.state[p] for p in params]
+        for p, st in zip(params, states):
+            if not st:
+                st["step"] = torch.tensor(0.0, dtype=torch.float32)
+                st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        beta1, beta2 = group["betas"]
+        lr, eps, weight_decay = group["lr"], group["eps"], group["weight_decay"]
+        steps = [st["step"] for st in states]
+        exp_avgs = [st["exp_avg"] for st in states]
+        exp_avg_sqs = [st["exp_avg_sq"] for st in states]
+        torch._foreach_add_(steps, 1)
+        if weight_decay != 0:
+            grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+        torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+        torch._foreach_mul_(exp_avg_sqs, beta2)
+        torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
+        counts = [t.item() for t in steps]
+        step_sizes = [-(lr / (1 - beta1 ** n)) for n in counts]
+        denoms = torch._foreach_sqrt(exp_avg_sqs)
+        torch._foreach_div_(denoms, [(1 - beta2 ** n) ** 0.5 for n in counts])
+        torch._foreach_add_(denoms, eps)
+        torch._foreach_addcdiv_(params, exp_avgs, denoms, step_sizes)
+
+
+class EnsembleSAC:
+    def __init__(self, cfg, arch):
+        self.cfg = cfg
+        self.actor = HCActor(arch)
+        self.critic = EnsembleCritic(arch.obs_dim, arch.act_dim, cfg.critic_hidden)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
+        self.target_entropy = -float(arch.act_dim)
+        last = self.actor.gate_last_layer()
+        decayed = {id(last.weight)}
+        others = [p for p in self.actor.parameters() if id(p) not in decayed]
+        groups = [{"params": others}, {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}]
+        self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+
+    def update(self, batch, step):
+        obs, act, rew, next_obs, not_done = batch
+        alpha = self.log_alpha.exp()
+        alpha_now = alpha.detach()
+        with torch.no_grad():
+            next_a, next_logp, _ = self.actor.sample(next_obs, gumbel=False)
+            tq = self.critic_target(next_obs, next_a)
+            target = rew + not_done * self.cfg.discount * (torch.minimum(tq[0], tq[1]) - alpha_now * next_logp[:, None])
+        q = self.critic(obs, act)
+        critic_loss = F.mse_loss(q[0], target) + F.mse_loss(q[1], target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        ensemble_adam_step(self.critic_opt)
+        a, logp, onehot = self.actor.sample(obs, gumbel=True)
+        for p in self._critic_params:
+            p.requires_grad_(False)
+        q_pi = self.critic(obs, a)
+        for p in self._critic_params:
+            p.requires_grad_(True)
+        h_assig = assignment_entropy(onehot)
+        actor_loss = (alpha_now * logp - torch.minimum(q_pi[0], q_pi[1])[:, 0]).mean() - self.cfg.lambda_assig * h_assig
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        ensemble_adam_step(self.actor_opt)
+        alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        ensemble_adam_step(self.alpha_opt)
+        if step % self.cfg.target_update_every == 0:
+            with torch.no_grad():
+                torch._foreach_mul_(self._target_params, 1 - self.cfg.critic_tau)
+                torch._foreach_add_(self._target_params, torch._foreach_mul(self._critic_params, self.cfg.critic_tau))
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
+
+
+def _stacked(critic) -> list[torch.Tensor]:
+    """A reference's critic tensors in the ensemble's order and layout ([2, in, out], [2, 1, out])."""
+    if isinstance(critic, train_module.Critic):
+        return [*critic.weight, *critic.bias]
     layers = [[m for m in net if isinstance(m, nn.Linear)] for net in (critic.q1, critic.q2)]
     n = len(layers[0])
     return ([torch.stack([layers[k][i].weight.T for k in range(2)]) for i in range(n)]
             + [torch.stack([layers[k][i].bias[None] for k in range(2)]) for i in range(n)])
-
-
-def _ensemble(critic) -> list[torch.Tensor]:
-    return [*critic.weight, *critic.bias]
 
 
 def _moments(opt: torch.optim.Adam) -> list[torch.Tensor]:
@@ -155,10 +257,13 @@ def _moments(opt: torch.optim.Adam) -> list[torch.Tensor]:
             for k in ("step", "exp_avg", "exp_avg_sq")]
 
 
-def _ref_critic_moments(opt: torch.optim.Adam) -> list[torch.Tensor]:
-    """The reference critics' Adam moments, stacked into the ensemble's layout and order."""
-    params = list(opt.param_groups[0]["params"])  # q1: w0 b0 w1 b1 ...; then q2
-    half = len(params) // 2
+def _critic_moments(ref) -> list[torch.Tensor]:
+    """A reference's critic Adam moments, in the ensemble's layout and order."""
+    opt = ref.critic_opt
+    params = list(opt.param_groups[0]["params"])
+    if isinstance(ref.critic, train_module.Critic):
+        return [opt.state[p][k] for k in ("exp_avg", "exp_avg_sq") for p in params]
+    half = len(params) // 2  # q1: w0 b0 w1 b1 ...; then q2
     out = []
     for key in ("exp_avg", "exp_avg_sq"):
         per = [[opt.state[p][key] for p in params[:half]], [opt.state[p][key] for p in params[half:]]]
@@ -168,17 +273,18 @@ def _ref_critic_moments(opt: torch.optim.Adam) -> list[torch.Tensor]:
     return out
 
 
-def _mismatches(cfg: TrainConfig, updates: int, seed: int = 7) -> list[str]:
-    """Build both trainers from one seed, give both the same batches from one real replay
-    buffer (the optimised one's strided views, the reference contiguous copies, as its five
-    arrays gave), and name every tensor or generator state that differs in any bit."""
+def _mismatches(cfg: TrainConfig, updates: int, reference=EnsembleSAC, seed: int = 7, rtol: float = 0.0) -> list[str]:
+    """Build the trainer and a reference from one seed, give both the same batches from one
+    real replay buffer (the reference its own copies), and name every tensor or generator state
+    that differs: in any bit (rtol 0), or by more than rtol relative to the tensor's largest
+    value (its float32 rounding, compounded over the updates)."""
     spec = train_module.envs.spec(cfg.env)
     arch = Architecture(obs_dim=spec.obs_dim, act_dim=spec.act_dim, num_subpolicies=cfg.subpolicies,
                         gate_hidden=tuple(cfg.gate_hidden), logstd_hidden=tuple(cfg.logstd_hidden),
                         temperature=cfg.temperature)
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    ref = RefSAC(cfg, arch)
+    ref = reference(cfg, arch)
     ref_rng = torch.get_rng_state()
     torch.manual_seed(seed)
     new = train_module.SAC(cfg, arch)
@@ -193,7 +299,7 @@ def _mismatches(cfg: TrainConfig, updates: int, seed: int = 7) -> list[str]:
     for step in range(1, updates + 1):
         batch = replay.sample(data, cfg.batch_size)
         state = torch.get_rng_state()
-        ref_info = ref.update([t.contiguous().clone() for t in batch], step)
+        ref_info = ref.update([t.clone() for t in batch], step)
         after = torch.get_rng_state()
         torch.set_rng_state(state)
         new_info = new.update(batch, step)
@@ -201,43 +307,67 @@ def _mismatches(cfg: TrainConfig, updates: int, seed: int = 7) -> list[str]:
             bad.append(f"torch generator after update {step}")
     pairs = {
         "actor": (list(ref.actor.parameters()), list(new.actor.parameters())),
-        "critic": (_stacked(ref.critic), _ensemble(new.critic)),
-        "critic target": (_stacked(ref.critic_target), _ensemble(new.critic_target)),
+        "critic": (_stacked(ref.critic), _stacked(new.critic)),
+        "critic target": (_stacked(ref.critic_target), _stacked(new.critic_target)),
         "log_alpha": ([ref.log_alpha], [new.log_alpha]),
         "actor Adam": (_moments(ref.actor_opt), _moments(new.actor_opt)),
-        "critic Adam": (_ref_critic_moments(ref.critic_opt),
-                        [new.critic_opt.state[p][k] for k in ("exp_avg", "exp_avg_sq") for p in new._critic_params]),
+        "critic Adam": (_critic_moments(ref), _critic_moments(new)),
         "alpha Adam": (_moments(ref.alpha_opt), _moments(new.alpha_opt)),
     }
+
+    def same(x: torch.Tensor, y: torch.Tensor) -> bool:
+        x, y = x.detach(), y.detach()
+        if x.shape != y.shape:
+            return False
+        if rtol == 0.0:
+            return torch.equal(x, y)
+        return bool((x - y).abs().max() <= rtol * max(float(x.abs().max()), 1e-30))
+
     for name, (xs, ys) in pairs.items():
-        if len(xs) != len(ys) or not all(x.shape == y.shape and torch.equal(x.detach(), y.detach()) for x, y in zip(xs, ys)):
+        if len(xs) != len(ys) or not all(same(x, y) for x, y in zip(xs, ys)):
             bad.append(name)
-    if any(float(new_info[k]) != ref_info[k] for k in ref_info):
+    if any(not same(torch.tensor(float(new_info[k])), torch.tensor(float(ref_info[k]))) for k in ref_info):
         bad.append("logged losses")
     return bad
 
 
 DEFAULT = TrainConfig()  # the sizes every run trains with unless told otherwise: critics [256, 256], batch 256
 SMALL = TrainConfig(subpolicies=3, batch_size=24, gate_hidden=[8], critic_hidden=[16, 16], logstd_hidden=[8])
+# sizes whose members' slices (a [2, 13, 7] hidden layer's second member, say) are not 64-byte aligned
+ODD = TrainConfig(subpolicies=2, batch_size=13, gate_hidden=[3], critic_hidden=[7, 9], logstd_hidden=[5, 6])
+LINEAR = TrainConfig(subpolicies=2, batch_size=20, gate_hidden=[], critic_hidden=[], logstd_hidden=[])
 
 
-@pytest.mark.parametrize("cfg", [DEFAULT, SMALL], ids=["default sizes", "small, batch 24"])
-def test_the_optimised_update_is_the_unbatched_one_bit_for_bit(cfg):
+@pytest.mark.parametrize("cfg", [DEFAULT, SMALL, ODD, LINEAR], ids=["default sizes", "small", "odd sizes", "linear"])
+def test_the_update_is_the_autograd_ensemble_one_bit_for_bit(cfg):
     assert _mismatches(cfg, updates=12) == []
 
 
+@pytest.mark.parametrize("cfg", [DEFAULT, SMALL], ids=["default sizes", "small"])
+def test_the_update_is_the_unbatched_one_to_float32_rounding(cfg):
+    assert _mismatches(cfg, updates=12, reference=RefSAC, rtol=1e-5) == []
+
+
+def test_the_rounding_tolerance_still_sees_a_changed_update(monkeypatch):
+    """The unbatched comparison's tolerance is no blindfold: critics updated every second step
+    only (a real change of the algorithm, half their learning) fails it."""
+    _target_update_every_step(monkeypatch)
+    assert _mismatches(SMALL, updates=12, reference=RefSAC, rtol=1e-5) != []
+
+
 def _fused_adam(monkeypatch):
-    def step(opt):
-        for g in opt.param_groups:
+    def step(self):  # torch's fused Adam over the same state: it rounds differently
+        for g in self.opt.param_groups:
             g["fused"] = True
-        opt.step()
-    monkeypatch.setattr(train_module, "adam_step", step)
+            for p in g["params"]:
+                p.grad = self.grad_views[id(p)].clone()
+        self.opt.step()
+    monkeypatch.setattr(passes.FlatAdam, "step", step)
 
 
 def _polyak_fused_multiply_add(monkeypatch):
-    """ca3764c's Polyak step: target + tau * critic in one foreach add (alpha=tau), which
-    rounds once where the reference rounds tau * critic first."""
-    real = torch._foreach_add_
+    """ca3764c's Polyak step: target + tau * critic in one add (alpha=tau), which rounds once
+    where the reference rounds tau * critic first."""
     original = train_module.SAC.update
 
     def update(self, batch, step):
@@ -249,8 +379,8 @@ def _polyak_fused_multiply_add(monkeypatch):
             self.cfg.target_update_every = target_every
         if step % target_every == 0:
             with torch.no_grad():
-                torch._foreach_mul_(self._target_params, 1 - self.cfg.critic_tau)
-                real(self._target_params, self._critic_params, alpha=self.cfg.critic_tau)
+                self._target_flat.mul_(1 - self.cfg.critic_tau)
+                self._target_flat.add_(self._critic_flat, alpha=self.cfg.critic_tau)
         return info
     monkeypatch.setattr(train_module.SAC, "update", update)
 
@@ -271,16 +401,17 @@ def _critic_init_without_linear_draws(monkeypatch):
 
 def _critic_loss_summed_over_the_batch(monkeypatch):
     monkeypatch.setattr(train_module, "F", SimpleNamespace(mse_loss=lambda a, b: F.mse_loss(a, b, reduction="sum")))
+    monkeypatch.setattr(train_module, "MSE_REDUCTION", 2)  # at::Reduction::Sum
 
 
 def _alpha_loss_detached(monkeypatch):
-    real = train_module.adam_step
+    real = passes.FlatAdam.step
 
-    def step(opt):
-        if any(p.dim() == 0 for g in opt.param_groups for p in g["params"]):
+    def step(self):
+        if self.params[0].numel() <= passes.ALIGN // 4 and len(self.params) == 1:
             return  # alpha never moves: as if its loss had been written with the detached alpha
-        real(opt)
-    monkeypatch.setattr(train_module, "adam_step", step)
+        real(self)
+    monkeypatch.setattr(passes.FlatAdam, "step", step)
 
 
 def _target_update_every_step(monkeypatch):
@@ -291,11 +422,69 @@ def _target_update_every_step(monkeypatch):
     monkeypatch.setattr(train_module.SAC, "update", update)
 
 
-@pytest.mark.parametrize("plant", [_fused_adam, _polyak_fused_multiply_add, _critic_init_without_linear_draws,
-                                   _critic_loss_summed_over_the_batch, _alpha_loss_detached, _target_update_every_step])
-def test_a_planted_change_of_the_update_is_caught(plant, monkeypatch):
+def _views_not_aligned(monkeypatch):
+    """Flat buffers packed tight (4-byte alignment): MKL writes a gradient into a misaligned
+    view, and rounds otherwise than into autograd's fresh (64-byte aligned) tensor."""
+    monkeypatch.setattr(passes, "ALIGN", 4)
+
+
+def _member_slices_written_in_place(monkeypatch):
+    """The second member's [13, 7] slice written by MKL directly, not through a fresh tensor."""
+    monkeypatch.setattr(passes, "_mm", lambda a, b, out: torch.mm(a, b, out=out))
+
+
+@pytest.mark.parametrize("plant, cfg", [
+    (_fused_adam, SMALL), (_polyak_fused_multiply_add, SMALL), (_critic_loss_summed_over_the_batch, SMALL),
+    (_alpha_loss_detached, SMALL), (_target_update_every_step, SMALL), (_views_not_aligned, SMALL),
+    (_member_slices_written_in_place, ODD)], ids=lambda v: getattr(v, "__name__", ""))
+def test_a_planted_change_of_the_update_is_caught(plant, cfg, monkeypatch):
     plant(monkeypatch)
-    assert _mismatches(SMALL, updates=12) != [], plant.__name__
+    assert _mismatches(cfg, updates=12) != [], plant.__name__
+
+
+def test_critics_initialised_without_the_linear_draws_are_caught(monkeypatch):
+    """The ensemble reference shares the trainer's Critic, so the unbatched one checks its
+    initialisation: ca3764c's, orthogonal straight into the ensemble, draws other weights."""
+    _critic_init_without_linear_draws(monkeypatch)
+    assert _mismatches(SMALL, updates=12, reference=RefSAC, rtol=1e-5) != []
+
+
+def test_min_q_splits_a_tie_as_autograd_does():
+    """Critics that differ only in the action's first-layer weights tie exactly where the action
+    is 0, with different gradients there: MinQ's gradient in the action must be autograd's of
+    torch.minimum (half to each member), and a planted tie rule that gives it all to Q2 must
+    differ from it."""
+    torch.manual_seed(0)
+    critic = EnsembleCritic(5, 1, [16, 16])
+    with torch.no_grad():
+        for w in (*critic.weight, *critic.bias):
+            w[1].copy_(w[0])
+        critic.weight[0][1, 5].mul_(-2.0)  # member 2's action row
+    obs = torch.randn(24, 5)
+    act = torch.randn(24, 1)
+    act[::2] = 0.0  # every other row: an exact tie
+    a1 = act.clone().requires_grad_(True)
+    q = critic(obs, a1)
+    assert torch.equal(q[0][::2], q[1][::2]) and not torch.equal(q[0][1::2], q[1][1::2])
+    torch.minimum(q[0], q[1])[:, 0].sum().backward()
+    work = passes.CriticPass(critic, 24)
+
+    def grad_of(fn) -> torch.Tensor:
+        a = act.clone().requires_grad_(True)
+        fn.apply(obs, a, critic, work).sum().backward()
+        return a.grad
+
+    assert torch.equal(a1.grad, grad_of(passes.MinQ))
+
+    class AllToQ2(passes.MinQ):
+        @staticmethod
+        def backward(ctx, grad):
+            w = ctx.work
+            w.grad_q[0].copy_(grad[:, None].masked_fill(w.q[0] >= w.q[1], 0))
+            w.grad_q[1].copy_(grad[:, None].masked_fill(w.q[0] < w.q[1], 0))
+            return None, w.backward(w.grad_q, None)[:, ctx.obs_dim:], None, None
+
+    assert not torch.equal(a1.grad, grad_of(AllToQ2))
 
 
 def test_acting_under_inference_mode_draws_what_no_grad_draws():

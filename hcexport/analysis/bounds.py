@@ -121,7 +121,7 @@ class Phases:
 
     def unstable(self) -> np.ndarray:
         """int [R]: how many ReLUs change sign inside each region."""
-        return sum(((lo < 0) & (hi > 0)).sum(1) for lo, hi in zip(self.lower, self.upper))
+        return np.asarray(sum(((lo < 0) & (hi > 0)).sum(1) for lo, hi in zip(self.lower, self.upper)))
 
 
 def _back(gate: Gate, phases: Phases, spec: np.ndarray | None, top: int, regions: int = 0

@@ -92,6 +92,7 @@ def restore(path: Path, data: dict[str, Any], *, agent: Any, replay: Any, rng: n
         agent.actor_opt.load_state_dict(tr["actor_opt"])
         agent.critic_opt.load_state_dict(tr["critic_opt"])
         agent.alpha_opt.load_state_dict(tr["alpha_opt"])
+        agent.restored()  # the moments loaded back into the trainer's flat buffers
         rows = data["replay"]["transitions"]
         size = data["replay"]["replay_transitions"]
         if not isinstance(rows, torch.Tensor) or rows.dtype != torch.float32 or rows.ndim != 2 \

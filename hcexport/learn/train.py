@@ -26,6 +26,7 @@ from torch import nn
 
 from hcexport.errors import BadInput
 from hcexport.formats import checkpoint, snapshot
+from hcexport.learn import passes
 from hcexport.learn import state as learn_state
 from hcexport.learn.config import TrainConfig
 from hcexport.model import (
@@ -41,14 +42,18 @@ from hcexport.policy import scale_action
 from hcexport.sensors import FeatureRanges
 from hcexport.sim import envs
 
+aten = torch.ops.aten
+MSE_REDUCTION = 1
+"""at::Reduction::Mean, for aten.mse_loss_backward: the critics' loss is F.mse_loss's default mean."""
+
 
 class Critic(nn.Module):
-    """The two Q networks of SAC as one ensemble: layer i of both is one [2, in, out] weight,
-    and each hidden layer of both one baddbmm, instead of two Linear calls (and twice the
-    kernel launches). The last layer (one output each) is one addmm per member: there baddbmm
-    sums the products in another order than nn.Linear does, and rounds differently. Each network
-    is [obs + act, *hidden, 1] with ReLU between layers, its weights initialised orthogonally
-    and its biases at zero. forward returns [2, B, 1]: Q1 and Q2.
+    """The two Q networks of SAC as one ensemble's parameters: layer i of both is one [2, in,
+    out] weight and one [2, 1, out] bias, so that each hidden layer of both is one baddbmm
+    (learn/passes.CriticPass computes them; the last layer, one output each, is one addmm per
+    member: there baddbmm sums the products in another order than nn.Linear does, and rounds
+    differently). Each network is [obs + act, *hidden, 1] with ReLU between layers, its weights
+    initialised orthogonally and its biases at zero.
 
     The initial weights are those of two separate mlp()s with orthogonal_init, built here and
     copied in: the same values from the same seed, and the same draws taken from torch's
@@ -73,21 +78,13 @@ class Critic(nn.Module):
             self.weight.append(nn.Parameter(w.contiguous()))
             self.bias.append(nn.Parameter(b.contiguous()))
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([obs, act], dim=-1).expand(self.members, -1, -1)
-        last = len(self.weight) - 1
-        for i, (w, b) in enumerate(zip(self.weight, self.bias)):
-            if i < last:
-                x = torch.relu(torch.baddbmm(b, x, w))
-        # The last layer member by member; unbind rather than x[m], so that the backward pass
-        # stacks the members' gradients instead of filling a zero tensor for each.
-        parts = zip(x.unbind(0), self.weight[last].unbind(0), self.bias[last].unbind(0))
-        return torch.stack([torch.addmm(bm, xm, wm) for xm, wm, bm in parts])
-
 
 class Replay:
     """The transitions in one float32 array, one row each: obs, action, reward, next obs,
-    not-done. A batch is one fancy index of rows (one copy), split into views."""
+    not-done. A batch is one fancy index of rows, split into five contiguous tensors of torch's
+    own (64-byte aligned) allocation: MKL's matmul can round differently with an input at
+    another alignment, and a strided view of numpy's copy sits wherever numpy's allocator put
+    it, so the same run could differ from one process (or machine) to another."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.obs_dim, self.act_dim = obs_dim, act_dim
@@ -110,7 +107,8 @@ class Replay:
 
     def sample(self, rng: np.random.Generator, n: int) -> list[torch.Tensor]:
         idx = rng.integers(0, self.size, size=n)
-        return list(torch.from_numpy(self.data[idx]).split(self.widths, dim=1))
+        rows = torch.from_numpy(self.data[idx]).split(self.widths, dim=1)
+        return [part.clone(memory_format=torch.contiguous_format) for part in rows]
 
 
 def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...]) -> tuple[list[float], np.ndarray]:
@@ -143,25 +141,24 @@ def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...])
 
 
 class SAC:
-    """SAC's update, written for a CPU core: the twin critics as one batched ensemble, one
-    Adam step per optimiser over all its tensors at once (adam_step), no critic weight
-    gradients in the actor's backward pass (they were discarded anyway), one exp of log-alpha
-    per update, and losses returned as tensors, read only when an evaluation logs them.
+    """SAC's update, written for a CPU core: the twin critics as one batched ensemble, their
+    passes and the actor's two MLPs written out on reused buffers (learn/passes), Adam on each
+    parameter group as one flat buffer (passes.FlatAdam), no critic weight gradients in the
+    actor's backward pass (they were discarded anyway), one exp of log-alpha per update, and
+    losses returned as tensors, read only when an evaluation logs them.
 
-    It computes what the unbatched trainer before it (two nn.Sequential critics and
+    It computes what the unbatched trainer before it (two nn.Sequential critics, autograd and
     torch.optim.Adam's default step, ca3764c^) computes, bit for bit: the same initial weights
     and generator draws, the same losses and their reductions (mse of each critic, summed; the
-    elementwise minimum of the two Qs, whose gradient a tie splits in half), the same Adam
-    arithmetic, the same Polyak update. tests/test_train.py holds that trainer as the reference
-    and compares every parameter after a run of updates."""
+    elementwise minimum of the two Qs, whose gradient a tie splits in half), the same kernels
+    in the backward passes, the same Adam arithmetic, the same Polyak update. tests/test_train.py
+    holds that trainer as the reference and compares every parameter after a run of updates."""
 
     def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
         self.cfg = cfg
         self.actor = HCActor(arch)
         self.critic = Critic(arch.obs_dim, arch.act_dim, cfg.critic_hidden)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self._critic_params: list[torch.Tensor] = list(self.critic.parameters())
-        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
         self.target_entropy = -float(arch.act_dim)
         last = self.actor.gate_last_layer()
@@ -170,95 +167,86 @@ class SAC:
         groups: list[dict[str, Any]] = [{"params": others},
                                         {"params": [last.weight], "weight_decay": cfg.gate_weight_decay}]
         # torch's Adam holds the hyperparameters and the moments (snapshots save its
-        # state_dict); adam_step applies its default step to them.
+        # state_dict); FlatAdam applies its default step to them, and owns the gradients.
         self.actor_opt = torch.optim.Adam(groups, lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(list(self.critic.parameters()), lr=cfg.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.adams = {"actor": passes.FlatAdam(self.actor_opt), "critic": passes.FlatAdam(self.critic_opt),
+                      "alpha": passes.FlatAdam(self.alpha_opt)}
+        self._target_flat, _ = passes.flatten_parameters(list(self.critic_target.parameters()))
+        self._critic_flat = self.adams["critic"].params[0]
+        critic_grads = self.adams["critic"].grad_views
+        self._critic_grads = [critic_grads[id(p)] for p in self.critic.parameters()]
+        # the actor's parameters that autograd differentiates (the rest: passes.Heads)
+        heads = {id(p) for net in (self.actor.gate, self.actor.logstd_net) for p in net.parameters()}
+        self._autograd_params = [p for p in self.actor.parameters() if id(p) not in heads]
+        self._head_params = [p for p in self.actor.parameters() if id(p) in heads]
+        self._work: tuple[int, passes.CriticPass, passes.MLPPass, passes.MLPPass] | None = None
+
+    def restored(self) -> None:
+        """After the optimisers' load_state_dict (a snapshot): their moments back in the flat buffers."""
+        for adam in self.adams.values():
+            adam.bind()
 
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
 
+    def _buffers(self, batch: int) -> tuple[passes.CriticPass, passes.MLPPass, passes.MLPPass]:
+        if self._work is None or self._work[0] != batch:
+            self._work = (batch, passes.CriticPass(self.critic, batch), passes.MLPPass(self.actor.gate, batch),
+                          passes.MLPPass(self.actor.logstd_net, batch))
+        return self._work[1:]
+
     def update(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         obs, act, rew, next_obs, not_done = batch
+        critic_pass, gate, logstd = self._buffers(len(obs))
+        actor_grads = self.adams["actor"].grad_views
         alpha = self.log_alpha.exp()
         alpha_now = alpha.detach()
         with torch.no_grad():
             # Target actions come from the policy as it interacts: no Gumbel noise.
-            next_a, next_logp, _ = self.actor.sample(next_obs, gumbel=False)
-            tq = self.critic_target(next_obs, next_a)
+            next_a, next_logp, _ = self.actor.sample_from(next_obs, gate.forward(next_obs), logstd.forward(next_obs),
+                                                          gumbel=False)
+            tq = critic_pass.forward(self.critic_target, next_obs, next_a)
             target = rew + not_done * self.cfg.discount * (torch.minimum(tq[0], tq[1]) - alpha_now * next_logp[:, None])
-        q = self.critic(obs, act)
-        critic_loss = F.mse_loss(q[0], target) + F.mse_loss(q[1], target)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        adam_step(self.critic_opt)
+            q = critic_pass.forward(self.critic, obs, act)
+            critic_loss = F.mse_loss(q[0], target) + F.mse_loss(q[1], target)
+            one = torch.ones(())  # d critic_loss / d each mse
+            for m in range(len(q)):
+                aten.mse_loss_backward.grad_input(one, q[m], target, MSE_REDUCTION, grad_input=critic_pass.grad_q[m])
+            critic_pass.backward(critic_pass.grad_q, self._critic_grads)
+        self.adams["critic"].step()
 
         # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment. The
         # critics' weights take no gradient here: only the action's path through them.
-        a, logp, onehot = self.actor.sample(obs, gumbel=True)
-        for p in self._critic_params:
-            p.requires_grad_(False)
-        q_pi = self.critic(obs, a)
-        for p in self._critic_params:
-            p.requires_grad_(True)
+        logits, logstd_out = passes.Heads.apply(obs, gate, logstd, actor_grads, *self._head_params)
+        a, logp, onehot = self.actor.sample_from(obs, logits, logstd_out, gumbel=True)
+        q_pi = passes.MinQ.apply(obs, a, self.critic, critic_pass)
         h_assig = assignment_entropy(onehot)
-        actor_loss = (alpha_now * logp - torch.minimum(q_pi[0], q_pi[1])[:, 0]).mean() - self.cfg.lambda_assig * h_assig
-        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss = (alpha_now * logp - q_pi).mean() - self.cfg.lambda_assig * h_assig
+        for p in self._autograd_params:
+            p.grad = None
         actor_loss.backward()
-        adam_step(self.actor_opt)
+        with torch.no_grad():
+            for p in self._autograd_params:
+                assert p.grad is not None
+                actor_grads[id(p)].copy_(p.grad)
+        self.adams["actor"].step()
         alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
+        self.log_alpha.grad = None
         alpha_loss.backward()
-        adam_step(self.alpha_opt)
+        assert self.log_alpha.grad is not None
+        with torch.no_grad():
+            self.adams["alpha"].grads[0][:1].copy_(self.log_alpha.grad.reshape(1))
+        self.adams["alpha"].step()
 
         if step % self.cfg.target_update_every == 0:
-            with torch.no_grad():  # target <- (1 - tau) target + tau critic, all tensors at once
-                torch._foreach_mul_(self._target_params, 1 - self.cfg.critic_tau)
-                torch._foreach_add_(self._target_params, torch._foreach_mul(self._critic_params, self.cfg.critic_tau))
+            with torch.no_grad():  # target <- (1 - tau) target + tau critic
+                self._target_flat.mul_(1 - self.cfg.critic_tau)
+                self._target_flat.add_(self._critic_flat * self.cfg.critic_tau)
         return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
-
-
-@torch.no_grad()
-def adam_step(opt: torch.optim.Adam) -> None:
-    """torch.optim.Adam's default step (its single-tensor arithmetic, op for op: L2 weight decay
-    added to the gradient, lerp of the first moment, mul and addcmul of the second, the bias
-    corrections in double precision, addcdiv) on each parameter group at once, without
-    Optimizer.step's per-call bookkeeping. Its state is the optimiser's own ("step",
-    "exp_avg", "exp_avg_sq"), so state_dict and load_state_dict are unchanged. Fused Adam is
-    faster still, but rounds differently, and a trainer that rounds differently learns a
-    different run from the same seed."""
-    for group in opt.param_groups:
-        if any(group.get(k) for k in ("amsgrad", "maximize", "decoupled_weight_decay", "differentiable", "capturable")):
-            raise AssertionError("adam_step implements Adam's default step only")
-        params = [p for p in group["params"] if p.grad is not None]  # as Adam: a parameter without a gradient waits
-        grads = [p.grad for p in params if p.grad is not None]
-        if not params:
-            continue
-        states = [opt.state[p] for p in params]
-        for p, st in zip(params, states):
-            if not st:  # as Adam's _init_group
-                st["step"] = torch.tensor(0.0, dtype=torch.float32)
-                st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        beta1, beta2 = group["betas"]
-        lr, eps, weight_decay = group["lr"], group["eps"], group["weight_decay"]
-        steps = [st["step"] for st in states]
-        exp_avgs = [st["exp_avg"] for st in states]
-        exp_avg_sqs = [st["exp_avg_sq"] for st in states]
-        torch._foreach_add_(steps, 1)
-        if weight_decay != 0:
-            grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
-        torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-        torch._foreach_mul_(exp_avg_sqs, beta2)
-        torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
-        counts = [t.item() for t in steps]
-        step_sizes = [-(lr / (1 - beta1 ** n)) for n in counts]
-        denoms = torch._foreach_sqrt(exp_avg_sqs)
-        torch._foreach_div_(denoms, [(1 - beta2 ** n) ** 0.5 for n in counts])
-        torch._foreach_add_(denoms, eps)
-        torch._foreach_addcdiv_(params, exp_avgs, denoms, step_sizes)
 
 
 def _validate(cfg: TrainConfig) -> None:

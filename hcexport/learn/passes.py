@@ -1,0 +1,278 @@
+"""SAC's network passes written out by hand, on buffers reused from one update to the next.
+
+At the default sizes (critics [256, 256], batch 256) the update's time goes to its 256 x 256
+matmuls and to everything around them: autograd's graph, and a fresh allocation for every
+intermediate, each one memory the core has not touched lately. Here the critics' forward and
+backward passes, the actor's two MLPs (gate and log-sigma) and Adam run on buffers allocated
+once per batch size, with ``out=`` and in-place kernels. Autograd still differentiates the
+actor's small remainder (the Gumbel straight-through assignment, the squashed normal and its
+log-probability), and reaches these passes through two autograd Functions.
+
+Every kernel is the one autograd calls for the same step (the same matmul with the same
+transposed operands, ``threshold_backward`` for ReLU, ``mse_loss_backward``, the reductions
+that broadcasting's backward makes): the results are those of autograd's passes bit for bit,
+which tests/test_train.py checks against the trainer before them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+aten = torch.ops.aten
+
+
+ALIGN = 64
+"""Bytes: the alignment of torch's CPU allocations. MKL's matmul can round differently when its
+output is not so aligned (a fresh tensor always is), so every view here starts on it."""
+
+
+def flatten(tensors: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """One contiguous buffer holding ``tensors``' values, and each one's view of it, in order,
+    each view starting ALIGN-aligned (the gaps are zeros)."""
+    step = ALIGN // tensors[0].element_size()
+    starts, at = [], 0
+    for t in tensors:
+        starts.append(at)
+        at += -(-t.numel() // step) * step
+    flat = torch.zeros(at, dtype=tensors[0].dtype)
+    assert flat.data_ptr() % ALIGN == 0
+    views = [flat[a:a + t.numel()].view(t.shape) for a, t in zip(starts, tensors)]
+    with torch.no_grad():
+        for t, v in zip(tensors, views):
+            v.copy_(t)
+    return flat, views
+
+
+def _mm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
+    """torch.mm(a, b) into ``out``, through a fresh tensor where ``out`` is not ALIGN-aligned
+    (a member's slice of a stacked tensor), so that it rounds as autograd's fresh output does."""
+    if out.data_ptr() % ALIGN == 0:
+        torch.mm(a, b, out=out)
+    else:
+        out.copy_(torch.mm(a, b))
+
+
+def flatten_parameters(params: Sequence[nn.Parameter]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``flatten``, and every parameter then lives in the buffer (its ``.data`` is its view), so the
+    modules, their state dicts and load_state_dict (which copies in place) read and write it."""
+    flat, views = flatten(params)
+    for p, v in zip(params, views):
+        p.data = v
+    return flat, views
+
+
+class FlatAdam:
+    """torch.optim.Adam's default step (its single-tensor arithmetic, op for op: L2 weight decay
+    added to the gradient, lerp of the first moment, mul and addcmul of the second, the bias
+    corrections in double precision from the float32 step count, sqrt, div, add, addcdiv), on
+    each parameter group as one flat buffer: a dozen kernels per group, whatever its tensors.
+
+    ``opt`` keeps the hyperparameters, and its state dict is torch's own ("step", "exp_avg",
+    "exp_avg_sq" per parameter, as views of the flat moments), so snapshots save and load it
+    as before; call ``bind`` again after ``opt.load_state_dict``, which replaces the state's
+    tensors. Each group's gradient is ``grads[group]``, a flat buffer whose per-parameter views
+    (``grad_views``) the update writes. Every parameter takes a step at every call, as in
+    torch when every parameter has a gradient, which the update gives each of them."""
+
+    def __init__(self, opt: torch.optim.Adam) -> None:
+        self.opt = opt
+        self.params: list[torch.Tensor] = []
+        self.grads: list[torch.Tensor] = []
+        self.grad_views: dict[int, torch.Tensor] = {}
+        for group in opt.param_groups:
+            if any(group.get(k) for k in ("amsgrad", "maximize", "decoupled_weight_decay", "differentiable",
+                                          "capturable", "fused", "foreach")):
+                raise AssertionError("FlatAdam implements Adam's default step only")
+            flat, _ = flatten_parameters(group["params"])
+            grad, views = flatten(group["params"])
+            grad.zero_()
+            self.params.append(flat)
+            self.grads.append(grad)
+            self.grad_views.update({id(p): v for p, v in zip(group["params"], views)})
+        self.bind()
+
+    def bind(self) -> None:
+        """Each group's moments and step counts as flat buffers, holding what ``opt.state``
+        holds (zeros and step 0 where a parameter has no state yet, as Adam's first step
+        creates), and ``opt.state`` pointed at their views."""
+        self.moments: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        for group, flat in zip(self.opt.param_groups, self.params):
+            params = group["params"]
+            state = [self.opt.state[p] for p in params]
+            zero = torch.tensor(0.0, dtype=torch.float32)
+            steps, step_views = flatten([st.get("step", zero).reshape(()) for st in state])
+            exp_avg, avg_views = flatten([st.get("exp_avg", torch.zeros_like(p)) for st, p in zip(state, params)])
+            exp_avg_sq, sq_views = flatten([st.get("exp_avg_sq", torch.zeros_like(p)) for st, p in zip(state, params)])
+            if any(not torch.equal(s, step_views[0]) for s in step_views):
+                raise ValueError("the optimiser's parameters of one group have taken different numbers of steps")
+            for st, s, a, q in zip(state, step_views, avg_views, sq_views):
+                st["step"], st["exp_avg"], st["exp_avg_sq"] = s, a, q
+            self.moments.append((steps, exp_avg, exp_avg_sq, torch.empty_like(flat)))
+
+    @torch.no_grad()
+    def step(self) -> None:
+        for group, flat, grad, (steps, exp_avg, exp_avg_sq, denom) in zip(
+                self.opt.param_groups, self.params, self.grads, self.moments):
+            beta1, beta2 = group["betas"]
+            lr, eps, weight_decay = group["lr"], group["eps"], group["weight_decay"]
+            steps.add_(1)
+            n = steps[0].item()
+            g = grad
+            if weight_decay != 0:
+                g = torch.add(grad, flat, alpha=weight_decay, out=denom)
+            exp_avg.lerp_(g, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+            step_size = -(lr / (1 - beta1 ** n))
+            torch.sqrt(exp_avg_sq, out=denom)
+            denom.div_((1 - beta2 ** n) ** 0.5).add_(eps)
+            flat.addcdiv_(exp_avg, denom, value=step_size)
+
+
+class CriticPass:
+    """The twin critics (train.Critic: layer i of both one [2, in, out] weight) forward and
+    backward for batches of ``batch`` rows. ``forward`` keeps each hidden layer's ReLU output
+    for ``backward``; its result, Q1 and Q2, is buffers that the next pass overwrites. One
+    CriticPass serves the target critics, the critics' update and the actor's Q in turn."""
+
+    def __init__(self, critic: Any, batch: int) -> None:
+        self.critic = critic
+        members, inputs = critic.weight[0].shape[:2]
+        self.hidden = [torch.empty(members, batch, w.shape[2]) for w in list(critic.weight)[:-1]]
+        self.grad_hidden = [torch.empty_like(h) for h in self.hidden]
+        self.q = [torch.empty(batch, 1) for _ in range(members)]  # each its own (aligned) allocation
+        self.grad_q = torch.empty(members, batch, 1)
+        self.grad_x = torch.empty(members, batch, inputs)
+        self.x = torch.empty(batch, inputs)
+
+    def forward(self, critic: Any, obs: torch.Tensor, act: torch.Tensor) -> list[torch.Tensor]:
+        """Q1 and Q2 of ``critic`` (the critics or their targets) at (obs, act), each [B, 1]:
+        baddbmm and ReLU per hidden layer, and the last layer one addmm per member."""
+        self.critic = critic
+        x = torch.cat([obs, act], dim=-1, out=self.x)
+        h = x.expand(len(self.q), -1, -1)
+        for w, b, out in zip(critic.weight, critic.bias, self.hidden):
+            torch.baddbmm(b, h, w, out=out)
+            h = out.relu_()
+        w, b = critic.weight[-1], critic.bias[-1]
+        for m in range(len(self.q)):
+            torch.addmm(b[m], h[m], w[m], out=self.q[m])
+        return self.q
+
+    def backward(self, grad_q: torch.Tensor, grads: Sequence[torch.Tensor] | None) -> torch.Tensor | None:
+        """Back from dL/dQ ([2, B, 1]) through the last forward. With ``grads`` (the weights'
+        gradient views, then the biases', in Critic.parameters() order) write the parameters'
+        gradients there; without, return dL/d(obs, act) summed over the members, [B, in]."""
+        weights = list(self.critic.weight)
+        last = len(weights) - 1
+        members = len(grad_q)
+        x = self.x.expand(members, -1, -1)
+        if grads is not None:
+            gw, gb = grads[:last + 1], grads[last + 1:]
+            top = self.hidden[-1] if self.hidden else x
+            for m in range(members):  # addmm's backward: the bias summed over the batch, mat1^T grad
+                torch.sum(grad_q[m], [0], keepdim=True, out=gb[last][m])
+                _mm(top[m].t(), grad_q[m], gw[last][m])
+        if last == 0:  # a linear critic
+            if grads is not None:
+                return None
+            for m in range(members):
+                _mm(grad_q[m], weights[0][m].t(), self.grad_x[m])
+            return self.grad_x.sum(0)  # expand's backward
+        g = self.grad_hidden[-1]
+        for m in range(members):  # addmm's backward: grad mat2^T
+            _mm(grad_q[m], weights[last][m].t(), g[m])
+        for i in range(last - 1, -1, -1):
+            g = self.grad_hidden[i]
+            aten.threshold_backward.grad_input(g, self.hidden[i], 0, grad_input=g)
+            below = self.hidden[i - 1] if i > 0 else x
+            if grads is not None:  # baddbmm's backward: the bias's broadcast summed away, batch1^T grad
+                torch.sum(g, [1], keepdim=True, out=gb[i])
+                torch.bmm(below.transpose(1, 2), g, out=gw[i])
+            if i > 0:
+                torch.bmm(g, weights[i].transpose(1, 2), out=self.grad_hidden[i - 1])
+            elif grads is None:
+                torch.bmm(g, weights[i].transpose(1, 2), out=self.grad_x)
+                return self.grad_x.sum(0)  # expand's backward
+        return None
+
+
+class MinQ(torch.autograd.Function):
+    """min(Q1, Q2)(obs, act)[:, 0] of the critics, as the actor's loss reads it, differentiable
+    in ``act`` only (the critics' weights take no gradient from the actor's loss)."""
+
+    @staticmethod
+    def forward(ctx: Any, obs: torch.Tensor, act: torch.Tensor, critic: Any, work: CriticPass) -> torch.Tensor:
+        q = work.forward(critic, obs, act)
+        ctx.work, ctx.obs_dim = work, obs.shape[1]
+        return torch.minimum(q[0], q[1])[:, 0]
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, torch.Tensor, None, None]:
+        work = ctx.work
+        q1, q2 = work.q[0], work.q[1]
+        g = grad[:, None]
+        half = torch.where(q1 == q2, g / 2, g)  # minimum's backward: a tie splits the gradient
+        work.grad_q[0].copy_(half.masked_fill(q1 > q2, 0))
+        work.grad_q[1].copy_(half.masked_fill(q1 < q2, 0))
+        grad_x = work.backward(work.grad_q, None)
+        assert grad_x is not None
+        return None, grad_x[:, ctx.obs_dim:], None, None
+
+
+class MLPPass:
+    """An nn.Sequential of Linear layers with ReLU between them (model.mlp), forward and
+    backward for batches of ``batch`` rows, as nn.Linear's addmm and autograd compute them."""
+
+    def __init__(self, net: nn.Sequential, batch: int) -> None:
+        self.layers = [m for m in net if isinstance(m, nn.Linear)]
+        self.out = [torch.empty(batch, lin.out_features) for lin in self.layers]
+        self.grad = [torch.empty_like(o) for o in self.out[:-1]]
+        self.x: torch.Tensor | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The network at x; a view of a buffer that the next forward overwrites."""
+        self.x = h = x
+        last = len(self.layers) - 1
+        for i, (lin, out) in enumerate(zip(self.layers, self.out)):
+            torch.addmm(lin.bias, h, lin.weight.t(), out=out)
+            h = out.relu_() if i < last else out
+        return h
+
+    def backward(self, grad_out: torch.Tensor, grads: dict[int, torch.Tensor]) -> None:
+        """Each layer's weight and bias gradients, from dL/d(output) of the last forward, into
+        ``grads`` (a parameter's id: its gradient view). The input takes no gradient."""
+        assert self.x is not None
+        g = grad_out
+        for i in range(len(self.layers) - 1, -1, -1):
+            lin = self.layers[i]
+            below = self.out[i - 1] if i > 0 else self.x
+            torch.sum(g, [0], keepdim=True, out=grads[id(lin.bias)][None])
+            torch.mm(g.t(), below, out=grads[id(lin.weight)])
+            if i > 0:
+                gi = self.grad[i - 1]
+                torch.mm(g, lin.weight, out=gi)
+                g = aten.threshold_backward.grad_input(gi, self.out[i - 1], 0, grad_input=gi)
+
+
+class Heads(torch.autograd.Function):
+    """The actor's gate logits and log-sigma network output at obs, through MLPPass: forward
+    returns both; backward writes their parameters' gradients into the optimiser's views
+    (``grads``). The parameters are inputs so that autograd knows the outputs depend on them;
+    their gradients reach them through ``grads``, not through autograd."""
+
+    @staticmethod
+    def forward(ctx: Any, obs: torch.Tensor, gate: MLPPass, logstd: MLPPass,  # type: ignore[override]
+                grads: dict[int, torch.Tensor], *params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ctx.passes, ctx.grads, ctx.inputs = (gate, logstd), grads, 4 + len(params)
+        return gate.forward(obs).clone(), logstd.forward(obs).clone()
+
+    @staticmethod
+    def backward(ctx: Any, grad_logits: torch.Tensor, grad_logstd: torch.Tensor) -> tuple[None, ...]:
+        gate, logstd = ctx.passes
+        gate.backward(grad_logits.contiguous(), ctx.grads)
+        logstd.backward(grad_logstd.contiguous(), ctx.grads)
+        return (None,) * ctx.inputs
