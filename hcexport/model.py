@@ -38,6 +38,21 @@ def orthogonal_init(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+def gumbel_straight_through(logits: torch.Tensor, tau: float,
+                            keep: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    """F.gumbel_softmax(logits, tau, hard=True), written out op for op (the same draws, the same
+    values, the same autograd graph; tests/test_model.py compares them), so that ``keep`` can
+    receive the soft sample, which learn/passes' hand-written backward reads."""
+    gumbels = -torch.empty_like(logits, memory_format=torch.legacy_contiguous_format).exponential_().log()
+    gumbels = (logits + gumbels) / tau
+    y_soft = gumbels.softmax(-1)
+    index = y_soft.max(-1, keepdim=True)[1]
+    y_hard = torch.zeros_like(logits, memory_format=torch.legacy_contiguous_format).scatter_(-1, index, 1.0)
+    if keep is not None:
+        keep["soft"] = y_soft
+    return y_hard - y_soft.detach() + y_soft
+
+
 def first_argmax_onehot(logits: torch.Tensor) -> torch.Tensor:
     """One-hot of the first maximal logit (torch.argmax returns the first maximum)."""
     k = torch.argmax(logits, dim=-1)
@@ -98,21 +113,26 @@ class HCActor(nn.Module):
         return self.sample_from(x, self.logits(x), self.logstd_net(x), gumbel)
 
     def sample_from(
-        self, x: torch.Tensor, logits: torch.Tensor, logstd_out: torch.Tensor, gumbel: bool
+        self, x: torch.Tensor, logits: torch.Tensor, logstd_out: torch.Tensor, gumbel: bool,
+        keep: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``sample``, given the gate's logits and the log-sigma MLP's output at x (the trainer
-        computes both networks its own way, learn/passes)."""
+        computes both networks its own way, and differentiates this by hand: learn/passes).
+        ``keep``, if given, receives the intermediates that its backward reads."""
         if gumbel:
-            onehot = F.gumbel_softmax(logits, tau=self.arch.temperature, hard=True)
+            onehot = gumbel_straight_through(logits, self.arch.temperature, keep)
         else:
             onehot = first_argmax_onehot(logits)
         mu = self.pre_activation(x, onehot)
         std = self.log_std_of(logstd_out).exp()
-        u = mu + std * torch.randn_like(mu)
+        noise = torch.randn_like(mu)
+        u = mu + std * noise
         action = torch.tanh(u)
         # log N(u; mu, std) minus log|d tanh/du|, in the numerically stable softplus form.
         log_prob = (-0.5 * ((u - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        if keep is not None:
+            keep.update(onehot=onehot, mu=mu, std=std, noise=noise, u=u, action=action)
         return action, log_prob, onehot
 
     # -- the piecewise-linear form -------------------------------------------------------

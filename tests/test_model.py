@@ -83,3 +83,29 @@ def test_assignment_entropy_of_a_uniform_and_a_collapsed_batch():
     eye = torch.eye(8)
     assert np.isclose(float(assignment_entropy(eye)), np.log(8), atol=1e-6)
     assert float(assignment_entropy(eye[[3] * 8])) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_the_written_out_gumbel_softmax_is_torchs():
+    """model.gumbel_straight_through is F.gumbel_softmax(hard=True) op for op: the same draws,
+    one-hots and gradient, bit for bit (the trainer's hand-written backward reads its soft
+    sample, which F.gumbel_softmax does not return)."""
+    import torch.nn.functional as F
+
+    from hcexport.model import gumbel_straight_through
+
+    torch.manual_seed(0)
+    logits = torch.randn(64, 8)
+    weights = torch.randn(64, 8)
+    results = []
+    for fn in (lambda x: F.gumbel_softmax(x, tau=0.7, hard=True), lambda x: gumbel_straight_through(x, 0.7)):
+        torch.manual_seed(1)
+        x = logits.clone().requires_grad_(True)
+        y = fn(x)
+        (y * weights).sum().backward()
+        results.append((y.detach(), x.grad, torch.get_rng_state()))
+    (y1, g1, r1), (y2, g2, r2) = results
+    assert torch.equal(y1, y2) and torch.equal(g1, g2) and torch.equal(r1, r2)
+    keep: dict = {}
+    torch.manual_seed(1)
+    gumbel_straight_through(logits, 0.7, keep)
+    assert torch.allclose(keep["soft"].sum(-1), torch.ones(64)) and (keep["soft"] > 0).all()

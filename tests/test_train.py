@@ -451,9 +451,9 @@ def test_critics_initialised_without_the_linear_draws_are_caught(monkeypatch):
 
 def test_min_q_splits_a_tie_as_autograd_does():
     """Critics that differ only in the action's first-layer weights tie exactly where the action
-    is 0, with different gradients there: MinQ's gradient in the action must be autograd's of
-    torch.minimum (half to each member), and a planted tie rule that gives it all to Q2 must
-    differ from it."""
+    is 0, with different gradients there: min_q_backward's gradient in the action must be
+    autograd's of torch.minimum (half to each member), and a planted tie rule that gives it all
+    to Q2 must differ from it."""
     torch.manual_seed(0)
     critic = EnsembleCritic(5, 1, [16, 16])
     with torch.no_grad():
@@ -467,23 +467,21 @@ def test_min_q_splits_a_tie_as_autograd_does():
     q = critic(obs, a1)
     assert torch.equal(q[0][::2], q[1][::2]) and not torch.equal(q[0][1::2], q[1][1::2])
     torch.minimum(q[0], q[1])[:, 0].sum().backward()
-    work = passes.CriticPass(critic, 24)
 
-    def grad_of(fn) -> torch.Tensor:
-        a = act.clone().requires_grad_(True)
-        fn.apply(obs, a, critic, work).sum().backward()
-        return a.grad
+    class AllToQ2(passes.CriticPass):
+        def min_q_backward(self, grad):
+            q1, q2 = self.q
+            self.grad_q[0].copy_(grad[:, None].masked_fill(q1 >= q2, 0))
+            self.grad_q[1].copy_(grad[:, None].masked_fill(q1 < q2, 0))
+            return self.backward(self.grad_q, None)[:, self.obs_dim:]
 
-    assert torch.equal(a1.grad, grad_of(passes.MinQ))
+    def grad_of(kind) -> torch.Tensor:
+        work = kind(critic, 24)
+        with torch.no_grad():
+            work.min_q(critic, obs, act)
+            return work.min_q_backward(torch.ones(24))
 
-    class AllToQ2(passes.MinQ):
-        @staticmethod
-        def backward(ctx, grad):
-            w = ctx.work
-            w.grad_q[0].copy_(grad[:, None].masked_fill(w.q[0] >= w.q[1], 0))
-            w.grad_q[1].copy_(grad[:, None].masked_fill(w.q[0] < w.q[1], 0))
-            return None, w.backward(w.grad_q, None)[:, ctx.obs_dim:], None, None
-
+    assert torch.equal(a1.grad, grad_of(passes.CriticPass))
     assert not torch.equal(a1.grad, grad_of(AllToQ2))
 
 

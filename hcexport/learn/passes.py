@@ -147,11 +147,12 @@ class CriticPass:
         self.grad_q = torch.empty(members, batch, 1)
         self.grad_x = torch.empty(members, batch, inputs)
         self.x = torch.empty(batch, inputs)
+        self.obs_dim = 0
 
     def forward(self, critic: Any, obs: torch.Tensor, act: torch.Tensor) -> list[torch.Tensor]:
         """Q1 and Q2 of ``critic`` (the critics or their targets) at (obs, act), each [B, 1]:
         baddbmm and ReLU per hidden layer, and the last layer one addmm per member."""
-        self.critic = critic
+        self.critic, self.obs_dim = critic, obs.shape[1]
         x = torch.cat([obs, act], dim=-1, out=self.x)
         h = x.expand(len(self.q), -1, -1)
         for w, b, out in zip(critic.weight, critic.bias, self.hidden):
@@ -200,27 +201,22 @@ class CriticPass:
         return None
 
 
-class MinQ(torch.autograd.Function):
-    """min(Q1, Q2)(obs, act)[:, 0] of the critics, as the actor's loss reads it, differentiable
-    in ``act`` only (the critics' weights take no gradient from the actor's loss)."""
+    def min_q(self, critic: Any, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """min(Q1, Q2)(obs, act)[:, 0], as the actor's loss reads it."""
+        q1, q2 = self.forward(critic, obs, act)
+        return torch.minimum(q1, q2)[:, 0]
 
-    @staticmethod
-    def forward(ctx: Any, obs: torch.Tensor, act: torch.Tensor, critic: Any, work: CriticPass) -> torch.Tensor:
-        q = work.forward(critic, obs, act)
-        ctx.work, ctx.obs_dim = work, obs.shape[1]
-        return torch.minimum(q[0], q[1])[:, 0]
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, torch.Tensor, None, None]:
-        work = ctx.work
-        q1, q2 = work.q[0], work.q[1]
+    def min_q_backward(self, grad: torch.Tensor) -> torch.Tensor:
+        """dL/d(act) from dL/d(min Q) of the last min_q: minimum's backward (a tie splits the
+        gradient in half), then back through the critics, whose weights take no gradient."""
+        q1, q2 = self.q
         g = grad[:, None]
-        half = torch.where(q1 == q2, g / 2, g)  # minimum's backward: a tie splits the gradient
-        work.grad_q[0].copy_(half.masked_fill(q1 > q2, 0))
-        work.grad_q[1].copy_(half.masked_fill(q1 < q2, 0))
-        grad_x = work.backward(work.grad_q, None)
+        half = torch.where(q1 == q2, g / 2, g)
+        self.grad_q[0].copy_(half.masked_fill(q1 > q2, 0))
+        self.grad_q[1].copy_(half.masked_fill(q1 < q2, 0))
+        grad_x = self.backward(self.grad_q, None)
         assert grad_x is not None
-        return None, grad_x[:, ctx.obs_dim:], None, None
+        return grad_x[:, self.obs_dim:]
 
 
 class MLPPass:
@@ -258,21 +254,75 @@ class MLPPass:
                 g = aten.threshold_backward.grad_input(gi, self.out[i - 1], 0, grad_input=gi)
 
 
-class Heads(torch.autograd.Function):
-    """The actor's gate logits and log-sigma network output at obs, through MLPPass: forward
-    returns both; backward writes their parameters' gradients into the optimiser's views
-    (``grads``). The parameters are inputs so that autograd knows the outputs depend on them;
-    their gradients reach them through ``grads``, not through autograd."""
+class ActorPass:
+    """The actor's loss (SAC's Algorithm 2: alpha log pi - min Q, less lambda_assig times the
+    assignment entropy) from the gate's logits and the log-sigma MLP's output, differentiated by
+    hand: model.HCActor.sample_from computes the forward (gumbel=True, its intermediates kept),
+    and ``backward`` is autograd's backward of it, formula for formula, with each tensor's
+    gradients summed in the order autograd's engine sums them (it runs the nodes of a graph
+    latest-created first)."""
 
-    @staticmethod
-    def forward(ctx: Any, obs: torch.Tensor, gate: MLPPass, logstd: MLPPass,  # type: ignore[override]
-                grads: dict[int, torch.Tensor], *params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        ctx.passes, ctx.grads, ctx.inputs = (gate, logstd), grads, 4 + len(params)
-        return gate.forward(obs).clone(), logstd.forward(obs).clone()
+    def __init__(self, actor: Any) -> None:
+        self.actor = actor
+        self.keep: dict[str, torch.Tensor] = {}
 
-    @staticmethod
-    def backward(ctx: Any, grad_logits: torch.Tensor, grad_logstd: torch.Tensor) -> tuple[None, ...]:
-        gate, logstd = ctx.passes
-        gate.backward(grad_logits.contiguous(), ctx.grads)
-        logstd.backward(grad_logstd.contiguous(), ctx.grads)
-        return (None,) * ctx.inputs
+    def forward(self, x: torch.Tensor, logits: torch.Tensor, logstd_out: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The action, its log-probability and the assignment one-hots, as sample_from gives them."""
+        self.keep = {"x": x, "logstd_out": logstd_out}
+        return self.actor.sample_from(x, logits, logstd_out, gumbel=True, keep=self.keep)
+
+    def entropy(self, onehot: torch.Tensor) -> torch.Tensor:
+        """model.assignment_entropy, its intermediates kept."""
+        p = onehot.mean(0)
+        pc = p.clamp_min(1e-8)
+        log_p = torch.log(pc)
+        self.keep.update(p=p, pc=pc, log_p=log_p)
+        return -(p * log_p).sum()
+
+    def backward(self, alpha: torch.Tensor, lambda_assig: float, critic_pass: CriticPass,
+                 grads: dict[int, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Back from the loss (mean(alpha * log_prob - min Q) - lambda_assig * entropy, min Q
+        from ``critic_pass``'s last min_q): the gradients of the coefficient map and of the
+        shared bias into ``grads``; returns those of the logits and of the log-sigma output."""
+        k, actor = self.keep, self.actor
+        arch = actor.arch
+        onehot, std, noise, u, mu, action = k["onehot"], k["std"], k["noise"], k["u"], k["mu"], k["action"]
+        batch = len(onehot)
+        one = torch.ones(())
+        # loss = mn - lh, lh = lambda * h, h = -sum(p * log p), mn = mean(alpha * log_prob - q)
+        g_h = -one * lambda_assig
+        g_pp = (-g_h).expand(k["p"].shape)
+        g_p = g_pp * k["log_p"]
+        g_p = g_p + torch.where(k["p"] >= 1e-8, (g_pp * k["p"]) / k["pc"], torch.scalar_tensor(0.0))
+        g_onehot_h = g_p.unsqueeze(0).expand(onehot.shape) / batch
+        g_diff = one.expand(batch) / batch
+        g_action = critic_pass.min_q_backward(-g_diff)
+        g_log_prob = g_diff * alpha
+        # log_prob = s1 - s2: s2 = sum(2 (log 2 - u - softplus(-2u))), s1 = sum(-r^2/2 - log std - c)
+        g_v2 = (-g_log_prob).unsqueeze(-1).expand(action.shape) * 2.0
+        g_u = -g_v2 * 1  # rsub's backward
+        g_u = g_u + aten.softplus_backward(-g_v2, -2.0 * u, 1, 20) * -2.0
+        g_m2 = g_log_prob.unsqueeze(-1).expand(action.shape)
+        g_std = -g_m2 / std  # log's
+        d = u - mu
+        r = d / std
+        g_r = (g_m2 * -0.5) * (2.0 * r.pow(1.0))  # pow's
+        g_d = g_r / std
+        g_std = g_std + -g_r * ((d / std) / std)  # div's, in its other operand
+        g_u = g_u + g_d
+        g_mu = -g_d
+        g_u = g_u + aten.tanh_backward(g_action, action)
+        g_mu = g_mu + g_u  # u = mu + std * noise
+        g_std = g_std + g_u * noise
+        g_logstd_tanh = ((g_std * std) / 2.0) * (arch.log_std_max - arch.log_std_min)
+        g_logstd_out = aten.tanh_backward(g_logstd_tanh, torch.tanh(k["logstd_out"]))
+        # mu = einsum(theta, x) + bias, theta = coef_map(onehot)
+        torch.sum(g_mu, [0], keepdim=True, out=grads[id(actor.bias)][None])
+        g_theta = torch.einsum("ba,bn->ban", g_mu, k["x"]).reshape(batch, -1)
+        weight, bias = actor.coef_map.weight, actor.coef_map.bias
+        torch.sum(g_theta, [0], keepdim=True, out=grads[id(bias)][None])
+        torch.mm(g_theta.t(), onehot, out=grads[id(weight)])
+        g_onehot = g_onehot_h + g_theta.mm(weight)
+        g_logits = aten._softmax_backward_data(g_onehot, k["soft"], -1, torch.float32) / arch.temperature
+        return g_logits, g_logstd_out

@@ -32,7 +32,6 @@ from hcexport.learn.config import TrainConfig
 from hcexport.model import (
     Architecture,
     HCActor,
-    assignment_entropy,
     deployed_action,
     first_argmax_onehot,
     mlp,
@@ -177,11 +176,7 @@ class SAC:
         self._critic_flat = self.adams["critic"].params[0]
         critic_grads = self.adams["critic"].grad_views
         self._critic_grads = [critic_grads[id(p)] for p in self.critic.parameters()]
-        # the actor's parameters that autograd differentiates (the rest: passes.Heads)
-        heads = {id(p) for net in (self.actor.gate, self.actor.logstd_net) for p in net.parameters()}
-        self._autograd_params = [p for p in self.actor.parameters() if id(p) not in heads]
-        self._head_params = [p for p in self.actor.parameters() if id(p) in heads]
-        self._work: tuple[int, passes.CriticPass, passes.MLPPass, passes.MLPPass] | None = None
+        self._work: tuple[int, passes.CriticPass, passes.MLPPass, passes.MLPPass, passes.ActorPass] | None = None
 
     def restored(self) -> None:
         """After the optimisers' load_state_dict (a snapshot): their moments back in the flat buffers."""
@@ -192,15 +187,15 @@ class SAC:
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
 
-    def _buffers(self, batch: int) -> tuple[passes.CriticPass, passes.MLPPass, passes.MLPPass]:
+    def _buffers(self, batch: int) -> tuple[passes.CriticPass, passes.MLPPass, passes.MLPPass, passes.ActorPass]:
         if self._work is None or self._work[0] != batch:
             self._work = (batch, passes.CriticPass(self.critic, batch), passes.MLPPass(self.actor.gate, batch),
-                          passes.MLPPass(self.actor.logstd_net, batch))
+                          passes.MLPPass(self.actor.logstd_net, batch), passes.ActorPass(self.actor))
         return self._work[1:]
 
     def update(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         obs, act, rew, next_obs, not_done = batch
-        critic_pass, gate, logstd = self._buffers(len(obs))
+        critic_pass, gate, logstd, actor_pass = self._buffers(len(obs))
         actor_grads = self.adams["actor"].grad_views
         alpha = self.log_alpha.exp()
         alpha_now = alpha.detach()
@@ -220,18 +215,14 @@ class SAC:
 
         # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment. The
         # critics' weights take no gradient here: only the action's path through them.
-        logits, logstd_out = passes.Heads.apply(obs, gate, logstd, actor_grads, *self._head_params)
-        a, logp, onehot = self.actor.sample_from(obs, logits, logstd_out, gumbel=True)
-        q_pi = passes.MinQ.apply(obs, a, self.critic, critic_pass)
-        h_assig = assignment_entropy(onehot)
-        actor_loss = (alpha_now * logp - q_pi).mean() - self.cfg.lambda_assig * h_assig
-        for p in self._autograd_params:
-            p.grad = None
-        actor_loss.backward()
         with torch.no_grad():
-            for p in self._autograd_params:
-                assert p.grad is not None
-                actor_grads[id(p)].copy_(p.grad)
+            a, logp, onehot = actor_pass.forward(obs, gate.forward(obs), logstd.forward(obs))
+            q_pi = critic_pass.min_q(self.critic, obs, a)
+            h_assig = actor_pass.entropy(onehot)
+            actor_loss = (alpha_now * logp - q_pi).mean() - self.cfg.lambda_assig * h_assig
+            grad_logits, grad_logstd = actor_pass.backward(alpha_now, self.cfg.lambda_assig, critic_pass, actor_grads)
+            gate.backward(grad_logits, actor_grads)
+            logstd.backward(grad_logstd, actor_grads)
         self.adams["actor"].step()
         alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
         self.log_alpha.grad = None
