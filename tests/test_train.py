@@ -57,7 +57,7 @@ def test_every_config_field_has_a_validation_rule(monkeypatch):
 
 # -- the optimised update against the trainers before it ------------------------------------
 # Two references, kept verbatim:
-# - EnsembleSAC, the trainer of 3cf1e0b (hcexport/learn/train.py there): the same ensemble
+# - EnsembleSAC, the trainer of d72bca2 (hcexport/learn/train.py there): the same ensemble
 #   critics, differentiated by autograd, and Adam's default step over per-tensor lists. The
 #   trainer now runs the same kernels by hand on reused buffers (learn/passes), so it must
 #   compute what EnsembleSAC computes bit for bit, on any machine: then a same-seed run learns

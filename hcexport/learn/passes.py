@@ -1,17 +1,21 @@
 """SAC's network passes written out by hand, on buffers reused from one update to the next.
 
 At the default sizes (critics [256, 256], batch 256) the update's time goes to its 256 x 256
-matmuls and to everything around them: autograd's graph, and a fresh allocation for every
-intermediate, each one memory the core has not touched lately. Here the critics' forward and
-backward passes, the actor's two MLPs (gate and log-sigma) and Adam run on buffers allocated
-once per batch size, with ``out=`` and in-place kernels. Autograd still differentiates the
-actor's small remainder (the Gumbel straight-through assignment, the squashed normal and its
-log-probability), and reaches these passes through two autograd Functions.
+matmuls and to everything around them: autograd's graph (about 1,800 kernel calls an update),
+and a fresh allocation for every intermediate, each one memory the core has not touched lately.
+Here the critics' forward and backward passes, the actor's two MLPs (gate and log-sigma) and
+Adam run on buffers allocated once per batch size, with ``out=`` and in-place kernels, and the
+actor's loss (the Gumbel straight-through assignment, the squashed normal and its
+log-probability, the assignment entropy) is differentiated by hand (ActorPass). Autograd is
+left the one-number alpha loss.
 
 Every kernel is the one autograd calls for the same step (the same matmul with the same
-transposed operands, ``threshold_backward`` for ReLU, ``mse_loss_backward``, the reductions
-that broadcasting's backward makes): the results are those of autograd's passes bit for bit,
-which tests/test_train.py checks against the trainer before them.
+transposed operands, ``threshold_backward`` for ReLU, ``mse_loss_backward``, softmax's,
+tanh's and softplus's backward kernels, the reductions that broadcasting's backward makes), and
+a tensor with several consumers sums their gradients in the order autograd's engine does: the
+results are autograd's bit for bit, which tests/test_train.py checks against the trainer
+before this one. MKL's matmul can round differently for an operand at another alignment, so
+every buffer and view is 64-byte aligned as torch's own allocations are (``ALIGN``).
 """
 
 from __future__ import annotations

@@ -140,18 +140,20 @@ def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...])
 
 
 class SAC:
-    """SAC's update, written for a CPU core: the twin critics as one batched ensemble, their
-    passes and the actor's two MLPs written out on reused buffers (learn/passes), Adam on each
-    parameter group as one flat buffer (passes.FlatAdam), no critic weight gradients in the
-    actor's backward pass (they were discarded anyway), one exp of log-alpha per update, and
-    losses returned as tensors, read only when an evaluation logs them.
+    """SAC's update, written for a CPU core: the twin critics as one batched ensemble; their
+    passes, the actor's two MLPs and the actor's loss written out by hand on reused buffers
+    (learn/passes); Adam on each parameter group as one flat buffer (passes.FlatAdam); no
+    critic weight gradients in the actor's backward pass (they were discarded anyway); one exp
+    of log-alpha per update; losses returned as tensors, read only when an evaluation logs them.
 
-    It computes what the unbatched trainer before it (two nn.Sequential critics, autograd and
-    torch.optim.Adam's default step, ca3764c^) computes, bit for bit: the same initial weights
-    and generator draws, the same losses and their reductions (mse of each critic, summed; the
-    elementwise minimum of the two Qs, whose gradient a tie splits in half), the same kernels
-    in the backward passes, the same Adam arithmetic, the same Polyak update. tests/test_train.py
-    holds that trainer as the reference and compares every parameter after a run of updates."""
+    It computes what the autograd trainer before it (d72bca2: the same ensemble through
+    autograd, Adam's default step over per-tensor lists) computes, bit for bit: the same initial
+    weights and generator draws, the same losses and their reductions (mse of each critic,
+    summed; the elementwise minimum of the two Qs, whose gradient a tie splits in half), the
+    same kernels in the backward passes, the same Adam arithmetic, the same Polyak update. And
+    it is the unbatched SAC of ca3764c^ (two nn.Sequential critics, torch.optim.Adam) to float32
+    rounding: bit for bit where MKL sums bmm and mm alike, as on the machines that trained the
+    bundled controllers. tests/test_train.py holds both as references."""
 
     def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
         self.cfg = cfg
@@ -174,6 +176,7 @@ class SAC:
                       "alpha": passes.FlatAdam(self.alpha_opt)}
         self._target_flat, _ = passes.flatten_parameters(list(self.critic_target.parameters()))
         self._critic_flat = self.adams["critic"].params[0]
+        self._polyak = torch.empty_like(self._critic_flat)  # tau * critic, before it is added
         critic_grads = self.adams["critic"].grad_views
         self._critic_grads = [critic_grads[id(p)] for p in self.critic.parameters()]
         self._work: tuple[int, passes.CriticPass, passes.MLPPass, passes.MLPPass, passes.ActorPass] | None = None
@@ -235,7 +238,7 @@ class SAC:
         if step % self.cfg.target_update_every == 0:
             with torch.no_grad():  # target <- (1 - tau) target + tau critic
                 self._target_flat.mul_(1 - self.cfg.critic_tau)
-                self._target_flat.add_(self._critic_flat * self.cfg.critic_tau)
+                self._target_flat.add_(torch.mul(self._critic_flat, self.cfg.critic_tau, out=self._polyak))
         return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
 
