@@ -150,12 +150,16 @@ def deployed_action(pre: torch.Tensor, low: torch.Tensor, high: torch.Tensor) ->
     return low + (torch.tanh(pre) + 1.0) / 2.0 * (high - low)
 
 
-def assignment_entropy(onehot: torch.Tensor) -> torch.Tensor:
+def assignment_entropy(onehot: torch.Tensor, keep: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
     """H(mean over the batch of the assignments), the lambda_assig bonus of App. D.1.
 
     The forward value is the entropy of the usage histogram; through the straight-through
     one-hots, its gradient is that of the soft Gumbel probabilities.
     """
     p = onehot.mean(0)
-    return -(p * torch.log(p.clamp_min(1e-8))).sum()
+    clamped = p.clamp_min(1e-8)
+    log_p = torch.log(clamped)
+    if keep is not None:  # for learn/passes' hand-written backward
+        keep.update(p=p, pc=clamped, log_p=log_p)
+    return -(p * log_p).sum()
 

@@ -26,6 +26,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from hcexport.model import assignment_entropy
+
 aten = torch.ops.aten
 
 
@@ -204,7 +206,6 @@ class CriticPass:
                 return self.grad_x.sum(0)  # expand's backward
         return None
 
-
     def min_q(self, critic: Any, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """min(Q1, Q2)(obs, act)[:, 0], as the actor's loss reads it."""
         q1, q2 = self.forward(critic, obs, act)
@@ -278,11 +279,7 @@ class ActorPass:
 
     def entropy(self, onehot: torch.Tensor) -> torch.Tensor:
         """model.assignment_entropy, its intermediates kept."""
-        p = onehot.mean(0)
-        pc = p.clamp_min(1e-8)
-        log_p = torch.log(pc)
-        self.keep.update(p=p, pc=pc, log_p=log_p)
-        return -(p * log_p).sum()
+        return assignment_entropy(onehot, keep=self.keep)
 
     def backward(self, alpha: torch.Tensor, lambda_assig: float, critic_pass: CriticPass,
                  grads: dict[int, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
