@@ -349,8 +349,8 @@ def test_the_update_is_the_unbatched_one_to_float32_rounding(cfg):
 
 
 def test_the_rounding_tolerance_still_sees_a_changed_update(monkeypatch):
-    """The unbatched comparison's tolerance is no blindfold: critics updated every second step
-    only (a real change of the algorithm, half their learning) fails it."""
+    """The unbatched comparison's tolerance is no blindfold: target critics moved at every step
+    instead of every second one (a change of the algorithm) fail it."""
     _target_update_every_step(monkeypatch)
     assert _mismatches(SMALL, updates=12, reference=RefSAC, rtol=1e-5) != []
 
