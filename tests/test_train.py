@@ -336,9 +336,12 @@ SMALL = TrainConfig(subpolicies=3, batch_size=24, gate_hidden=[8], critic_hidden
 # sizes whose members' slices (a [2, 13, 7] hidden layer's second member, say) are not 64-byte aligned
 ODD = TrainConfig(subpolicies=2, batch_size=13, gate_hidden=[3], critic_hidden=[7, 9], logstd_hidden=[5, 6])
 LINEAR = TrainConfig(subpolicies=2, batch_size=20, gate_hidden=[], critic_hidden=[], logstd_hidden=[])
+SIX_ACTIONS = TrainConfig(env="walker_walk", subpolicies=4, batch_size=24, gate_hidden=[8], critic_hidden=[16, 16],
+                          logstd_hidden=[8])  # 24 features, 6 actions: the action sums of the log-probability
 
 
-@pytest.mark.parametrize("cfg", [DEFAULT, SMALL, ODD, LINEAR], ids=["default sizes", "small", "odd sizes", "linear"])
+@pytest.mark.parametrize("cfg", [DEFAULT, SMALL, ODD, LINEAR, SIX_ACTIONS],
+                         ids=["default sizes", "small", "odd sizes", "linear", "six actions"])
 def test_the_update_is_the_autograd_ensemble_one_bit_for_bit(cfg):
     assert _mismatches(cfg, updates=12) == []
 
