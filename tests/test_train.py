@@ -425,6 +425,23 @@ def _target_update_every_step(monkeypatch):
     monkeypatch.setattr(train_module.SAC, "update", update)
 
 
+def _entropy_bonus_left_out_of_the_gradient(monkeypatch):
+    """The actor's backward without the assignment-entropy bonus (its forward value unchanged)."""
+    real = passes.ActorPass.backward
+    monkeypatch.setattr(passes.ActorPass, "backward", lambda self, alpha, lam, cp, grads: real(self, alpha, 0.0, cp, grads))
+
+
+def _one_logit_gradient_one_ulp_off(monkeypatch):
+    """One element of the gate's gradient moved to the next float32: the comparison is bit for bit."""
+    real = passes.ActorPass.backward
+
+    def backward(self, alpha, lam, cp, grads):
+        g_logits, g_logstd = real(self, alpha, lam, cp, grads)
+        g_logits[0, 0] = torch.nextafter(g_logits[0, 0], torch.tensor(float("inf")))
+        return g_logits, g_logstd
+    monkeypatch.setattr(passes.ActorPass, "backward", backward)
+
+
 def _views_not_aligned(monkeypatch):
     """Flat buffers packed tight (4-byte alignment): MKL writes a gradient into a misaligned
     view, and rounds otherwise than into autograd's fresh (64-byte aligned) tensor."""
@@ -438,7 +455,8 @@ def _member_slices_written_in_place(monkeypatch):
 
 @pytest.mark.parametrize("plant, cfg", [
     (_fused_adam, SMALL), (_polyak_fused_multiply_add, SMALL), (_critic_loss_summed_over_the_batch, SMALL),
-    (_alpha_loss_detached, SMALL), (_target_update_every_step, SMALL), (_views_not_aligned, SMALL),
+    (_alpha_loss_detached, SMALL), (_target_update_every_step, SMALL), (_entropy_bonus_left_out_of_the_gradient, SMALL),
+    (_one_logit_gradient_one_ulp_off, SMALL), (_views_not_aligned, SMALL),
     (_member_slices_written_in_place, ODD)], ids=lambda v: getattr(v, "__name__", ""))
 def test_a_planted_change_of_the_update_is_caught(plant, cfg, monkeypatch):
     plant(monkeypatch)
