@@ -363,7 +363,7 @@ def golden_policy(tmp_path: Path) -> PiecewiseLinearPolicy:
     ckpt = checkpoint.load(path)
     # Every weight replaced by a multiple of 1/64 drawn from numpy's integer stream: the same
     # on every machine. The orthogonal initialisation's QR (MKL's LAPACK) rounds otherwise on
-    # an AMD EPYC than on the Intel cores that first wrote this file, which is not what this
+    # an AMD EPYC than on the machine that first wrote this file, which is not what this
     # test is about.
     rng = np.random.default_rng(7)
     actor = {k: (rng.integers(-64, 65, np.shape(v)) / 64.0).astype(np.float32) for k, v in ckpt.actor.items()}
