@@ -36,9 +36,10 @@ ALIGN = 64
 output is not so aligned (a fresh tensor always is), so every view here starts on it."""
 
 
-def flatten(tensors: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """One contiguous buffer holding ``tensors``' values, and each one's view of it, in order,
-    each view starting ALIGN-aligned (the gaps are zeros)."""
+def flatten(tensors: Sequence[torch.Tensor], copy: bool = True) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """One contiguous buffer holding ``tensors``' values (zeros with ``copy=False``: a buffer of
+    their layout), and each one's view of it, in order, each view starting ALIGN-aligned (the
+    gaps are zeros)."""
     step = ALIGN // tensors[0].element_size()
     starts, at = [], 0
     for t in tensors:
@@ -47,9 +48,10 @@ def flatten(tensors: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[torch.T
     flat = torch.zeros(at, dtype=tensors[0].dtype)
     assert flat.data_ptr() % ALIGN == 0
     views = [flat[a:a + t.numel()].view(t.shape) for a, t in zip(starts, tensors)]
-    with torch.no_grad():
-        for t, v in zip(tensors, views):
-            v.copy_(t)
+    if copy:
+        with torch.no_grad():
+            for t, v in zip(tensors, views):
+                v.copy_(t)
     return flat, views
 
 
@@ -94,8 +96,7 @@ class FlatAdam:
                                           "capturable", "fused", "foreach")):
                 raise AssertionError("FlatAdam implements Adam's default step only")
             flat, _ = flatten_parameters(group["params"])
-            grad, views = flatten(group["params"])
-            grad.zero_()
+            grad, views = flatten(group["params"], copy=False)
             self.params.append(flat)
             self.grads.append(grad)
             self.grad_views.update({id(p): v for p, v in zip(group["params"], views)})
