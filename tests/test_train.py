@@ -58,16 +58,20 @@ def test_every_config_field_has_a_validation_rule(monkeypatch):
 # -- the optimised update against the trainers before it ------------------------------------
 # Two references, kept verbatim:
 # - EnsembleSAC, the trainer of d72bca2 (hcexport/learn/train.py there): the same ensemble
-#   critics, differentiated by autograd, and Adam's default step over per-tensor lists. The
-#   trainer now runs the same kernels by hand on reused buffers (learn/passes), so it must
-#   compute what EnsembleSAC computes bit for bit, on any machine: then a same-seed run learns
-#   the same run, which no comparison of returns over a few seeds could show as surely.
+#   critics, differentiated by autograd, and Adam's default step over per-tensor lists. With
+#   --kernels torch the trainer runs the same kernels by hand on reused buffers (learn/passes),
+#   so it must compute what EnsembleSAC computes bit for bit, on any machine: then a same-seed
+#   run learns the same run, which no comparison of returns over a few seeds could show as
+#   surely. With --kernels c (the default) the work between the matmuls is learn/kernels' C,
+#   whose libm rounds otherwise than torch: it must match EnsembleSAC to float32 rounding, with
+#   the same draws from torch's generator.
 # - RefSAC, the unbatched SAC of ca3764c^: two nn.Sequential critics, torch.optim.Adam. The
 #   ensemble's batched matmuls (bmm, where RefSAC calls mm) sum in an order that MKL chooses per
 #   processor: on some the two agree bit for bit, on others (this AMD EPYC, say) in the last
 #   bits of float32 only. The trainer must match it to float32 rounding.
 
 import copy  # noqa: E402
+import dataclasses  # noqa: E402
 import math  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
 
@@ -77,7 +81,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
-from hcexport.learn import passes  # noqa: E402
+from hcexport.learn import kernels, passes  # noqa: E402
 from hcexport.learn import train as train_module  # noqa: E402
 from hcexport.learn.config import TrainConfig  # noqa: E402
 from hcexport.model import Architecture, HCActor, assignment_entropy, mlp, orthogonal_init  # noqa: E402
@@ -340,22 +344,38 @@ SIX_ACTIONS = TrainConfig(env="walker_walk", subpolicies=4, batch_size=24, gate_
                           logstd_hidden=[8])  # 24 features, 6 actions: the action sums of the log-probability
 
 
-@pytest.mark.parametrize("cfg", [DEFAULT, SMALL, ODD, LINEAR, SIX_ACTIONS],
-                         ids=["default sizes", "small", "odd sizes", "linear", "six actions"])
-def test_the_update_is_the_autograd_ensemble_one_bit_for_bit(cfg):
-    assert _mismatches(cfg, updates=12) == []
+SIZES = [DEFAULT, SMALL, ODD, LINEAR, SIX_ACTIONS]
+SIZE_IDS = ["default sizes", "small", "odd sizes", "linear", "six actions"]
 
 
+def torch_kernels(cfg: TrainConfig) -> TrainConfig:
+    return dataclasses.replace(cfg, kernels="torch")
+
+
+@pytest.mark.parametrize("cfg", SIZES, ids=SIZE_IDS)
+def test_the_torch_kernels_update_is_the_autograd_ensemble_one_bit_for_bit(cfg):
+    assert _mismatches(torch_kernels(cfg), updates=12) == []
+
+
+@pytest.mark.parametrize("cfg", SIZES, ids=SIZE_IDS)
+def test_the_c_kernels_update_is_the_autograd_ensemble_one_to_float32_rounding(cfg):
+    assert cfg.kernels == "c"
+    assert _mismatches(cfg, updates=12, rtol=1e-5) == []
+
+
+@pytest.mark.parametrize("kernels", ["torch", "c"])
 @pytest.mark.parametrize("cfg", [DEFAULT, SMALL], ids=["default sizes", "small"])
-def test_the_update_is_the_unbatched_one_to_float32_rounding(cfg):
-    assert _mismatches(cfg, updates=12, reference=RefSAC, rtol=1e-5) == []
+def test_the_update_is_the_unbatched_one_to_float32_rounding(cfg, kernels):
+    assert _mismatches(dataclasses.replace(cfg, kernels=kernels), updates=12, reference=RefSAC, rtol=1e-5) == []
 
 
-def test_the_rounding_tolerance_still_sees_a_changed_update(monkeypatch):
-    """The unbatched comparison's tolerance is no blindfold: target critics moved at every step
+@pytest.mark.parametrize("kernels", ["torch", "c"])
+def test_the_rounding_tolerance_still_sees_a_changed_update(monkeypatch, kernels):
+    """The float32 comparisons' tolerance is no blindfold: target critics moved at every step
     instead of every second one (a change of the algorithm) fail it."""
     _target_update_every_step(monkeypatch)
-    assert _mismatches(SMALL, updates=12, reference=RefSAC, rtol=1e-5) != []
+    assert _mismatches(dataclasses.replace(SMALL, kernels=kernels), updates=12, reference=RefSAC, rtol=1e-5) != []
+    assert _mismatches(dataclasses.replace(SMALL, kernels=kernels), updates=12, rtol=1e-5) != []
 
 
 def _fused_adam(monkeypatch):
@@ -460,7 +480,34 @@ def _member_slices_written_in_place(monkeypatch):
     (_member_slices_written_in_place, ODD)], ids=lambda v: getattr(v, "__name__", ""))
 def test_a_planted_change_of_the_update_is_caught(plant, cfg, monkeypatch):
     plant(monkeypatch)
-    assert _mismatches(cfg, updates=12) != [], plant.__name__
+    assert _mismatches(torch_kernels(cfg), updates=12) != [], plant.__name__
+
+
+# Faults planted in the C kernels' source (tests build the mutant; its text must change), each of
+# which the float32 comparison with the autograd ensemble must catch.
+C_PLANTS = {
+    "entropy bonus left out of the gradient": ("g_p[m] = lambda_assig * (", "g_p[m] = 0.0f * ("),
+    "tanh correction's gradient of the wrong sign": ("(-r / sd + 2.0f - 4.0f * sigmoid", "(-r / sd - 2.0f + 4.0f * sigmoid"),
+    "mu's own gradient through r left out": ("float g_mu = g_logp * (r / sd) + g_u;", "float g_mu = g_u;"),
+    "softmax's backward left out (the hard one-hot's gradient)":
+        ("gl[m] = s[m] * (g_onehot[m] - dot) / tau;", "gl[m] = g_onehot[m] / tau;"),
+    "TD target without the entropy term": ("(tq - alpha * next_logp[b])", "(tq)"),
+    "Adam's second bias correction left out": ("(sqrtf(vi) / bc2_sqrt + e)", "(sqrtf(vi) + e)"),
+    "Polyak step that keeps all of the target": ("const float keep = 1.0f - tau;", "const float keep = 1.0f;"),
+}
+
+
+def plant_in_c(monkeypatch, old: str, new: str) -> None:
+    text = kernels.source_text()
+    assert text.count(old) == 1, old
+    mutant = text.replace(old, new)
+    monkeypatch.setattr(kernels, "library", lambda: kernels.load(mutant))
+
+
+@pytest.mark.parametrize("plant", list(C_PLANTS))
+def test_a_fault_planted_in_the_c_kernels_is_caught(plant, monkeypatch):
+    plant_in_c(monkeypatch, *C_PLANTS[plant])
+    assert _mismatches(SMALL, updates=12, rtol=1e-5) != [], plant
 
 
 def test_critics_initialised_without_the_linear_draws_are_caught(monkeypatch):
@@ -468,6 +515,7 @@ def test_critics_initialised_without_the_linear_draws_are_caught(monkeypatch):
     initialisation: ca3764c's, orthogonal straight into the ensemble, draws other weights."""
     _critic_init_without_linear_draws(monkeypatch)
     assert _mismatches(SMALL, updates=12, reference=RefSAC, rtol=1e-5) != []
+    assert _mismatches(torch_kernels(SMALL), updates=12, reference=RefSAC, rtol=1e-5) != []
 
 
 def test_min_q_splits_a_tie_as_autograd_does():

@@ -59,6 +59,10 @@ class TrainConfig:
     snapshot_every: int = 10_000
     """Environment steps between snapshots (model.snapshot.pt beside the checkpoint: the whole
     training state, rewritten atomically), which --resume continues from."""
+    kernels: str = "c"
+    """The update's work between its matmuls: c, fused C kernels built on first use (a C compiler,
+    as compile's C target needs); torch, torch's own kernels (no compiler; the trainer before the
+    C kernels, bit for bit)."""
 
 
 def field_docs() -> dict[str, str]:

@@ -26,7 +26,7 @@ from torch import nn
 
 from hcexport.errors import BadInput
 from hcexport.formats import checkpoint, snapshot
-from hcexport.learn import passes
+from hcexport.learn import kernels, passes
 from hcexport.learn import state as learn_state
 from hcexport.learn.config import TrainConfig
 from hcexport.model import (
@@ -44,6 +44,8 @@ from hcexport.sim import envs
 aten = torch.ops.aten
 MSE_REDUCTION = 1
 """at::Reduction::Mean, for aten.mse_loss_backward: the critics' loss is F.mse_loss's default mean."""
+KERNELS = ("c", "torch")
+"""TrainConfig.kernels: learn/kernels' fused C, or learn/passes' torch kernels alone."""
 
 
 class Critic(nn.Module):
@@ -180,6 +182,8 @@ class SAC:
         critic_grads = self.adams["critic"].grad_views
         self._critic_grads = [critic_grads[id(p)] for p in self.critic.parameters()]
         self._work: tuple[int, passes.CriticPass, passes.MLPPass, passes.MLPPass, passes.ActorPass] | None = None
+        self.kernels = kernels.Kernels(self.actor) if cfg.kernels == "c" else None
+        self._fused: tuple[int, FusedBuffers] | None = None
 
     def restored(self) -> None:
         """After the optimisers' load_state_dict (a snapshot): their moments back in the flat buffers."""
@@ -197,6 +201,11 @@ class SAC:
         return self._work[1:]
 
     def update(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+        """One gradient step of the critics, the actor and alpha on ``batch`` (obs, act, rew,
+        next_obs, not_done; each [B, width]), and the targets' Polyak step every
+        target_update_every steps; the losses as tensors."""
+        if self.kernels is not None:
+            return self._update_fused(batch, step)
         obs, act, rew, next_obs, not_done = batch
         critic_pass, gate, logstd, actor_pass = self._buffers(len(obs))
         actor_grads = self.adams["actor"].grad_views
@@ -243,6 +252,67 @@ class SAC:
                 "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
 
 
+    def _update_fused(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+        """``update`` with learn/kernels' C between the matmuls: the same steps, the same draws from
+        torch's generator, in the same order."""
+        obs, act, rew, next_obs, not_done = batch
+        for t in batch:
+            if not t.is_contiguous() or t.dtype != torch.float32:
+                raise AssertionError("a batch is contiguous float32 tensors (Replay.sample)")
+        critic_pass, gate, logstd, _ = self._buffers(len(obs))
+        if self._fused is None or self._fused[0] != len(obs):
+            self._fused = (len(obs), FusedBuffers(len(obs), self.actor.arch))
+        f = self._fused[1]
+        k = self.kernels
+        assert k is not None
+        adams = self.adams
+        alpha = float(self.log_alpha.detach().exp())
+        with torch.no_grad():
+            # Target actions come from the policy as it interacts: no Gumbel noise.
+            k.actor_forward(f.next, next_obs, gate.forward(next_obs), logstd.forward(next_obs))
+            tq = critic_pass.forward(self.critic_target, next_obs, f.next.action)
+            k.td_target(rew, not_done, tq, f.next.logp, alpha, self.cfg.discount, f.target)
+            q = critic_pass.forward(self.critic, obs, act)
+            k.critic_loss(q, f.target, critic_pass.grad_q, f.scalars)
+            critic_pass.backward(critic_pass.grad_q, self._critic_grads)
+            k.adam(adams["critic"])
+
+            # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment. The
+            # critics' weights take no gradient here: only the action's path through them.
+            lso = logstd.forward(obs)
+            k.actor_forward(f.now, obs, gate.forward(obs), lso)
+            q_pi = critic_pass.forward(self.critic, obs, f.now.action)
+            k.min_q(q_pi, f.now.logp, alpha, self.target_entropy, critic_pass.grad_q, adams["alpha"].grads[0],
+                    f.scalars)
+            grad_x = critic_pass.backward(critic_pass.grad_q, None)
+            assert grad_x is not None
+            k.actor_backward(f.now, obs, lso, grad_x[:, self.actor.arch.obs_dim:], alpha, self.cfg.lambda_assig,
+                             adams["actor"].grad_views, f.g_logits, f.g_lso, f.scalars)
+            gate.backward(f.g_logits, adams["actor"].grad_views)
+            logstd.backward(f.g_lso, adams["actor"].grad_views)
+            k.adam(adams["actor"])
+            k.adam(adams["alpha"])
+            if step % self.cfg.target_update_every == 0:
+                k.polyak(self._target_flat, self._critic_flat, self.cfg.critic_tau)
+            losses = f.scalars.clone()
+        return {"critic_loss": losses[0], "actor_loss": losses[1], "alpha": self.log_alpha.detach().exp(),
+                "assignment_entropy": losses[2]}
+
+
+class FusedBuffers:
+    """What SAC._update_fused keeps from one update to the next for batches of ``batch`` rows:
+    the two actor samples (the target's, without Gumbel noise, and the update's), the TD
+    target, the actor's gradients in the logits and the log-sigma output, and the losses."""
+
+    def __init__(self, batch: int, arch: Architecture) -> None:
+        self.next = kernels.ActorSample(batch, arch.act_dim, arch.num_subpolicies, gumbel=False)
+        self.now = kernels.ActorSample(batch, arch.act_dim, arch.num_subpolicies, gumbel=True)
+        self.target = torch.empty(batch, 1)
+        self.g_logits = torch.empty(batch, arch.num_subpolicies)
+        self.g_lso = torch.empty(batch, arch.act_dim)
+        self.scalars = torch.zeros(4)  # critic loss, actor loss, assignment entropy, (spare)
+
+
 def _validate(cfg: TrainConfig) -> None:
     """Every field of TrainConfig has a rule here (a new field without one fails the first
     check), so no flag reaches the trainer unchecked."""
@@ -254,7 +324,7 @@ def _validate(cfg: TrainConfig) -> None:
     non_negative = ("lambda_assig", "gate_weight_decay")        # finite, >= 0
     fractions = ("discount", "critic_tau")                      # in (0, 1]
     widths = ("gate_hidden", "logstd_hidden", "critic_hidden")
-    ruled = {"env", *ints, *positive, *non_negative, *fractions, *widths}
+    ruled = {"env", "kernels", *ints, *positive, *non_negative, *fractions, *widths}
     unruled = sorted({f.name for f in fields(TrainConfig)} - ruled)
     assert not unruled, f"TrainConfig fields without a validation rule: {unruled}"
     envs.resolve(cfg.env)
@@ -274,6 +344,8 @@ def _validate(cfg: TrainConfig) -> None:
         if not ok:
             want = "> 0" if name in positive else ">= 0" if name in non_negative else "in (0, 1]"
             raise BadInput(f"{flag(name)} is {v!r}, expected a finite number {want}")
+    if cfg.kernels not in KERNELS:
+        raise BadInput(f"--kernels is {cfg.kernels!r}, expected one of {', '.join(KERNELS)}")
     for name in widths:
         if any(isinstance(w, bool) or w < 1 for w in getattr(cfg, name)):  # empty: a linear network
             raise BadInput(f"{flag(name)} is {getattr(cfg, name)!r}: every hidden width must be >= 1")
@@ -415,6 +487,8 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
 def _check_same_run(path: Path, saved: Any, cfg: TrainConfig) -> None:
     """--resume continues the run the snapshot is of: every flag must be the one it began with."""
     now = asdict(cfg)
+    if isinstance(saved, dict) and "kernels" not in saved:
+        saved = {**saved, "kernels": "torch"}  # a snapshot from before --kernels: torch's kernels were all there was
     if not isinstance(saved, dict) or set(saved) != set(now):
         raise snapshot.fail(path, "was written by a trainer with other settings; start the run again without --resume")
     for name, value in now.items():

@@ -1,0 +1,222 @@
+"""The SAC update's fused C kernels (c_runtime/learn/sac_kernels.c), built and called through ctypes.
+
+At the default sizes the update's time goes to its sixteen 256 x 256 matmuls, and to some 200
+more torch kernel calls on tensors of a few hundred floats each (the actor's squashed normal and
+its log-probability, forward and backward, the TD target, min Q, the alpha loss, Adam's dozen
+passes over each flat buffer), each of which costs microseconds of dispatch whatever its size.
+Here those are a handful of C loops; torch keeps the matmuls and every random draw.
+
+The library is built once per source, compiler and flags, with the C target's flags
+(targets/c/build.BASE_FLAGS: -ffp-contract=off, never -ffast-math, which would turn denormals
+off for the whole process) at -O3, into ``cache_dir()``; the file name carries a hash of
+all three, as for the C target (glibc's dlopen returns an already loaded library for a path it
+has seen).
+
+The kernels compute in float32 in a fixed order, so a run is reproducible bit for bit; they
+are not torch's bits (libm's tanhf, expf and logf round otherwise than torch's vectorised ones,
+and sums run in another order). ``--kernels torch`` trains with learn/passes alone, torch's
+kernels, bit for bit the trainer before this one.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from hcexport.errors import CompileError
+from hcexport.learn import passes
+from hcexport.model import HCActor
+from hcexport.resources import c_runtime_dir
+from hcexport.targets.c import build
+
+SOURCE = ("learn", "sac_kernels.c")
+FLAGS = (*build.BASE_FLAGS, "-O3", "-fno-math-errno")
+"""The C target's flags, at -O3 and with sqrtf free of errno: Adam's and Polyak's loops then
+vectorise (neither changes a result: no operation is reordered or fused)."""
+VERSION = 1
+"""hcx_kernels_version() of the source this module's argument lists are written for."""
+
+_P, _L, _F = ctypes.c_void_p, ctypes.c_long, ctypes.c_float
+_SIGNATURES = {
+    "hcx_actor_forward": [_L, _L, _L, _L, _P, _L, _P, _P, _P, _P, _P, _P, _P, _F, _F, _F, _P, _L, _P, _P, _P, _P,
+                          _P, _P, _P],
+    "hcx_actor_backward": [_L, _L, _L, _L, _P, _L, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _L, _P, _L, _F, _F, _F,
+                           _F, _F, _P, _P, _P, _P, _P, _P],
+    "hcx_td_target": [_L, _P, _P, _P, _P, _P, _F, _F, _P],
+    "hcx_critic_loss": [_L, _P, _P, _P, _P, _P],
+    "hcx_min_q": [_L, _P, _P, _P, _F, _F, _P, _P, _P],
+    "hcx_adam": [_L, _P, _P, _P, _P, _P, _L, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_double,
+                 ctypes.c_double],
+    "hcx_polyak": [_L, _P, _P, _F],
+}
+
+
+def cache_dir() -> Path:
+    """Where built kernels are kept: $HCEXPORT_CACHE, else $XDG_CACHE_HOME/hcexport (~/.cache/hcexport)."""
+    if os.environ.get("HCEXPORT_CACHE"):
+        return Path(os.environ["HCEXPORT_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hcexport"
+
+
+def source_text() -> str:
+    """c_runtime/learn/sac_kernels.c."""
+    return c_runtime_dir().joinpath(*SOURCE).read_text(encoding="ascii")
+
+
+def library() -> ctypes.CDLL:
+    """The kernels, built on first use (a fraction of a second) and loaded; a CompileError in one
+    line where no C compiler works (set CC, or train with --kernels torch)."""
+    return load(source_text())
+
+
+@functools.cache
+def load(source: str) -> ctypes.CDLL:
+    """The library built from the C text ``source`` (the file's, unless a test plants a fault in
+    it), reused from cache_dir() where built before."""
+    cmd = build.compiler_command()
+    digest = hashlib.sha256()
+    for part in [source, *cmd, *FLAGS]:
+        digest.update(part.encode() + b"\0")
+    name = f"libhcx_sac-{digest.hexdigest()[:16]}"
+    where = cache_dir()
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        where = Path(tempfile.gettempdir()) / f"hcexport-{os.getuid()}"
+        where.mkdir(parents=True, exist_ok=True)
+    so_path = where / f"{name}.so"
+    if not so_path.is_file():
+        c_path = where / f".{name}.{os.getpid()}.c"
+        tmp = where / f".{name}.{os.getpid()}.so"
+        c_path.write_text(source, encoding="ascii")
+        try:
+            build.run_compiler([*cmd, *FLAGS, str(c_path), "-o", str(tmp), "-lm"])
+        except CompileError as e:
+            tmp.unlink(missing_ok=True)
+            raise CompileError(f"the trainer's C kernels did not build ({e}); set CC to a working C compiler, "
+                               "or train with --kernels torch") from None
+        finally:
+            c_path.unlink(missing_ok=True)
+        os.replace(tmp, so_path)  # appears complete or not at all
+    try:
+        lib = ctypes.CDLL(str(so_path))
+    except OSError as e:
+        raise CompileError(f"cannot load the trainer's C kernels {so_path}: {e}") from None
+    lib.hcx_kernels_version.restype = ctypes.c_long
+    if lib.hcx_kernels_version() != VERSION:
+        raise CompileError(f"{so_path} is kernels version {lib.hcx_kernels_version()}, expected {VERSION}")
+    for fn, args in _SIGNATURES.items():
+        getattr(lib, fn).argtypes = args
+        getattr(lib, fn).restype = None
+    return lib
+
+
+def _ptr(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+class ActorSample:
+    """One batch's actor sample (model.HCActor.sample_from, computed by hcx_actor_forward), on
+    buffers kept from one update to the next: ``action`` [B, a], ``logp`` [B], and what the
+    backward reads. ``noise`` (and ``expo`` with Gumbel noise) are drawn from torch's generator
+    in the order sample_from draws them (Exp(1) for the Gumbel noise, then the normal)."""
+
+    def __init__(self, batch: int, act_dim: int, d: int, gumbel: bool) -> None:
+        self.batch, self.gumbel = batch, gumbel
+        self.action = torch.empty(batch, act_dim)
+        self.logp = torch.empty(batch)
+        self.k = torch.empty(batch, dtype=torch.int32)
+        self.h = torch.empty(batch)
+        self.soft = torch.empty(batch, d) if gumbel else None
+        self.expo = torch.empty(batch, d) if gumbel else None
+        self.noise = torch.empty(batch, act_dim)
+        self.mu, self.std, self.u = (torch.empty(batch, act_dim) for _ in range(3))
+
+
+class Kernels:
+    """The C kernels for one actor (its sizes and constants), each a ctypes call."""
+
+    def __init__(self, actor: HCActor) -> None:
+        self.lib = library()
+        self.actor = actor
+        arch = actor.arch
+        self.n, self.a, self.d = arch.obs_dim, arch.act_dim, arch.num_subpolicies
+        self.tau, self.lo, self.hi = arch.temperature, arch.log_std_min, arch.log_std_max
+
+    def actor_forward(self, s: ActorSample, x: torch.Tensor, logits: torch.Tensor, lso: torch.Tensor) -> None:
+        """Draw s's noise, then fill s from the gate's ``logits`` and the log-sigma output ``lso`` at x."""
+        if s.expo is not None:
+            s.expo.exponential_()
+        s.noise.normal_()
+        actor = self.actor
+        _check(x, logits, lso)
+        self.lib.hcx_actor_forward(
+            s.batch, self.n, self.a, self.d, _ptr(x), x.stride(0), _ptr(logits), _ptr(lso),
+            _ptr(actor.coef_map.weight), _ptr(actor.coef_map.bias), _ptr(actor.bias),
+            _ptr(s.expo), _ptr(s.noise), self.tau, self.lo, self.hi,
+            _ptr(s.action), s.action.stride(0), _ptr(s.logp), _ptr(s.k), _ptr(s.h),
+            _ptr(s.soft), _ptr(s.mu), _ptr(s.std), _ptr(s.u))
+
+    def actor_backward(self, s: ActorSample, x: torch.Tensor, lso: torch.Tensor, g_action: torch.Tensor,
+                       alpha: float, lambda_assig: float, grads: dict[int, torch.Tensor],
+                       g_logits: torch.Tensor, g_lso: torch.Tensor, scalars: torch.Tensor) -> None:
+        """The actor loss's gradients: the coefficient map's and the shared bias's into ``grads``
+        (a parameter's id: its gradient view), the logits' and the log-sigma output's into
+        g_logits and g_lso; the assignment entropy into scalars[2], and scalars[1] (min_q's
+        loss) less lambda_assig times it: the actor's loss."""
+        actor = self.actor
+        _check(x, lso, g_logits, g_lso)
+        assert g_action.stride(1) == 1
+        self.lib.hcx_actor_backward(
+            s.batch, self.n, self.a, self.d, _ptr(x), x.stride(0), _ptr(lso), _ptr(actor.coef_map.weight),
+            _ptr(s.k), _ptr(s.h), _ptr(s.soft), _ptr(s.mu), _ptr(s.std), _ptr(s.u), _ptr(s.noise),
+            _ptr(s.action), s.action.stride(0), _ptr(g_action), g_action.stride(0), alpha, lambda_assig,
+            self.tau, self.lo, self.hi, _ptr(g_logits), _ptr(g_lso),
+            _ptr(grads[id(actor.coef_map.weight)]), _ptr(grads[id(actor.coef_map.bias)]),
+            _ptr(grads[id(actor.bias)]), _ptr(scalars))
+
+    def td_target(self, rew: torch.Tensor, not_done: torch.Tensor, tq: list[torch.Tensor], next_logp: torch.Tensor,
+                  alpha: float, discount: float, out: torch.Tensor) -> None:
+        _check(rew, not_done, *tq, next_logp, out)
+        self.lib.hcx_td_target(len(out), _ptr(rew), _ptr(not_done), _ptr(tq[0]), _ptr(tq[1]), _ptr(next_logp),
+                               alpha, discount, _ptr(out))
+
+    def critic_loss(self, q: list[torch.Tensor], target: torch.Tensor, grad_q: torch.Tensor,
+                    scalars: torch.Tensor) -> None:
+        _check(*q, target, grad_q)
+        self.lib.hcx_critic_loss(len(target), _ptr(q[0]), _ptr(q[1]), _ptr(target), _ptr(grad_q), _ptr(scalars))
+
+    def min_q(self, q: list[torch.Tensor], logp: torch.Tensor, alpha: float, target_entropy: float,
+              grad_q: torch.Tensor, g_log_alpha: torch.Tensor, scalars: torch.Tensor) -> None:
+        """scalars[1]: mean(alpha logp - min(Q1, Q2)); grad_q [2, B, 1]: its gradient in Q1 and Q2;
+        g_log_alpha's first element: the gradient of alpha's loss in log alpha."""
+        _check(*q, logp, grad_q, g_log_alpha)
+        self.lib.hcx_min_q(len(logp), _ptr(q[0]), _ptr(q[1]), _ptr(logp), alpha, target_entropy, _ptr(grad_q),
+                           _ptr(scalars), _ptr(g_log_alpha))
+
+    def adam(self, adam: passes.FlatAdam) -> None:
+        """passes.FlatAdam's step (torch.optim.Adam's default step), one C loop per group."""
+        for group, flat, grad, (steps, exp_avg, exp_avg_sq, _) in zip(
+                adam.opt.param_groups, adam.params, adam.grads, adam.moments):
+            beta1, beta2 = group["betas"]
+            self.lib.hcx_adam(flat.numel(), _ptr(flat), _ptr(grad), _ptr(exp_avg), _ptr(exp_avg_sq), _ptr(steps),
+                              steps.numel(), group["lr"], beta1, beta2, group["eps"], group["weight_decay"])
+
+    def polyak(self, target: torch.Tensor, src: torch.Tensor, tau: float) -> None:
+        _check(target, src)
+        self.lib.hcx_polyak(target.numel(), _ptr(target), _ptr(src), tau)
+
+
+def _check(*tensors: torch.Tensor) -> None:
+    """Every tensor a kernel reads or writes whole: float32 or int32, on the CPU, contiguous
+    in its rows (a row stride is passed where a tensor may have one)."""
+    for t in tensors:
+        if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.int32) or (t.dim() and t.stride(-1) != 1):
+            raise AssertionError(f"a kernel's tensor must be CPU float32 with unit inner stride, got {t.dtype} "
+                                 f"{tuple(t.shape)} strides {t.stride()}")
