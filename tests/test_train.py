@@ -39,6 +39,23 @@ def test_bad_training_arguments_exit_2(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
+def test_training_without_a_working_c_compiler_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    """--kernels c (the default) builds its kernels on first use: a compiler that fails is exit 1
+    (the C compiler failed), one line naming the way out, before any file is written."""
+    from hcexport.learn import kernels
+
+    text = kernels.source_text() + "\n/* a source no cache holds */\n"
+    monkeypatch.setattr(kernels, "library", lambda: kernels.load(text))
+    monkeypatch.setenv("HCEXPORT_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", "false")
+    out = tmp_path / "run"
+    out.mkdir()
+    assert main(["train", "--steps", "10", "--quiet", "-o", str(out / "m.pt")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "C kernels did not build" in err and "--kernels torch" in err
+    assert list(out.iterdir()) == []
+
+
 def test_every_config_field_has_a_validation_rule(monkeypatch):
     """A field added to TrainConfig without a rule in train._validate fails loudly (planted here)."""
     import dataclasses

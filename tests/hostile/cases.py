@@ -747,6 +747,7 @@ def flag_cases() -> list[Case]:
         ("train-output-folder-missing", lambda e: ["train", "--env", ENV, "-o", str(e.tmp / "no" / "t.pt")],
          "does not exist"),
         ("train-snapshot-every-0", tr("--snapshot-every", "0"), "--snapshot-every is 0"),
+        ("train-kernels-unknown", tr("--kernels", "fast"), r"--kernels is 'fast', expected one of c, torch$"),
         ("train-resume-no-snapshot", tr("--resume"), r"snapshot '.*t\.snapshot\.pt': no such file; there is nothing to resume"),
         ("train-resume-snapshot-empty", snap(b"", "--resume"), r"snapshot '.*t\.snapshot\.pt': is empty"),
         ("train-resume-snapshot-truncated", snap(b"PK\x03\x04" + bytes(60), "--resume"),
