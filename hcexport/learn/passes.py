@@ -244,20 +244,22 @@ class MLPPass:
             h = out.relu_() if i < last else out
         return h
 
-    def backward(self, grad_out: torch.Tensor, grads: dict[int, torch.Tensor]) -> None:
-        """Each layer's weight and bias gradients, from dL/d(output) of the last forward, into
-        ``grads`` (a parameter's id: its gradient view). The input takes no gradient."""
+    def backward(self, grad_out: torch.Tensor, grads: dict[int, torch.Tensor], start: int = 0) -> None:
+        """Each layer's weight and bias gradients, from dL/d(output) of the last forward's rows
+        ``start`` to ``start + len(grad_out)``, into ``grads`` (a parameter's id: its gradient
+        view). The input takes no gradient."""
         assert self.x is not None
+        rows = slice(start, start + len(grad_out))
         g = grad_out
         for i in range(len(self.layers) - 1, -1, -1):
             lin = self.layers[i]
-            below = self.out[i - 1] if i > 0 else self.x
+            below = self.out[i - 1][rows] if i > 0 else self.x[rows]
             torch.sum(g, [0], keepdim=True, out=grads[id(lin.bias)][None])
             torch.mm(g.t(), below, out=grads[id(lin.weight)])
             if i > 0:
-                gi = self.grad[i - 1]
+                gi = self.grad[i - 1][:len(g)]
                 torch.mm(g, lin.weight, out=gi)
-                g = aten.threshold_backward.grad_input(gi, self.out[i - 1], 0, grad_input=gi)
+                g = aten.threshold_backward.grad_input(gi, self.out[i - 1][rows], 0, grad_input=gi)
 
 
 class ActorPass:

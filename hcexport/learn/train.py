@@ -259,17 +259,23 @@ class SAC:
         for t in batch:
             if not t.is_contiguous() or t.dtype != torch.float32:
                 raise AssertionError("a batch is contiguous float32 tensors (Replay.sample)")
-        critic_pass, gate, logstd, _ = self._buffers(len(obs))
-        if self._fused is None or self._fused[0] != len(obs):
-            self._fused = (len(obs), FusedBuffers(len(obs), self.actor.arch))
+        batch_size = len(obs)
+        critic_pass = self._buffers(batch_size)[0]
+        if self._fused is None or self._fused[0] != batch_size:
+            self._fused = (batch_size, FusedBuffers(batch_size, self.actor))
         f = self._fused[1]
+        gate, logstd = f.gate, f.logstd
         k = self.kernels
         assert k is not None
         adams = self.adams
         alpha = float(self.log_alpha.detach().exp())
         with torch.no_grad():
+            # The actor's two networks at next_obs and obs in one pass (rows [next_obs; obs]): the
+            # actor does not change before its own step.
+            both = torch.cat([next_obs, obs], out=f.both_obs)
+            logits, lso = gate.forward(both), logstd.forward(both)
             # Target actions come from the policy as it interacts: no Gumbel noise.
-            k.actor_forward(f.next, next_obs, gate.forward(next_obs), logstd.forward(next_obs))
+            k.actor_forward(f.next, next_obs, logits[:batch_size], lso[:batch_size])
             tq = critic_pass.forward(self.critic_target, next_obs, f.next.action)
             k.td_target(rew, not_done, tq, f.next.logp, alpha, self.cfg.discount, f.target)
             q = critic_pass.forward(self.critic, obs, act)
@@ -279,8 +285,8 @@ class SAC:
 
             # Algorithm 2: actor and alpha, with the Gumbel straight-through assignment. The
             # critics' weights take no gradient here: only the action's path through them.
-            lso = logstd.forward(obs)
-            k.actor_forward(f.now, obs, gate.forward(obs), lso)
+            lso = lso[batch_size:]
+            k.actor_forward(f.now, obs, logits[batch_size:], lso)
             q_pi = critic_pass.forward(self.critic, obs, f.now.action)
             k.min_q(q_pi, f.now.logp, alpha, self.target_entropy, critic_pass.grad_q, adams["alpha"].grads[0],
                     f.scalars)
@@ -288,8 +294,8 @@ class SAC:
             assert grad_x is not None
             k.actor_backward(f.now, obs, lso, grad_x[:, self.actor.arch.obs_dim:], alpha, self.cfg.lambda_assig,
                              adams["actor"].grad_views, f.g_logits, f.g_lso, f.scalars)
-            gate.backward(f.g_logits, adams["actor"].grad_views)
-            logstd.backward(f.g_lso, adams["actor"].grad_views)
+            gate.backward(f.g_logits, adams["actor"].grad_views, start=batch_size)
+            logstd.backward(f.g_lso, adams["actor"].grad_views, start=batch_size)
             k.adam(adams["actor"])
             k.adam(adams["alpha"])
             if step % self.cfg.target_update_every == 0:
@@ -301,10 +307,15 @@ class SAC:
 
 class FusedBuffers:
     """What SAC._update_fused keeps from one update to the next for batches of ``batch`` rows:
-    the two actor samples (the target's, without Gumbel noise, and the update's), the TD
-    target, the actor's gradients in the logits and the log-sigma output, and the losses."""
+    the actor's two networks' passes over 2 x batch rows (next_obs, then obs), the two actor
+    samples (the target's, without Gumbel noise, and the update's), the TD target, the actor's
+    gradients in the logits and the log-sigma output, and the losses."""
 
-    def __init__(self, batch: int, arch: Architecture) -> None:
+    def __init__(self, batch: int, actor: HCActor) -> None:
+        arch = actor.arch
+        self.both_obs = torch.empty(2 * batch, arch.obs_dim)
+        self.gate = passes.MLPPass(actor.gate, 2 * batch)
+        self.logstd = passes.MLPPass(actor.logstd_net, 2 * batch)
         self.next = kernels.ActorSample(batch, arch.act_dim, arch.num_subpolicies, gumbel=False)
         self.now = kernels.ActorSample(batch, arch.act_dim, arch.num_subpolicies, gumbel=True)
         self.target = torch.empty(batch, 1)
