@@ -585,3 +585,28 @@ def test_acting_under_inference_mode_draws_what_no_grad_draws():
         b, logq, onehot2 = actor.sample(x, gumbel=False)
     assert torch.equal(a, b) and torch.equal(logp, logq) and torch.equal(onehot, onehot2)
     assert torch.equal(after, torch.get_rng_state())
+
+
+def test_exploring_with_the_c_kernels_is_sampling_with_torch():
+    """SAC.explore with --kernels c (MLPPass and hcx_actor_forward, batch 1) against the torch
+    path's actor.sample under inference_mode: the same draw, the same action to float32 rounding."""
+    arch = Architecture(obs_dim=24, act_dim=6, num_subpolicies=4, gate_hidden=(8,), logstd_hidden=(8,))
+    agents = []
+    for k in ("torch", "c"):
+        torch.manual_seed(5)
+        agents.append(train_module.SAC(dataclasses.replace(SMALL, kernels=k), arch))
+    with torch.no_grad():
+        for p in agents[0].actor.parameters():  # away from the zero initial biases
+            p.add_(0.3 * torch.randn_like(p))
+        for p, q in zip(agents[0].actor.parameters(), agents[1].actor.parameters()):
+            q.copy_(p)
+    for _ in range(3):
+        obs = np.random.default_rng(0).standard_normal(24).astype(np.float32)
+        state = torch.get_rng_state()
+        a = agents[0].explore(obs)
+        after = torch.get_rng_state()
+        torch.set_rng_state(state)
+        b = agents[1].explore(obs)
+        assert torch.equal(after, torch.get_rng_state())
+        assert a.dtype == b.dtype == np.float32 and a.shape == b.shape == (6,)
+        assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()

@@ -184,6 +184,7 @@ class SAC:
         self._work: tuple[int, passes.CriticPass, passes.MLPPass, passes.MLPPass, passes.ActorPass] | None = None
         self.kernels = kernels.Kernels(self.actor) if cfg.kernels == "c" else None
         self._fused: tuple[int, FusedBuffers] | None = None
+        self._acting: tuple[torch.Tensor, passes.MLPPass, passes.MLPPass, kernels.ActorSample] | None = None
 
     def restored(self) -> None:
         """After the optimisers' load_state_dict (a snapshot): their moments back in the flat buffers."""
@@ -251,6 +252,25 @@ class SAC:
         return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
 
+
+    def explore(self, obs: np.ndarray) -> np.ndarray:
+        """The action to take at ``obs`` (float32 [obs_dim]) while training: sampled from the
+        squashed normal around the first maximal logit's sub-policy (no Gumbel noise), one draw
+        from torch's generator; float32 [act_dim]."""
+        if self.kernels is None:
+            with torch.inference_mode():
+                a, _, _ = self.actor.sample(torch.from_numpy(obs)[None], gumbel=False)
+            return a[0].numpy()
+        if self._acting is None:
+            arch = self.actor.arch
+            self._acting = (torch.empty(1, arch.obs_dim), passes.MLPPass(self.actor.gate, 1),
+                            passes.MLPPass(self.actor.logstd_net, 1),
+                            kernels.ActorSample(1, arch.act_dim, arch.num_subpolicies, gumbel=False))
+        x, gate, logstd, sample = self._acting
+        with torch.no_grad():
+            x[0] = torch.from_numpy(obs)
+            self.kernels.actor_forward(sample, x, gate.forward(x), logstd.forward(x))
+        return sample.action[0].numpy().copy()
 
     def _update_fused(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         """``update`` with learn/kernels' C between the matmuls: the same steps, the same draws from
@@ -455,9 +475,7 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
         if step <= cfg.seed_steps:
             action = rng.uniform(-1.0, 1.0, arch.act_dim).astype(np.float32)
         else:
-            with torch.inference_mode():
-                a, _, _ = agent.actor.sample(torch.from_numpy(obs)[None], gumbel=False)
-            action = a[0].numpy()
+            action = agent.explore(obs)
         ts = env.step(scale_action(action.astype(np.float64), low, high))
         next_obs = envs.flatten(ts.observation, keys).astype(np.float32)
         # dm_control episodes end by a time limit only: bootstrap through it (not done).
