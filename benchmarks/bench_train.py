@@ -26,6 +26,9 @@ Reported, per trainer, the median and min/max over repetitions of
 (PATH/hcexport, say a ``git worktree`` of an earlier commit), measured the same way and in the
 same rotation; its steps/s only where that checkout logs it.
 
+``--torch-kernels`` (with --interleaved) adds this checkout's trainer with ``--kernels torch``:
+the same update with torch's kernels between the matmuls instead of learn/kernels' C.
+
 ``--interleaved`` times the updates alone instead, every trainer in one process, taking turns
 every --chunk updates (SB3's ``train`` called once per update, as its learn() calls it here):
 on a machine whose load changes from minute to minute, a fresh process per measurement
@@ -38,6 +41,7 @@ over rounds), and the ratios, of the medians and per round.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -207,9 +211,9 @@ def interleaved(args: argparse.Namespace, olds: dict[str, Path]) -> None:
         transitions.append((obs, a, float(ts.reward or 0.0), nxt, False))
         obs = nxt if not ts.last() else envs.flatten(env.reset().observation, keys).astype(np.float32)
 
-    def hcexport_runner(module):  # noqa: ANN001, ANN202
+    def hcexport_runner(module, config=cfg):  # noqa: ANN001, ANN202
         torch.manual_seed(0)
-        agent = module.SAC(cfg, arch)
+        agent = module.SAC(config, arch)
         replay = module.Replay(len(transitions), arch.obs_dim, arch.act_dim)
         for t in transitions:
             replay.add(*t)
@@ -230,6 +234,8 @@ def interleaved(args: argparse.Namespace, olds: dict[str, Path]) -> None:
         for _ in range(n):
             model.train(gradient_steps=1, batch_size=SIZES["batch_size"])
     runners["sb3"] = sb3_run
+    if args.torch_kernels:
+        runners["torch-kernels"] = hcexport_runner(train_module, dataclasses.replace(cfg, kernels="torch"))
     for name, path in olds.items():
         runners[name] = hcexport_runner(load_trainer(path))
     for run in runners.values():  # warm up: allocations, first-call costs
@@ -282,6 +288,8 @@ def main() -> None:
                    help="time the updates alone, all trainers in one process, in alternating chunks")
     p.add_argument("--rounds", type=int, default=20, help="--interleaved: rounds")
     p.add_argument("--chunk", type=int, default=25, help="--interleaved: updates per trainer per round")
+    p.add_argument("--torch-kernels", action="store_true",
+                   help="--interleaved: also this checkout's trainer with --kernels torch (torch's kernels alone)")
     p.add_argument("--one", choices=["hcexport", "sb3"], help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.one:

@@ -240,3 +240,21 @@ def test_a_compiler_that_fails_is_one_line_naming_the_way_out(monkeypatch, tmp_p
         kernels.load(kernels.source_text() + "\n/* a source no cache holds */\n")
     assert "\n" not in str(e.value)
     assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+
+
+def test_a_cache_folder_that_cannot_be_made_falls_back_to_the_temporary_one(monkeypatch, tmp_path):
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("HCEXPORT_CACHE", str(tmp_path / "a-file" / "cache"))  # under a file: no folder there
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(kernels.tempfile, "gettempdir", lambda: str(tmp_path / "tmp"))
+    lib = kernels.load(kernels.source_text() + "\n/* built in the temporary folder */\n")
+    assert lib.hcx_kernels_version() == kernels.VERSION
+    assert [p.suffix for p in (tmp_path / "tmp").glob("hcexport-*/*")] == [".so"]
+
+
+def test_no_folder_to_build_in_is_one_line(monkeypatch, tmp_path):
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("HCEXPORT_CACHE", str(tmp_path / "a-file" / "cache"))
+    monkeypatch.setattr(kernels.tempfile, "gettempdir", lambda: str(tmp_path / "a-file"))
+    with pytest.raises(CompileError, match="no writable folder .* set HCEXPORT_CACHE"):
+        kernels.load(kernels.source_text() + "\n/* nowhere to build */\n")

@@ -22,6 +22,7 @@ def test_wheel_installs_and_finds_its_data(tmp_path):
     probe = ("from hcexport import resources as r; "
              "assert (r.templates_dir() / 'policy.h.j2').is_file(); "
              "assert (r.c_runtime_dir() / 'hc_runtime.h').is_file(); "
+             "assert (r.c_runtime_dir() / 'learn' / 'sac_kernels.c').is_file(); "  # the trainer's C kernels
              "assert (r.examples_dir() / 'cartpole_swingup_hc8.pt').is_file(); "
              "print(r.templates_dir())")
     r = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, timeout=60, cwd=tmp_path)

@@ -84,12 +84,10 @@ def load(source: str) -> ctypes.CDLL:
     for part in [source, *cmd, *FLAGS]:
         digest.update(part.encode() + b"\0")
     name = f"libhcx_sac-{digest.hexdigest()[:16]}"
-    where = cache_dir()
-    try:
-        where.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        where = Path(tempfile.gettempdir()) / f"hcexport-{os.getuid()}"
-        where.mkdir(parents=True, exist_ok=True)
+    where = _writable(cache_dir()) or _writable(Path(tempfile.gettempdir()) / f"hcexport-{os.getuid()}")
+    if where is None:
+        raise CompileError(f"no writable folder for the trainer's C kernels ({cache_dir()} nor the temporary "
+                           "folder); set HCEXPORT_CACHE to one")
     so_path = where / f"{name}.so"
     if not so_path.is_file():
         c_path = where / f".{name}.{os.getpid()}.c"
@@ -115,6 +113,14 @@ def load(source: str) -> ctypes.CDLL:
         getattr(lib, fn).argtypes = args
         getattr(lib, fn).restype = None
     return lib
+
+
+def _writable(folder: Path) -> Path | None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return folder if os.access(folder, os.W_OK | os.X_OK) else None
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:
