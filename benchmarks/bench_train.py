@@ -256,9 +256,9 @@ def interleaved(args: argparse.Namespace, olds: dict[str, Path]) -> None:
     def cell(v: list[float]) -> str:
         return f"{statistics.median(v):.1f} [{min(v):.1f}, {max(v):.1f}]"
 
-    print(f"{'trainer':10s} {'updates/s median [min, max]':>30s} {'updates per CPU s median [min, max]':>38s}")
+    print(f"{'trainer':14s} {'updates/s median [min, max]':>30s} {'updates per CPU s median [min, max]':>38s}")
     for name in runners:
-        print(f"{name:10s} {cell(wall[name]):>30s} {cell(cpu[name]):>38s}")
+        print(f"{name:14s} {cell(wall[name]):>30s} {cell(cpu[name]):>38s}")
     print()
     for other in [k for k in runners if k != "hcexport"]:
         for label, d in (("updates/s", wall), ("updates per CPU s", cpu)):

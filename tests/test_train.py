@@ -610,3 +610,15 @@ def test_exploring_with_the_c_kernels_is_sampling_with_torch():
         assert torch.equal(after, torch.get_rng_state())
         assert a.dtype == b.dtype == np.float32 and a.shape == b.shape == (6,)
         assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()
+
+
+def test_a_snapshot_from_before_kernels_resumes_with_the_torch_kernels(tmp_path):
+    """A snapshot's config without "kernels" was trained by torch's kernels (all there was):
+    resume takes it as --kernels torch, and refuses the default c in one line."""
+    from hcexport.errors import BadInput
+
+    saved = dataclasses.asdict(TrainConfig())
+    del saved["kernels"]
+    train_module._check_same_run(tmp_path / "m.snapshot.pt", saved, TrainConfig(kernels="torch"))
+    with pytest.raises(BadInput, match=r"--kernels 'torch'; this command has 'c'"):
+        train_module._check_same_run(tmp_path / "m.snapshot.pt", saved, TrainConfig())
