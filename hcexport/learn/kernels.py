@@ -162,6 +162,7 @@ class Kernels:
         s.noise.normal_()
         actor = self.actor
         _check(x, logits, lso)
+        assert x.shape == (s.batch, self.n) and logits.shape == (s.batch, self.d) and lso.shape == (s.batch, self.a)
         self.lib.hcx_actor_forward(
             s.batch, self.n, self.a, self.d, _ptr(x), x.stride(0), _ptr(logits), _ptr(lso),
             _ptr(actor.coef_map.weight), _ptr(actor.coef_map.bias), _ptr(actor.bias),
@@ -177,8 +178,9 @@ class Kernels:
         g_logits and g_lso; the assignment entropy into scalars[2], and scalars[1] (min_q's
         loss) less lambda_assig times it: the actor's loss."""
         actor = self.actor
-        _check(x, lso, g_logits, g_lso)
-        assert g_action.stride(1) == 1
+        _check(x, lso, g_logits, g_lso, g_action)
+        assert s.soft is not None and x.shape == (s.batch, self.n) and g_action.shape == lso.shape == g_lso.shape \
+            == (s.batch, self.a) and g_logits.shape == (s.batch, self.d)
         self.lib.hcx_actor_backward(
             s.batch, self.n, self.a, self.d, _ptr(x), x.stride(0), _ptr(lso), _ptr(actor.coef_map.weight),
             _ptr(s.k), _ptr(s.h), _ptr(s.soft), _ptr(s.mu), _ptr(s.std), _ptr(s.u), _ptr(s.noise),

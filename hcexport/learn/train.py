@@ -148,14 +148,15 @@ class SAC:
     critic weight gradients in the actor's backward pass (they were discarded anyway); one exp
     of log-alpha per update; losses returned as tensors, read only when an evaluation logs them.
 
-    It computes what the autograd trainer before it (d72bca2: the same ensemble through
-    autograd, Adam's default step over per-tensor lists) computes, bit for bit: the same initial
-    weights and generator draws, the same losses and their reductions (mse of each critic,
-    summed; the elementwise minimum of the two Qs, whose gradient a tie splits in half), the
-    same kernels in the backward passes, the same Adam arithmetic, the same Polyak update. And
-    it is the unbatched SAC of ca3764c^ (two nn.Sequential critics, torch.optim.Adam) to float32
-    rounding: bit for bit where MKL sums bmm and mm alike, as on the machines that trained the
-    bundled controllers. tests/test_train.py holds both as references."""
+    With cfg.kernels "torch" it computes what the autograd trainer before it (d72bca2: the same
+    ensemble through autograd, Adam's default step over per-tensor lists) computes, bit for bit:
+    the same initial weights and generator draws, the same losses and their reductions (mse of
+    each critic, summed; the elementwise minimum of the two Qs, whose gradient a tie splits in
+    half), the same kernels in the backward passes, the same Adam arithmetic, the same Polyak
+    update. With "c" (the default) the work between the matmuls is learn/kernels' fused C
+    (``_update_fused``, ``explore``): the same steps and draws, to float32 rounding. Both are the
+    unbatched SAC of ca3764c^ (two nn.Sequential critics, torch.optim.Adam) to float32 rounding.
+    tests/test_train.py holds both trainers as references."""
 
     def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
         self.cfg = cfg
@@ -252,7 +253,6 @@ class SAC:
         return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "alpha": self.log_alpha.detach().exp(), "assignment_entropy": h_assig.detach()}
 
-
     def explore(self, obs: np.ndarray) -> np.ndarray:
         """The action to take at ``obs`` (float32 [obs_dim]) while training: sampled from the
         squashed normal around the first maximal logit's sub-policy (no Gumbel noise), one draw
@@ -280,11 +280,10 @@ class SAC:
             if not t.is_contiguous() or t.dtype != torch.float32:
                 raise AssertionError("a batch is contiguous float32 tensors (Replay.sample)")
         batch_size = len(obs)
-        critic_pass = self._buffers(batch_size)[0]
         if self._fused is None or self._fused[0] != batch_size:
-            self._fused = (batch_size, FusedBuffers(batch_size, self.actor))
+            self._fused = (batch_size, FusedBuffers(batch_size, self.actor, self.critic))
         f = self._fused[1]
-        gate, logstd = f.gate, f.logstd
+        critic_pass, gate, logstd = f.critic, f.gate, f.logstd
         k = self.kernels
         assert k is not None
         adams = self.adams
@@ -327,12 +326,13 @@ class SAC:
 
 class FusedBuffers:
     """What SAC._update_fused keeps from one update to the next for batches of ``batch`` rows:
-    the actor's two networks' passes over 2 x batch rows (next_obs, then obs), the two actor
-    samples (the target's, without Gumbel noise, and the update's), the TD target, the actor's
-    gradients in the logits and the log-sigma output, and the losses."""
+    the critics' passes, the actor's two networks' passes over 2 x batch rows (next_obs, then
+    obs), the two actor samples (the target's, without Gumbel noise, and the update's), the TD
+    target, the actor's gradients in the logits and the log-sigma output, and the losses."""
 
-    def __init__(self, batch: int, actor: HCActor) -> None:
+    def __init__(self, batch: int, actor: HCActor, critic: Critic) -> None:
         arch = actor.arch
+        self.critic = passes.CriticPass(critic, batch)
         self.both_obs = torch.empty(2 * batch, arch.obs_dim)
         self.gate = passes.MLPPass(actor.gate, 2 * batch)
         self.logstd = passes.MLPPass(actor.logstd_net, 2 * batch)
