@@ -42,11 +42,24 @@ def record_line(line: str) -> None:
     _record(line)
 
 
+_KERNEL_CACHE = "HCEXPORT_CACHE"  # learn/kernels builds the trainer's C (and the tests' mutants of it) here
+
+
 def pytest_configure(config):
     if not hasattr(config, "workerinput"):  # the controlling process, or a run without workers
         import tempfile
 
         os.environ[_AGREEMENT_DIR] = tempfile.mkdtemp(prefix="hcexport-agreement-")
+        os.environ[_KERNEL_CACHE] = tempfile.mkdtemp(prefix="hcexport-kernels-")  # not the user's cache
+
+
+def pytest_unconfigure(config):
+    import shutil
+    import tempfile
+
+    folder = os.environ.get(_KERNEL_CACHE, "")
+    if not hasattr(config, "workerinput") and folder.startswith(os.path.join(tempfile.gettempdir(), "hcexport-kernels-")):
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def pytest_terminal_summary(terminalreporter):
