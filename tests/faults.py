@@ -1,5 +1,6 @@
 """Planted faults in a compiled artifact. Each rewrites the manifest's hashes too, so that only
-a behavioural comparison (not the hash check) can catch it."""
+a behavioural comparison (not the hash check) can catch it. And faults planted in the trainer's
+C kernels (``c_kernels_with``)."""
 
 from __future__ import annotations
 
@@ -67,3 +68,14 @@ def alter_c_coefficient_literal(art: Path, header: str = "hc_policy.h", factor: 
     path.write_text(text)
     rehash(art)
     return header
+
+
+def c_kernels_with(monkeypatch, old: str, new: str) -> None:
+    """The trainer's C kernels (learn/kernels) built from their source with ``old``, which must
+    occur once, replaced by ``new``, for the rest of the test."""
+    from hcexport.learn import kernels
+
+    text = kernels.source_text()
+    assert text.count(old) == 1, old
+    mutant = text.replace(old, new)
+    monkeypatch.setattr(kernels, "library", lambda: kernels.load(mutant))

@@ -11,6 +11,8 @@ from hcexport.errors import CompileError
 from hcexport.learn import kernels, passes
 from hcexport.model import Architecture, HCActor, assignment_entropy
 
+from faults import c_kernels_with
+
 CARTPOLE = Architecture(obs_dim=5, act_dim=1, num_subpolicies=8, gate_hidden=(16,), logstd_hidden=(16,))
 WALKER = Architecture(obs_dim=24, act_dim=6, num_subpolicies=4, gate_hidden=(8,), logstd_hidden=(8,),
                       temperature=0.5)
@@ -19,14 +21,6 @@ WALKER = Architecture(obs_dim=24, act_dim=6, num_subpolicies=4, gate_hidden=(8,)
 def close(c: torch.Tensor, ref: torch.Tensor, rtol: float = 1e-5) -> bool:
     """Within rtol of the reference's largest magnitude: float32 rounding, summed otherwise."""
     return c.shape == ref.shape and bool((c - ref).abs().max() <= rtol * max(float(ref.abs().max()), 1e-30))
-
-
-def planted(monkeypatch, old: str, new: str) -> None:
-    """The kernels built from the C source with ``old`` (which must occur once) replaced by ``new``."""
-    text = kernels.source_text()
-    assert text.count(old) == 1, old
-    mutant = text.replace(old, new)
-    monkeypatch.setattr(kernels, "library", lambda: kernels.load(mutant))
 
 
 def _actor(arch: Architecture, seed: int = 0) -> tuple[HCActor, torch.Tensor]:
@@ -105,12 +99,12 @@ BACKWARD_PLANTS = {
 
 @pytest.mark.parametrize("plant", list(BACKWARD_PLANTS))
 def test_a_fault_planted_in_the_actor_backward_is_caught(plant, monkeypatch):
-    planted(monkeypatch, *BACKWARD_PLANTS[plant])
+    c_kernels_with(monkeypatch, *BACKWARD_PLANTS[plant])
     assert not backward_matches(WALKER), plant
 
 
 def test_a_fault_planted_in_the_actor_forward_is_caught(monkeypatch):
-    planted(monkeypatch, "s1 += -0.5f * r * r - logf(sd) - half_log_2pi;", "s1 += -0.5f * r * r - logf(sd);")
+    c_kernels_with(monkeypatch, "s1 += -0.5f * r * r - logf(sd) - half_log_2pi;", "s1 += -0.5f * r * r - logf(sd);")
     assert not forward_matches(CARTPOLE, gumbel=True)
 
 
@@ -150,7 +144,7 @@ def test_min_q_splits_a_tie_as_autograd_does():
     ("*g_log_alpha = alpha *", "*g_log_alpha = -alpha *"),
 ], ids=["a tie's gradient all to Q1", "alpha's gradient of the wrong sign"])
 def test_a_fault_planted_in_min_q_is_caught(old, new, monkeypatch):
-    planted(monkeypatch, old, new)
+    c_kernels_with(monkeypatch, old, new)
     assert not min_q_matches()
 
 
@@ -211,7 +205,7 @@ def test_adam_is_torchs_adam():
     ("for (long s = 0; s < S; s++) steps[s] += 1.0f;", "steps[0] += 1.0f;"),
 ], ids=["second bias correction left out", "weight decay left out", "only the first step count kept"])
 def test_a_fault_planted_in_adam_is_caught(old, new, monkeypatch):
-    planted(monkeypatch, old, new)
+    c_kernels_with(monkeypatch, old, new)
     assert not adam_matches()
 
 

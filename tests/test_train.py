@@ -98,10 +98,12 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
-from hcexport.learn import kernels, passes  # noqa: E402
+from hcexport.learn import passes  # noqa: E402
 from hcexport.learn import train as train_module  # noqa: E402
 from hcexport.learn.config import TrainConfig  # noqa: E402
 from hcexport.model import Architecture, HCActor, assignment_entropy, mlp, orthogonal_init  # noqa: E402
+
+from faults import c_kernels_with  # noqa: E402
 
 
 class RefCritic(nn.Module):
@@ -514,16 +516,9 @@ C_PLANTS = {
 }
 
 
-def plant_in_c(monkeypatch, old: str, new: str) -> None:
-    text = kernels.source_text()
-    assert text.count(old) == 1, old
-    mutant = text.replace(old, new)
-    monkeypatch.setattr(kernels, "library", lambda: kernels.load(mutant))
-
-
 @pytest.mark.parametrize("plant", list(C_PLANTS))
 def test_a_fault_planted_in_the_c_kernels_is_caught(plant, monkeypatch):
-    plant_in_c(monkeypatch, *C_PLANTS[plant])
+    c_kernels_with(monkeypatch, *C_PLANTS[plant])
     assert _mismatches(SMALL, updates=12, rtol=1e-5) != [], plant
 
 
