@@ -70,11 +70,38 @@ def alter_c_coefficient_literal(art: Path, header: str = "hc_policy.h", factor: 
     return header
 
 
-def c_kernels_with(monkeypatch, old: str, new: str) -> None:
-    """The trainer's C kernels (learn/kernels) built from their source with ``old``, which must
-    occur once, replaced by ``new``, for the rest of the test."""
+C_KERNEL_FAULTS = {
+    # name: (text of c_runtime/learn/sac_kernels.c, what the fault puts in its place)
+    "entropy bonus left out of the gradient": ("g_p[m] = lambda_assig * (", "g_p[m] = 0.0f * ("),
+    "tanh correction's gradient of the wrong sign": ("(-r / sd + 2.0f - 4.0f * sigmoid",
+                                                     "(-r / sd - 2.0f + 4.0f * sigmoid"),
+    "the squashing's gradient left out of the action's": ("* (1.0f - act * act)", "* 1.0f"),
+    "mu's own gradient through r left out": ("float g_mu = g_logp * (r / sd) + g_u;", "float g_mu = g_u;"),
+    "std's gradient without the noise path": ("+ g_u * noise[o];", ";"),
+    "log-sigma's squashing left out": ("* (1.0f - t * t);", ";"),
+    "softmax's backward left out (the hard one-hot's gradient)":
+        ("gl[m] = s[m] * (g_onehot[m] - dot) / tau;", "gl[m] = g_onehot[m] / tau;"),
+    "temperature left out": ("(g_onehot[m] - dot) / tau;", "(g_onehot[m] - dot);"),
+    "the Gaussian's constant left out of the log-probability":
+        ("s1 += -0.5f * r * r - logf(sd) - half_log_2pi;", "s1 += -0.5f * r * r - logf(sd);"),
+    "a tie's gradient all to Q1": ("q1[b] == q2[b] ? g / 2.0f : 0.0f;\n        grad_q[B + b]",
+                                   "q1[b] == q2[b] ? g : 0.0f;\n        grad_q[B + b]"),
+    "alpha's gradient of the wrong sign": ("*g_log_alpha = alpha *", "*g_log_alpha = -alpha *"),
+    "TD target without the entropy term": ("(tq - alpha * next_logp[b])", "(tq)"),
+    "Adam's second bias correction left out": ("(sqrtf(vi) / bc2_sqrt + e)", "(sqrtf(vi) + e)"),
+    "Adam's weight decay left out": ("float gi = wd != 0.0f ? g[i] + wd * p[i] : g[i];", "float gi = g[i];"),
+    "Adam's step counts: only the first kept": ("for (long s = 0; s < S; s++) steps[s] += 1.0f;",
+                                                "steps[0] += 1.0f;"),
+    "Polyak step that keeps all of the target": ("const float keep = 1.0f - tau;", "const float keep = 1.0f;"),
+}
+
+
+def c_kernels_with(monkeypatch, fault: str) -> None:
+    """The trainer's C kernels (learn/kernels) built, for the rest of the test, from their source
+    with C_KERNEL_FAULTS[fault] planted (its text must occur once)."""
     from hcexport.learn import kernels
 
+    old, new = C_KERNEL_FAULTS[fault]
     text = kernels.source_text()
     assert text.count(old) == 1, old
     mutant = text.replace(old, new)

@@ -85,26 +85,20 @@ def test_actor_backward_is_autograd(arch):
     assert backward_matches(arch)
 
 
-BACKWARD_PLANTS = {
-    "entropy bonus left out": ("g_p[m] = lambda_assig * (", "g_p[m] = 0.0f * ("),
-    "tanh correction of the wrong sign": ("(-r / sd + 2.0f - 4.0f * sigmoid", "(-r / sd - 2.0f + 4.0f * sigmoid"),
-    "the squashing's gradient left out of the action's": ("* (1.0f - act * act)", "* 1.0f"),
-    "mu's own gradient through r left out": ("float g_mu = g_logp * (r / sd) + g_u;", "float g_mu = g_u;"),
-    "std's gradient without the noise path": ("+ g_u * noise[o];", ";"),
-    "log-sigma's squashing left out": ("* (1.0f - t * t);", ";"),
-    "softmax's backward left out": ("gl[m] = s[m] * (g_onehot[m] - dot) / tau;", "gl[m] = g_onehot[m] / tau;"),
-    "temperature left out": ("(g_onehot[m] - dot) / tau;", "(g_onehot[m] - dot);"),
-}
+BACKWARD_PLANTS = ["entropy bonus left out of the gradient", "tanh correction's gradient of the wrong sign",
+                   "the squashing's gradient left out of the action's", "mu's own gradient through r left out",
+                   "std's gradient without the noise path", "log-sigma's squashing left out",
+                   "softmax's backward left out (the hard one-hot's gradient)", "temperature left out"]
 
 
-@pytest.mark.parametrize("plant", list(BACKWARD_PLANTS))
+@pytest.mark.parametrize("plant", BACKWARD_PLANTS)
 def test_a_fault_planted_in_the_actor_backward_is_caught(plant, monkeypatch):
-    c_kernels_with(monkeypatch, *BACKWARD_PLANTS[plant])
+    c_kernels_with(monkeypatch, plant)
     assert not backward_matches(WALKER), plant
 
 
 def test_a_fault_planted_in_the_actor_forward_is_caught(monkeypatch):
-    c_kernels_with(monkeypatch, "s1 += -0.5f * r * r - logf(sd) - half_log_2pi;", "s1 += -0.5f * r * r - logf(sd);")
+    c_kernels_with(monkeypatch, "the Gaussian's constant left out of the log-probability")
     assert not forward_matches(CARTPOLE, gumbel=True)
 
 
@@ -139,12 +133,9 @@ def test_min_q_splits_a_tie_as_autograd_does():
     assert min_q_matches()
 
 
-@pytest.mark.parametrize("old, new", [
-    ("q1[b] == q2[b] ? g / 2.0f : 0.0f;\n        grad_q[B + b]", "q1[b] == q2[b] ? g : 0.0f;\n        grad_q[B + b]"),
-    ("*g_log_alpha = alpha *", "*g_log_alpha = -alpha *"),
-], ids=["a tie's gradient all to Q1", "alpha's gradient of the wrong sign"])
-def test_a_fault_planted_in_min_q_is_caught(old, new, monkeypatch):
-    c_kernels_with(monkeypatch, old, new)
+@pytest.mark.parametrize("plant", ["a tie's gradient all to Q1", "alpha's gradient of the wrong sign"])
+def test_a_fault_planted_in_min_q_is_caught(plant, monkeypatch):
+    c_kernels_with(monkeypatch, plant)
     assert not min_q_matches()
 
 
@@ -199,13 +190,10 @@ def test_adam_is_torchs_adam():
     assert adam_matches()
 
 
-@pytest.mark.parametrize("old, new", [
-    ("(sqrtf(vi) / bc2_sqrt + e)", "(sqrtf(vi) + e)"),
-    ("float gi = wd != 0.0f ? g[i] + wd * p[i] : g[i];", "float gi = g[i];"),
-    ("for (long s = 0; s < S; s++) steps[s] += 1.0f;", "steps[0] += 1.0f;"),
-], ids=["second bias correction left out", "weight decay left out", "only the first step count kept"])
-def test_a_fault_planted_in_adam_is_caught(old, new, monkeypatch):
-    c_kernels_with(monkeypatch, old, new)
+@pytest.mark.parametrize("plant", ["Adam's second bias correction left out", "Adam's weight decay left out",
+                                   "Adam's step counts: only the first kept"])
+def test_a_fault_planted_in_adam_is_caught(plant, monkeypatch):
+    c_kernels_with(monkeypatch, plant)
     assert not adam_matches()
 
 

@@ -502,23 +502,17 @@ def test_a_planted_change_of_the_update_is_caught(plant, cfg, monkeypatch):
     assert _mismatches(torch_kernels(cfg), updates=12) != [], plant.__name__
 
 
-# Faults planted in the C kernels' source (tests build the mutant; its text must change), each of
+# Faults planted in the C kernels' source (faults.C_KERNEL_FAULTS; tests build the mutant), each of
 # which the float32 comparison with the autograd ensemble must catch.
-C_PLANTS = {
-    "entropy bonus left out of the gradient": ("g_p[m] = lambda_assig * (", "g_p[m] = 0.0f * ("),
-    "tanh correction's gradient of the wrong sign": ("(-r / sd + 2.0f - 4.0f * sigmoid", "(-r / sd - 2.0f + 4.0f * sigmoid"),
-    "mu's own gradient through r left out": ("float g_mu = g_logp * (r / sd) + g_u;", "float g_mu = g_u;"),
-    "softmax's backward left out (the hard one-hot's gradient)":
-        ("gl[m] = s[m] * (g_onehot[m] - dot) / tau;", "gl[m] = g_onehot[m] / tau;"),
-    "TD target without the entropy term": ("(tq - alpha * next_logp[b])", "(tq)"),
-    "Adam's second bias correction left out": ("(sqrtf(vi) / bc2_sqrt + e)", "(sqrtf(vi) + e)"),
-    "Polyak step that keeps all of the target": ("const float keep = 1.0f - tau;", "const float keep = 1.0f;"),
-}
+C_PLANTS = ["entropy bonus left out of the gradient", "tanh correction's gradient of the wrong sign",
+            "mu's own gradient through r left out", "softmax's backward left out (the hard one-hot's gradient)",
+            "TD target without the entropy term", "Adam's second bias correction left out",
+            "Polyak step that keeps all of the target"]
 
 
-@pytest.mark.parametrize("plant", list(C_PLANTS))
+@pytest.mark.parametrize("plant", C_PLANTS)
 def test_a_fault_planted_in_the_c_kernels_is_caught(plant, monkeypatch):
-    c_kernels_with(monkeypatch, *C_PLANTS[plant])
+    c_kernels_with(monkeypatch, plant)
     assert _mismatches(SMALL, updates=12, rtol=1e-5) != [], plant
 
 
