@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -80,10 +79,7 @@ def load(source: str) -> ctypes.CDLL:
     """The library built from the C text ``source`` (the file's, unless a test plants a fault in
     it), reused from cache_dir() where built before."""
     cmd = build.compiler_command()
-    digest = hashlib.sha256()
-    for part in [source, *cmd, *FLAGS]:
-        digest.update(part.encode() + b"\0")
-    name = f"libhcx_sac-{digest.hexdigest()[:16]}"
+    name = f"libhcx_sac-{build.build_tag([source, *cmd, *FLAGS])}"
     where = _writable(cache_dir()) or _writable(Path(tempfile.gettempdir()) / f"hcexport-{os.getuid()}")
     if where is None:
         raise CompileError(f"no writable folder for the trainer's C kernels ({cache_dir()} nor the temporary "
@@ -91,17 +87,14 @@ def load(source: str) -> ctypes.CDLL:
     so_path = where / f"{name}.so"
     if not so_path.is_file():
         c_path = where / f".{name}.{os.getpid()}.c"
-        tmp = where / f".{name}.{os.getpid()}.so"
         c_path.write_text(source, encoding="ascii")
         try:
-            build.run_compiler([*cmd, *FLAGS, str(c_path), "-o", str(tmp), "-lm"])
+            build.compile_into([*cmd, *FLAGS, str(c_path)], so_path)
         except CompileError as e:
-            tmp.unlink(missing_ok=True)
             raise CompileError(f"the trainer's C kernels did not build ({e}); set CC to a working C compiler, "
                                "or train with --kernels torch") from None
         finally:
             c_path.unlink(missing_ok=True)
-        os.replace(tmp, so_path)  # appears complete or not at all
     try:
         lib = ctypes.CDLL(str(so_path))
     except OSError as e:

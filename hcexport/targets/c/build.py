@@ -21,6 +21,7 @@ import hashlib
 import os
 import shlex
 import subprocess
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -86,23 +87,39 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
         raise BadInput(f"no generated header {header}; run `hcexport compile --target c` first")
     cmd = compiler_command(compiler)
     shim = cgen.render_batch_shim(name) if shim is None else shim
-    digest = hashlib.sha256()
-    for part in [shim, header.read_text(encoding="ascii", errors="replace"),
-                 *((c_dir / h).read_text(encoding="ascii", errors="replace")
-                   for h in runtime_headers if (c_dir / h).is_file()),
-                 *cmd, *BASE_FLAGS, *extra_flags]:
-        digest.update(part.encode() + b"\0")
-    tag = digest.hexdigest()[:16]
+    tag = build_tag([shim, header.read_text(encoding="ascii", errors="replace"),
+                     *((c_dir / h).read_text(encoding="ascii", errors="replace")
+                       for h in runtime_headers if (c_dir / h).is_file()),
+                     *cmd, *BASE_FLAGS, *extra_flags])
     build_dir.mkdir(parents=True, exist_ok=True)
     so_path = build_dir / names.shared_library(tag)
     if so_path.is_file():
         return so_path
     shim_path = build_dir / names.batch_shim(tag)
     shim_path.write_text(shim, encoding="ascii")
-    tmp = build_dir / f".{names.shared_library(tag)}.{os.getpid()}"
-    run_compiler([*cmd, *BASE_FLAGS, *extra_flags, "-I", str(c_dir), str(shim_path), "-o", str(tmp), "-lm"])
-    os.replace(tmp, so_path)  # appears complete or not at all
+    compile_into([*cmd, *BASE_FLAGS, *extra_flags, "-I", str(c_dir), str(shim_path)], so_path)
     return so_path
+
+
+def build_tag(parts: Iterable[str]) -> str:
+    """16 hex digits of a hash over ``parts`` (sources, compiler, flags): a built library's file
+    name carries it, since glibc's dlopen returns an already loaded library for a path it has seen."""
+    digest = hashlib.sha256()
+    for part in parts:
+        digest.update(part.encode() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+def compile_into(args: list[str], so_path: Path) -> None:
+    """Run the compiler command ``args`` with ``-o`` a temporary file beside ``so_path``, then
+    rename it there: the library appears complete or not at all, and a failed build leaves nothing."""
+    tmp = so_path.parent / f".{so_path.name}.{os.getpid()}"
+    try:
+        run_compiler([*args, "-o", str(tmp), "-lm"])
+    except CompileError:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, so_path)
 
 
 F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
