@@ -73,7 +73,7 @@ def backward_matches(arch: Architecture, alpha: float = 0.3, lam: float = 0.05) 
     params = [actor.coef_map.weight, actor.coef_map.bias, actor.bias]
     flat, views = passes.flatten(params, copy=False)
     grads = {id(p): v for p, v in zip(params, views)}
-    g_logits, g_lso, scalars = torch.empty_like(logits), torch.empty_like(lso), torch.zeros(4)
+    g_logits, g_lso, scalars = torch.empty_like(logits), torch.empty_like(lso), torch.zeros(3)
     k.actor_backward(s, x, lso.detach(), G, alpha, lam, grads, g_logits, g_lso, scalars)
     return (close(g_logits, logits.grad) and close(g_lso, lso.grad)
             and all(close(grads[id(p)], p.grad) for p in params)
@@ -104,7 +104,7 @@ def test_a_fault_planted_in_the_actor_forward_is_caught(monkeypatch):
 
 def _min_q(q1: torch.Tensor, q2: torch.Tensor, logp: torch.Tensor, alpha: float, te: float):
     lib = kernels.library()
-    grad_q, scalars, g_alpha = torch.empty(2, len(q1), 1), torch.zeros(4), torch.zeros(16)
+    grad_q, scalars, g_alpha = torch.empty(2, len(q1), 1), torch.zeros(3), torch.zeros(16)
     lib.hcx_min_q(len(q1), q1.data_ptr(), q2.data_ptr(), logp.data_ptr(), alpha, te, grad_q.data_ptr(),
                   scalars.data_ptr(), g_alpha.data_ptr())
     return grad_q, scalars[1], g_alpha[0]
@@ -145,7 +145,7 @@ def test_td_target_and_critic_loss_are_torchs():
     next_logp = torch.randn(40)
     alpha, gamma = 0.15, 0.99
     lib = kernels.library()
-    target, grad_q, scalars = torch.empty(40, 1), torch.empty(2, 40, 1), torch.zeros(4)
+    target, grad_q, scalars = torch.empty(40, 1), torch.empty(2, 40, 1), torch.zeros(3)
     lib.hcx_td_target(40, rew.data_ptr(), nd.data_ptr(), tq1.data_ptr(), tq2.data_ptr(), next_logp.data_ptr(), alpha,
                       gamma, target.data_ptr())
     ref = rew + nd * gamma * (torch.minimum(tq1, tq2) - alpha * next_logp[:, None])

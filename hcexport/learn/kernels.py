@@ -127,7 +127,7 @@ class ActorSample:
     in the order sample_from draws them (Exp(1) for the Gumbel noise, then the normal)."""
 
     def __init__(self, batch: int, act_dim: int, d: int, gumbel: bool) -> None:
-        self.batch, self.gumbel = batch, gumbel
+        self.batch = batch
         self.action = torch.empty(batch, act_dim)
         self.logp = torch.empty(batch)
         self.k = torch.empty(batch, dtype=torch.int32)

@@ -341,7 +341,7 @@ class FusedBuffers:
         self.target = torch.empty(batch, 1)
         self.g_logits = torch.empty(batch, arch.num_subpolicies)
         self.g_lso = torch.empty(batch, arch.act_dim)
-        self.scalars = torch.zeros(4)  # critic loss, actor loss, assignment entropy, (spare)
+        self.scalars = torch.zeros(3)  # critic loss, actor loss, assignment entropy
 
 
 def _validate(cfg: TrainConfig) -> None:
