@@ -70,7 +70,7 @@ def plot_return_vs_dg(path: Path, rows: list[dict[str, Any]]) -> None:
         ax.scatter([r["subpolicies"] for r in mine], [r["mean_return"] for r in mine], s=10, alpha=0.5)
     ax.set_xscale("log", base=2)
     ax.set_xlabel("d_G (sub-policies)")
-    ax.set_ylabel("return (deterministic, per seed; mean ± std over seeds)")
+    ax.set_ylabel("return (dots: seeds; bars: mean ± std)")
     ax.legend(fontsize=8)
     ax.set_title("Return against d_G")
     fig.tight_layout()
@@ -88,8 +88,12 @@ def plot_return_vs_distinct(path: Path, rows: list[dict[str, Any]]) -> None:
     for env in sorted({r["env"] for r in rows}):
         mine = [r for r in rows if r["env"] == env]
         ax.scatter([r["distinct_subpolicies"] for r in mine], [r["mean_return"] for r in mine], label=env)
-        for r in mine:
-            ax.annotate(f"HC{r['subpolicies']}", (r["distinct_subpolicies"], r["mean_return"]), fontsize=6)
+        # Labels of cells at the same count stacked upwards in return order, so that close ones stay legible.
+        rank: dict[int, int] = {}
+        for r in sorted(mine, key=lambda r: r["mean_return"]):
+            i = rank[r["distinct_subpolicies"]] = rank.get(r["distinct_subpolicies"], -1) + 1
+            ax.annotate(f"HC{r['subpolicies']} s{r['seed']}", (r["distinct_subpolicies"], r["mean_return"]),
+                        xytext=(4, -3 + 7 * i), textcoords="offset points", fontsize=6)
     ax.set_xlabel("distinct sub-policies used in the evaluation episodes")
     ax.set_ylabel("return")
     ax.legend(fontsize=8)
