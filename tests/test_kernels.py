@@ -157,6 +157,20 @@ def test_td_target_and_critic_loss_are_torchs():
     assert close(grad_q[0], r1.grad, 1e-6) and close(grad_q[1], r2.grad, 1e-6) and close(scalars[0], loss.detach(), 1e-6)
 
 
+
+def test_a_kernel_refuses_a_tensor_it_would_read_with_the_wrong_layout():
+    """td_target reads its columns as B floats in a row: a [B, 1] column cut from a wider matrix
+    (inner stride 1, row stride 5) would be read as other rows' values, so it is refused."""
+    actor, _ = _actor(CARTPOLE)
+    k = kernels.Kernels(actor)
+    rew, nd, tq1, tq2 = (torch.randn(40, 1) for _ in range(4))
+    wide = torch.randn(40, 5)
+    out, next_logp = torch.empty(40, 1), torch.randn(40)
+    k.td_target(rew, nd, [tq1, tq2], next_logp, 0.1, 0.99, out)  # contiguous: accepted
+    assert close(out, rew + nd * 0.99 * (torch.minimum(tq1, tq2) - 0.1 * next_logp[:, None]), 1e-6)
+    with pytest.raises(AssertionError, match=r"contiguous; got .* strides \(5, 1\)"):
+        k.td_target(wide[:, 2:3], nd, [tq1, tq2], next_logp, 0.1, 0.99, out)
+
 def _adam_pair(lib: ctypes.CDLL | None = None) -> tuple[list[torch.Tensor], list[torch.Tensor], passes.FlatAdam]:
     """Two parameter groups (one with weight decay) stepped 5 times by torch.optim.Adam, and by
     the C kernel (``lib``, else the built one) through FlatAdam's flat buffers."""

@@ -154,7 +154,7 @@ class Kernels:
             s.expo.exponential_()
         s.noise.normal_()
         actor = self.actor
-        _check(x, logits, lso)
+        _check(logits, lso, rows=(x,))
         assert x.shape == (s.batch, self.n) and logits.shape == (s.batch, self.d) and lso.shape == (s.batch, self.a)
         self.lib.hcx_actor_forward(
             s.batch, self.n, self.a, self.d, _ptr(x), x.stride(0), _ptr(logits), _ptr(lso),
@@ -171,7 +171,7 @@ class Kernels:
         g_logits and g_lso; the assignment entropy into scalars[2], and scalars[1] (min_q's
         loss) less lambda_assig times it: the actor's loss."""
         actor = self.actor
-        _check(x, lso, g_logits, g_lso, g_action)
+        _check(lso, g_logits, g_lso, rows=(x, g_action))
         assert s.soft is not None and x.shape == (s.batch, self.n) and g_action.shape == lso.shape == g_lso.shape \
             == (s.batch, self.a) and g_logits.shape == (s.batch, self.d)
         self.lib.hcx_actor_backward(
@@ -214,10 +214,11 @@ class Kernels:
         self.lib.hcx_polyak(target.numel(), _ptr(target), _ptr(src), tau)
 
 
-def _check(*tensors: torch.Tensor) -> None:
-    """Every tensor a kernel reads or writes whole: float32 or int32, on the CPU, contiguous
-    in its rows (a row stride is passed where a tensor may have one)."""
-    for t in tensors:
-        if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.int32) or (t.dim() and t.stride(-1) != 1):
-            raise AssertionError(f"a kernel's tensor must be CPU float32 with unit inner stride, got {t.dtype} "
-                                 f"{tuple(t.shape)} strides {t.stride()}")
+def _check(*tensors: torch.Tensor, rows: tuple[torch.Tensor, ...] = ()) -> None:
+    """Every tensor a kernel reads or writes: float32 or int32, on the CPU, and contiguous, or,
+    for those in ``rows`` (a kernel takes their row stride), contiguous in each row."""
+    for t, strided in [*((t, False) for t in tensors), *((t, True) for t in rows)]:
+        laid_out = (not t.dim() or t.stride(-1) == 1) if strided else t.is_contiguous()
+        if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.int32) or not laid_out:
+            raise AssertionError(f"a kernel's tensor must be CPU float32 or int32, contiguous{' in its rows' * strided}; "
+                                 f"got {t.dtype} {tuple(t.shape)} strides {t.stride()}")

@@ -275,10 +275,7 @@ class SAC:
     def _update_fused(self, batch: list[torch.Tensor], step: int) -> dict[str, torch.Tensor]:
         """``update`` with learn/kernels' C between the matmuls: the same steps, the same draws from
         torch's generator, in the same order."""
-        obs, act, rew, next_obs, not_done = batch
-        for t in batch:
-            if not t.is_contiguous() or t.dtype != torch.float32:
-                raise AssertionError("a batch is contiguous float32 tensors (Replay.sample)")
+        obs, act, rew, next_obs, not_done = batch  # each kernel checks the layout of what it reads
         batch_size = len(obs)
         if self._fused is None or self._fused[0] != batch_size:
             self._fused = (batch_size, FusedBuffers(batch_size, self.actor, self.critic))
