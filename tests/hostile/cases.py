@@ -863,6 +863,16 @@ def operation_cases() -> list[Case]:
     ]
 
 
+def more_cases() -> list[Case]:
+    """The cases of every tests/hostile/cases_*.py module (one per surface: its ``cases()``)."""
+    import importlib
+
+    out: list[Case] = []
+    for path in sorted(Path(__file__).parent.glob("cases_*.py")):
+        out.extend(importlib.import_module(path.stem).cases())
+    return out
+
+
 def all_cases() -> list[Case]:
     return [*checkpoint_cases(), *artifact_cases(), *tree_artifact_cases(), *name_cases(), *flag_cases(),
-            *operation_cases()]
+            *operation_cases(), *more_cases()]
