@@ -377,3 +377,23 @@ def test_milp_fallback_decides_both_ways(cartpole, domain, proof):
     # over the whole domain the same question is too hard for HiGHS in a second: unknown
     search = reach._Search(cartpole, domain, reach.rounding_delta(cartpole, domain))
     assert search.by_milp(4, time.monotonic() + 1.0, -np.inf)[0] == "unknown"
+
+
+def test_a_box_as_wide_as_float32_is_proved_not_refused(tmp_path, capsys):
+    """The control for the corpus cases flag-prove-box-* (issue 24, N16), which refuse bounds
+    beyond float32's range: the widest float32 box is still an input prove decides, exit 0,
+    with every witness run on the backends."""
+    import json
+
+    from hcexport.cli import main
+
+    from factories import random_checkpoint
+
+    ckpt = random_checkpoint(tmp_path / "m.pt", obs_dim=5, act_dim=1, num_subpolicies=4, gate_hidden=(8,), seed=7)
+    top = float(np.finfo(np.float32).max)
+    (tmp_path / "box.json").write_text(json.dumps([[-top, top], [-1, 1], [-1, 1], [-5, 5], [-10, 10]]))
+    rc = main(["prove", str(ckpt), "--box", str(tmp_path / "box.json"), "--episodes", "0", "--time-limit", "5",
+               "--quiet", "--json", str(tmp_path / "r.json")])
+    assert rc == 0, capsys.readouterr().err
+    verdicts = json.loads((tmp_path / "r.json").read_text())["verdicts"]
+    assert len(verdicts) == 4 and all(v["verdict"] != "unknown" for v in verdicts), verdicts

@@ -57,6 +57,23 @@ class ProveOptions:
     """Backends that must choose k at each witness (default: torch for a checkpoint, onnx, c)."""
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+"""The largest bound a box may give: an observation is float32, so a bound beyond its range
+describes no observation (and would overflow the analysis's float64 products and samplers)."""
+MAX_INT_DIGITS = 39
+"""The most digits an integer bound may have (FLOAT32_MAX has 39); a longer one is refused as
+text, before Python converts it (json's own limit, 4,300 digits, raises)."""
+
+
+def _bounded_int(text: str) -> int:
+    """json's parse_int: refuse an integer too long for any float32 before converting it."""
+    digits = len(text.lstrip("-"))
+    if digits > MAX_INT_DIGITS:
+        raise BadInput(f"--box holds an integer of {digits} digits, outside float32's range "
+                       f"(|bound| <= {FLOAT32_MAX:.8g}): an observation is float32")
+    return int(text)
+
+
 def _finite_pair(value: Any, where: str) -> tuple[float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise BadInput(f"{where} is {json.dumps(value)[:40]}, expected [lo, hi]")
@@ -64,8 +81,11 @@ def _finite_pair(value: Any, where: str) -> tuple[float, float]:
     for v in value:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise BadInput(f"{where} holds {json.dumps(v)[:40]}, expected a number")
-        if not math.isfinite(v):
+        if isinstance(v, float) and not math.isfinite(v):
             raise BadInput(f"{where} holds {v!r}, expected a finite number")
+        if abs(v) > FLOAT32_MAX:  # an int is compared exactly, never converted first
+            raise BadInput(f"{where} holds {float(v):.8g}, outside float32's range (|bound| <= {FLOAT32_MAX:.8g}): "
+                           "an observation is float32")
         out.append(float(v))
     if out[0] > out[1]:
         raise BadInput(f"{where} has lo {out[0]!r} > hi {out[1]!r}")
@@ -86,7 +106,7 @@ def read_box(path: Path, policy: PiecewiseLinearPolicy) -> tuple[np.ndarray, np.
         raise BadInput(f"--box {str(path)!r} holds {name}, expected finite numbers")
 
     try:
-        data = json.loads(raw.decode("utf-8"), parse_constant=constant)
+        data = json.loads(raw.decode("utf-8"), parse_constant=constant, parse_int=_bounded_int)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise BadInput(f"--box {str(path)!r} is not JSON: {str(e).splitlines()[0][:80]}") from None
     names = policy.feature_names
