@@ -3,6 +3,9 @@ against what torch and autograd compute for the same inputs and draws; a fault p
 C source is caught by the test written for it."""
 
 import ctypes
+import functools
+import os
+import stat
 
 import pytest
 import torch
@@ -238,19 +241,32 @@ def test_a_compiler_that_fails_is_one_line_naming_the_way_out(monkeypatch, tmp_p
     assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
 
 
-def test_a_cache_folder_that_cannot_be_made_falls_back_to_the_temporary_one(monkeypatch, tmp_path):
+def _fresh_fallback(monkeypatch, tmp: str) -> None:
+    """kernels.fallback_dir made anew (it is made once per process) in ``tmp`` for this test."""
+    monkeypatch.setattr(kernels.tempfile, "gettempdir", lambda: tmp)
+    monkeypatch.setattr(kernels, "fallback_dir", functools.cache(kernels.fallback_dir.__wrapped__))
+
+
+def test_a_cache_folder_that_cannot_be_made_falls_back_to_a_fresh_private_one(monkeypatch, tmp_path):
     (tmp_path / "a-file").write_text("")
     monkeypatch.setenv("HCEXPORT_CACHE", str(tmp_path / "a-file" / "cache"))  # under a file: no folder there
     (tmp_path / "tmp").mkdir()
-    monkeypatch.setattr(kernels.tempfile, "gettempdir", lambda: str(tmp_path / "tmp"))
-    lib = kernels.load(kernels.source_text() + "\n/* built in the temporary folder */\n")
+    _fresh_fallback(monkeypatch, str(tmp_path / "tmp"))
+    source = kernels.source_text() + "\n/* built in the temporary folder */\n"
+    lib = kernels.load(source)
     assert lib.hcx_kernels_version() == kernels.VERSION
-    assert [p.suffix for p in (tmp_path / "tmp").glob("hcexport-*/*")] == [".so"]
+    [made] = (tmp_path / "tmp").iterdir()
+    assert made.name.startswith("hcexport-kernels-") and made.name != f"hcexport-{os.getuid()}"
+    assert stat.S_IMODE(made.stat().st_mode) == 0o700
+    name = kernels.library_name(source)
+    assert sorted(p.name for p in made.iterdir()) == [f"{name}.so", f"{name}.so.sha256"]  # no scratch left
 
 
 def test_no_folder_to_build_in_is_one_line(monkeypatch, tmp_path):
     (tmp_path / "a-file").write_text("")
     monkeypatch.setenv("HCEXPORT_CACHE", str(tmp_path / "a-file" / "cache"))
-    monkeypatch.setattr(kernels.tempfile, "gettempdir", lambda: str(tmp_path / "a-file"))
-    with pytest.raises(CompileError, match="no writable folder .* set HCEXPORT_CACHE"):
+    _fresh_fallback(monkeypatch, str(tmp_path / "a-file"))
+    with pytest.raises(CompileError, match="no folder for the trainer's C kernels: .* cannot be made .* "
+                                           "set HCEXPORT_CACHE") as e:
         kernels.load(kernels.source_text() + "\n/* nowhere to build */\n")
+    assert "\n" not in str(e.value)

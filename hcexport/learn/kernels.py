@@ -9,8 +9,12 @@ Here those are a handful of C loops; torch keeps the matmuls and every random dr
 The library is built once per source, compiler and flags, with the C target's flags
 (targets/c/build.BASE_FLAGS: -ffp-contract=off, never -ffast-math, which would turn denormals
 off for the whole process) at -O3, into ``cache_dir()``; the file name carries a hash of
-all three, as for the C target (glibc's dlopen returns an already loaded library for a path it
-has seen).
+all three, as for the C target.
+
+The cache holds code this process runs, so it must be this user's alone (``build_folder``: made
+0700, refused in one line where someone else owns or may write it, or where it is a symlink; a
+fresh mkdtemp folder where it cannot be made, never a name anyone can predict), and a cached
+library is loaded only where its bytes hash to the sha256 recorded when it was built (``load``).
 
 The kernels compute in float32 in a fixed order, so a run is reproducible bit for bit; they
 are not torch's bits (libm's tanhf, expf and logf round otherwise than torch's vectorised ones,
@@ -20,15 +24,19 @@ kernels, bit for bit the trainer before this one.
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import functools
+import hashlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
 import torch
 
-from hcexport.errors import CompileError
+from hcexport.errors import BadInput, CompileError
+from hcexport.formats import fsutil
 from hcexport.learn import passes
 from hcexport.model import HCActor
 from hcexport.resources import c_runtime_dir
@@ -63,6 +71,51 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hcexport"
 
 
+_ADVICE = "set HCEXPORT_CACHE to a folder of your own (it is made 0700), or train with --kernels torch"
+
+
+@functools.cache
+def fallback_dir() -> Path:
+    """This process's own folder for the kernels where cache_dir() cannot be made: a fresh
+    ``tempfile.mkdtemp`` (0700, a name nobody can predict, so nobody can have planted anything
+    in it), removed at exit."""
+    made = Path(tempfile.mkdtemp(prefix="hcexport-kernels-", dir=tempfile.gettempdir()))
+    atexit.register(shutil.rmtree, made, True)
+    try:
+        return fsutil.private_dir(made, create=False, what="temporary folder for the trainer's C kernels")
+    except BadInput:
+        shutil.rmtree(made, ignore_errors=True)
+        raise
+
+
+def build_folder() -> Path:
+    """The folder the kernels are built in and kept: cache_dir(), made 0700 (and the folders
+    above it) where missing, else, where it cannot be made, fallback_dir().
+
+    A folder that exists but is not provably this user's alone (fsutil.private_dir: a symlink,
+    another owner, a group or other write bit, a folder above it that lets someone else rename
+    it) is refused in one line, never used and never quietly swapped for a temporary one: a
+    library found there could be anyone's, and the user should know their cache is exposed."""
+    try:
+        return fsutil.private_dir(cache_dir(), what="kernel cache")
+    except BadInput as e:
+        raise BadInput(f"{e}; refusing to build or load the trainer's C kernels there: {_ADVICE}") from None
+    except OSError as e:
+        cannot = e
+    try:
+        return fallback_dir()
+    except BadInput as e:
+        raise BadInput(f"{e}; {_ADVICE}") from None
+    except OSError as e:
+        raise CompileError(f"no folder for the trainer's C kernels: {cache_dir()} cannot be made "
+                           f"({cannot.strerror}) nor a temporary one ({e.strerror}); {_ADVICE}") from None
+
+
+def library_name(source: str) -> str:
+    """The library's file name less ".so": libhcx_sac-<hash of source, compiler and flags>."""
+    return f"libhcx_sac-{build.build_tag([source, *build.compiler_command(), *FLAGS])}"
+
+
 def source_text() -> str:
     """c_runtime/learn/sac_kernels.c."""
     return c_runtime_dir().joinpath(*SOURCE).read_text(encoding="ascii")
@@ -77,28 +130,22 @@ def library() -> ctypes.CDLL:
 @functools.cache
 def load(source: str) -> ctypes.CDLL:
     """The library built from the C text ``source`` (the file's, unless a test plants a fault in
-    it), reused from cache_dir() where built before."""
-    cmd = build.compiler_command()
-    name = f"libhcx_sac-{build.build_tag([source, *cmd, *FLAGS])}"
-    where = _writable(cache_dir()) or _writable(Path(tempfile.gettempdir()) / f"hcexport-{os.getuid()}")
-    if where is None:
-        raise CompileError(f"no writable folder for the trainer's C kernels ({cache_dir()} nor the temporary "
-                           "folder); set HCEXPORT_CACHE to one")
+    it), reused from build_folder() where built before.
+
+    A cached NAME.so is used only where it is a regular file of this user's, not group or other
+    writable, whose bytes hash to the sha256 recorded beside it (NAME.so.sha256) when it was
+    built; anything else (a missing or wrong hash, a symlink, a replaced file) is rebuilt. The
+    bytes hashed are the bytes loaded: they are written to a fresh file (fsutil.write_new, in a
+    mkdtemp folder in the cache) and that file is dlopen'd, then removed. Its name is new each
+    time, so glibc's dlopen, which returns an already loaded library for a path it has seen, never
+    hands back another build."""
+    name = library_name(source)
+    where = build_folder()
     so_path = where / f"{name}.so"
-    if not so_path.is_file():
-        c_path = where / f".{name}.{os.getpid()}.c"
-        c_path.write_text(source, encoding="ascii")
-        try:
-            build.compile_into([*cmd, *FLAGS, str(c_path)], so_path)
-        except CompileError as e:
-            raise CompileError(f"the trainer's C kernels did not build ({e}); set CC to a working C compiler, "
-                               "or train with --kernels torch") from None
-        finally:
-            c_path.unlink(missing_ok=True)
-    try:
-        lib = ctypes.CDLL(str(so_path))
-    except OSError as e:
-        raise CompileError(f"cannot load the trainer's C kernels {so_path}: {e}") from None
+    data = _cached(so_path)
+    if data is None:
+        data = _build(source, where, name)
+    lib = _dlopen(data, where, name)
     lib.hcx_kernels_version.restype = ctypes.c_long
     if lib.hcx_kernels_version() != VERSION:
         raise CompileError(f"{so_path} is kernels version {lib.hcx_kernels_version()}, expected {VERSION}")
@@ -108,12 +155,54 @@ def load(source: str) -> ctypes.CDLL:
     return lib
 
 
-def _writable(folder: Path) -> Path | None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
+def _digest_path(so_path: Path) -> Path:
+    return so_path.with_name(so_path.name + ".sha256")
+
+
+def _cached(so_path: Path) -> bytes | None:
+    """The bytes of the library built before at so_path, where they hash to the recorded sha256."""
+    data = fsutil.read_own_file(so_path)
+    recorded = fsutil.read_own_file(_digest_path(so_path), limit=128)
+    if data is None or recorded is None:
         return None
-    return folder if os.access(folder, os.W_OK | os.X_OK) else None
+    return data if recorded.strip() == hashlib.sha256(data).hexdigest().encode() else None
+
+
+def _build(source: str, where: Path, name: str) -> bytes:
+    """Build the library in a fresh scratch folder in ``where``, record its sha256, move both into
+    place (the library first: a reader in between sees a mismatch and builds its own), and return
+    the bytes built: those, not whatever the cache holds by then, are what gets loaded."""
+    scratch = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".build", dir=where))
+    try:
+        built = scratch / f"{name}.so"
+        try:
+            build.compile_into([*build.compiler_command(), *FLAGS], built, sources={f"{name}.c": source})
+        except CompileError as e:
+            raise CompileError(f"the trainer's C kernels did not build ({e}); set CC to a working C compiler, "
+                               "or train with --kernels torch") from None
+        data = fsutil.read_own_file(built)
+        assert data is not None, built  # compile_into made it 0700 in a folder only this process writes
+        fsutil.write_new(scratch / "sha256", hashlib.sha256(data).hexdigest().encode() + b"\n")
+        so_path = where / f"{name}.so"
+        os.replace(built, so_path)
+        os.replace(scratch / "sha256", _digest_path(so_path))
+        return data
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _dlopen(data: bytes, where: Path, name: str) -> ctypes.CDLL:
+    """dlopen exactly ``data``: written to a new file in a fresh mkdtemp folder, loaded, removed."""
+    folder = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".load", dir=where))
+    try:
+        path = folder / f"{name}.so"
+        fsutil.write_new(path, data, mode=0o700)
+        try:
+            return ctypes.CDLL(str(path))
+        except OSError as e:
+            raise CompileError(f"cannot load the trainer's C kernels {where / name}.so: {e}") from None
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:

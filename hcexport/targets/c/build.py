@@ -20,13 +20,16 @@ import ctypes
 import hashlib
 import os
 import shlex
+import shutil
 import subprocess
+import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from hcexport.errors import BadInput, CompileError
+from hcexport.formats import fsutil
 from hcexport.policy import as_batch
 from hcexport.targets.c import generate as cgen
 from hcexport.targets.c.names import RUNTIME_HEADERS, CNames
@@ -75,9 +78,17 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
     and ``runtime_headers`` the hand-written headers beside NAME.h that the build depends on
     (the fixed-point target passes its own). A library with the same sources, compiler and flags
     is reused, not rebuilt.
+
+    The library is loaded into this process, so ``build_dir`` must be this user's alone
+    (fsutil.private_dir: made 0700 if missing; a folder someone else owns or may write, or a
+    symlink, is a BadInput). The package's own callers (trusted.make_backend, the pil backend)
+    build inside a fresh ``tempfile.mkdtemp`` folder under the command's temporary folder; only
+    this user can have put a library there under its name. ``c_dir``'s headers are compiled
+    too: a caller passing its own c_dir must keep it as private (trusted.write_c writes the
+    checked bytes into a mkdtemp folder).
     """
     names = CNames(name)
-    c_dir, build_dir = Path(c_dir).resolve(), Path(build_dir)
+    c_dir = Path(c_dir).resolve()
     for flag in extra_flags:
         if flag in _IN_PROCESS_FORBIDDEN:
             raise BadInput(f"refusing {flag} for a library loaded into Python: it turns denormals "
@@ -91,13 +102,12 @@ def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str 
                      *((c_dir / h).read_text(encoding="ascii", errors="replace")
                        for h in runtime_headers if (c_dir / h).is_file()),
                      *cmd, *BASE_FLAGS, *extra_flags])
-    build_dir.mkdir(parents=True, exist_ok=True)
+    build_dir = fsutil.private_dir(build_dir, what="C build folder")
     so_path = build_dir / names.shared_library(tag)
-    if so_path.is_file():
+    if so_path.is_file() and not so_path.is_symlink():
         return so_path
-    shim_path = build_dir / names.batch_shim(tag)
-    shim_path.write_text(shim, encoding="ascii")
-    compile_into([*cmd, *BASE_FLAGS, *extra_flags, "-I", str(c_dir), str(shim_path)], so_path)
+    compile_into([*cmd, *BASE_FLAGS, *extra_flags, "-I", str(c_dir)], so_path,
+                 sources={names.batch_shim(tag): shim})
     return so_path
 
 
@@ -110,16 +120,27 @@ def build_tag(parts: Iterable[str]) -> str:
     return digest.hexdigest()[:16]
 
 
-def compile_into(args: list[str], so_path: Path) -> None:
-    """Run the compiler command ``args`` with ``-o`` a temporary file beside ``so_path``, then
-    rename it there: the library appears complete or not at all, and a failed build leaves nothing."""
-    tmp = so_path.parent / f".{so_path.name}.{os.getpid()}"
+def compile_into(args: list[str], so_path: Path, sources: dict[str, str] | None = None) -> None:
+    """Run the compiler command ``args``, then the ``sources`` (file name: C text), with ``-o`` a
+    file in a fresh scratch folder beside ``so_path``, then rename the library to ``so_path``: it
+    appears complete or not at all, and a failed build leaves nothing.
+
+    The scratch folder is a ``tempfile.mkdtemp`` (0700, a name nobody can predict) and every
+    source is written into it with fsutil.write_new (O_EXCL|O_NOFOLLOW), so nothing planted can
+    redirect a write; the library is made 0700 (whatever the umask) before it is renamed."""
+    so_path = Path(so_path)
+    scratch = Path(tempfile.mkdtemp(prefix=f".{so_path.name}.", suffix=".build", dir=so_path.parent))
     try:
-        run_compiler([*args, "-o", str(tmp), "-lm"])
-    except CompileError:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, so_path)
+        paths = []
+        for file_name, text in (sources or {}).items():
+            fsutil.write_new(scratch / file_name, text.encode("ascii"))
+            paths.append(str(scratch / file_name))
+        tmp = scratch / so_path.name
+        run_compiler([*args, *paths, "-o", str(tmp), "-lm"])
+        os.chmod(tmp, 0o700)
+        os.replace(tmp, so_path)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 F32 = np.ctypeslib.ndpointer(np.float32, flags="C_CONTIGUOUS")
@@ -189,12 +210,14 @@ class CPolicy:
     @classmethod
     def for_policy(cls, policy, build_dir: Path, name: str = "hc_policy", compiler: str | None = None,
                    extra_flags: tuple[str, ...] = ()) -> CPolicy:
-        """Generate the C of a PiecewiseLinearPolicy into build_dir/c and build it."""
-        c_dir = Path(build_dir) / "c"
-        c_dir.mkdir(parents=True, exist_ok=True)
+        """Generate the C of a PiecewiseLinearPolicy into build_dir/c and build it; build_dir must
+        be this user's alone (fsutil.private_dir), as the C it holds is compiled and loaded."""
+        build_dir = fsutil.private_dir(build_dir, what="C build folder")
+        c_dir = build_dir / "c"
+        c_dir.mkdir(mode=0o700, exist_ok=True)
         cgen.write_c(policy, c_dir, name)
         return cls.build(c_dir, name, policy.obs_dim, policy.act_dim, policy.num_subpolicies,
-                         Path(build_dir), compiler=compiler, extra_flags=extra_flags)
+                         build_dir, compiler=compiler, extra_flags=extra_flags)
 
     def _batch(self, obs: np.ndarray) -> np.ndarray:
         return as_batch(obs, self.obs_dim)
