@@ -146,6 +146,7 @@ def test_a_live_runs_staging_folder_is_left_alone(tmp_path):
 # -- private_dir, write_new, read_own_file: folders and files for code this process loads ---------
 
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="a foreign owner needs chown, so root")
+REAL_TMP = tempfile.gettempdir()
 
 
 def _mode(p):
@@ -156,7 +157,9 @@ def _mode(p):
 def open_base():
     """A folder others may enter (0755), so that what lies inside it is judged; tmp_path lies
     under pytest's 0700 folder, which nobody else can reach, so private_dir rightly stops there."""
-    base = tempfile.mkdtemp(prefix="hcexport-test-open-")
+    if not all(os.stat(a).st_mode & stat.S_IXOTH for a in (REAL_TMP, *Path(REAL_TMP).parents)):
+        pytest.skip(f"the temporary folder {REAL_TMP} lies where nobody else may enter")
+    base = tempfile.mkdtemp(prefix="hcexport-test-open-", dir=REAL_TMP)
     os.chmod(base, 0o755)
     yield Path(base)
     shutil.rmtree(base, ignore_errors=True)
