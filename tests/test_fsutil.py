@@ -287,3 +287,20 @@ def test_read_own_file_refuses_a_file_another_user_owns(tmp_path):
     (tmp_path / "theirs").write_bytes(b"bytes")
     os.chown(tmp_path / "theirs", 65534, 65534)
     assert fsutil.read_own_file(tmp_path / "theirs") is None
+
+
+def test_private_dir_refuses_a_folder_it_may_not_open(tmp_path, monkeypatch):
+    """As a user other than root, another user's 0700 folder cannot even be opened: refused,
+    not mistaken for one that cannot be made (which a caller may replace by a temporary one)."""
+    (tmp_path / "theirs").mkdir(mode=0o700)
+    real_open = os.open
+
+    def denied(path, *args, **kw):
+        if str(path) == str(tmp_path / "theirs"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *args, **kw)
+
+    monkeypatch.setattr(fsutil.os, "open", denied)
+    with pytest.raises(BadInput, match=r"'.*theirs' cannot be opened \(Permission denied; it is this user's, "
+                                       r"mode 0700\)"):
+        fsutil.private_dir(tmp_path / "theirs")

@@ -296,10 +296,16 @@ def private_dir(path: Path, create: bool = True, what: str = "folder") -> Path:
     try:
         fd = os.open(real, _NOFOLLOW_DIR)
     except OSError as e:
-        if e.errno not in (errno.ELOOP, errno.ENOTDIR):
+        if e.errno in (errno.ELOOP, errno.ENOTDIR):
+            kind = "a symlink" if os.path.islink(real) else "not a folder"
+            raise BadInput(f"{what} {str(path)!r} is {kind}; expected a folder of this user's own") from None
+        if e.errno == errno.ENOENT or not os.path.lexists(real):
             raise
-        kind = "a symlink" if os.path.islink(real) else "not a folder"
-        raise BadInput(f"{what} {str(path)!r} is {kind}; expected a folder of this user's own") from None
+        # It exists but this user may not open it (another user's 0700 folder): refused, not
+        # left to the caller as a folder that cannot be made.
+        st = os.lstat(real)
+        whose = f"owned by uid {st.st_uid}" if st.st_uid != euid else "this user's"
+        raise BadInput(f"{what} {str(path)!r} cannot be opened ({e.strerror}; it is {whose}, {_mode(st)})") from None
     try:
         st = os.fstat(fd)
     finally:
