@@ -96,8 +96,8 @@ def test_every_storage_type_and_layout(tmp_path):
         "views": [base[1:, ::2], base.t(), base[2], base[:, 3:4], base.expand(3, 6, 8)[1], base[4:4]],
         "shared": (shared[2:10], shared.view(4, 6)[1:, 2:]),
         "scalar": torch.tensor(2.5), "empty": torch.zeros(0, 3), "ordered": collections.OrderedDict(a=base[0]),
-        "parameter": torch.nn.Parameter(base[:2].clone()), "plain": [1, -2**70, 2.5, True, None, "é"],
-        "nested": {(1, "k"): [[[]]], 3: {}},
+        "parameter": torch.nn.Parameter(base[:2].clone()),
+        "plain": [1, -2**63, 2**64 - 1, 2**40, 2.5, True, None, "é"], "nested": {"k": [[[]]], 3: {}},
     }
     path = saved(tmp_path, obj)
     same(read(path), torch.load(path, weights_only=True))
@@ -189,6 +189,14 @@ BAD = {
     "parameter_of_a_number": (lambda: {"t": Rebuild(1.0, False, collections.OrderedDict(),
                                                     fn=torch._utils._rebuild_parameter)}, {}, "_rebuild_parameter"),
     "pid_not_a_storage": (lambda: {"s": Storage(key=3)}, {}, "persistent id"),
+    # N4: more elements than the storage holds (zero or overlapping strides), which torch makes a view of
+    "stride_zero_expands": (lambda: {"t": tensor(Storage(numel=1), size=(4,), stride=(0,))}, {"0": b"\0" * 4},
+                            r"a tensor of size \[4\] with stride \[0\] would expand its storage of 1 values; refused"),
+    "overlapping_strides_expand": (lambda: {"t": tensor(Storage(numel=3), size=(2, 2), stride=(1, 1))},
+                                   {"0": b"\0" * 12}, r"size \[2, 2\] with stride \[1, 1\] would expand its storage of 3"),
+    "tuple_key": (lambda: {("a", 1): 2}, {}, r"a dict key of type tuple \(a checkpoint's keys are strings\)"),
+    "integer_past_uint64": (lambda: {"n": 2 ** 64}, {}, r"an integer of 65 bits, outside the 64-bit range"),
+    "integer_below_int64": (lambda: {"n": -2 ** 63 - 1}, {}, r"an integer of 64 bits, outside the 64-bit range"),
 }
 
 
@@ -288,3 +296,162 @@ def test_what_torchs_zip_reader_refuses_is_refused(tmp_path, record, at, value, 
         torch.load(bad, weights_only=True)
     with pytest.raises(BadCheckpoint, match=f"is a zip file torch's reader refuses \\({says}\\)"):
         checkpoint.load(bad)
+
+
+# -- the reader's bounds (issue 24) -------------------------------------------------------------
+
+def test_overlapping_strides_within_the_storage_read_as_torch_reads_them(tmp_path):
+    """Refused is a tensor with more elements than its storage; overlap alone is read (as torch does)."""
+    path = archive(tmp_path, {"t": tensor(size=(2, 2), stride=(1, 1))})
+    same(read(path), torch.load(path, weights_only=True))
+
+
+def _torchs_opcodes():
+    """The opcodes torch's weights-only unpickler runs, read from its source (torch/_weights_only_unpickler.py)."""
+    import inspect
+    import re
+
+    from torch import _weights_only_unpickler as wo
+
+    body = inspect.getsource(wo.Unpickler.load)
+    return set(re.findall(r"key\[0\] == (\w+)\[0\]", body)) | set(re.findall(r"(\w+)\[0\][,\]]", body))
+
+
+def test_the_unpickler_runs_exactly_the_opcodes_torch_runs_less_four():
+    """N13: the reader ran LONG4 and MEMOIZE, which torch refuses. Now its set is torch's, less four
+    opcodes torch.save never writes for tensors and plain data."""
+    theirs = _torchs_opcodes()
+    assert {"BINGET", "LONG_BINGET", "BINPUT", "LONG_BINPUT", "GLOBAL", "REDUCE", "LONG1"} <= theirs, theirs
+    assert checkpoint._OPCODES == theirs - {"NEWOBJ", "BUILD", "EMPTY_SET", "SHORT_BINSTRING"}
+
+
+REFUSED_BY_TORCH = {  # one opcode each, that the reader once ran and torch's weights-only unpickler refuses
+    "FRAME": b"\x95\x01\x00\x00\x00\x00\x00\x00\x00N", "MEMOIZE": b"N\x94", "LONG4": b"\x8b\x01\x00\x00\x00\x05",
+    "SHORT_BINUNICODE": b"\x8c\x01a", "BINUNICODE8": b"\x8d\x01\x00\x00\x00\x00\x00\x00\x00a",
+    "SHORT_BINBYTES": b"C\x01a", "BINBYTES": b"B\x01\x00\x00\x00a", "BINBYTES8": b"\x8e\x01\x00\x00\x00\x00\x00\x00\x00a",
+    "POP": b"NN0", "POP_MARK": b"N(N1", "DUP": b"]2a", "DICT": b"(d", "LIST": b"(l",
+    "STACK_GLOBAL": b"X\x0b\x00\x00\x00collectionsX\x0b\x00\x00\x00OrderedDict\x93)R",
+}
+
+
+@pytest.mark.parametrize("name", sorted(REFUSED_BY_TORCH))
+def test_what_torchs_unpickler_refuses_is_refused(tmp_path, monkeypatch, name):
+    monkeypatch.setattr(checkpoint, "_scan_pickle", lambda path, data: None)
+    path = archive(tmp_path, None)
+    rewrite(path, b"\x80\x02" + REFUSED_BY_TORCH[name] + b".")
+    with pytest.raises(pickle.UnpicklingError):
+        torch.load(path, weights_only=True)
+    with pytest.raises(BadCheckpoint, match=rf"weights-only unpickler \(Unsupported operand {name}\)$"):
+        read(path)
+
+
+def test_the_widest_integers_torch_save_writes_for_64_bits_read(tmp_path):
+    path = saved(tmp_path, {"n": [2 ** 64 - 1, -2 ** 63, 2 ** 63, 0]})
+    same(read(path), torch.load(path, weights_only=True))
+
+
+def test_only_the_actors_tensors_are_built(tmp_path, monkeypatch):
+    """N4 (the laziness half): a tensor outside the actor is described, never built; here it sits in
+    training, and the refusal names it without its values ever being made."""
+    good = random_checkpoint(tmp_path / "good.pt", seed=3)
+    d = torch.load(good, weights_only=True)
+    d["training"]["big"] = torch.zeros(1 << 16)
+    torch.save(d, tmp_path / "t.pt")
+    built = []
+    real = checkpoint.Tensor.values.func
+    monkeypatch.setattr(checkpoint.Tensor, "values", property(lambda t: (built.append(t.shape), real(t))[1]))
+    with pytest.raises(BadCheckpoint, match="training holds a Tensor"):
+        checkpoint.load(tmp_path / "t.pt")
+    assert (1 << 16,) not in built and set(built) == {tuple(t.shape) for t in d["actor"].values()}
+
+
+def test_actor_tensors_sharing_one_storage_are_not_built_past_the_file(tmp_path):
+    """Each tensor holds at most its storage; the actor's tensors all viewing one storage would
+    together be built to twice the file: refused before any is built. torch reads it (as views)."""
+    good = random_checkpoint(tmp_path / "good.pt", gate_hidden=(512, 512, 512), seed=4)
+    d = torch.load(good, weights_only=True)
+    base = torch.zeros(max(t.numel() for t in d["actor"].values()))
+    d["actor"] = {k: base[:t.numel()].view(t.shape) for k, t in d["actor"].items()}
+    torch.save(d, tmp_path / "shared.pt")
+    assert torch.load(tmp_path / "shared.pt", weights_only=True)["actor"]["gate.4.weight"].shape == (512, 512)
+    with pytest.raises(BadCheckpoint, match=r"the actor's tensors would take 2,1\d\d,\d\d\d bytes, more than the "
+                                            r"1,0\d\d,\d\d\d-byte file holds \(tensors that share one storage\); refused$"):
+        checkpoint.load(tmp_path / "shared.pt")
+
+
+def test_the_pickle_is_bounded_in_bytes_and_opcodes(tmp_path, monkeypatch):
+    """The scan (first, for load and read_plain alike) and the unpickler (the scan disabled) both
+    stop at MAX_PICKLE_OPS; the scan refuses a pickle over MAX_PICKLE_BYTES before decoding it."""
+    path = archive(tmp_path, [None] * 600)  # 600 NONEs, MARK, APPENDS, EMPTY_LIST, PROTO, STOP (+ BINPUT)
+    monkeypatch.setattr(checkpoint, "MAX_PICKLE_OPS", 500)
+    with pytest.raises(BadCheckpoint, match=r"its pickle runs more than 500 opcodes; refused$"):
+        read(path)
+    with pytest.raises(BadCheckpoint, match=r"its pickle runs more than 500 opcodes; refused$"):
+        checkpoint._unpickle(path, checkpoint._archive(path, path.read_bytes()))
+    monkeypatch.setattr(checkpoint, "MAX_PICKLE_OPS", 700)
+    assert read(path) == [None] * 600
+    monkeypatch.setattr(checkpoint, "MAX_PICKLE_BYTES", 100)
+    with pytest.raises(BadCheckpoint, match=r"has a pickle of 6\d\d bytes, over the 100-byte limit"):
+        read(path)
+
+
+def test_plain_nodes_counts_what_a_writer_writes_and_visits_each_object_once():
+    """The walk every reader's bound uses: shared values counted each time they are reached,
+    strings by their length, cycles and depth refused; a DAG of 2^45 paths is measured at once."""
+    doubling = payloads().doubling_lists
+    assert checkpoint.plain_nodes(doubling(10)) == 2 ** 11 - 1
+    assert checkpoint.plain_nodes({"ab": "xyz", "n": [1, 2.5, None]}) == 1 + 3 + 4 + 2 + 4
+    assert checkpoint.plain_nodes(torch.zeros(10 ** 6)) == 1  # anything not a container is one leaf
+    assert checkpoint.plain_nodes(doubling(10), budget=2 ** 11 - 1) == 2 ** 11 - 1
+    with pytest.raises(checkpoint.PlainDataProblem, match=r"expands to more than 2,046 values and characters"):
+        checkpoint.plain_nodes(doubling(10), budget=2 ** 11 - 2)
+    with pytest.raises(checkpoint.PlainDataProblem, match=r"expands to more than 8,000,000"):
+        checkpoint.plain_nodes(doubling(44))
+    loop: list = []
+    loop.append([loop])
+    with pytest.raises(checkpoint.PlainDataProblem, match="contains itself"):
+        checkpoint.plain_nodes({"a": loop})
+    # depth: a list first met shallow, then again below 60 levels, is too deep the second time
+    inner = [[[[1]]]]  # height 4
+    deep: list = [inner]
+    for _ in range(60):
+        deep = [deep]
+    assert checkpoint.plain_nodes([inner, deep[0][0][0][0][0]], max_depth=64)
+    with pytest.raises(checkpoint.PlainDataProblem, match="is nested more than 64 deep"):
+        checkpoint.plain_nodes([inner, deep], max_depth=64)
+    assert checkpoint.plain_nodes([inner, deep], max_depth=66)
+
+
+def payloads():
+    import sys
+
+    sys.path.insert(0, str(REPO / "tests" / "hostile"))
+    import payloads as p
+
+    return p
+
+
+@pytest.mark.parametrize("key", ["format", "hcexport_version", "architecture", "task"])
+def test_every_top_level_value_is_bounded_before_it_is_read(tmp_path, key):
+    """N5 beyond training: a message that names a bad value (repr), or a walk of the task, would
+    expand a shared value too; each top-level value is bounded before the schema looks at it."""
+    good = random_checkpoint(tmp_path / "good.pt", seed=5)
+    d = torch.load(good, weights_only=True)
+    d[key] = payloads().doubling_lists(40) if key in ("format", "hcexport_version") else \
+        {**d[key], "extra": payloads().doubling_lists(40)}
+    torch.save(d, tmp_path / "dag.pt")
+    with pytest.raises(BadCheckpoint, match=rf"': {key} expands to more than 8,000,000 values"):
+        checkpoint.load(tmp_path / "dag.pt")
+
+
+def test_read_plain_bounds_the_object_torch_loads(tmp_path):
+    """Snapshots (read_plain): torch.load makes views, so no tensor outgrows the file; the object it
+    returns is bounded as a checkpoint's is: expanded size, depth, cycles."""
+    deep: list = []
+    for _ in range(70):
+        deep = [deep]
+    for obj, says in [({"x": payloads().doubling_lists(44)}, "its object expands to more than 8,000,000"),
+                      ({"x": deep}, "its object is nested more than 65 deep")]:
+        with pytest.raises(BadCheckpoint, match=says):
+            checkpoint.read_plain(saved(tmp_path, obj))
+    assert checkpoint.read_plain(saved(tmp_path, {"x": payloads().doubling_lists(20), "t": torch.zeros(3)}))[0]["x"]

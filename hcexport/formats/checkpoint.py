@@ -28,11 +28,22 @@ Loading never runs code, and needs no torch. The file is read once; those bytes 
 a zip (one pickle, at the name torch's reader will use, no names equal up to case, CRCs), the
 pickle is scanned statically with a model of the unpickler's stack and memo, and any global
 outside a short allow-list is refused. Then hcexport's own weights-only unpickler
-(``_unpickle``) reads it: an interpreter of the pickle opcodes torch.save writes, nothing else,
-whose only globals are stand-ins for the tensor rebuilds (and OrderedDict); a tensor is built
-from its storage's zip entry after its dtype, size, offset and strides are checked against the
-entry, as the same values torch.load gives, bit for bit (tests/test_checkpoint_reader.py). The
-sha256 that becomes the policy's ``source_sha256`` is of those bytes too.
+(``_unpickle``) reads it: an interpreter of the pickle opcodes torch's weights-only unpickler
+runs (less four torch.save never writes), nothing else, whose only globals are stand-ins for the
+tensor rebuilds (and OrderedDict); a tensor is described from its storage's zip entry after its
+dtype, size, offset and strides are checked against the entry, and only the actor's are built,
+after the schema is checked, as the same values torch.load gives, bit for bit
+(tests/test_checkpoint_reader.py). The sha256 that becomes the policy's ``source_sha256`` is of
+those bytes too.
+
+Every reader is bounded by the file (issue 24; the limits are below): no tensor has more
+elements than its storage holds (zero or overlapping strides that would expand one are
+refused) and the actor's tensors together are built to at most the file's size; the pickle has
+at most MAX_PICKLE_BYTES and MAX_PICKLE_OPS opcodes; integers fit 64 bits; dict keys are strings
+or integers; and every top-level value (and read_plain's whole object) expands to at most
+MAX_PLAIN_SIZE values and characters, nested at most MAX_NESTING deep, measured by
+``plain_nodes``, which visits each object once, before anything (a schema message's repr, the
+plain-data check, a manifest's json.dumps) walks it.
 
 Where torch is needed anyway (``build_actor``: the torch backend and ``evaluate``; snapshots;
 ``with_ranges``) torch.load(..., weights_only=True) also reads the same bytes, with weights_only
@@ -43,6 +54,7 @@ requires its tensors to be the ones this reader gave, bit for bit.
 from __future__ import annotations
 
 import collections
+import functools
 import hashlib
 import io
 import math
@@ -52,6 +64,7 @@ import re
 import struct
 import warnings
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -105,12 +118,31 @@ _ALLOWED_GLOBALS = {
 @dataclass(frozen=True, eq=False)
 class Tensor:
     """A tensor as the file holds it: torch's dtype name ("float32", "float16", "bfloat16",
-    "int64", ...), its shape, and its values as a C-contiguous numpy array (for bfloat16, which
-    numpy has no type for, the raw 16-bit words)."""
+    "int64", ...), its shape, and where its elements lie in its storage (the zip entry's values,
+    read in place). ``values``, a C-contiguous read-only numpy array (for bfloat16, which numpy
+    has no type for, the raw 16-bit words), is built on first use only: the reader builds the
+    actor's tensors after the schema is checked, and no other tensor ever."""
 
     dtype: str
     shape: tuple[int, ...]
-    values: np.ndarray
+    storage: np.ndarray = field(repr=False)
+    offset: int = 0
+    stride: tuple[int, ...] = ()
+
+    @property
+    def nbytes(self) -> int:
+        """What ``values`` takes: never more than its storage (the reader refuses a tensor with
+        more elements than its storage holds)."""
+        return math.prod(self.shape) * self.storage.itemsize
+
+    @functools.cached_property
+    def values(self) -> np.ndarray:
+        st, numel, width = self.storage, math.prod(self.shape), self.storage.itemsize
+        view = np.lib.stride_tricks.as_strided(st[self.offset:] if numel else st[:0], shape=self.shape,
+                                               strides=tuple(s * width for s in self.stride), writeable=False)
+        values = np.ascontiguousarray(view)
+        values.flags.writeable = False
+        return values
 
 
 @dataclass(frozen=True)
@@ -190,7 +222,106 @@ def _fail(path: Path, what: str) -> BadCheckpoint:
 
 
 MAX_NESTING = 64
-"""Deepest nesting of lists and dicts accepted in ``training`` and ``evaluation``."""
+"""Deepest nesting of lists and dicts accepted in ``training`` and ``evaluation`` (and below any
+top-level key, and in read_plain's object)."""
+
+# -- the reader's bounds (issue 24): every walk, object and byte it makes is bounded by the file --
+
+MAX_PICKLE_BYTES = 32 * 1024 * 1024
+"""The largest data.pkl read. The tensors' values live in the storages, not the pickle: the
+bundled checkpoints' pickles are 3 kB, one of 100,000 named features with ranges about 6 MB."""
+MAX_PICKLE_OPS = 2_000_000
+"""The most pickle opcodes scanned or run. Each makes at most one object of about 100 bytes, so
+the objects the unpickler makes stay under about 200 MB; the bundled checkpoints run 779 and 1,600."""
+MAX_PLAIN_SIZE = 8_000_000
+"""The most values and characters a checkpoint (below each top-level key, and all of them
+together) or a read_plain object may expand to when every value is counted each time it is reached
+(what json.dumps, repr or a naive walk visit; torch.save memoises a shared list once, so 44
+doublings of one list are 5 kB in the file and 2^45 values written out). A string counts 1 plus
+its length. Walks visit each object once (plain_nodes)."""
+INT_RANGE = (-2 ** 63, 2 ** 64)
+"""Integers the unpickler accepts: int64 and uint64 values (low <= v < high). torch's weights-only
+unpickler reads LONG1 only (up to 2,040 bits, 615 digits); nothing in a checkpoint needs more than
+64, and a longer one reaches json and repr, which refuse more than 4,300 digits."""
+
+
+class PlainDataProblem(Exception):
+    """Why plain_nodes refuses a value: one line, a predicate ("is nested more than 64 deep"),
+    to be prefixed with what the value is."""
+
+
+_CONTAINERS = (dict, list, tuple, set, frozenset)
+_TEXT = (str, bytes, bytearray)
+_END = object()
+
+
+def plain_nodes(value: Any, budget: int = MAX_PLAIN_SIZE, *, max_depth: int | None = None,
+                check: Callable[[Any], str | None] | None = None) -> int:
+    """The size ``value`` expands to: its values (dicts with their keys, lists, tuples, sets and
+    every leaf), a string or bytes counting 1 plus its length, and a value reached twice counted
+    twice, as json.dumps or repr would write it out. Computed visiting each object once (by id),
+    without recursion, so the work is bounded by the objects there are, not by the paths to them.
+
+    Raises PlainDataProblem, one line: over ``budget`` ("expands to more than ..."), a value that
+    contains itself, a container nested more than ``max_depth`` deep (None: any depth), or
+    whatever ``check`` says of a value (called once per distinct value, before its children; it
+    returns a problem or None). Anything that is not a container is a leaf: tensors, numbers, None.
+    For readers of other files of plain data (snapshots: learn.state) as much as for checkpoints.
+    """
+    done: dict[int, tuple[int, int]] = {}  # id -> (expanded size, height)
+    open_ids: set[int] = set()
+    too_large = f"expands to more than {budget:,} values and characters, counting a value each time it is reached"
+    too_deep = f"is nested more than {max_depth} deep"
+
+    def enter(v: Any, depth: int) -> tuple[tuple[int, int] | None, list | None]:
+        got = done.get(id(v))
+        if got is not None:
+            return got, None
+        if id(v) in open_ids:
+            raise PlainDataProblem("holds a value that contains itself (a cycle)")
+        if check is not None:
+            problem = check(v)
+            if problem:
+                raise PlainDataProblem(problem)
+        if isinstance(v, _CONTAINERS) and len(v):
+            if max_depth is not None and depth >= max_depth:
+                raise PlainDataProblem(too_deep)
+            open_ids.add(id(v))
+            items = (x for kv in v.items() for x in kv) if isinstance(v, dict) else iter(v)
+            return None, [v, items, 1, 0, depth]  # the object, its children, size so far, height so far, depth
+        got = (1 + len(v) if isinstance(v, _TEXT) else 1, 0)
+        done[id(v)] = got
+        return got, None
+
+    got, frame = enter(value, 0)
+    stack = [] if frame is None else [frame]
+    size = 0 if got is None else got[0]
+    while stack:
+        top = stack[-1]
+        child = next(top[1], _END)
+        if child is _END:
+            stack.pop()
+            open_ids.discard(id(top[0]))
+            got = done[id(top[0])] = (top[2], top[3])
+            if not stack:
+                size = top[2]
+                break
+            top = stack[-1]
+        else:
+            got, frame = enter(child, top[4] + 1)
+            if frame is not None:
+                stack.append(frame)
+                continue
+            assert got is not None
+            if max_depth is not None and got[1] and top[4] + 1 + got[1] > max_depth:
+                raise PlainDataProblem(too_deep)
+        top[2] += got[0]
+        top[3] = max(top[3], got[1] + 1)
+        if top[2] > budget:
+            raise PlainDataProblem(too_large)
+    if size > budget:
+        raise PlainDataProblem(too_large)
+    return size
 
 
 def _read_bytes(path: Path, limit: int = MAX_FILE_BYTES) -> bytes:
@@ -355,8 +486,12 @@ def _scan_pickle(path: Path, data: bytes) -> None:
     module and name that STACK_GLOBAL consumes are the ones the unpickler would use, wherever
     they came from (any string opcode, the memo, DUP). A name the scan cannot know (one that
     was computed) is refused, as are the opcodes that build objects from names (INST, OBJ)
-    or from the copyreg extension registry (EXT1/2/4).
+    or from the copyreg extension registry (EXT1/2/4). The pickle is at most MAX_PICKLE_BYTES and
+    MAX_PICKLE_OPS opcodes long, so the scan's time and memory are bounded before anything is made.
     """
+    if len(data) > MAX_PICKLE_BYTES:
+        raise _fail(path, f"has a pickle of {len(data):,} bytes, over the {MAX_PICKLE_BYTES:,}-byte limit (tensors are "
+                          "kept in storages, not in the pickle); refused")
     stack: list[object] = []
     marks: list[list[object]] = []
     memo: dict[int, object] = {}
@@ -369,9 +504,11 @@ def _scan_pickle(path: Path, data: bytes) -> None:
         return taken
 
     try:
-        for op, arg_, _ in pickletools.genops(data):
+        for count, (op, arg_, _) in enumerate(pickletools.genops(data)):
             name = op.name
             arg: Any = arg_
+            if count >= MAX_PICKLE_OPS:
+                raise _fail(path, f"its pickle runs more than {MAX_PICKLE_OPS:,} opcodes; refused")
             if name in _CODE_OPS:
                 raise _fail(path, f"pickle uses the {name} opcode, which can run code; refused")
             if name in _STRING_OPS:
@@ -465,17 +602,31 @@ class _Unreadable(Exception):
     """The pickle is well formed but what it describes cannot be (a storage that does not fit)."""
 
 
-_SCALARS = (str, int, float, bool, type(None), bytes)
+class _Bound(Exception):
+    """The pickle is over one of the reader's bounds (its text is the whole reason, "...; refused")."""
+
+
+_OPCODES = frozenset({
+    "PROTO", "STOP", "NONE", "NEWTRUE", "NEWFALSE", "BININT", "BININT1", "BININT2", "LONG1", "BINFLOAT",
+    "BINUNICODE", "MARK", "EMPTY_LIST", "EMPTY_DICT", "EMPTY_TUPLE", "TUPLE", "TUPLE1", "TUPLE2", "TUPLE3",
+    "SETITEM", "SETITEMS", "APPEND", "APPENDS", "BINPUT", "LONG_BINPUT", "BINGET", "LONG_BINGET", "GLOBAL",
+    "BINPERSID", "REDUCE"})
+"""The opcodes _Unpickler runs: those torch's weights-only unpickler runs (torch/_weights_only_unpickler.py,
+torch 2.13), less four it runs that torch.save never writes for tensors and plain data (NEWOBJ,
+BUILD, EMPTY_SET, SHORT_BINSTRING). Every other opcode is refused, as torch refuses it:
+FRAME, MEMOIZE, STACK_GLOBAL, SHORT_BINUNICODE, BINUNICODE8, the BINBYTES family, LONG4, POP,
+POP_MARK, DUP, DICT, LIST, the text protocol, INST, OBJ, EXT, out-of-band buffers."""
 
 
 class _Unpickler:
-    """An interpreter of the pickle opcodes torch.save writes (protocol 2, and the binary opcodes
-    of protocols 3-5 that plain data needs), over pickletools.genops's decoding. It executes
-    nothing: every value it makes is a str, bytes, number, bool, None, tuple, list, dict,
-    OrderedDict or Tensor. A GLOBAL is one of the stand-ins of _GLOBALS or refused; REDUCE calls
-    only the three rebuilds below, with their arguments checked; BINPERSID only names a storage
-    of the archive. Every other opcode (BUILD, NEWOBJ, INST, OBJ, EXT, sets, the text protocol,
-    out-of-band buffers) is refused. There is no recursion: nesting costs no stack."""
+    """An interpreter of the pickle opcodes torch.save writes (protocol 2): exactly those of
+    _OPCODES, over pickletools.genops's decoding. It executes nothing: every value it makes is a
+    str, number (integers within INT_RANGE), bool, None, tuple, list, dict, OrderedDict or
+    Tensor (a description: no values are built here). A GLOBAL is one of the stand-ins of
+    _GLOBALS or refused; REDUCE calls only the three rebuilds below, with their arguments checked;
+    BINPERSID only names a storage of the archive. Dict keys are strings or integers (whose hashes
+    cannot be made to collide in bulk, as a tuple's can). At most MAX_PICKLE_OPS opcodes run.
+    There is no recursion: nesting costs no stack."""
 
     def __init__(self, archive: _Archive) -> None:
         self.archive = archive
@@ -500,10 +651,14 @@ class _Unpickler:
             items, stack = stack, marks.pop()
             return items
 
-        for op, arg_, _ in pickletools.genops(data):
+        for count, (op, arg_, _) in enumerate(pickletools.genops(data)):
             name = op.name
             arg: Any = arg_
-            if name in ("PROTO", "FRAME"):
+            if name not in _OPCODES:
+                raise _Refused(f"Unsupported operand {name}")
+            if count >= MAX_PICKLE_OPS:
+                raise _Bound(f"its pickle runs more than {MAX_PICKLE_OPS:,} opcodes; refused")
+            if name == "PROTO":
                 continue
             if name == "STOP":
                 if len(stack) != 1 or marks:
@@ -511,32 +666,27 @@ class _Unpickler:
                 return stack[0]
             if name in ("NONE", "NEWTRUE", "NEWFALSE"):
                 stack.append({"NONE": None, "NEWTRUE": True, "NEWFALSE": False}[name])
-            elif name in ("BININT", "BININT1", "BININT2", "LONG1", "LONG4", "BINFLOAT", "BINUNICODE",
-                          "SHORT_BINUNICODE", "BINUNICODE8", "BINBYTES", "SHORT_BINBYTES", "BINBYTES8"):
+            elif name == "LONG1":
+                if not INT_RANGE[0] <= arg < INT_RANGE[1]:
+                    raise _Bound(f"its pickle holds an integer of {int(arg).bit_length()} bits, outside the 64-bit "
+                                 "range (int64 and uint64) that a checkpoint's numbers use; refused")
+                stack.append(arg)
+            elif name in ("BININT", "BININT1", "BININT2", "BINFLOAT", "BINUNICODE"):
                 stack.append(arg)
             elif name == "MARK":
                 marks.append(stack)
                 stack = []
-            elif name == "POP":
-                pop(1)
-            elif name == "POP_MARK":
-                to_mark()
-            elif name == "DUP":
-                stack.append(pop(1)[0])
-                stack.append(stack[-1])
             elif name in ("EMPTY_LIST", "EMPTY_DICT", "EMPTY_TUPLE"):
                 stack.append({"EMPTY_LIST": [], "EMPTY_DICT": {}, "EMPTY_TUPLE": ()}[name])
             elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
                 stack.append(tuple(pop(int(name[-1]))))
-            elif name in ("TUPLE", "LIST"):
+            elif name == "TUPLE":
                 items = to_mark()  # (before ``stack.append`` is looked up: to_mark rebinds the stack)
-                stack.append(tuple(items) if name == "TUPLE" else items)
-            elif name in ("DICT", "SETITEMS"):
+                stack.append(tuple(items))
+            elif name == "SETITEMS":
                 items = to_mark()
                 if len(items) % 2:
                     raise _Refused(f"{name} with an odd number of items")
-                if name == "DICT":
-                    stack.append({})
                 if not stack:
                     raise _Refused("stack underflow")
                 self._set_items(stack[-1], items)
@@ -550,10 +700,10 @@ class _Unpickler:
                 if not stack or type(stack[-1]) is not list:
                     raise _Refused(f"{name} to something that is not a list")
                 stack[-1].extend(items)
-            elif name in ("BINPUT", "LONG_BINPUT", "MEMOIZE"):
+            elif name in ("BINPUT", "LONG_BINPUT"):
                 if not stack:
                     raise _Refused("memo write on an empty stack")
-                memo[len(memo) if name == "MEMOIZE" else int(arg)] = stack[-1]
+                memo[int(arg)] = stack[-1]
             elif name in ("BINGET", "LONG_BINGET"):
                 if int(arg) not in memo:
                     raise _Refused(f"memo entry {arg} read before it was written")
@@ -561,17 +711,12 @@ class _Unpickler:
             elif name == "GLOBAL":
                 module, _, attr = str(arg).partition(" ")
                 stack.append(self._global(module, attr))
-            elif name == "STACK_GLOBAL":
-                module, attr = pop(2)
-                if not (type(module) is str and type(attr) is str):
-                    raise _Refused("STACK_GLOBAL of a computed name")
-                stack.append(self._global(module, attr))
             elif name == "BINPERSID":
                 stack.append(self._storage(pop(1)[0]))
             elif name == "REDUCE":
                 func, args = pop(2)
                 stack.append(self._reduce(func, args))
-            else:
+            else:  # (unreachable: _OPCODES names every branch above)
                 raise _Refused(f"Unsupported operand {name}")
         raise _Refused("no STOP")
 
@@ -579,9 +724,10 @@ class _Unpickler:
         if type(d) not in (dict, collections.OrderedDict):
             raise _Refused("SETITEM on something that is not a dict")
         for key, value in zip(items[::2], items[1::2]):
-            # keys are scalars or tuples of scalars, so hashing one is shallow
-            if not (isinstance(key, _SCALARS) or (type(key) is tuple and all(isinstance(k, _SCALARS) for k in key))):
-                raise _Refused(f"a dict key of type {type(key).__name__}")
+            # str hashes are salted per process and int hashes collide only every 2^61 - 1, so no
+            # file can make the inserts quadratic (a tuple's hash can be made to collide at will)
+            if type(key) is not str and type(key) is not int:
+                raise _Refused(f"a dict key of type {type(key).__name__} (a checkpoint's keys are strings)")
             d[key] = value
 
     def _global(self, module: str, name: str) -> _Global:
@@ -649,12 +795,10 @@ class _Unpickler:
         if offset < 0 or (numel and last >= n) or offset > n:
             raise _Unreadable(f"a tensor of size {list(size)} at offset {offset} with stride {list(stride)} reaches "
                               f"past its storage of {n} values")
-        width = st.values.itemsize
-        view = np.lib.stride_tricks.as_strided(st.values[offset:] if numel else st.values[:0], shape=size,
-                                               strides=tuple(s * width for s in stride), writeable=False)
-        values = np.ascontiguousarray(view)
-        values.flags.writeable = False
-        return Tensor(st.dtype, tuple(size), values)
+        if numel > n:  # zero or overlapping strides: torch makes a view, a contiguous copy would be larger
+            raise _Bound(f"a tensor of size {short_repr(list(size), 80)} with stride {short_repr(list(stride), 80)} "
+                         f"would expand its storage of {n} values; refused")
+        return Tensor(st.dtype, tuple(size), st.values, offset, tuple(stride))
 
 
 def _no_hooks(h: Any) -> bool:
@@ -679,6 +823,8 @@ def _unpickle(path: Path, archive: _Archive) -> Any:
         raise _fail(path, f"refused by hcexport's weights-only unpickler ({str(e)[:160]})") from None
     except _Unreadable as e:
         raise _fail(path, f"could not be read ({str(e)[:200]})") from None
+    except _Bound as e:
+        raise _fail(path, str(e)) from None
     except BadCheckpoint:
         raise
     except Exception as e:  # pickletools on garbage (ValueError and others), a key that cannot be hashed
@@ -712,25 +858,45 @@ def _torch_load(path: Path, data: bytes) -> Any:
 
 def _check_plain(path: Path, value: Any, where: str) -> None:
     """``training`` and ``evaluation`` hold plain data only: dicts with string keys, lists,
-    tuples, strings, numbers, booleans and None, nested at most MAX_NESTING deep. Walked
-    without recursion, so a deeply nested value is refused rather than crashing a reader."""
-    todo: list[tuple[Any, int]] = [(value, 0)]
-    while todo:
-        v, depth = todo.pop()
-        if depth > MAX_NESTING:
-            raise _fail(path, f"{where} is nested more than {MAX_NESTING} deep")
-        if isinstance(v, dict):
-            for k, x in v.items():
-                if not isinstance(k, str) or text_problem(k):
-                    raise _fail(path, f"{where} has a key {short_repr(k)} that is not text")
-                todo.append((x, depth + 1))
-        elif isinstance(v, (list, tuple)):
-            todo.extend((x, depth + 1) for x in v)
-        elif isinstance(v, str):
-            if text_problem(v):
-                raise _fail(path, f"{where} holds a string that {text_problem(v)}")
-        elif not (v is None or isinstance(v, (bool, int, float))):
-            raise _fail(path, f"{where} holds a {type(v).__name__}; expected plain data")
+    tuples, strings, numbers, booleans and None, nested at most MAX_NESTING deep, expanding to at
+    most MAX_PLAIN_SIZE values and characters. Walked by plain_nodes: each object once, without
+    recursion, so a deeply nested or widely shared value is refused rather than hanging or
+    crashing a reader."""
+    try:
+        plain_nodes(value, MAX_PLAIN_SIZE, max_depth=MAX_NESTING, check=_plain_problem)
+    except PlainDataProblem as e:
+        raise _fail(path, f"{where} {e}") from None
+
+
+def _plain_problem(v: Any) -> str | None:
+    if isinstance(v, dict):
+        for k in v:
+            if not isinstance(k, str) or text_problem(k):
+                return f"has a key {short_repr(k)} that is not text"
+    elif isinstance(v, str):
+        if text_problem(v):
+            return f"holds a string that {text_problem(v)}"
+    elif not (v is None or isinstance(v, (bool, int, float, list, tuple))):
+        return f"holds a {type(v).__name__}; expected plain data"
+    return None
+
+
+def _check_bounded(path: Path, data: Any) -> None:
+    """Before anything reads the unpickled object (a schema message's repr of a value, a walk of
+    training, json.dumps of a manifest): each top-level value, and all of them together, expand
+    to at most MAX_PLAIN_SIZE values and characters, nested at most MAX_NESTING deep."""
+    if not isinstance(data, dict):
+        return
+    total = 0
+    for key, value in data.items():
+        try:
+            total += plain_nodes(value, MAX_PLAIN_SIZE, max_depth=MAX_NESTING)
+        except PlainDataProblem as e:
+            where = key if isinstance(key, str) and re.fullmatch(r"[a-z_]{1,40}", key) else short_repr(key)
+            raise _fail(path, f"{where} {e}; refused") from None
+    if total > MAX_PLAIN_SIZE:
+        raise _fail(path, f"its values expand to {total:,} values and characters together, more than "
+                          f"{MAX_PLAIN_SIZE:,}; refused")
 
 
 def _require_keys(path: Path, d: Any, keys: tuple[str, ...], where: str, optional: tuple[str, ...] = ()) -> None:
@@ -779,7 +945,7 @@ def _check_architecture(path: Path, d: Any) -> Architecture:
     return Architecture.from_dict(d)
 
 
-def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, np.ndarray]:
+def _check_actor(path: Path, actor: Any, arch: Architecture, file_bytes: int) -> dict[str, np.ndarray]:
     expected = expected_actor_shapes(arch)
     if not isinstance(actor, dict):
         raise _fail(path, f"actor is a {type(actor).__name__}, expected a dict of tensors")
@@ -789,7 +955,6 @@ def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, np.nda
     extra = sorted(str(k) for k in actor if k not in expected)
     if extra:
         raise _fail(path, f"unexpected key actor.{extra[0]}")
-    out: dict[str, np.ndarray] = {}
     for key, shape in expected.items():
         t = actor[key]
         if not isinstance(t, Tensor):
@@ -798,6 +963,15 @@ def _check_actor(path: Path, actor: Any, arch: Architecture) -> dict[str, np.nda
             raise _fail(path, f"actor.{key} has dtype {t.dtype}, expected float32")
         if t.shape != shape:
             raise _fail(path, f"actor.{key} has shape {list(t.shape)}, expected {list(shape)} from the architecture")
+    # Each tensor holds at most its storage's values (_Unpickler._tensor), so only tensors that share
+    # a storage can add up to more than the file: refused before any is built.
+    built = sum(actor[key].nbytes for key in expected)
+    if built > file_bytes:
+        raise _fail(path, f"the actor's tensors would take {built:,} bytes, more than the {file_bytes:,}-byte file "
+                          "holds (tensors that share one storage); refused")
+    out: dict[str, np.ndarray] = {}
+    for key in expected:
+        t = actor[key]
         finite = np.isfinite(t.values)
         if not finite.all():
             raise _fail(path, f"actor.{key} holds {int((~finite).sum())} non-finite value(s) (NaN or Inf)")
@@ -816,11 +990,19 @@ def _check_task(path: Path, d: Any, arch: Architecture) -> TaskContract:
 def read_plain(path: Path, limit: int = MAX_FILE_BYTES) -> tuple[Any, str]:
     """The safe reader alone, for other torch.save files of tensors and plain data (the
     trainer's snapshots, hcexport.formats.snapshot): the file read once, the zip and pickle
-    checks, torch.load(weights_only=True) of those bytes; returns the loaded object and the
-    bytes' sha256. Its errors are BadCheckpoint lines that begin "checkpoint PATH:"."""
+    checks, torch.load(weights_only=True) of those bytes (views of the storages: no tensor is
+    larger than the file), and the object bounded as load bounds a checkpoint's (at most
+    MAX_PLAIN_SIZE values and characters when expanded, nested at most MAX_NESTING deep, no
+    cycles: plain_nodes); returns the loaded object and the bytes' sha256. Its errors are
+    BadCheckpoint lines that begin "checkpoint PATH:"."""
     raw = _read_bytes(path, limit)
     _scan_pickle(path, _check_container(path, raw, limit))
-    return _torch_load(path, raw), hashlib.sha256(raw).hexdigest()
+    data = _torch_load(path, raw)
+    try:
+        plain_nodes(data, MAX_PLAIN_SIZE, max_depth=MAX_NESTING + 1)
+    except PlainDataProblem as e:
+        raise _fail(path, f"its object {e}; refused") from None
+    return data, hashlib.sha256(raw).hexdigest()
 
 
 def load(path: str | Path) -> Checkpoint:
@@ -830,6 +1012,7 @@ def load(path: str | Path) -> Checkpoint:
     archive = _archive(path, raw)
     _scan_pickle(path, archive.pickle)
     data = _unpickle(path, archive)
+    _check_bounded(path, data)
     if not isinstance(data, dict):
         raise _fail(path, f"holds a {type(data).__name__}, expected an hcexport checkpoint dict")
     fmt = data.get("format")
@@ -841,7 +1024,7 @@ def load(path: str | Path) -> Checkpoint:
         raise _fail(path, f"unknown format version {fmt!r}; this hcexport reads {FORMAT!r}")
     _require_keys(path, data, TOP_KEYS, "top level", optional=TREE_KEYS)
     arch = _check_architecture(path, data["architecture"])
-    actor = _check_actor(path, data["actor"], arch)
+    actor = _check_actor(path, data["actor"], arch, len(raw))
     task = _check_task(path, data["task"], arch)
     for name in ("training", "evaluation"):
         if not isinstance(data[name], dict):

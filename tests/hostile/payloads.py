@@ -391,3 +391,103 @@ def schema_cases(good: Path) -> dict:
 def entries_from(data: bytes) -> dict[str, bytes]:
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         return {i.filename: z.read(i) for i in z.infolist()}
+
+
+# ----------------------------------------------------------------------------- reader bounds (issue 24)
+
+MARKER = "@@HCEXPORT-VALUE@@"
+
+
+def binunicode(text: str) -> bytes:
+    """BINUNICODE, the string opcode torch.save (protocol 2) writes."""
+    b = text.encode()
+    return b"X" + struct.pack("<I", len(b)) + b
+
+
+def binint(v: int) -> bytes:
+    return b"J" + struct.pack("<i", v)
+
+
+def with_value(good: Path, out: Path, section: str, key: str, ops: bytes, storages: dict[str, bytes] | None = None) -> Path:
+    """The good checkpoint with ``section[key]`` replaced by the value the pickle opcodes ``ops``
+    push, and ``storages`` added to the archive (PREFIX/data/NAME). Everything else is what
+    torch.save wrote."""
+    d = load_raw(good)
+    d[section][key] = MARKER
+    buf = io.BytesIO()
+    torch.save(d, buf)
+    raw = entries_from(buf.getvalue())
+    name = next(n for n in raw if n.endswith("/data.pkl"))
+    prefix = name.split("/", 1)[0]
+    marker = binunicode(MARKER)
+    assert raw[name].count(marker) == 1
+    raw[name] = raw[name].replace(marker, ops)
+    raw.update({f"{prefix}/data/{k}": v for k, v in (storages or {}).items()})
+    return write_zip(out, list(raw.items()))
+
+
+def rebuild_tensor(storage: str, kind: str, numel: int, offset: int, size: tuple[int, ...],
+                   stride: tuple[int, ...]) -> bytes:
+    """_rebuild_tensor_v2(storage, offset, size, stride, False, OrderedDict()) as protocol-2 opcodes,
+    the storage named by a persistent id ('storage', torch.KIND, STORAGE, 'cpu', NUMEL)."""
+    pid = (MARK + binunicode("storage") + f"ctorch\n{kind}\n".encode() + binunicode(storage) + binunicode("cpu")
+           + binint(numel) + b"tQ")
+    def tup(vs):
+        return MARK + b"".join(binint(v) for v in vs) + b"t"
+    return (b"ctorch._utils\n_rebuild_tensor_v2\n" + MARK + pid + binint(offset) + tup(size) + tup(stride)
+            + b"\x89" + b"ccollections\nOrderedDict\n" + EMPTY_TUPLE + REDUCE + b"t" + REDUCE)
+
+
+def stride_zero_tensor(good: Path, out: Path, section: str = "evaluation") -> Path:
+    """N4: a [65536, 65536] uint8 tensor with stride [0, 0] over a one-byte storage (4 GiB if it
+    is materialised; torch.load makes a view)."""
+    return with_value(good, out, section, "expanded",
+                      rebuild_tensor("n4", "ByteStorage", 1, 0, (65536, 65536), (0, 0)), {"n4": b"\x01"})
+
+
+def doubling_lists(levels: int = 44) -> list:
+    """N5: L[i+1] = [L[i], L[i]]: 2 * levels + 1 objects, 2 ** (levels + 1) - 1 paths."""
+    v: list = []
+    for _ in range(levels):
+        v = [v, v]
+    return v
+
+
+def doubling_training(good: Path, out: Path, levels: int = 44) -> Path:
+    """N5: training.shared holds doubling_lists(levels); torch.save memoises each level once."""
+    d = load_raw(good)
+    d["training"]["shared"] = doubling_lists(levels)
+    torch.save(d, out)
+    return out
+
+
+def long4_integer(good: Path, out: Path, digits: int = 5000) -> Path:
+    """N13: a ``digits``-digit integer in training, as LONG4 (which torch's weights-only
+    unpickler refuses; torch.save writes LONG1 for every int it meets up to 2040 bits)."""
+    n = 10 ** (digits - 1)
+    b = n.to_bytes((n.bit_length() + 8) // 8, "little", signed=True)
+    return with_value(good, out, "training", "big", b"\x8b" + struct.pack("<i", len(b)) + b)
+
+
+def long1_integer(good: Path, out: Path, nbytes: int = 200) -> Path:
+    """An integer of ``nbytes`` bytes as LONG1 (what torch.save writes for a big int; torch reads it)."""
+    b = (1 << (8 * nbytes - 2)).to_bytes(nbytes, "little", signed=True)
+    return with_value(good, out, "training", "big", b"\x8a" + bytes([nbytes]) + b)
+
+
+def memoize_opcode(good: Path, out: Path) -> Path:
+    """A string memoised with MEMOIZE (protocol 4), which torch's weights-only unpickler refuses."""
+    return with_value(good, out, "training", "memo", binunicode("x") + MEMOIZE)
+
+
+def self_containing_list(good: Path, out: Path) -> Path:
+    """training.loop = L where L = [L]: a cycle, built from the memo (torch.save cannot write one)."""
+    return with_value(good, out, "training", "loop", EMPTY_LIST + b"r\x00\x00\x00\x7f" + b"j\x00\x00\x00\x7f" + APPEND)
+
+
+def shared_string(good: Path, out: Path, chars: int = 100_000, copies: int = 200) -> Path:
+    """evaluation.notes: one 100,000-character string referenced 200 times (20 M characters
+    when written out)."""
+    ops = (EMPTY_LIST + MARK + binunicode("n" * chars) + b"r\x00\x00\x00\x7f" + b"j\x00\x00\x00\x7f" * (copies - 1)
+           + b"e")
+    return with_value(good, out, "evaluation", "notes", ops)
