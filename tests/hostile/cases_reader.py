@@ -2,7 +2,9 @@
 (issue 24: N4, N5, N13).
 
     N4   reader-stride_zero_tensor-*: a [65536, 65536] tensor with stride [0, 0] over a one-byte
-         storage, in evaluation; built as a contiguous copy it took compile to 4.1 GiB
+         storage, in evaluation; built as a contiguous copy it took compile to 4.1 GiB (and
+         -stride_zero_tensor_768_mib-*, one small enough to be built under tests/test_reader_caps.py's
+         3 GiB address-space cap, so that its 512 MiB cap on resident memory is what fails)
     N5   reader-doubling_lists-*: training.shared = L[44], L[i+1] = [L[i], L[i]] (5 kB in the
          file, 2^45 values written out); the plain-data walk hung on its 2^44 paths
     N13  reader-long4_integer-*: a 5000-digit integer (LONG4, which torch refuses), a traceback
@@ -23,6 +25,10 @@ BUILDERS = {
                            r"values; refused$"),
     "stride_zero_tensor_in_actor": (lambda good, out: payloads.stride_zero_tensor(good, out, "actor"),
                                     r"with stride \[0, 0\] would expand its storage of 1 values; refused$"),
+    "stride_zero_tensor_768_mib": (lambda good, out: payloads.stride_zero_tensor(good, out, "training", (12288, 16384),
+                                                                                 "FloatStorage"),
+                                   r"a tensor of size \[12288, 16384\] with stride \[0, 0\] would expand its storage "
+                                   r"of 1 values; refused$"),
     "doubling_lists": (payloads.doubling_training,
                        r"training expands to more than 8,000,000 values and characters, counting a value each time "
                        r"it is reached; refused$"),

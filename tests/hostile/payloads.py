@@ -438,11 +438,13 @@ def rebuild_tensor(storage: str, kind: str, numel: int, offset: int, size: tuple
             + b"\x89" + b"ccollections\nOrderedDict\n" + EMPTY_TUPLE + REDUCE + b"t" + REDUCE)
 
 
-def stride_zero_tensor(good: Path, out: Path, section: str = "evaluation") -> Path:
-    """N4: a [65536, 65536] uint8 tensor with stride [0, 0] over a one-byte storage (4 GiB if it
+def stride_zero_tensor(good: Path, out: Path, section: str = "evaluation", size: tuple[int, int] = (65536, 65536),
+                       kind: str = "ByteStorage") -> Path:
+    """N4: a [65536, 65536] uint8 tensor with stride [0, 0] over a one-value storage (4 GiB if it
     is materialised; torch.load makes a view)."""
+    width = {"ByteStorage": 1, "FloatStorage": 4}[kind]
     return with_value(good, out, section, "expanded",
-                      rebuild_tensor("n4", "ByteStorage", 1, 0, (65536, 65536), (0, 0)), {"n4": b"\x01"})
+                      rebuild_tensor("n4", kind, 1, 0, size, (0, 0)), {"n4": b"\x01" * width})
 
 
 def doubling_lists(levels: int = 44) -> list:
