@@ -163,8 +163,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             live[0].start()
         live[0].update(table(status))
 
+    def note(line: str) -> None:  # a finished cell run again, and why: stdout, above the live table
+        if live:
+            live[0].console.print(line, markup=False, highlight=False, soft_wrap=True)
+        else:
+            print(line, flush=True)
+
     try:
-        results = sweep.run(opts, on_update=update)
+        results = sweep.run(opts, on_update=update, on_note=note)
     finally:
         if live:
             live[0].stop()

@@ -40,18 +40,23 @@ def summary(cells: list, results: dict[str, dict[str, Any]], failures: dict[str,
         verdicts = sorted({r["verify"][:4] for r in rs})
         lines.append(f"| {env} | {d} | {', '.join(str(r['seed']) for r in rs)} | {np.mean(means):.1f} ± {np.std(means):.1f} | "
                      f"{min(distinct)}-{max(distinct)} | {'/'.join(verdicts)} | "
-                     f"{np.mean([r['train_seconds'] for r in rs]):.0f} | {np.median(ups) if ups else '-'} |")
+                     f"{np.mean([r['train_seconds'] for r in rs]):.0f} | {f'{np.median(ups):.0f}' if ups else '-'} |")
     lines += ["", "| cell | return | distinct | verify | resumed | attempts | wall (s) |", "|---|---|---|---|---|---|---|"]
     for c in cells:
         if c.id in results:
             r = results[c.id]
             lines.append(f"| {c.id} | {r['mean_return']:.1f} ± {r['std_return']:.1f} | {r['distinct_subpolicies']} | "
-                         f"{r['verify'][:60]} | {r['resumed']} | {r['attempts']} | {r['wall_seconds']} |")
+                         f"{_cell(r['verify'], 60)} | {r['resumed']} | {r['attempts']} | {r['wall_seconds']} |")
         elif c.id in failures:
-            lines.append(f"| {c.id} | failed: {failures[c.id][:80]} | | | | | |")
+            lines.append(f"| {c.id} | failed: {_cell(failures[c.id], 80)} | | | | | |")
         else:
             lines.append(f"| {c.id} | not finished | | | | | |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(text: str, limit: int) -> str:
+    """Text from an error message as one cell of a Markdown table: printable, no '|', cut to ``limit``."""
+    return "".join(ch if ch.isprintable() else " " for ch in text[:limit]).replace("|", "/")
 
 
 def plot_return_vs_dg(path: Path, rows: list[dict[str, Any]]) -> None:
