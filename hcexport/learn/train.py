@@ -11,6 +11,7 @@ Double Q with target networks and a learned alpha, as in SAC. The HC-specific pa
 from __future__ import annotations
 
 import copy
+import io
 import json
 import math
 import time
@@ -25,7 +26,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from hcexport.errors import BadInput
-from hcexport.formats import checkpoint, snapshot
+from hcexport.formats import checkpoint, lock, snapshot
+from hcexport.formats.fsutil import atomic_write_bytes
 from hcexport.learn import kernels, passes
 from hcexport.learn import state as learn_state
 from hcexport.learn.config import TrainConfig
@@ -46,6 +48,8 @@ MSE_REDUCTION = 1
 """at::Reduction::Mean, for aten.mse_loss_backward: the critics' loss is F.mse_loss's default mean."""
 KERNELS = ("c", "torch")
 """TrainConfig.kernels: learn/kernels' fused C, or learn/passes' torch kernels alone."""
+SIDE_SUFFIXES = (".train.jsonl", ".command.txt", ".curve.png", ".snapshot.pt", ".lock")
+"""What train writes beside its checkpoint model.pt: model.train.jsonl, ..., model.lock."""
 
 
 class Critic(nn.Module):
@@ -385,11 +389,16 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     """Train, evaluate every ``eval_every`` steps, and write ``out`` plus its logs beside it.
 
     Beside ``out`` (say model.pt): model.train.jsonl (one line per evaluation, with the
-    sub-policy usage histogram; appended as training goes), model.curve.png,
-    model.command.txt, and model.snapshot.pt, the run's whole state, rewritten atomically every
-    ``snapshot_every`` steps (formats/snapshot). ``resume`` continues from that snapshot, with
-    the result an uninterrupted run would have had, byte for byte; it refuses (exit 2) when
-    there is none, when it is corrupt, or when this command's flags differ from the run's.
+    sub-policy usage histogram), model.curve.png, model.command.txt, and model.snapshot.pt,
+    the run's whole state, every ``snapshot_every`` steps (formats/snapshot). Every one of them
+    is written whole and atomically (a temporary file renamed over the name: a symbolic link
+    or hard link planted under a name is replaced, never written through; the log is
+    rewritten at each evaluation), and ``out`` itself must not be a symbolic link. One run at
+    a time writes an output: the run holds model.lock (formats/lock) from before its first
+    write to its end, and a second run into the same output is refused (exit 2) naming the
+    first one's pid. ``resume`` continues from the snapshot, with the result an uninterrupted
+    run would have had, byte for byte; it refuses (exit 2) when there is none, when it is
+    corrupt, or when this command's flags differ from the run's.
     ``progress(step, row)`` is called after every environment step, with the evaluation's log
     row when one was just made (else None); ``announce(line)`` gets one line per snapshot
     written or resumed from. The UI is the caller's.
@@ -398,6 +407,22 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     out = Path(out)
     if not out.parent.is_dir():
         raise BadInput(f"output folder {str(out.parent)!r} does not exist")
+    if out.is_symlink():
+        raise BadInput(f"output {str(out)!r} is a symbolic link; train writes a checkpoint of its own and never "
+                       f"through a link (remove it or choose another -o)")
+    if out.is_dir():
+        raise BadInput(f"output {str(out)!r} is a folder; -o names the checkpoint file to write")
+    clash = next((x for x in SIDE_SUFFIXES if out.name.endswith(x)), None)
+    if clash:
+        raise BadInput(f"output {str(out)!r} ends in {clash!r}, the name of a file train writes beside a "
+                       f"checkpoint; choose another -o (model.pt)")
+    with lock.hold(out):
+        return _train(cfg, out, command, progress, resume, announce)
+
+
+def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, dict[str, Any] | None], None] | None,
+           resume: bool, announce: Callable[[str], None] | None) -> dict[str, Any]:
+    """train's run, as the only writer of ``out`` and its side files."""
     snap_path = snapshot.path_for(out)
     resumed = snapshot.read(snap_path) if resume else None
     if resumed is not None:
@@ -421,6 +446,10 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     updates, t_updates, t_learning = 0, 0.0, 0.0
     info: dict[str, Any] = {}
     first = 1
+
+    def write_log() -> None:
+        atomic_write_bytes(log_path, "".join(json.dumps(row) + "\n" for row in history).encode())
+
     if resumed is not None:
         obs = learn_state.restore(snap_path, resumed, agent=agent, replay=replay, rng=rng, env=env)
         first = resumed["step"] + 1
@@ -428,14 +457,14 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
         history = list(resumed["history"])
         updates = int(resumed["trainer"]["updates"])
         info = dict(resumed["trainer"]["info"])
-        log_path.write_text("".join(json.dumps(row) + "\n" for row in history))  # drop rows after the snapshot
+        write_log()  # drop rows after the snapshot
         if announce:
             announce(f"resumed {snap_path} at step {resumed['step']} ({replay.size} transitions in the replay buffer)")
     else:
         snap_path.unlink(missing_ok=True)  # a stale snapshot of an earlier run is never resumed into this one
-        log_path.write_text("")
+        write_log()
         if command:
-            out.with_suffix(".command.txt").write_text(command + "\n")
+            atomic_write_bytes(out.with_suffix(".command.txt"), (command + "\n").encode())
         ts = env.reset()
         obs = envs.flatten(ts.observation, keys).astype(np.float32)
     t0 = time.perf_counter()
@@ -460,9 +489,8 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
                "updates_per_s": round(updates_here / t_updates, 1) if t_updates else None,
                "steps_per_s": round(learned_here / t_learning, 1) if t_learning and learned else None,
                **{k: float(v) for k, v in info.items()}}
-        history.append(row)
-        with open(log_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        history.append(row)  # its keys are those formats/snapshot.ROW_KEYS and INFO_KEYS name
+        write_log()
         save(returns, seeds, step)
 
     low, high = np.array(spec.action_low, np.float64), np.array(spec.action_high, np.float64)
@@ -549,5 +577,7 @@ def plot_curve(history: list[dict[str, Any]], path: Path, env: str, d_g: int) ->
     if share.shape[1] <= 16:
         ax2.legend(fontsize=7, ncol=2, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    png = io.BytesIO()
+    fig.savefig(png, dpi=120, format="png")
     plt.close(fig)
+    atomic_write_bytes(path, png.getvalue())  # never through a link planted under the name
