@@ -246,3 +246,99 @@ def test_an_unknown_board_exits_2_with_the_list_of_boards(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and r is None and len(err) == 1
     assert "unknown board 'nope'" in err[0] and all(name in err[0] for name in boards.BOARDS)
+
+
+# -- the hello frame, field by field (N17: zero calibration instructions was a ZeroDivisionError) --
+
+FAKE_BOARD = """
+import struct, sys, zlib
+payload = bytes.fromhex(sys.argv[1])
+head = struct.pack("<IHHI", 0x4C504348, ord("H"), len(payload), 0) + payload
+sys.stdout.buffer.write(head + struct.pack("<I", zlib.crc32(head)))
+sys.stdout.buffer.flush()
+sys.stdin.buffer.read(1)  # the host's next frame (close's quit), its closing the pipe, or a kill
+"""
+"""A board process that sends one hello frame (hex payload in argv[1]) on its stdout, as
+qemu-system-arm relays the firmware's; no qemu."""
+GOOD_HELLO = {"protocol": pil.PROTOCOL, "obs_dim": 5, "act_dim": 1, "num_subpolicies": 8, "tables_crc32": 0x1234,
+              "tables_crc32_expected": 0x1234, "calibration_instructions": pil.CALIBRATION_INSTRUCTIONS,
+              "calibration_ticks": 209_715}  # 25 MHz, as MPS2's SysTick counts under -icount shift=0
+
+
+def fake_board(monkeypatch, **fields):
+    """qemu replaced by FAKE_BOARD sending GOOD_HELLO with ``fields`` changed."""
+    payload = struct.pack("<8I", *{**GOOD_HELLO, **fields}.values())
+    monkeypatch.setattr(pil.build, "qemu_command",
+                        lambda board, elf, icount=True: [sys.executable, "-c", FAKE_BOARD, payload.hex()])
+
+
+def start(tmp_path, icount: bool = True) -> pil.PilPolicy:
+    return pil.PilPolicy(boards.board("mps2-an386"), tmp_path / "unused.elf", None, 5, 1, 8, tmp_path, icount=icount)
+
+
+def test_the_calibration_count_is_pil_main_s():
+    text = (REPO / "c_runtime" / "firmware" / "pil_main.c").read_text()
+    loops = int(re.search(r"#define CALIBRATION_LOOPS (\d+)u", text).group(1))
+    assert pil.CALIBRATION_INSTRUCTIONS == 2 * loops
+
+
+def test_a_good_hello_frame_is_read(monkeypatch, tmp_path):
+    fake_board(monkeypatch)
+    b = start(tmp_path)
+    try:
+        assert b.hello.systick_hz == 25_000_000 and b.hello.instructions_per_tick == 40.0
+    finally:
+        b.close()
+
+
+BAD_HELLOS = {
+    "zero-instructions": ({"calibration_instructions": 0},
+                          r"reports 0 calibration instructions; pil_main.c's calibration loop runs 8388608$"),
+    "huge-instructions": ({"calibration_instructions": 2**32 - 1}, "reports 4294967295 calibration instructions"),
+    "zero-ticks": ({"calibration_ticks": 0}, r"its SysTick does not count \(0 ticks in the calibration\)$"),
+    "ticks-past-24-bits": ({"calibration_ticks": 2**32 - 1}, r"a 24-bit SysTick counts at most 16777215$"),
+    "faster-than-the-core": ({"calibration_ticks": 9_000_000}, r"ticked 9000000 times in 8388608 instructions, faster"),
+    "under-1-khz": ({"calibration_ticks": 1}, r"counts at under 1 kHz \(1 ticks in 8388608 instructions\)$"),
+    "other-clock": ({"calibration_ticks": 100_000}, r"counts at 11921000 Hz under -icount shift=0, not 25000000 Hz$"),
+    "other-protocol": ({"protocol": 2}, r"speaks protocol 2 for .* expected 1 for \(5, 1, 8\)$"),
+    "other-dims": ({"obs_dim": 2**32 - 1}, r"= \(4294967295, 1, 8\); expected 1 for \(5, 1, 8\)$"),
+}
+
+
+@pytest.mark.parametrize("name", BAD_HELLOS)
+def test_a_bad_hello_frame_is_one_line_and_qemu_is_stopped(monkeypatch, tmp_path, name):
+    fields, says = BAD_HELLOS[name]
+    fake_board(monkeypatch, **fields)
+    started: list[int] = []
+    real = pil.subprocess.Popen
+
+    def popen(*a, **k):
+        started.append(real(*a, **k))
+        return started[-1]
+
+    monkeypatch.setattr(pil.subprocess, "Popen", popen)
+    with pytest.raises(pil.BoardError, match=says) as e:
+        start(tmp_path)
+    assert str(e.value).startswith("pil:mps2-an386: ") and "\n" not in str(e.value)
+    assert started and all(p.poll() is not None for p in started)  # killed and reaped
+
+
+def test_without_icount_the_calibration_count_is_still_checked(monkeypatch, tmp_path):
+    fake_board(monkeypatch, calibration_instructions=0, calibration_ticks=0)
+    with pytest.raises(pil.BoardError, match="reports 0 calibration instructions"):
+        start(tmp_path, icount=False)
+    assert pil.Hello(**{**GOOD_HELLO, "calibration_instructions": 0}).instructions_per_tick != 1.0  # NaN, no error
+
+
+def test_a_zero_calibration_hello_fails_verify_in_one_line(tmp_path, monkeypatch, capsys):
+    """The whole command, as N17 reported it (a 38-line ZeroDivisionError): exit 1, one line."""
+    fake_board(monkeypatch, calibration_instructions=0)
+    rc, r = verify(tmp_path, "pil:mps2-an386")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and r is None
+    assert len(err) == 1 and "reports 0 calibration instructions" in err[0], err
+
+
+def test_the_timing_of_no_frames_divides_by_nothing():
+    t = pil.Timing(per_kind={"A": 0}, seconds_by_kind={"A": 0.0})
+    assert t.to_json()["us_per_frame_by_type"] == {} and t.to_json()["exchange_us_per_frame"] is None

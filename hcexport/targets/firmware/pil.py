@@ -68,6 +68,14 @@ ANSWER_TIMEOUT_S = 30.0
 """How long a board may take to answer one frame (the hello frame included) before it counts
 as stalled: a Cortex-M0 step takes a few milliseconds of wall time."""
 OPT = "-Os"
+CALIBRATION_INSTRUCTIONS = 2 * 4194304
+"""The instructions of the hello frame's calibration loop (pil_main.c: CALIBRATION_LOOPS of subs
+and bne), which every hello frame reports."""
+SYSTICK_MAX = 0xFFFFFF
+"""SysTick is a 24-bit down-counter: the most ticks one calibration can measure."""
+CORE_HZ = 1_000_000_000
+"""Instructions per second under -icount shift=0 (one per virtual nanosecond): SysTick, clocked by
+the core or slower, cannot tick more often."""
 WINDOW = 16
 """Frames a batch keeps in flight: 16 frames of 4 * (obs_dim + 5) bytes at most one way and
 4 * (max(act_dim, d_G) + 6) the other, far below a pipe's 64 KiB, so neither side ever blocks
@@ -143,12 +151,42 @@ class Hello:
     @property
     def systick_hz(self) -> int:
         """SysTick's clock, to the nearest kHz: ticks per nanosecond of the calibration loop, each of
-        whose instructions takes one virtual nanosecond under -icount shift=0."""
+        whose instructions takes one virtual nanosecond under -icount shift=0 (0 when the frame
+        reports no instructions; ``problem`` refuses such a frame)."""
+        if self.calibration_instructions <= 0:
+            return 0
         return round(1e6 * self.calibration_ticks / self.calibration_instructions) * 1000
 
     @property
     def instructions_per_tick(self) -> float:
-        return 1e9 / self.systick_hz
+        """Emulated instructions per SysTick tick (NaN for a clock ``problem`` refuses)."""
+        hz = self.systick_hz
+        return CORE_HZ / hz if hz > 0 else float("nan")
+
+    def problem(self, dims: tuple[int, int, int], icount: bool) -> str | None:
+        """What is wrong with this hello frame for a controller of ``dims`` (obs_dim, act_dim, d_G),
+        field by field, or None. Its calibration's ticks are checked only under -icount, where
+        SysTick runs on emulated time."""
+        got = (self.obs_dim, self.act_dim, self.num_subpolicies)
+        if self.protocol != PROTOCOL or got != dims:
+            return (f"the firmware speaks protocol {self.protocol} for (obs_dim, act_dim, d_G) = {got}; "
+                    f"expected {PROTOCOL} for {dims}")
+        if self.calibration_instructions != CALIBRATION_INSTRUCTIONS:
+            return (f"its hello frame reports {self.calibration_instructions} calibration instructions; "
+                    f"pil_main.c's calibration loop runs {CALIBRATION_INSTRUCTIONS}")
+        if not icount:
+            return None
+        ticks = self.calibration_ticks
+        if ticks == 0:
+            return "its SysTick does not count (0 ticks in the calibration)"
+        if ticks > SYSTICK_MAX:
+            return f"its hello frame reports {ticks} calibration ticks; a 24-bit SysTick counts at most {SYSTICK_MAX}"
+        if ticks > self.calibration_instructions:
+            return (f"its SysTick ticked {ticks} times in {self.calibration_instructions} instructions, faster than "
+                    f"the core's {CORE_HZ // 1_000_000} MHz under -icount shift=0")
+        if self.systick_hz <= 0:
+            return f"its SysTick counts at under 1 kHz ({ticks} ticks in {self.calibration_instructions} instructions)"
+        return None
 
 
 @dataclass
@@ -172,7 +210,7 @@ class Timing:
                 "exchange_us_per_frame": round(1e6 * self.exchange_s / self.frames, 1) if self.frames else None,
                 "frames_by_type": dict(self.per_kind),
                 "us_per_frame_by_type": {k: round(1e6 * self.seconds_by_kind[k] / n, 1)
-                                         for k, n in self.per_kind.items()}}
+                                         for k, n in self.per_kind.items() if n}}
 
 
 class PilPolicy:
@@ -319,14 +357,11 @@ class PilPolicy:
         if frame.kind != "H" or len(frame.payload) != 32:
             raise self._fail(f"its first frame is {frame.kind!r} of {len(frame.payload)} bytes, not a hello")
         hello = Hello(*struct.unpack("<8I", frame.payload))
-        dims = (hello.obs_dim, hello.act_dim, hello.num_subpolicies)
-        if hello.protocol != PROTOCOL or dims != (self.obs_dim, self.act_dim, self.num_subpolicies):
-            raise self._fail(f"the firmware speaks protocol {hello.protocol} for (obs_dim, act_dim, d_G) = {dims}; "
-                             f"expected {PROTOCOL} for {(self.obs_dim, self.act_dim, self.num_subpolicies)}")
+        problem = hello.problem((self.obs_dim, self.act_dim, self.num_subpolicies), self.icount)
+        if problem:
+            raise self._fail(problem)
         if not self.icount:
             return hello
-        if hello.systick_hz <= 0:
-            raise self._fail(f"its SysTick does not count ({hello.calibration_ticks} ticks in the calibration)")
         expected = self.board.systick_hz
         if expected and hello.systick_hz != expected:
             raise self._fail(f"its SysTick counts at {hello.systick_hz} Hz under -icount shift=0, not {expected} Hz")
