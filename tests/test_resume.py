@@ -174,3 +174,37 @@ def test_resume_refusals_exit_2_and_write_nothing(crashed, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "--env" not in err and "is of a run with --subpolicies 3; this command has 8" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.snapshot.pt"]
+
+
+def _dag(levels: int) -> list:
+    """[L, L], L = [L', L'], ...: levels + 1 distinct lists, 3 * 2^levels - 1 values once expanded."""
+    node: list = [0.0]
+    for _ in range(levels):
+        node = [node, node]
+    return node
+
+
+def _twice(node: list) -> list:
+    return [[node], node]
+
+
+def _cycle() -> list:
+    loop: list = []
+    loop.append(loop)
+    return loop
+
+
+@pytest.mark.parametrize("history, says", [
+    (_dag(22), "step is a dict of 0"),  # 12.6M values: under the bound, so the next check speaks
+    (_dag(23), "history holds more than 16,777,216 values once its shared parts are counted"),  # 25.2M
+    (_twice(_dag(22)), "history holds more than 16,777,216"),  # 25.2M: one list of 12.6M, in two places
+    (_cycle(), r"history holds itself \(a cyclic structure\)"),
+])
+def test_the_snapshot_walk_counts_a_shared_container_where_it_appears(history, says, tmp_path, monkeypatch):
+    """formats/snapshot's own walk (N6), whatever the checkpoint reader below it bounds: a
+    payload as torch.load returns it, read_plain stood in for. It walks each list once."""
+    data = {**{k: {} for k in snapshot.TOP_KEYS}, "format": snapshot.FORMAT, "history": history}
+    monkeypatch.setattr(snapshot.checkpoint, "read_plain", lambda path, limit: (data, ""))
+    (tmp_path / "m.snapshot.pt").write_bytes(b"")
+    with pytest.raises(snapshot.BadSnapshot, match=says):
+        snapshot.read(tmp_path / "m.snapshot.pt")

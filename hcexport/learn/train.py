@@ -397,8 +397,8 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     a time writes an output: the run holds model.lock (formats/lock) from before its first
     write to its end, and a second run into the same output is refused (exit 2) naming the
     first one's pid. ``resume`` continues from the snapshot, with the result an uninterrupted
-    run would have had, byte for byte; it refuses (exit 2) when there is none, when it is
-    corrupt, or when this command's flags differ from the run's.
+    run would have had, byte for byte; it refuses (exit 2, before any step) when there is
+    none, when any field of it is corrupt, or when this command's flags differ from the run's.
     ``progress(step, row)`` is called after every environment step, with the evaluation's log
     row when one was just made (else None); ``announce(line)`` gets one line per snapshot
     written or resumed from. The UI is the caller's.
@@ -427,6 +427,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
     resumed = snapshot.read(snap_path) if resume else None
     if resumed is not None:
         _check_same_run(snap_path, resumed["config"], cfg)
+        snapshot.check_run(snap_path, resumed)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -455,7 +456,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
         first = resumed["step"] + 1
         command = resumed["command"]  # the run's command: the checkpoints record how the run began
         history = list(resumed["history"])
-        updates = int(resumed["trainer"]["updates"])
+        updates = resumed["trainer"]["updates"]
         info = dict(resumed["trainer"]["info"])
         write_log()  # drop rows after the snapshot
         if announce:
@@ -547,8 +548,8 @@ def _check_same_run(path: Path, saved: Any, cfg: TrainConfig) -> None:
         raise snapshot.fail(path, "was written by a trainer with other settings; start the run again without --resume")
     for name, value in now.items():
         if saved[name] != value:
-            raise snapshot.fail(path, f"is of a run with --{name.replace('_', '-')} {saved[name]!r}; this command "
-                                      f"has {value!r} (resume with the run's own flags)")
+            raise snapshot.fail(path, f"is of a run with --{name.replace('_', '-')} {snapshot.show(saved[name])}; "
+                                      f"this command has {value!r} (resume with the run's own flags)")
 
 
 def plot_curve(history: list[dict[str, Any]], path: Path, env: str, d_g: int) -> None:
