@@ -9,12 +9,17 @@
  *   - Sizes are parameters, but the generated code passes compile-time constants, so after
  *     inlining every loop bound is a constant (no data-dependent loop).
  *   - float32 arithmetic only (float literals carry an f suffix), so nothing is silently
- *     promoted to double. tanh is this file's own hc_tanhf (no libm, no errno); the C library's
- *     tanhf, never tanh, is called only by hc_tanh_action_libm, for builds that ask for it.
- *   - Multiply-adds are never fused where it would change bits: hc_tanhf guards itself against
- *     contraction and -ffast-math (hc_keep), and so do the dense kernels of the x86 dispatch
- *     (HC_KEEP_XMM, HC_KEEP_ZMM); the other kernels need -ffp-contract=off, which hcexport
- *     passes, because GCC in its GNU modes fuses across statements by default.
+ *     promoted to double. tanh is this file's own hc_tanhf (no libm, no errno). This file
+ *     includes only <stdint.h> and <stddef.h>: it needs no C library at all (freestanding; on a
+ *     core without an FPU, libgcc's soft-float routines). A header built with --tanh libm
+ *     includes <math.h> itself and passes tanhf(pre) to hc_action_map.
+ *   - The same bits whatever the build's flags: every product, and every sum it goes into,
+ *     passes through an empty asm barrier (hc_keep, HC_MAC_*) before it is used, so
+ *     no compiler can fuse a multiply and an add into an FMA (GCC's GNU modes, -std=gnu99,
+ *     gnu11 and no -std, contract ACROSS statements by default, and clang contracts inside one
+ *     expression by default, on every core with an FMA: x86 with -mfma or -march=native,
+ *     Cortex-M4F/M7, AArch64, RISC-V F), nor reassociate a sum under -ffast-math. No
+ *     -ffp-contract flag is needed (tests/test_build_matrix.py builds the header 48 ways).
  *   - No sum is reordered. hc_dense sums each output from its bias, inputs in ascending order
  *     (the rounding of a sequential dot product), but keeps a block of independent outputs in
  *     registers across the input loop, so it vectorises over outputs, without -ffast-math, at
@@ -27,7 +32,6 @@
 
 #include <stdint.h>
 #include <stddef.h>
-#include <math.h>
 
 /* The bit tests below assume IEEE-754 binary32 floats; refuse to build otherwise. */
 typedef char hc_float_must_be_32_bits[(sizeof(float) == sizeof(uint32_t)) ? 1 : -1];
@@ -77,12 +81,56 @@ HC_INLINE int hc_any_nonfinite(size_t n, const float *HC_RESTRICT x)
 }
 
 /*
+ * hc_keep(v) is v, but the compiler may assume nothing about how v was computed: an empty asm
+ * statement takes v in a register and gives it back, and emits no instruction. Every kernel
+ * here passes each product, and each sum it goes into, through it (or through HC_MAC_*, the
+ * same for the dense kernels' accumulators), so that no compiler can
+ *   - fuse a product with the sum that uses it. ISO C allows that only inside one expression
+ *     (clang does it there by default, -ffp-contract=on), but GCC in its GNU modes
+ *     (-std=gnu99, gnu11, ... and no -std: its default is -ffp-contract=fast) and any compiler
+ *     given -ffp-contract=fast fuse ACROSS statements, on every core with an FMA (x86 with -mfma,
+ *     Cortex-M4F/M7, AArch64, RISC-V F). Tried, and not enough: #pragma STDC FP_CONTRACT OFF (GCC
+ *     ignores it, and warns under -Wall), clang's #pragma clang fp contract(off) (ignored under
+ *     -ffp-contract=fast) and GCC's optimize("fp-contract=off") attribute (lost once an
+ *     always_inline function is inlined). The asm holds in all those builds;
+ *   - reassociate or cancel terms under -ffast-math / -Ofast, which would regroup a dot product
+ *     (a tree of partial sums, another rounding) and turn hc_tanhf's compensated sums (the error
+ *     term of a + b is b - ((a + b) - a)) into 0.
+ * tests/test_build_matrix.py builds the whole header with gcc and clang in ISO and GNU modes,
+ * -O0 to -O3 -march=native, -ffp-contract=off and fast, and for Cortex-M4F with CMake's default
+ * flags, and compares every output's bits with hcexport's own build; tests/test_tanh.py does
+ * the same for hc_tanhf alone, with -Ofast too. A compiler without GNU inline asm gets no
+ * barrier: there the bits are hcexport's only if it does not contract across statements or
+ * reassociate (ISO C does neither; with GCC-like options, -ffp-contract=off and no -ffast-math).
+ */
+HC_INLINE float hc_keep(float v)
+{
+#if defined(__GNUC__) && (defined(__SSE_MATH__) || defined(__x86_64__))
+    __asm__("" : "+x"(v));
+#elif defined(__GNUC__) && defined(__aarch64__)
+    __asm__("" : "+w"(v));
+#elif defined(__GNUC__) && defined(__arm__) && defined(__ARM_FP)
+    __asm__("" : "+t"(v));  /* a VFP register */
+#elif defined(__GNUC__) && defined(__arm__)
+    __asm__("" : "+r"(v));  /* soft float: a core register */
+#elif defined(__GNUC__) && defined(__riscv) && defined(__riscv_flen)
+    __asm__("" : "+f"(v));  /* RISC-V F: a floating-point register */
+#elif defined(__GNUC__) && defined(__riscv)
+    __asm__("" : "+r"(v));  /* RISC-V soft float: an integer register */
+#elif defined(__GNUC__)
+    __asm__("" : "+m"(v));  /* other targets: through memory */
+#endif
+    return v;
+}
+
+/*
  * The gate's dense layers, register-blocked.
  *
  * y[j] = b[j] + sum_i W[j][i] * x[i], optionally followed by ReLU, with each output summed in
  * exactly one order: from its bias, then inputs in ascending order i = 0, 1, ..., one multiply
  * and one add each (the same rounding as y = b; for i: y += W^T[i] * x[i], the "axpy" order of
- * earlier versions, bit for bit; -ffp-contract=off keeps the multiply and the add apart).
+ * earlier versions, bit for bit; the barrier on each product and each sum keeps the multiply and
+ * the add apart and in that order, whatever -ffp-contract or -ffast-math say).
  *
  * What changed is only where the partial sums live: a block of outputs is held in local
  * variables (registers) across the WHOLE input loop and stored once at the end, instead of
@@ -158,11 +206,64 @@ typedef char hc_block_shape_check[(HC_NACC >= 1 && HC_NACC <= 16 && HC_PANEL % H
 #define HC_STORET(TU, p, v) (*(TU *)(void *)(p) = (v))
 /* ReLU as (v < 0) ? 0 : v: v < 0 is false for NaN and -0, which keep their bits. */
 #define HC_RELU_SCALAR(v) (((v) < 0.0f) ? 0.0f : (v))
-/* No barrier (the build's -ffp-contract=off keeps multiply and add apart), or an empty asm
- * that holds the product in a vector register, so that no -ffp-contract can fuse it. */
-#define HC_KEEP_NONE(v)
+/* The barriers of the kernels, one statement each: an empty asm that holds v (a product or a
+ * partial sum) in a register and gives it back, emitting no instruction, so that the compiler
+ * can neither fuse the product into the add that uses it nor regroup the sums (see hc_keep
+ * above). HC_KEEP_F for one float (hc_keep); HC_KEEP_XMM for a vector in an SSE/AVX register,
+ * HC_KEEP_ZMM for any of AVX-512's 32, HC_KEEP_NEON for a NEON register. */
+#define HC_KEEP_F(v) (v) = hc_keep(v);
 #define HC_KEEP_XMM(v) __asm__("" : "+x"(v));
 #define HC_KEEP_ZMM(v) __asm__("" : "+v"(v));
+#define HC_KEEP_NEON(v) __asm__("" : "+w"(v));
+
+/*
+ * HC_MAC_*(T, acc, w, x): acc = acc + w * x for values of type T, the product rounded, then the
+ * sum rounded: never an FMA, never regrouped. HC_MAC_KEPT passes the product through a barrier
+ * KEEP, and the sum too where the build lets the compiler reassociate (HC_REASSOCIATES: GCC's
+ * -fassociative-math, part of -ffast-math, or clang's -ffast-math; clang 14 says nothing of a
+ * lone -fassociative-math): elsewhere no compiler may regroup a sum, and the sum's barrier cost
+ * clang -O2 1.2x on the bundled cartpole. HC_MAC_F is the one for floats: on an Arm core with a single-precision FPU
+ * (Cortex-M4F, M7, ...) it is the instructions themselves, in an asm statement, VMUL then VADD,
+ * or at -Os VMLA, the FPU's multiply-accumulate that rounds the product and then the sum (not
+ * VFMA, the fused one): what GCC itself emits there with -ffp-contract=off, the same operations
+ * bit for bit, so the Cortex-M code costs what it did (a barrier between the two would keep GCC
+ * from forming VMLA, and the barrier on the sum costs register moves). HC_MAC_V is the build's
+ * own vector kernels' (HC_VECTOR_BYTES), HC_MAC_NONE the plain statements for a compiler without
+ * GNU inline asm (whose bits then need -ffp-contract=off and no -ffast-math).
+ */
+#if defined(__ASSOCIATIVE_MATH__) || defined(__FAST_MATH__)
+#  define HC_REASSOCIATES 1
+#  define HC_KEEP_SUM(KEEP, v) KEEP(v)
+#else
+#  define HC_REASSOCIATES 0
+#  define HC_KEEP_SUM(KEEP, v)
+#endif
+#define HC_MAC_KEPT(KEEP, T, acc, w, x) { T p_ = (w) * (x); KEEP(p_) (acc) = (acc) + p_; HC_KEEP_SUM(KEEP, acc) }
+#define HC_MAC_NONE(T, acc, w, x) { T p_ = (w) * (x); (acc) = (acc) + p_; }
+#define HC_MAC_XMM(T, acc, w, x) HC_MAC_KEPT(HC_KEEP_XMM, T, acc, w, x)
+#define HC_MAC_ZMM(T, acc, w, x) HC_MAC_KEPT(HC_KEEP_ZMM, T, acc, w, x)
+#define HC_MAC_NEON(T, acc, w, x) HC_MAC_KEPT(HC_KEEP_NEON, T, acc, w, x)
+#if defined(__GNUC__) && defined(__arm__) && defined(__ARM_FP) && (__ARM_FP & 4) && defined(__OPTIMIZE_SIZE__)
+#  define HC_MAC_F(T, acc, w, x) { T w_ = (w); __asm__("vmla.f32 %0, %1, %2" : "+t"(acc) : "t"(w_), "t"(x)); }
+#elif defined(__GNUC__) && defined(__arm__) && defined(__ARM_FP) && (__ARM_FP & 4)
+#  define HC_MAC_F(T, acc, w, x) { T w_ = (w), p_;                                              \
+        __asm__("vmul.f32 %1, %2, %3\n\tvadd.f32 %0, %0, %1" : "+t"(acc), "=&t"(p_) : "t"(w_), "t"(x)); }
+#elif defined(__GNUC__)
+#  define HC_MAC_F(T, acc, w, x) HC_MAC_KEPT(HC_KEEP_F, T, acc, w, x)
+#else
+#  define HC_MAC_F HC_MAC_NONE
+#endif
+#if !defined(__GNUC__)
+#  define HC_MAC_V HC_MAC_NONE
+#elif HC_VECTOR_BYTES == 64
+#  define HC_MAC_V HC_MAC_ZMM
+#elif HC_VECTOR_BYTES > 0 && (defined(__x86_64__) || defined(__i386__))
+#  define HC_MAC_V HC_MAC_XMM
+#elif HC_VECTOR_BYTES > 0
+#  define HC_MAC_V HC_MAC_NEON
+#else
+#  define HC_MAC_V HC_MAC_F  /* no vectors: the kernels are scalar */
+#endif
 
 #if HC_VECTOR_BYTES > 0 || HC_X86_DISPATCH_AVAILABLE
 /* GNU vectors of 4, 8 and 16 floats (16, 32 and 64 bytes), and the integers ReLU masks with. */
@@ -190,23 +291,21 @@ HC_VECTOR_TYPES(16)
     M(9, __VA_ARGS__) M(10, __VA_ARGS__) M(11, __VA_ARGS__) M(12, __VA_ARGS__) M(13, __VA_ARGS__)    \
     M(14, __VA_ARGS__) M(15, __VA_ARGS__)
 #define HC_BLOCK_INIT(k, TU, L) a##k = a0; if ((k) < nv) { a##k = HC_LOADT(TU, b + (k) * (L)); }
-#define HC_BLOCK_STEP(k, T, TU, L, KEEP)                                 \
+#define HC_BLOCK_STEP(k, T, TU, L, MAC)                                   \
     if ((k) < nv) {                                                      \
-        T p##k = HC_LOADT(TU, row + HC_ACC_OFFSET(k, pstride, L)) * xi; \
-        KEEP(p##k)                                                       \
-        a##k = a##k + p##k;                                              \
+        MAC(T, a##k, HC_LOADT(TU, row + HC_ACC_OFFSET(k, pstride, L)), xi) \
     }
 #define HC_BLOCK_STORE(k, TU, L, RELU) if ((k) < nv) { HC_STORET(TU, y + (k) * (L), relu ? RELU(a##k) : a##k); }
 
 /*
- * HC_DEFINE_DENSE_BLOCK(NAME, ATTR, T, TU, L, RELU, KEEP) defines NAME, one block: nv <= 16
+ * HC_DEFINE_DENSE_BLOCK(NAME, ATTR, T, TU, L, RELU, MAC) defines NAME, one block: nv <= 16
  * accumulators of type T (L lanes), outputs y[0 .. nv*L), from b[0 .. nv*L), then RELU(a) if
  * relu. w is the block's first weight; input i of accumulator k is at
  * w[i * stride + HC_ACC_OFFSET(k, pstride, L)] (stride HC_PANEL in whole panels, pstride =
  * in_dim * HC_PANEL from one panel to the next; in the tail, stride is the tail's width and
- * every accumulator is in panel 0). Each product passes through KEEP before it is added.
+ * every accumulator is in panel 0). Each input's product is added by MAC (HC_MAC_*).
  */
-#define HC_DEFINE_DENSE_BLOCK(NAME, ATTR, T, TU, L, RELU, KEEP)                                    \
+#define HC_DEFINE_DENSE_BLOCK(NAME, ATTR, T, TU, L, RELU, MAC)                                     \
     ATTR HC_INLINE void NAME(size_t in_dim, size_t nv, size_t stride, size_t pstride,                   \
                         const float *HC_RESTRICT w, const float *HC_RESTRICT b,                    \
                         const float *HC_RESTRICT x, float *HC_RESTRICT y, int relu)                \
@@ -223,7 +322,7 @@ HC_VECTOR_TYPES(16)
         for (i = 0; i < in_dim; ++i) {                                                             \
             const float xi = x[i];                                                                 \
             const float *HC_RESTRICT row = w + i * stride;                                         \
-            HC_EACH_ACC(HC_BLOCK_STEP, T, TU, L, KEEP)                                             \
+            HC_EACH_ACC(HC_BLOCK_STEP, T, TU, L, MAC)                                              \
         }                                                                                          \
         HC_EACH_ACC(HC_BLOCK_STORE, TU, L, RELU)                                                   \
     }
@@ -233,14 +332,14 @@ HC_VECTOR_TYPES(16)
  * wp, b, x, y, relu): y = W x + b (then ReLU if relu), W given as wp in the panel layout above,
  * in blocks of NACC accumulators of L lanes (BLOCK; PART, with PL lanes, where fewer panels
  * than a block need no more than PMAX of its accumulators), the tail's whole vectors by TAIL (TL
- * lanes), its last out % 16 % TL outputs in the axpy order in memory, each product through KEEP
- * (as the blocks'). x and y must not overlap.
+ * lanes), its last out % 16 % TL outputs in the axpy order in memory, each multiply-add by MAC,
+ * one for floats (as the blocks'). x and y must not overlap.
  * ReLU keeps a NaN a NaN (y < 0 is false for NaN), as torch's relu does, and -0 a -0. Where
  * RELU_IN_BLOCKS, it is applied to each block's accumulators before their one store, not by a
  * pass over y afterwards (1.02x at -O2 on the bundled gate, README); max(y, 0), which gcc makes
  * of the pass under -ffinite-math-only -fno-signed-zeros, would give +0 for NaN and -0.
  */
-#define HC_DEFINE_DENSE(NAME, ATTR, BLOCK, L, NACC, PART, PL, PMAX, TAIL, TL, KEEP, RELU_IN_BLOCKS)    \
+#define HC_DEFINE_DENSE(NAME, ATTR, BLOCK, L, NACC, PART, PL, PMAX, TAIL, TL, MAC, RELU_IN_BLOCKS)     \
     ATTR HC_INLINE void NAME(size_t in_dim, size_t out_dim, const float *HC_RESTRICT wp,                     \
                         const float *HC_RESTRICT b, const float *HC_RESTRICT x, float *HC_RESTRICT y,   \
                         int relu)                                                                       \
@@ -276,9 +375,7 @@ HC_VECTOR_TYPES(16)
                 const float xi = x[i];                                                                  \
                 const float *HC_RESTRICT row = tail + i * r;                                            \
                 for (j = rv; j < r; ++j) {                                                              \
-                    float p = row[j] * xi;                                                              \
-                    KEEP(p)                                                                             \
-                    y[full + j] += p;                                                                   \
+                    MAC(float, y[full + j], row[j], xi)                                                 \
                 }                                                                                       \
             }                                                                                           \
         }                                                                                               \
@@ -289,21 +386,22 @@ HC_VECTOR_TYPES(16)
         }                                                                                               \
     }
 
-/* hc_dense: the build's own kernel. The scalar build (Cortex-M) keeps its ReLU pass after the
- * blocks, so its code is the one whose emulated instruction counts the README quotes. */
+/* hc_dense: the build's own kernel, every multiply-add by HC_MAC_V (vectors) or HC_MAC_F. The
+ * scalar build (Cortex-M) keeps its ReLU pass after the blocks, so its code is the one whose
+ * emulated instruction counts the README quotes. */
 #if HC_VECTOR_BYTES == 0
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_s, , float, float, 1, HC_RELU_SCALAR, HC_KEEP_NONE)
-HC_DEFINE_DENSE(hc_dense, , hc_dense_block_s, 1, HC_NACC, hc_dense_block_s, 1, 16, hc_dense_block_s, 1, HC_KEEP_NONE, 0)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_s, , float, float, 1, HC_RELU_SCALAR, HC_MAC_F)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_s, 1, HC_NACC, hc_dense_block_s, 1, 16, hc_dense_block_s, 1, HC_MAC_F, 0)
 #elif HC_VECTOR_BYTES == 16
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_v4, , hc_v4f, hc_v4fu, 4, HC_RELU_V4, HC_KEEP_NONE)
-HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v4, 4, HC_NACC, hc_dense_block_v4, 4, 16, hc_dense_block_v4, 4, HC_KEEP_NONE, 1)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v4, , hc_v4f, hc_v4fu, 4, HC_RELU_V4, HC_MAC_V)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v4, 4, HC_NACC, hc_dense_block_v4, 4, 16, hc_dense_block_v4, 4, HC_MAC_F, 1)
 #elif HC_VECTOR_BYTES == 32
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_v8, , hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_KEEP_NONE)
-HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v8, 8, HC_NACC, hc_dense_block_v8, 8, 16, hc_dense_block_v8, 8, HC_KEEP_NONE, 1)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v8, , hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_MAC_V)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v8, 8, HC_NACC, hc_dense_block_v8, 8, 16, hc_dense_block_v8, 8, HC_MAC_F, 1)
 #elif HC_VECTOR_BYTES == 64
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_v16, , hc_v16f, hc_v16fu, 16, HC_RELU_V16, HC_KEEP_NONE)
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_v8, , hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_KEEP_NONE)
-HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v16, 16, HC_NACC, hc_dense_block_v8, 8, 8, hc_dense_block_v8, 8, HC_KEEP_NONE, 1)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v16, , hc_v16f, hc_v16fu, 16, HC_RELU_V16, HC_MAC_V)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_v8, , hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_MAC_V)
+HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v16, 16, HC_NACC, hc_dense_block_v8, 8, 8, hc_dense_block_v8, 8, HC_MAC_F, 1)
 #else
 #  error "HC_VECTOR_BYTES must be 0, 16, 32 or 64"
 #endif
@@ -327,15 +425,15 @@ HC_DEFINE_DENSE(hc_dense, , hc_dense_block_v16, 16, HC_NACC, hc_dense_block_v8, 
 #  define HC_X86_AVX512 __attribute__((target("avx512f"), noinline))
 #  define HC_X86_AVX2 __attribute__((target("avx2"), noinline))
 #  define HC_X86_SSE2 __attribute__((noinline))
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v16, HC_X86_TARGET_AVX512, hc_v16f, hc_v16fu, 16, HC_RELU_V16, HC_KEEP_ZMM)
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v8, HC_X86_TARGET_AVX2, hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_KEEP_XMM)
-HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v4, , hc_v4f, hc_v4fu, 4, HC_RELU_V4, HC_KEEP_XMM)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v16, HC_X86_TARGET_AVX512, hc_v16f, hc_v16fu, 16, HC_RELU_V16, HC_MAC_ZMM)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v8, HC_X86_TARGET_AVX2, hc_v8f, hc_v8fu, 8, HC_RELU_V8, HC_MAC_XMM)
+HC_DEFINE_DENSE_BLOCK(hc_dense_block_x86_v4, , hc_v4f, hc_v4fu, 4, HC_RELU_V4, HC_MAC_XMM)
 HC_DEFINE_DENSE(hc_dense_x86_avx512, HC_X86_TARGET_AVX512, hc_dense_block_x86_v16, 16, 16, hc_dense_block_x86_v8, 8, 8,
-                hc_dense_block_x86_v8, 8, HC_KEEP_XMM, 1)
+                hc_dense_block_x86_v8, 8, HC_MAC_XMM, 1)
 HC_DEFINE_DENSE(hc_dense_x86_avx2, HC_X86_TARGET_AVX2, hc_dense_block_x86_v8, 8, 8, hc_dense_block_x86_v8, 8, 8,
-                hc_dense_block_x86_v8, 8, HC_KEEP_XMM, 1)
+                hc_dense_block_x86_v8, 8, HC_MAC_XMM, 1)
 HC_DEFINE_DENSE(hc_dense_x86_sse2, , hc_dense_block_x86_v4, 4, 8, hc_dense_block_x86_v4, 4, 8,
-                hc_dense_block_x86_v4, 4, HC_KEEP_XMM, 1)
+                hc_dense_block_x86_v4, 4, HC_MAC_XMM, 1)
 
 /*
  * 2 where the CPU and the OS support AVX-512F, 1 for AVX2, 0 otherwise, as libgcc (or
@@ -371,53 +469,16 @@ HC_INLINE size_t hc_argmax_first(size_t n, const float *HC_RESTRICT x)
     return best;
 }
 
-/* sum_i w[i] * x[i], accumulated in index order from 0.0f. */
+/* sum_i w[i] * x[i], accumulated in index order from 0.0f, one rounded multiply and one
+ * rounded add each (HC_MAC_F: never an FMA, never a tree). */
 HC_INLINE float hc_dot(size_t n, const float *HC_RESTRICT w, const float *HC_RESTRICT x)
 {
     float s = 0.0f;
     size_t i;
     for (i = 0; i < n; ++i) {
-        s += w[i] * x[i];
+        HC_MAC_F(float, s, w[i], x[i])
     }
     return s;
-}
-
-/*
- * hc_keep(v) is v, but the compiler may assume nothing about how v was computed: an empty asm
- * statement takes v in a register and gives it back, and emits no instruction. hc_tanhf passes
- * every operation's result through it, so that no compiler can
- *   - fuse a product with the sum that uses it. ISO C allows that only inside one expression
- *     (and hc_tanhf writes each operation as its own statement), but GCC in its GNU modes
- *     (-std=gnu99, gnu11, ... and no -std: its default is -ffp-contract=fast) and any compiler
- *     given -ffp-contract=fast fuse ACROSS statements, on every core with an FMA (x86 with -mfma,
- *     Cortex-M4F/M7, AArch64). Tried, and not enough: #pragma STDC FP_CONTRACT OFF (GCC
- *     ignores it, and warns under -Wall), clang's #pragma clang fp contract(off) (ignored under
- *     -ffp-contract=fast) and GCC's optimize("fp-contract=off") attribute (lost once an
- *     always_inline function is inlined). The asm holds in all those builds;
- *   - reassociate or cancel terms under -ffast-math / -Ofast, which would turn the compensated
- *     sums below (the error term of a + b is b - ((a + b) - a)) into 0.
- * tests/test_tanh.py builds hc_tanhf with gcc, clang, g++ and clang++ at -O0 to -O3, in ISO and
- * GNU modes, with -ffp-contract=fast -mfma and with -Ofast, and for Cortex-M4F in GNU mode (VFMA)
- * and Cortex-M0, and compares the bits. A compiler without GNU inline asm gets no barrier: there
- * the bits are hc_tanhf's only if it does not contract across statements or reassociate (ISO C
- * does neither; with GCC-like options, -ffp-contract=off and no -ffast-math). The other kernels
- * in this file, but for the x86 dispatch's dense kernels, are not guarded: their bits need
- * -ffp-contract=off whatever the compiler.
- */
-HC_INLINE float hc_keep(float v)
-{
-#if defined(__GNUC__) && (defined(__SSE_MATH__) || defined(__x86_64__))
-    __asm__("" : "+x"(v));
-#elif defined(__GNUC__) && defined(__aarch64__)
-    __asm__("" : "+w"(v));
-#elif defined(__GNUC__) && defined(__arm__) && defined(__ARM_FP)
-    __asm__("" : "+t"(v));  /* a VFP register */
-#elif defined(__GNUC__) && defined(__arm__)
-    __asm__("" : "+r"(v));  /* soft float: a core register */
-#elif defined(__GNUC__)
-    __asm__("" : "+m"(v));  /* other targets: through memory */
-#endif
-    return v;
 }
 
 /* The float whose bits are u (the inverse of hc_float_bits). */
@@ -557,18 +618,27 @@ HC_INLINE float hc_tanhf(float x)
 }
 
 /*
- * The action map low + (tanh(pre) + 1) / 2 * (high - low), in this order, in float32, with
- * hc_tanhf. hc_tanh_action_libm is the same with the C library's tanhf, whose bits depend on the
- * C library (and newlib's keeps errno in impure_data, 1 KiB of .data on a Cortex-M).
+ * The action map low + (t + 1) / 2 * (high - low) of t = tanh(pre), in this order, in float32,
+ * each step through the barrier (so the product is never fused with the add, nor / 2 regrouped
+ * with the product). hc_tanh_action is it with hc_tanhf. A header built with --tanh libm
+ * passes the C library's tanhf(pre) instead, whose bits depend on the C library (and newlib's
+ * keeps errno in impure_data, 1 KiB of .data on a Cortex-M).
  */
-HC_INLINE float hc_tanh_action(float pre, float low, float high)
+HC_INLINE float hc_action_map(float t, float low, float high)
 {
-    return low + (hc_tanhf(pre) + 1.0f) / 2.0f * (high - low);
+    float u = t + 1.0f, d = high - low, m;
+    HC_KEEP_F(u)
+    u = u / 2.0f;
+    HC_KEEP_F(u)
+    HC_KEEP_F(d)
+    m = u * d;
+    HC_KEEP_F(m)
+    return low + m;
 }
 
-HC_INLINE float hc_tanh_action_libm(float pre, float low, float high)
+HC_INLINE float hc_tanh_action(float pre, float low, float high)
 {
-    return low + (tanhf(pre) + 1.0f) / 2.0f * (high - low);
+    return hc_action_map(hc_tanhf(pre), low, high);
 }
 
 /* out[i] = w[i] * x[i] (the per-feature terms of one dot product). */

@@ -2,7 +2,7 @@
 
     write_vectors(policy or artifact dir, obs [N, obs_dim], DIR/vectors.h)
 
-writes a C header with the observations (exact hexadecimal float literals; NAN/INFINITY for
+writes a C header with the observations (exact hexadecimal float literals; GNU builtins for
 non-finite ones) and, for each, the k and the action float bits that the HOST build of the same
 hc_policy.h returns (hcexport.targets.c.build.CPolicy), and a per-action tolerance. c_runtime/tests/cortex_m/selftest_main.c runs
 hc_policy_act on every observation on the target and compares bits.
@@ -70,7 +70,6 @@ def write_vectors(policy_or_artifact: PiecewiseLinearPolicy | str | Path, obs: n
         " * Expected k and action bits come from the host build of the same hc_policy.h. */",
         "#ifndef HC_SELFTEST_VECTORS_H",
         "#define HC_SELFTEST_VECTORS_H",
-        "#include <math.h>",
         "#include <stdint.h>",
         f"#define HC_SELFTEST_N {n}",
         f"#define HC_SELFTEST_OBS_DIM {policy.obs_dim}",

@@ -37,7 +37,7 @@ def test_runtime_unit_tests(tmp_path, compiler, flags):
 def test_runtime_header_is_plain_c99():
     text = (cgen.c_runtime_dir() / "hc_runtime.h").read_text(encoding="ascii")
     code = re.sub(r"/\*.*?\*/", "", text, flags=re.DOTALL)
-    assert re.findall(r"^\s*#\s*include\s*(.*)$", code, re.MULTILINE) == ["<stdint.h>", "<stddef.h>", "<math.h>"]
+    assert re.findall(r"^\s*#\s*include\s*(.*)$", code, re.MULTILINE) == ["<stdint.h>", "<stddef.h>"]  # freestanding
     functions = re.findall(r"^HC_INLINE\s+\w+\s+(\w+)\(", code, re.MULTILINE)
     assert functions and all(f.startswith("hc_") for f in functions)
     assert "double" not in code and "tanh(" not in code and "malloc" not in code

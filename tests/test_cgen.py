@@ -291,21 +291,28 @@ def test_hostile_names_stay_data():
     # every comment closes where the generator closed it: code lines never start inside a name
     assert len(re.findall(r"/\*", header)) == len(re.findall(r"\*/", header))
     assert re.findall(r"^#include.*$", header, re.MULTILINE) == [
-        "#include <stdint.h>", "#include <stdint.h>", "#include <stddef.h>", "#include <math.h>",
-        '#include "hc_runtime.h"']
+        "#include <stdint.h>", "#include <stdint.h>", "#include <stddef.h>", '#include "hc_runtime.h"']
 
 
 def test_header_includes_and_calls_nothing_else():
+    """Freestanding with the built-in tanh: no <math.h>, and no name from it (the non-finite
+    tests are bit tests); --tanh libm adds <math.h> for tanhf and nothing else."""
     header = cgen.render(make_policy())["hc_policy.h"]
     includes = re.findall(r"^\s*#\s*include\s*(.*)$", header, re.MULTILINE)
     # <stdint.h> for the declarations (uint32_t), then the implementation's own
-    assert includes == ["<stdint.h>", "<stdint.h>", "<stddef.h>", "<math.h>", '"hc_runtime.h"']
+    assert includes == ["<stdint.h>", "<stdint.h>", "<stddef.h>", '"hc_runtime.h"']
     runtime = cgen.render(make_policy())["hc_runtime.h"]
-    assert re.findall(r"^\s*#\s*include\s*(.*)$", runtime, re.MULTILINE) == ["<stdint.h>", "<stddef.h>", "<math.h>"]
+    assert re.findall(r"^\s*#\s*include\s*(.*)$", runtime, re.MULTILINE) == ["<stdint.h>", "<stddef.h>"]
     for text in (header, runtime):
         code = re.sub(r"/\*.*?\*/", "", text, flags=re.DOTALL)
-        for word in ("malloc", "calloc", "free", "printf", "stdio", "isnan", "while", "goto", "volatile"):
-            assert word not in code, f"{word!r} in the generated C"
+        for word in ("malloc", "calloc", "free", "printf", "stdio", "isnan", "isfinite", "isinf", "fabs", "tanhf",
+                     "INFINITY", "NAN", "HUGE_VAL", "memset", "memcpy", "while", "goto", "volatile"):
+            assert not re.search(rf"\b{word}", code), f"{word!r} in the generated C"
+    libm = cgen.render(make_policy(), tanh="libm")["hc_policy.h"]
+    assert re.findall(r"^\s*#\s*include\s*(.*)$", libm, re.MULTILINE) == [
+        "<stdint.h>", "<stdint.h>", "<stddef.h>", "<math.h>", '"hc_runtime.h"']
+    assert "hc_action_map(tanhf(pre)" in libm and "#define HC_POLICY_TANH_BUILTIN 0" in libm
+    assert "#define HC_POLICY_TANH_BUILTIN 1" in header and "-ffp-contract=off" not in header
 
 
 def test_header_describes_itself():

@@ -415,7 +415,7 @@ def test_planted_barrier_fault_is_caught_on_the_cortex_m4f(host, tmp_path):
 
 def linked(tmp_path: Path, libm: bool) -> tuple[dict[str, int], set[str], str]:
     """(section sizes, symbols, what it printed) of the minimal M4F firmware calling
-    hc_tanh_action (hc_tanh_action_libm when libm)."""
+    hc_tanh_action (hc_action_map of the C library's tanhf when libm)."""
     elf = tmp_path / ("libm.elf" if libm else "builtin.elf")
     build_firmware("cortex-m4f", ["-std=c99", "-ffp-contract=off", "-DHC_TANH_ACTION",
                                   *(["-DHC_TANH_LIBM"] if libm else [])], elf)

@@ -11,14 +11,20 @@
  *     #define HC_POLICY_IMPLEMENTATION
  *     #include "hc_policy.h"
  *
- * It includes only <stdint.h>, <stddef.h>, <math.h> and "hc_runtime.h" (the kernels, shipped
- * beside it). No allocation, no I/O, no mutable global state: each call keeps its scratch
- * (HC_POLICY_SCRATCH_BYTES = 32 bytes) on its own stack, so calls from several
- * threads or an interrupt are safe. Every loop bound is a compile-time constant.
+ * It includes only <stdint.h>, <stddef.h> and "hc_runtime.h" (the kernels, shipped beside
+ * it), and needs no C library: it builds freestanding (-ffreestanding -nostdlib, and libgcc
+ * where floats are emulated in software). No allocation, no I/O, no mutable global state: each
+ * call keeps its scratch (HC_POLICY_SCRATCH_BYTES = 32 bytes) on its own stack, so calls
+ * from several threads or an interrupt are safe. Every loop bound is a compile-time constant.
  *
- * Build with -ffp-contract=off. On x86-64 with GCC or clang, defining HC_POLICY_X86_DISPATCH
- * builds the gate for AVX-512, AVX2 and SSE2 and picks one at each call from the CPU's
- * features (the same bits from each); elsewhere the macro changes nothing.
+ * No flags needed: every output has the same bits from gcc and clang, C99 to
+ * C11 in ISO or GNU mode and C++, -O0 to -O3 -march=native, any -ffp-contract, on x86-64 and
+ * Cortex-M: each product and each sum passes through an empty asm barrier (hc_runtime.h,
+ * hc_keep), so no build fuses a multiply-add or regroups a sum. hc_policy_selftest.h checks
+ * those bits on the device.
+ * On x86-64 with GCC or clang, defining HC_POLICY_X86_DISPATCH builds the gate for AVX-512,
+ * AVX2 and SSE2 and picks one at each call from the CPU's features (the same bits from each);
+ * elsewhere the macro changes nothing.
  *
  * Task: cartpole_swingup
  * Observation keys, concatenated in this order: observations
@@ -103,6 +109,8 @@
 #define HC_POLICY_RANGE_GUARD 0
 #define HC_POLICY_HAS_RANGES 0
 #define HC_POLICY_HAS_SENSOR_CONTRACT 0
+/* 1: tanh is hc_runtime.h's hc_tanhf, the same bits everywhere; 0: the C library's tanhf (--tanh libm). */
+#define HC_POLICY_TANH_BUILTIN 1
 
 /* CRC-32 of every constant table (hcexport computed it from the arrays): compare it with
  * hc_policy_tables_crc32() at start-up, to detect a corrupted flash (a ROM test). */
@@ -181,7 +189,6 @@ extern const float hc_policy_gate_bias1[3];
 
 #include <stdint.h>
 #include <stddef.h>
-#include <math.h>
 #include "hc_runtime.h"
 
 /* Exact float32 values. C, and C++17 and later, read them as hexadecimal literals (sign,

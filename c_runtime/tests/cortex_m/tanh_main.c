@@ -9,8 +9,9 @@
  *                        tanh: N inputs, crc C, M differ, first I
  *                    with C the CRC-32 (zlib.crc32) of the target's output floats and I the
  *                    index of the first difference (-1 if none). Exit status 0 only if M == 0.
- *   -DHC_TANH_ACTION a minimal firmware: one hc_tanh_action call (hc_tanh_action_libm with
- *                    -DHC_TANH_LIBM too), to see what the tanh pulls in from the C library.
+ *   -DHC_TANH_ACTION a minimal firmware: one hc_tanh_action call (hc_action_map of the C
+ *                    library's tanhf with -DHC_TANH_LIBM too, as a --tanh libm header calls it),
+ *                    to see what the tanh pulls in from the C library.
  *   -DHC_TANH_COUNT  SysTick ticks of HC_TANH_REPEAT calls of hc_tanhf, of the C library's
  *                    tanhf and of an empty function, for each input of tanh_vectors.h, and of
  *                    8 x 8192 nops: under QEMU's -icount, ticks count instructions.
@@ -47,13 +48,17 @@ static char *put_str(char *p, const char *s)
 
 #if defined(HC_TANH_ACTION)
 
+#if defined(HC_TANH_LIBM)
+#include <math.h>
+#endif
+
 int main(void)
 {
     char line[64], *p;
     const float pre = hc_keep(0.5f);  /* unknown to the compiler: the call is not folded away */
     float action;
 #if defined(HC_TANH_LIBM)
-    action = hc_tanh_action_libm(pre, -1.0f, 1.0f);
+    action = hc_action_map(tanhf(pre), -1.0f, 1.0f);
 #else
     action = hc_tanh_action(pre, -1.0f, 1.0f);
 #endif

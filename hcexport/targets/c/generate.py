@@ -66,14 +66,19 @@ def c_decimal_literal(x: float | np.floating) -> str:
     return text + "f"
 
 
+NONFINITE_LITERALS = {"nan": '__builtin_nanf("")', "inf": "__builtin_inff()", "-inf": "-__builtin_inff()"}
+"""GCC's and clang's constant NaN and infinities: the values of <math.h>'s NAN and INFINITY
+(a quiet NaN, 0x7fc00000), without <math.h>, so that test vectors build freestanding too."""
+
+
 def c_value_literal(x: float | np.floating, decimal: bool = False) -> str:
-    """``c_float_literal`` (or ``c_decimal_literal``), or NAN, INFINITY, -INFINITY (from
-    <math.h>) for a non-finite value: for test vectors, never for weights."""
+    """``c_float_literal`` (or ``c_decimal_literal``), or a NONFINITE_LITERALS builtin for a
+    non-finite value: for test vectors (gcc or clang), never for weights."""
     f = np.float32(x)
     if np.isnan(f):
-        return "NAN"
+        return NONFINITE_LITERALS["nan"]
     if np.isinf(f):
-        return "-INFINITY" if f < 0 else "INFINITY"
+        return NONFINITE_LITERALS["-inf" if f < 0 else "inf"]
     return c_decimal_literal(f) if decimal else c_float_literal(f)
 
 
@@ -273,7 +278,7 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
         "control_period": None if sensors is None else repr(float(sensors.control_period_s)),
         "control_period_literal": None if sensors is None else repr(float(sensors.control_period_s)) + "f",
         "physics_timestep": None if sensors is None else repr(float(sensors.physics_timestep_s)),
-        "tanh_action": f"hc_tanh_action{'' if tanh == 'builtin' else '_libm'}", "tanh": tanh,
+        "tanh": tanh,
     }
 
 
