@@ -397,8 +397,9 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     a time writes an output: the run holds model.lock (formats/lock) from before its first
     write to its end, and a second run into the same output is refused (exit 2) naming the
     first one's pid. ``resume`` continues from the snapshot, with the result an uninterrupted
-    run would have had, byte for byte; it refuses (exit 2, before any step) when there is
-    none, when any field of it is corrupt, or when this command's flags differ from the run's.
+    run would have had, byte for byte (a snapshot of the last step gets its final evaluation
+    and checkpoint); it refuses (exit 2, before any step) when there is none, when any field
+    of it is corrupt, or when this command's flags differ from the run's.
     ``progress(step, row)`` is called after every environment step, with the evaluation's log
     row when one was just made (else None); ``announce(line)`` gets one line per snapshot
     written or resumed from. The UI is the caller's.
@@ -455,7 +456,8 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
         obs = learn_state.restore(snap_path, resumed, agent=agent, replay=replay, rng=rng, env=env)
         first = resumed["step"] + 1
         command = resumed["command"]  # the run's command: the checkpoints record how the run began
-        history = list(resumed["history"])
+        # the rows up to the snapshot, but a final evaluation's: it is made again below
+        history = [row for row in resumed["history"] if row["step"] < cfg.steps]
         updates = resumed["trainer"]["updates"]
         info = dict(resumed["trainer"]["info"])
         write_log()  # drop rows after the snapshot
@@ -535,6 +537,8 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
                          f"({replay.size} transitions in the replay buffer)")
         if progress:
             progress(step, row)
+    if first > cfg.steps:  # a snapshot of the last step: its final evaluation and checkpoint, as the run would
+        run_eval(cfg.steps, cfg.final_eval_episodes)
     plot_curve(history, out.with_suffix(".curve.png"), cfg.env, cfg.subpolicies)
     return history[-1]
 

@@ -1,26 +1,31 @@
 """`train`'s outputs under hostile conditions that end in exit 0 or need a second writer
-(issue 24, N8, N9); the refusals are tests/hostile/cases_train.py.
+(issue 24, N8, N9, N10); the refusals are tests/hostile/cases_train.py.
 
 N8: two runs into one -o both ran, their log rows interleaved and the files were whichever
 wrote last; now the run holds MODEL.lock and a second one exits 2 naming the first's pid. The
 tests hold the lock themselves (in this process, in a child process), so nothing depends on
 timing. N9: train wrote through symbolic links planted as its side files; now every one is
-written whole to a temporary file and renamed over the name.
+written whole to a temporary file and renamed over the name. N10: resuming a snapshot whose
+step is --steps exited 0 and wrote no checkpoint; now it makes the final evaluation and writes
+the checkpoint an uninterrupted run writes, byte for byte.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 from cases import ENV
-from cases_train import flags
+from cases_train import edited, flags
 
 from hcexport.cli import main
 from hcexport.errors import BadInput
@@ -161,3 +166,35 @@ def test_a_lock_released_while_it_is_opened_is_taken_again_under_its_name(tmp_pa
     finally:
         second.release()
     assert not (tmp_path / "m.lock").exists()
+
+
+def test_a_snapshot_of_the_last_step_writes_its_checkpoint(tmp_path, monkeypatch, capfd):
+    """The cached snapshot is of step 20; as a snapshot of a 20-step run (its config and command
+    those of the run below), resuming it makes the final evaluation and writes the checkpoint
+    the uninterrupted 20-step run writes (N10: it exited 0 and wrote none)."""
+    argv = ["train", *flags(steps=20), "-o", "m.pt"]
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    whole.mkdir()
+    resumed.mkdir()
+    monkeypatch.chdir(whole)
+    assert main(argv) == 0
+
+    def last_step(data: dict) -> None:
+        data["config"]["steps"] = 20
+        data["command"] = "hcexport " + shlex.join(argv)
+
+    (resumed / "m.snapshot.pt").write_bytes(edited(last_step))
+    monkeypatch.chdir(resumed)
+    capfd.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    assert "resumed m.snapshot.pt at step 20" in capfd.readouterr().out
+    assert (resumed / "m.pt").read_bytes() == (whole / "m.pt").read_bytes()
+
+    def rows(folder: Path) -> list[dict]:
+        return [{k: v for k, v in json.loads(line).items() if k not in TIMING}
+                for line in (folder / "m.train.jsonl").read_text().splitlines()]
+
+    assert rows(resumed) == rows(whole) and [r["step"] for r in rows(resumed)] == [10, 20]
+    assert (resumed / "m.curve.png").is_file()
+    final = torch.load(io.BytesIO((resumed / "m.pt").read_bytes()), weights_only=True)
+    assert final["training"]["steps"] == 20 and len(final["evaluation"]["returns"]) == 1
