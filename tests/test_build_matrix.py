@@ -1,0 +1,379 @@
+"""The same bits from every build (issue 25): the bundled cartpole's header, built the ways users
+build it, gives hcexport's own build's bits for every output of NAME_act, NAME_logits,
+NAME_act_subpolicy (every k) and NAME_explain, on 10,000 observations drawn in the training
+ranges (and the self-test's vectors, non-finite and huge rows), and passes the self-test, which
+pins the action and logit bits of its own vectors.
+
+* the host: {gcc, clang} x {c99, gnu99, gnu11} x {-ffp-contract=off, fast} x {-O0, -O2, -Os,
+  -O3 -march=native} (48 builds, this machine has AVX-512 and FMA), and g++/clang++ -std=c++11
+  and c++17, and -mfma alone: compiled once each, in a thread pool, and compared word for word
+  with hcexport's build (c_runtime/tests/matrix_main.c, -std=c99 -O2 -ffp-contract=off, which is
+  itself compared with CPolicy, the shared library verify loads, and with the numpy replay the
+  self-test's expected bits come from);
+* Cortex-M4F (qemu mps2-an386) with arm-none-eabi-gcc and what a CMake project passes: the
+  core's flags, no -std or -std=gnu99, no -O (CMake's empty build type), -O2, -Os, -O3 (its
+  RelWithDebInfo, MinSizeRel and Release), never -ffp-contract: the outputs folded into a CRC-32
+  on the target and compared with the host's;
+* freestanding: clang --target=thumbv7em-none-eabihf -ffreestanding -nostdlib (no libc sysroot),
+  linked with nothing but libgcc and run on the same board, and gcc -ffreestanding -nostdlib on
+  the host with its own _start, run as a Linux program.
+
+Planted, each check fails: the kernels without their barrier, built for the host in GNU mode
+with -march=native and for the M4F with CMake's defaults, give other bits and fail the self-test
+naming the vector; the --tanh libm header does not link freestanding.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hcexport import trusted
+from hcexport.commands.compile import compile_file
+from hcexport.targets.c import generate as cgen
+from hcexport.targets.c import selftest_header as ondevice
+from hcexport.targets.c.build import CPolicy
+from hcexport.targets.firmware import build as fw
+from hcexport.targets.firmware.boards import BOARDS
+
+from conftest import REPO, WARNINGS
+
+MAIN = REPO / "c_runtime" / "tests" / "matrix_main.c"
+MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
+N_RANGES = 10_000
+OWN = ["gcc", "-std=c99", "-O2", "-ffp-contract=off"]
+"""hcexport's own flags (targets/c/build.BASE_FLAGS, less those of a shared library)."""
+OPT = {"O0": ["-O0"], "O2": ["-O2"], "Os": ["-Os"], "O3-native": ["-O3", "-march=native"]}
+HOST = {f"{cc} {std} contract={fc} {o}": [cc, f"-std={std}", f"-ffp-contract={fc}", *flags]
+        for cc in ("gcc", "clang") for std in ("c99", "gnu99", "gnu11") for fc in ("off", "fast")
+        for o, flags in OPT.items()}
+HOST.update({f"{cc} {std} O2-native": [cc, f"-std={std}", "-x", "c++", "-O2", "-march=native"]
+             for cc in ("g++", "clang++") for std in ("c++11", "c++17")})
+HOST.update({f"{cc} gnu99 O2 -mfma": [cc, "-std=gnu99", "-O2", "-mfma"] for cc in ("gcc", "clang")})
+M4F = BOARDS["mps2-an386"]
+M4F_BUILDS = {f"{std or 'no -std'} {opt or 'no -O'}": [*([f"-std={std}"] if std else []), *([opt] if opt else [])]
+              for std in ("", "gnu99") for opt in ("", "-O2", "-Os", "-O3")}
+"""arm-none-eabi-gcc as a CMake project calls it: the board's core flags and these, nothing else."""
+SUBSAMPLE = 10
+"""Table builds (the targets) run act_subpolicy and explain on every 10th observation (act and
+logits on all): a -O0 Cortex-M4F build runs about 300,000 emulated instructions a step."""
+SELFTEST = re.compile(r"selftest (-?\d+) (-?\d+) (\w+) (-?\d+) ([0-9a-f]{8}) ([0-9a-f]{8})")
+MATRIX = re.compile(r"matrix (\d+) ([0-9a-f]{8})")
+
+
+def tool(name: str) -> str:
+    path = shutil.which(name)
+    assert path, f"{name} missing: run scripts/setup.sh --dev"
+    return path
+
+
+def record_words(policy) -> tuple[int, int]:
+    """(words a record of matrix_main.c holds, of which act and logits take the first)."""
+    a, d, n = policy.act_dim, policy.num_subpolicies, policy.obs_dim
+    head = (1 + a) + (1 + d)
+    return head + d * (1 + a) + (3 + 3 * a + a * n), head
+
+
+def observations(policy) -> np.ndarray:
+    """10,000 in the training ranges, then the self-test's vectors, non-finite and huge rows."""
+    rng = np.random.default_rng(25)
+    r = policy.ranges
+    inside = np.clip(rng.uniform(r.min.astype(np.float64), r.max.astype(np.float64),
+                                 (N_RANGES, policy.obs_dim)).astype(np.float32), r.min, r.max)
+    special = np.zeros((6, policy.obs_dim), np.float32)
+    special[0, 0], special[1, -1], special[2, 1] = np.nan, np.inf, -np.inf
+    special[3], special[4], special[5] = 1e38, -1e38, 3e38
+    return np.concatenate([inside, ondevice.vectors(policy)[0], special]).astype(np.float32)
+
+
+CXX_WARNINGS = [w for w in WARNINGS if w not in ("-Wstrict-prototypes", "-Wmissing-prototypes")]  # C only
+
+
+def compile_main(cmd: list[str], art: Path, exe: Path, extra=()) -> subprocess.CompletedProcess:
+    """matrix_main.c built with ``cmd`` and every warning an error."""
+    warnings = CXX_WARNINGS if "c++" in cmd else WARNINGS
+    return subprocess.run([*cmd, *warnings, *extra, "-I", str(art), str(MAIN), "-o", str(exe)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def run_hosted(exe: Path, obs_file: Path, out: Path) -> tuple[re.Match, np.ndarray]:
+    proc = subprocess.run([str(exe), str(obs_file), str(out)], capture_output=True, text=True, timeout=120)
+    m = SELFTEST.search(proc.stdout)
+    assert m and proc.returncode == (1 if int(m.group(1)) else 0), (proc.returncode, proc.stdout, proc.stderr)
+    return m, np.fromfile(out, "<u4")
+
+
+def first_difference(words: np.ndarray, ref: np.ndarray, policy, obs: np.ndarray) -> str:
+    """Which observation and output differ first, with both bit patterns."""
+    per, _ = record_words(policy)
+    if words.shape != ref.shape:
+        return f"{words.size} words, expected {ref.size}"
+    i = int(np.nonzero(words != ref)[0][0])
+    a, d = policy.act_dim, policy.num_subpolicies
+    row, at = divmod(i, per)
+    names = (["act k"] + [f"action[{j}]" for j in range(a)] + ["logits k"] + [f"logit[{j}]" for j in range(d)]
+             + [f"subpolicy {k} {w}" for k in range(d) for w in ["code", *(f"action[{j}]" for j in range(a))]]
+             + ["explain k", "runner_up", "margin"] + [f"{f}[{j}]" for f in ("pre", "bias") for j in range(a)]
+             + [f"contribution[{j}]" for j in range(a * policy.obs_dim)] + [f"explain action[{j}]" for j in range(a)])
+    return (f"observation {row} ({obs[row].tolist()}), {names[at]}: 0x{int(words[i]):08x}, hcexport's build "
+            f"0x{int(ref[i]):08x}; {int((words != ref).sum())} words differ")
+
+
+def float_words(policy) -> np.ndarray:
+    """bool [record_words]: which words of a record are floats (the others are codes)."""
+    a, d, n = policy.act_dim, policy.num_subpolicies, policy.obs_dim
+    code = [True] + [False] * a + [True] + [False] * d + ([True] + [False] * a) * d + [True, True]
+    return ~np.array(code + [False] * (1 + 3 * a + a * n))
+
+
+def subsampled_crc(ref: np.ndarray, policy) -> int:
+    """zlib.crc32 of the words a table build (matrix_main.c, HC_MATRIX_FULL_EVERY) folds in, a NaN
+    (made by the arithmetic, whose sign and payload are the core's) as 0x7fc00000."""
+    per, head = record_words(policy)
+    rows = ref.reshape(-1, per)
+    nan = float_words(policy)[None] & ((rows & 0x7FFFFFFF) > 0x7F800000)
+    rows = np.where(nan, np.uint32(0x7FC00000), rows)
+    keep = np.ones(rows.shape, bool)
+    keep[np.arange(len(rows)) % SUBSAMPLE != 0, head:] = False
+    return zlib.crc32(rows[keep].astype("<u4").tobytes())
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """(policy, artifact, work folder, observations, their file, hcexport's build's words)."""
+    work = tmp_path_factory.mktemp("matrix")
+    art = work / "art"
+    compile_file(MODEL, art)
+    policy = trusted.open_artifact(art).policy
+    obs = observations(policy)
+    obs_file = work / "obs.bin"
+    obs_file.write_bytes(obs.tobytes())
+    proc = compile_main(OWN, art, work / "own")
+    assert proc.returncode == 0, proc.stderr
+    m, ref = run_hosted(work / "own", obs_file, work / "own.bin")
+    assert int(m.group(1)) == 0, m.group(0)
+    rows = "\n".join("    {" + ", ".join(cgen.c_value_literal(v) for v in row) + "}," for row in obs)
+    (work / "table").mkdir()
+    (work / "table" / "matrix_obs.h").write_text(
+        f"#define HC_MATRIX_N {len(obs)}\n#define HC_MATRIX_FULL_EVERY {SUBSAMPLE}\n"
+        f"static const float hc_matrix_obs[{len(obs)}][{policy.obs_dim}] = {{\n{rows}\n}};\n")
+    return policy, art, work, obs, obs_file, ref
+
+
+def test_hcexports_build_is_cpolicy_and_the_selftests_replay(setup, tmp_path):
+    """The reference of every comparison below: its act, logits and act_subpolicy words are what
+    CPolicy (the shared library verify certifies) returns, and its act and logits what the numpy
+    replay that writes the self-test's expected bits gives (ondevice.c_bits)."""
+    policy, art, _, obs, _, ref = setup
+    per, _ = record_words(policy)
+    rows = ref.reshape(len(obs), per)
+    a, d = policy.act_dim, policy.num_subpolicies
+    c = CPolicy.for_policy(policy, tmp_path)
+    actions, k = c.act(obs)
+    logits, lk = c.logits_and_k(obs)
+    assert np.array_equal(rows[:, 0].view(np.int32), k) and np.array_equal(rows[:, 1:1 + a], actions.view(np.uint32))
+    assert np.array_equal(rows[:, 1 + a].view(np.int32), lk)
+    assert np.array_equal(rows[:, 2 + a:2 + a + d], logits.view(np.uint32))
+    for j in range(d):
+        sub, code = c.act_subpolicy(j, obs)
+        at = 2 + a + d + j * (1 + a)
+        assert np.array_equal(rows[:, at].view(np.int32), code) and np.array_equal(rows[:, at + 1:at + 1 + a],
+                                                                                   sub.view(np.uint32))
+    e_actions, e_k, e_logits = ondevice.c_bits(policy, obs)
+    assert np.array_equal(e_actions.view(np.uint32), actions.view(np.uint32)) and np.array_equal(e_k, k)
+    assert np.array_equal(e_logits.view(np.uint32), logits.view(np.uint32))
+
+
+@pytest.fixture(scope="module")
+def host_builds(setup):
+    """{build: (compile result, exe)}: every HOST build, compiled in a pool of two."""
+    _, art, work, _, _, _ = setup
+
+    def one(item):
+        name, cmd = item
+        exe = work / ("h-" + re.sub(r"[^A-Za-z0-9]+", "_", name))
+        return name, (compile_main(cmd, art, exe), exe)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(one, HOST.items()))
+
+
+@pytest.mark.parametrize("build", HOST)
+def test_host_build_gives_hcexports_bits(setup, host_builds, build):
+    policy, _, work, obs, obs_file, ref = setup
+    proc, exe = host_builds[build]
+    assert proc.returncode == 0, f"{HOST[build]}: {proc.stderr[:2000]}"
+    m, words = run_hosted(exe, obs_file, work / f"{exe.name}.bin")
+    assert int(m.group(1)) == 0, f"{build}: self-test {m.group(0)}"
+    assert np.array_equal(words, ref), f"{build}: {first_difference(words, ref, policy, obs)}"
+
+
+def planted_no_barrier(art: Path, out: Path) -> Path:
+    """The kernels without their barrier: HC_KEEP_* empty, and the Arm asm multiply-add off
+    (hc_tanhf keeps its own barrier, as before issue 25)."""
+    shutil.copytree(art, out)
+    runtime = out / "hc_runtime.h"
+    text, n = re.subn(r"^#define HC_KEEP_(F|XMM|ZMM|NEON)\(v\) .*$", r"#define HC_KEEP_\1(v)", runtime.read_text(),
+                      flags=re.MULTILINE)
+    text, arm = re.subn(r"defined\(__arm__\) && defined\(__ARM_FP\) && \(__ARM_FP & 4\)", "0", text)
+    assert (n, arm) == (4, 2)
+    runtime.write_text(text)
+    return out
+
+
+def test_a_build_without_the_barrier_is_caught_by_the_matrix_and_the_selftest(setup):
+    """Planted: the kernels without their barrier, gcc -std=gnu11 -O3 -march=native (fuses into
+    vfmadd): other bits, and the self-test fails naming a vector."""
+    policy, art, work, obs, obs_file, ref = setup
+    planted = planted_no_barrier(art, work / "planted")
+    proc = compile_main(HOST["gcc gnu11 contract=fast O3-native"], planted, work / "planted-exe")
+    assert proc.returncode == 0, proc.stderr
+    m, words = run_hosted(work / "planted-exe", obs_file, work / "planted.bin")
+    failed, vector, output = int(m.group(1)), int(m.group(2)), m.group(3)
+    assert failed > 0 and vector >= 0 and output in ("action", "logit") and m.group(5) != m.group(6), m.group(0)
+    assert not np.array_equal(words, ref)
+    assert "differ" in first_difference(words, ref, policy, obs)
+
+
+# -- Cortex-M4F, as a CMake project builds it ------------------------------------------------------
+
+def m4f_elf(art: Path, table: Path, elf: Path, flags: list[str], runtime_dir: Path | None = None) -> Path:
+    """matrix_main.c for the M4F with arm-none-eabi-gcc and only ``flags`` besides the core's, the
+    product's start-up code and memory map (targets.firmware.build), newlib and libgcc."""
+    link_ld = elf.with_suffix(".ld")
+    link_ld.write_text(fw.link_script(M4F), encoding="ascii")
+    cmd = [tool("arm-none-eabi-gcc"), *M4F.cflags, *flags, "-DHC_MATRIX_TABLE", "-nostartfiles", "-T", str(link_ld),
+           "-I", str(runtime_dir or art), "-I", str(art), "-I", str(table), str(fw.startup_c()), str(MAIN),
+           *fw.LIBS, "-o", str(elf)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"{cmd}: {proc.stderr[:2000]}"
+    return elf
+
+
+def run_target(elf: Path) -> tuple[int, re.Match, re.Match]:
+    rc, out = fw.run_qemu(M4F, elf, timeout_s=120, icount=False)
+    st, mx = SELFTEST.search(out), MATRIX.search(out)
+    assert st and mx, out[-2000:]
+    return rc, st, mx
+
+
+@pytest.fixture(scope="module")
+def m4f_runs(setup):
+    """{build: (exit status, self-test line, matrix line)}: every M4F build, two at a time."""
+    _, art, work, _, _, _ = setup
+    tool("qemu-system-arm")
+
+    def one(item):
+        name, flags = item
+        elf = m4f_elf(art, work / "table", work / ("m4f-" + re.sub(r"[^A-Za-z0-9]+", "_", name) + ".elf"), flags)
+        return name, run_target(elf)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(one, M4F_BUILDS.items()))
+
+
+@pytest.mark.parametrize("build", M4F_BUILDS)
+def test_cortex_m4f_with_cmakes_flags_gives_hcexports_bits(setup, m4f_runs, build):
+    policy, _, _, obs, _, ref = setup
+    rc, st, mx = m4f_runs[build]
+    assert int(st.group(1)) == 0 and rc == 0, f"{build}: self-test {st.group(0)}"
+    assert int(mx.group(1)) == len(obs)
+    assert int(mx.group(2), 16) == subsampled_crc(ref, policy), f"{build}: the outputs' CRC differs from the host's"
+
+
+def test_cortex_m4f_without_the_barrier_is_caught(setup):
+    """Planted: the kernels without their barrier (and without the asm VMUL/VADD), built as CMake
+    would (gcc's GNU default, -ffp-contract=fast: VFMA) at -O2: the CRC and the self-test fail."""
+    policy, art, work, _, _, ref = setup
+    planted = work / "planted" if (work / "planted").exists() else planted_no_barrier(art, work / "planted")
+    elf = m4f_elf(planted, work / "table", work / "m4f-planted.elf", ["-O2"])
+    rc, st, mx = run_target(elf)
+    assert rc != 0 and int(st.group(1)) > 0 and st.group(3) in ("action", "logit"), st.group(0)
+    assert int(mx.group(2), 16) != subsampled_crc(ref, policy)
+
+
+# -- freestanding --------------------------------------------------------------------------------
+
+THUMB = ["--target=thumbv7em-none-eabihf", "-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
+
+
+def clang_freestanding_objects(art: Path, table: Path, out: Path) -> list[Path]:
+    """startup.c and matrix_main.c by clang for thumbv7em, -ffreestanding -nostdlib, no sysroot."""
+    objs = []
+    for src in (fw.startup_c(), MAIN):
+        obj = out / f"{src.stem}.o"
+        proc = subprocess.run([tool("clang"), *THUMB, "-std=c99", "-O2", "-ffreestanding", "-nostdlib", *WARNINGS,
+                               "-DHC_MATRIX_TABLE", "-I", str(art), "-I", str(table), "-c", str(src), "-o", str(obj)],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[:2000]
+        objs.append(obj)
+    return objs
+
+
+def undefined(objs: list[Path]) -> set[str]:
+    defined, wanted = set(), set()
+    for obj in objs:
+        for line in subprocess.run([tool("arm-none-eabi-nm"), str(obj)], capture_output=True, text=True,
+                                   check=True).stdout.splitlines():
+            parts = line.split()
+            (wanted if parts[0] == "U" else defined).add(parts[-1])
+    return wanted - defined
+
+
+def test_clang_freestanding_thumbv7em_links_with_libgcc_alone_and_gives_the_bits(setup):
+    """No C library at all: the objects need nothing but libgcc's __aeabi_* (none, with the FPU),
+    link with -nostdlib and libgcc, and run on the M4F with the host's bits."""
+    policy, art, work, obs, _, ref = setup
+    out = work / "thumb"
+    out.mkdir()
+    objs = clang_freestanding_objects(art, work / "table", out)
+    linker_script = {"_sidata", "_sdata", "_edata", "_sbss", "_ebss", "_estack"}
+    assert all(s.startswith("__aeabi_") or s in linker_script for s in undefined(objs)), undefined(objs)
+    link_ld = out / "link.ld"
+    link_ld.write_text(fw.link_script(M4F), encoding="ascii")
+    elf = out / "matrix.elf"
+    subprocess.run([tool("arm-none-eabi-gcc"), *M4F.cflags, "-nostdlib", "-T", str(link_ld), *map(str, objs),
+                    "-lgcc", "-o", str(elf)], check=True, capture_output=True, text=True, timeout=120)
+    rc, st, mx = run_target(elf)
+    assert rc == 0 and int(st.group(1)) == 0, st.group(0)
+    assert int(mx.group(2), 16) == subsampled_crc(ref, policy)
+
+
+def test_gcc_freestanding_host_program_links_with_libgcc_alone_and_gives_the_bits(setup):
+    """x86-64: -ffreestanding -nostdlib -static with its own _start (system calls for write and
+    exit), libgcc and nothing else; run as a Linux program."""
+    policy, art, work, obs, _, ref = setup
+    exe = work / "freestanding"
+    proc = subprocess.run(["gcc", "-std=c99", "-O2", "-ffreestanding", "-nostdlib", "-static", "-no-pie",
+                           "-fno-stack-protector", *WARNINGS, "-DHC_MATRIX_TABLE", "-DHC_MATRIX_LINUX_START",
+                           "-I", str(art), "-I", str(work / "table"), str(MAIN), "-lgcc", "-o", str(exe)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[:2000]
+    run = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
+    st, mx = SELFTEST.search(run.stdout), MATRIX.search(run.stdout)
+    assert run.returncode == 0 and st and mx and int(st.group(1)) == 0, run.stdout
+    assert int(mx.group(2), 16) == subsampled_crc(ref, policy)
+
+
+def test_the_libm_header_is_not_freestanding(setup, tmp_path):
+    """The control: --tanh libm's header includes <math.h>, which clang for thumbv7em finds
+    nowhere without a C library, and calls tanhf, which a -nostdlib link of the host program
+    cannot find."""
+    libm = tmp_path / "libm"
+    compile_file(MODEL, libm, tanh="libm")
+    proc = subprocess.run([tool("clang"), *THUMB, "-std=c99", "-O2", "-ffreestanding", "-nostdlib",
+                           "-DHC_MATRIX_TABLE", "-I", str(libm), "-I", str(setup[2] / "table"), "-c", str(MAIN),
+                           "-o", str(tmp_path / "m.o")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "math.h" in proc.stderr, proc.stderr
+    proc = subprocess.run(["gcc", "-std=c99", "-O2", "-ffreestanding", "-nostdlib", "-static", "-no-pie",
+                           "-fno-stack-protector", "-DHC_MATRIX_TABLE", "-DHC_MATRIX_LINUX_START", "-I", str(libm),
+                           "-I", str(setup[2] / "table"), str(MAIN), "-lgcc", "-o", str(tmp_path / "fs")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "undefined reference to `tanhf'" in proc.stderr, proc.stderr
