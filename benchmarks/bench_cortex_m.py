@@ -19,6 +19,16 @@ strict warnings, c_runtime/firmware/startup.c, the board's memory map, qemu with
   1,000 observations drawn inside the training ranges.
 
 Prints two tables, and the built-in tanh against the baseline, --tanh libm.
+
+    .venv/bin/python benchmarks/bench_cortex_m.py --contraction --base REV
+
+--contraction: what the contraction-proofing costs a Cortex-M4F (issue 25): emulated instructions
+(QEMU -icount shift=0, counted by SysTick, not cycles) per hc_policy_act over the ~200 vectors of
+tests/cortex_m_vectors.py (those test_cortex_m pins), base (the header REV's checkout generates)
+against new (this checkout's), at -O2, -Os and -O0 (CMake's default), and for each with the product's flags (-std=c99
+-ffp-contract=off, targets.firmware.build) and with gcc's defaults as a CMake project gets them
+(-std=gnu17 -ffp-contract=fast, given after); and how many of the vectors each build computes
+bit for bit as the host build of the same header.
 """
 
 from __future__ import annotations
@@ -36,10 +46,71 @@ PRODUCT_FIRMWARE = REPO / "c_runtime" / "firmware"
 BOARDS = {"cortex-m4f": "mps2-an386", "cortex-m0": "microbit"}
 
 
+CONTRACTION_OPTS = ("-O2", "-Os", "-O0")  # -O0: a CMake project's empty build type
+CONTRACTION_FLAGS = {"product's -std=c99 -ffp-contract=off": (), "gcc's defaults (gnu17, contract=fast)":
+                     ("-std=gnu17", "-ffp-contract=fast")}
+
+
+def contraction(args) -> None:
+    import subprocess
+
+    sys.path.insert(0, str(REPO / "tests"))
+    import cortex_m_vectors as cv
+
+    from hcexport.commands.compile import compile_file
+    from hcexport.targets.firmware import build
+    from hcexport.targets.firmware.boards import board
+
+    b = board("mps2-an386")
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        base = work / "base-checkout"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), args.base], check=True,
+                       capture_output=True)
+        try:
+            code = ("import sys; sys.path.insert(0, sys.argv[1]); from pathlib import Path;"
+                    "from hcexport.formats import checkpoint; from hcexport.targets.c import generate as g;"
+                    "import hcexport; assert hcexport.__file__.startswith(sys.argv[1]), hcexport.__file__;"
+                    "g.write_c(checkpoint.to_policy(checkpoint.load(Path(sys.argv[2]))), Path(sys.argv[3]))")
+            (work / "base").mkdir()
+            subprocess.run([sys.executable, "-c", code, str(base), str(args.model), str(work / "base")], check=True)
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], check=False,
+                           capture_output=True)
+        compile_file(args.model, work / "new")
+        (work / "vec").mkdir()
+        n = cv.write_vectors(work / "new", cv.default_observations(args.model), work / "vec" / "vectors.h")
+        rows = {}
+        for kind in ("base", "new"):
+            for opt in CONTRACTION_OPTS:
+                for fl, extra in CONTRACTION_FLAGS.items():
+                    elf = build.build_elf(b, [FIRMWARE / "selftest_main.c", PRODUCT_FIRMWARE / "hc_measure.c"],
+                                          [work / kind, work / "vec", PRODUCT_FIRMWARE],
+                                          work / f"{kind}{opt}{len(extra)}.elf", opt,
+                                          (*b.timer_defines, "-DHC_SELFTEST_SYSTICK", *extra))
+                    out = build.run_qemu(b, elf, 120, icount=True)[1]
+                    t = re.search(r"selftest: (\d+) calls took (\d+) systick ticks", out)
+                    s = re.search(r"selftest: \d+ passed, \d+ failed, (\d+) bit-exact", out)
+                    assert t and s, out[-2000:]
+                    rows[(kind, opt, fl)] = (int(t.group(2)) * b.insns_per_tick / int(t.group(1)), int(s.group(1)))
+    print(f"Cortex-M4F (qemu mps2-an386, -icount), base {args.base}: emulated instructions per hc_policy_act over "
+          f"{n} vectors, and how many of them give the host build's bits")
+    print(f"{'opt':4} {'flags':40} {'base':>10} {'new':>10} {'new/base':>9}  bit-exact base, new")
+    for opt in CONTRACTION_OPTS:
+        for fl in CONTRACTION_FLAGS:
+            (bi, be), (ni, ne) = rows[("base", opt, fl)], rows[("new", opt, fl)]
+            print(f"{opt:4} {fl:40} {bi:>10,.1f} {ni:>10,.1f} {ni / bi:>8.4f}x  {be}/{n}, {ne}/{n}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=REPO / "examples" / "cartpole_swingup_hc8.pt")
+    ap.add_argument("--contraction", action="store_true", help="the barrier's cost on the M4F (see above)")
+    ap.add_argument("--base", default="HEAD~1", help="with --contraction: the checkout before the barrier")
     args = ap.parse_args()
+    if args.contraction:
+        contraction(args)
+        return
     from hcexport import trusted
     from hcexport.commands.compile import compile_file
     from hcexport.commands.firmware import run_project

@@ -1,6 +1,16 @@
 """The register-blocked dense kernels against the kernel before them, onnxruntime and the L2 floor.
 
     .venv/bin/python benchmarks/bench_kernels.py [--base REV] [--rounds 7]
+    .venv/bin/python benchmarks/bench_kernels.py --contraction --base REV [--rounds 9]
+
+--contraction: what the contraction-proofing costs (issue 25: every product and sum through an
+empty asm barrier, so that no flag changes the bits). The bundled cartpole's step, ns per
+hc_policy_act, base (REV: the kernels before the barrier) against new (this checkout), built
+each way a user might build it (FLAG_SETS: hcexport's own -std=c99 -O2 -ffp-contract=off,
+gcc's and clang's defaults, GNU mode with -march=native, -ffp-contract=fast -mfma, -Os, -O0),
+interleaved in the same rounds; and whether each build gives hcexport's own build's bits (the
+action and logit bits over the 2,000 observations): base fuses multiply-adds wherever the flags
+let it, new nowhere.
 
 One run, interleaved: each round times every build once (a C loop over the same observations,
 best of 20 passes, ns per NAME_act step), so the machine's noise falls on all of them alike; the
@@ -164,6 +174,88 @@ def build_emlearn(policy, kind: str, exe: Path) -> Path:
     return exe
 
 
+FLAG_SETS = {
+    "gcc -std=c99 -O2 -ffp-contract=off (hcexport's)": ["gcc", "-std=c99", "-O2", "-ffp-contract=off"],
+    "gcc -O2 (gnu17, contract=fast)": ["gcc", "-O2"],
+    "gcc -std=gnu99 -O2 -march=native": ["gcc", "-std=gnu99", "-O2", "-march=native"],
+    "gcc -O3 -march=native": ["gcc", "-O3", "-march=native"],
+    "gcc -O2 -ffp-contract=fast -mfma": ["gcc", "-std=c99", "-O2", "-ffp-contract=fast", "-mfma"],
+    "gcc -Os": ["gcc", "-Os"],
+    "gcc -O0": ["gcc", "-O0"],
+    "clang -O2": ["clang", "-O2"],
+    "clang -O3 -march=native": ["clang", "-O3", "-march=native"],
+}
+"""How a user might build the header, for --contraction (no flag of hcexport's added)."""
+
+BITS_C = r"""
+#define HC_POLICY_IMPLEMENTATION
+#include "hc_policy.h"
+#include <stdio.h>
+#include <stdlib.h>
+int main(int argc, char **argv) {
+    FILE *f = fopen(argv[1], "rb"), *o = fopen(argv[3], "wb");
+    long n = atol(argv[2]), i;
+    float obs[HC_POLICY_OBS_DIM], action[HC_POLICY_ACT_DIM], logits[HC_POLICY_NUM_SUBPOLICIES];
+    (void)argc;
+    for (i = 0; i < n; ++i) {
+        if (fread(obs, sizeof obs, 1, f) != 1) return 1;
+        (void)hc_policy_act(obs, action);
+        (void)hc_policy_logits(obs, logits);
+        fwrite(action, sizeof action, 1, o);
+        fwrite(logits, sizeof logits, 1, o);
+    }
+    fclose(o);
+    return 0;
+}
+"""
+
+
+def build_as_user(c_dir: Path, cmd: list[str], exe: Path, source: str = "") -> Path:
+    """The timer (or ``source``) built with exactly ``cmd`` (compiler and flags)."""
+    src = exe.with_suffix(".c")
+    src.write_text(source or TIMER_C)
+    subprocess.run([*cmd, "-I", str(c_dir), str(src), "-o", str(exe), "-lm"], check=True)
+    return exe
+
+
+def contraction(args, work: Path, base: Path) -> None:
+    from hcexport.commands.compile import compile_file
+
+    ckpt = REPO / "examples" / "cartpole_swingup_hc8.pt"
+    art = work / "art"
+    compile_file(ckpt, art, target="c")
+    generate(base, ckpt, work / "base-c")
+    obs = (np.random.default_rng(0).standard_normal((2000, 5)) * 0.7).astype(np.float32)
+    obs_file = work / "obs.bin"
+    obs_file.write_bytes(obs.tobytes())
+    exes, same = {}, {}
+    ref = None
+    for v, (name, cmd) in enumerate(FLAG_SETS.items()):
+        for kind, c_dir in (("base", work / "base-c"), ("new", art)):
+            exes[(name, kind)] = build_as_user(c_dir, cmd, work / f"t-{kind}-{v}")
+            bits = build_as_user(c_dir, cmd, work / f"b-{kind}-{v}", BITS_C)
+            out = work / f"bits-{kind}-{v}.bin"
+            subprocess.run([str(bits), str(obs_file), str(len(obs)), str(out)], check=True)
+            got = out.read_bytes()
+            ref = got if ref is None else ref  # the first: base built hcexport's way, the certified bits
+            same[(name, kind)] = got == ref
+    times: dict = {k: [] for k in exes}
+    for _ in range(args.rounds):
+        for key, exe in exes.items():
+            times[key].append(run(exe, obs_file, len(obs)))
+    cc = {c: subprocess.run([c, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+          for c in ("gcc", "clang")}
+    print(f"{cc['gcc']}; {cc['clang']}; base {args.base}; {args.rounds} interleaved rounds; cartpole, "
+          f"ns per hc_policy_act, median (min-max); new/base > 1: the barrier's cost")
+    print(f"{'build':52s} {'base':>22s} {'new':>22s} {'new/base':>18s}  hcexport's bits: base, new")
+    for name in FLAG_SETS:
+        b, n = times[(name, "base")], times[(name, "new")]
+        ratios = [y / x for x, y in zip(b, n)]
+        print(f"{name:52s} {spread(b):>22s} {spread(n):>22s} {statistics.median(ratios):8.3f}x "
+              f"({min(ratios):.2f}-{max(ratios):.2f})  {'yes' if same[(name, 'base')] else 'NO'}, "
+              f"{'yes' if same[(name, 'new')] else 'NO'}")
+
+
 def build(c_dir: Path, flags: list[str], exe: Path) -> Path:
     src = exe.with_suffix(".c")
     src.write_text(TIMER_C)
@@ -234,12 +326,20 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", default=BASE_REV)
     p.add_argument("--rounds", type=int, default=7)
+    p.add_argument("--contraction", action="store_true", help="the barrier's cost, base against new (see above)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         base = work / "base-checkout"
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), args.base], check=True,
                        capture_output=True)
+        if args.contraction:
+            try:
+                contraction(args, work, base)
+            finally:
+                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], check=False,
+                               capture_output=True)
+            return
         try:
             gates = {CARTPOLE: REPO / "examples" / "cartpole_swingup_hc8.pt",
                      "random [256,256] n=24 d_G=64": random_checkpoint(work / "big.pt", obs_dim=24, act_dim=1,
