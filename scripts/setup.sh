@@ -36,6 +36,12 @@ if [ "$dev" = 1 ]; then
   command -v arm-none-eabi-gcc >/dev/null || need_apt+=(gcc-arm-none-eabi)
   [ -e /usr/lib/arm-none-eabi/newlib/libm.a ] || need_apt+=(libnewlib-arm-none-eabi)
   command -v qemu-system-arm >/dev/null || need_apt+=(qemu-system-arm)
+  # tests/test_build_matrix.py: AArch64 (user-mode qemu) and RISC-V rv32 (picolibc, qemu virt)
+  command -v aarch64-linux-gnu-gcc >/dev/null || need_apt+=(gcc-aarch64-linux-gnu)
+  command -v qemu-aarch64-static >/dev/null || need_apt+=(qemu-user-static)
+  command -v riscv64-unknown-elf-gcc >/dev/null || need_apt+=(gcc-riscv64-unknown-elf)
+  [ -e /usr/lib/picolibc/riscv64-unknown-elf/picolibc.specs ] || need_apt+=(picolibc-riscv64-unknown-elf)
+  command -v qemu-system-riscv32 >/dev/null || need_apt+=(qemu-system-misc)
 fi
 if [ "${#need_apt[@]}" -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then

@@ -14,13 +14,16 @@ pins the action and logit bits of its own vectors.
   core's flags, no -std or -std=gnu99, no -O (CMake's empty build type), -O2, -Os, -O3 (its
   RelWithDebInfo, MinSizeRel and Release), never -ffp-contract: the outputs folded into a CRC-32
   on the target and compared with the host's;
+* AArch64 (aarch64-linux-gnu-gcc, static, qemu-aarch64-static: NEON) and RISC-V rv32imafc and
+  rv32imac (riscv64-unknown-elf-gcc with picolibc, qemu-system-riscv32 virt) with the same
+  CMake-like flags; skipped, saying which Debian packages to install, where the tools are missing;
 * freestanding: clang --target=thumbv7em-none-eabihf -ffreestanding -nostdlib (no libc sysroot),
   linked with nothing but libgcc and run on the same board, and gcc -ffreestanding -nostdlib on
   the host with its own _start, run as a Linux program.
 
 Planted, each check fails: the kernels without their barrier, built for the host in GNU mode
-with -march=native and for the M4F with CMake's defaults, give other bits and fail the self-test
-naming the vector; the --tanh libm header does not link freestanding.
+with -march=native and for the M4F, AArch64 and rv32imafc with CMake's defaults, give other bits
+and fail the self-test naming the vector; the --tanh libm header does not build freestanding.
 """
 
 from __future__ import annotations
@@ -64,6 +67,9 @@ M4F_BUILDS = {f"{std or 'no -std'} {opt or 'no -O'}": [*([f"-std={std}"] if std 
 SUBSAMPLE = 10
 """Table builds (the targets) run act_subpolicy and explain on every 10th observation (act and
 logits on all): a -O0 Cortex-M4F build runs about 300,000 emulated instructions a step."""
+SMALL = np.r_[0:1_000, N_RANGES:N_RANGES + ondevice.COUNT + 6]
+"""The rows of table-small/: the first 1,000 observations and every special one, for the soft-float
+RISC-V build (its floats in libgcc take 12 s for the 10,038 rows under qemu)."""
 SELFTEST = re.compile(r"selftest (-?\d+) (-?\d+) (\w+) (-?\d+) ([0-9a-f]{8}) ([0-9a-f]{8})")
 MATRIX = re.compile(r"matrix (\d+) ([0-9a-f]{8})")
 
@@ -133,13 +139,20 @@ def float_words(policy) -> np.ndarray:
     return ~np.array(code + [False] * (1 + 3 * a + a * n))
 
 
+def canonical_nans(words: np.ndarray, policy) -> np.ndarray:
+    """The words with every NaN float as 0x7fc00000: a NaN the arithmetic makes (inf - inf in the
+    logits of huge inputs) has the core's sign and payload, x86's 0xffc00000, Arm's 0x7fc00000."""
+    per, _ = record_words(policy)
+    rows = words.reshape(-1, per)
+    nan = float_words(policy)[None] & ((rows & 0x7FFFFFFF) > 0x7F800000)
+    return np.where(nan, np.uint32(0x7FC00000), rows).ravel()
+
+
 def subsampled_crc(ref: np.ndarray, policy) -> int:
     """zlib.crc32 of the words a table build (matrix_main.c, HC_MATRIX_FULL_EVERY) folds in, a NaN
     (made by the arithmetic, whose sign and payload are the core's) as 0x7fc00000."""
     per, head = record_words(policy)
-    rows = ref.reshape(-1, per)
-    nan = float_words(policy)[None] & ((rows & 0x7FFFFFFF) > 0x7F800000)
-    rows = np.where(nan, np.uint32(0x7FC00000), rows)
+    rows = canonical_nans(ref, policy).reshape(-1, per)
     keep = np.ones(rows.shape, bool)
     keep[np.arange(len(rows)) % SUBSAMPLE != 0, head:] = False
     return zlib.crc32(rows[keep].astype("<u4").tobytes())
@@ -159,11 +172,12 @@ def setup(tmp_path_factory):
     assert proc.returncode == 0, proc.stderr
     m, ref = run_hosted(work / "own", obs_file, work / "own.bin")
     assert int(m.group(1)) == 0, m.group(0)
-    rows = "\n".join("    {" + ", ".join(cgen.c_value_literal(v) for v in row) + "}," for row in obs)
-    (work / "table").mkdir()
-    (work / "table" / "matrix_obs.h").write_text(
-        f"#define HC_MATRIX_N {len(obs)}\n#define HC_MATRIX_FULL_EVERY {SUBSAMPLE}\n"
-        f"static const float hc_matrix_obs[{len(obs)}][{policy.obs_dim}] = {{\n{rows}\n}};\n")
+    for folder, rows in (("table", obs), ("table-small", obs[SMALL])):
+        text = "\n".join("    {" + ", ".join(cgen.c_value_literal(v) for v in row) + "}," for row in rows)
+        (work / folder).mkdir()
+        (work / folder / "matrix_obs.h").write_text(
+            f"#define HC_MATRIX_N {len(rows)}\n#define HC_MATRIX_FULL_EVERY {SUBSAMPLE}\n"
+            f"static const float hc_matrix_obs[{len(rows)}][{policy.obs_dim}] = {{\n{text}\n}};\n")
     return policy, art, work, obs, obs_file, ref
 
 
@@ -295,6 +309,133 @@ def test_cortex_m4f_without_the_barrier_is_caught(setup):
     planted = work / "planted" if (work / "planted").exists() else planted_no_barrier(art, work / "planted")
     elf = m4f_elf(planted, work / "table", work / "m4f-planted.elf", ["-O2"])
     rc, st, mx = run_target(elf)
+    assert rc != 0 and int(st.group(1)) > 0 and st.group(3) in ("action", "logit"), st.group(0)
+    assert int(mx.group(2), 16) != subsampled_crc(ref, policy)
+
+
+# -- AArch64 (Linux, user-mode qemu), as a CMake project builds it ---------------------------------
+
+A64_BUILDS = {f"{std or 'no -std'} {opt or 'no -O'}": [*([f"-std={std}"] if std else []), *([opt] if opt else [])]
+              for std, opt in (("", ""), ("", "-O2"), ("", "-Os"), ("", "-O3"), ("gnu99", "-O2"))}
+A64_TOOLS = ("aarch64-linux-gnu-gcc", "qemu-aarch64-static")
+needs_a64 = pytest.mark.skipif(not all(shutil.which(t) for t in A64_TOOLS),
+                               reason="needs gcc-aarch64-linux-gnu and qemu-user-static (scripts/setup.sh --dev)")
+
+
+def a64_words(art: Path, work: Path, name: str, flags: list[str], obs_file: Path) -> tuple[re.Match, np.ndarray]:
+    """matrix_main.c built by aarch64-linux-gnu-gcc with only ``flags`` (static), run under qemu."""
+    exe = work / ("a64-" + re.sub(r"[^A-Za-z0-9]+", "_", name))
+    proc = subprocess.run(["aarch64-linux-gnu-gcc", *flags, *WARNINGS, "-static", "-I", str(art), str(MAIN), "-o",
+                           str(exe)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[:2000]
+    out = exe.with_suffix(".bin")
+    run = subprocess.run(["qemu-aarch64-static", str(exe), str(obs_file), str(out)], capture_output=True, text=True,
+                         timeout=300)
+    m = SELFTEST.search(run.stdout)
+    assert m, (run.returncode, run.stdout, run.stderr)
+    return m, np.fromfile(out, "<u4")
+
+
+@pytest.fixture(scope="module")
+def a64_runs(setup):
+    _, art, work, _, obs_file, _ = setup
+
+    def one(name):
+        return name, a64_words(art, work, name, A64_BUILDS[name], obs_file)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(one, A64_BUILDS))
+
+
+@needs_a64
+@pytest.mark.parametrize("build", A64_BUILDS)
+def test_aarch64_with_cmakes_flags_gives_hcexports_bits(setup, a64_runs, build):
+    """NEON vectors of 4 (HC_MAC_NEON), FMA in every core, GCC's GNU default contracting: the
+    same words as the host, but for a NaN's sign (canonical_nans)."""
+    policy, _, _, obs, _, ref = setup
+    m, words = a64_runs[build]
+    assert int(m.group(1)) == 0, f"{build}: self-test {m.group(0)}"
+    got, want = canonical_nans(words, policy), canonical_nans(ref, policy)
+    assert np.array_equal(got, want), f"{build}: {first_difference(got, want, policy, obs)}"
+
+
+@needs_a64
+def test_aarch64_without_the_barrier_is_caught(setup):
+    """Planted: the kernels without their barrier, -O2 with gcc's defaults (fmla, fmadd): other
+    bits, and the self-test fails naming a vector."""
+    policy, art, work, obs, obs_file, ref = setup
+    planted = work / "planted" if (work / "planted").exists() else planted_no_barrier(art, work / "planted")
+    m, words = a64_words(planted, work, "planted", ["-O2"], obs_file)
+    assert int(m.group(1)) > 0 and m.group(3) in ("action", "logit") and m.group(5) != m.group(6), m.group(0)
+    assert not np.array_equal(canonical_nans(words, policy), canonical_nans(ref, policy))
+
+
+# -- RISC-V (qemu-system-riscv32 virt, picolibc), as a CMake project builds it ---------------------
+
+RV_TOOLS = ("riscv64-unknown-elf-gcc", "qemu-system-riscv32")
+RV_PICOLIBC = Path("/usr/lib/picolibc/riscv64-unknown-elf/picolibc.specs")
+needs_rv = pytest.mark.skipif(not (all(shutil.which(t) for t in RV_TOOLS) and RV_PICOLIBC.exists()),
+                              reason="needs gcc-riscv64-unknown-elf, picolibc-riscv64-unknown-elf and "
+                                     "qemu-system-misc (scripts/setup.sh --dev)")
+RV_CORE = {"rv32imafc": ["-march=rv32imafc", "-mabi=ilp32f"], "rv32imac": ["-march=rv32imac", "-mabi=ilp32"]}
+RV_BUILDS = {f"{core} {std or 'no -std'} {opt or 'no -O'}": (core, [*([f"-std={std}"] if std else []),
+                                                                   *([opt] if opt else [])])
+             for core, std, opt in (("rv32imafc", "", ""), ("rv32imafc", "", "-O2"), ("rv32imafc", "", "-Os"),
+                                    ("rv32imafc", "gnu99", "-O3"), ("rv32imac", "", "-O2"))}
+"""rv32imafc: hardware floats, FMADD.S in the ISA, so GNU mode's contraction would fuse; rv32imac:
+soft float (libgcc), whose barrier is an integer register, on table-small/ (SMALL)."""
+RV_SEMIHOST = REPO / "c_runtime" / "tests" / "riscv_semihost.c"
+
+
+def rv_run(art: Path, table: Path, elf: Path, core: str, flags: list[str]) -> tuple[int, re.Match, re.Match]:
+    """matrix_main.c for qemu's riscv32 virt board (RAM at 0x80000000), picolibc's crt0."""
+    cmd = ["riscv64-unknown-elf-gcc", *RV_CORE[core], *flags, "--specs=picolibc.specs",
+           "-Wl,--defsym=__flash=0x80000000", "-Wl,--defsym=__flash_size=0x400000",
+           "-Wl,--defsym=__ram=0x80400000", "-Wl,--defsym=__ram_size=0x400000", *WARNINGS, "-DHC_MATRIX_TABLE",
+           "-I", str(art), "-I", str(table), str(MAIN), str(RV_SEMIHOST), "-o", str(elf)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"{cmd}: {proc.stderr[:2000]}"
+    run = subprocess.run(["qemu-system-riscv32", "-M", "virt", "-nographic", "-bios", "none", "-kernel", str(elf),
+                          "-semihosting-config", "enable=on,target=native"], capture_output=True, text=True,
+                         timeout=300, stdin=subprocess.DEVNULL)
+    out = run.stdout + run.stderr  # (qemu writes what semihosting writes on its stderr)
+    st, mx = SELFTEST.search(out), MATRIX.search(out)
+    assert st and mx, (run.returncode, out[-2000:])
+    return run.returncode, st, mx
+
+
+@pytest.fixture(scope="module")
+def rv_runs(setup):
+    _, art, work, _, _, _ = setup
+
+    def one(item):
+        name, (core, flags) = item
+        table = work / ("table" if core == "rv32imafc" else "table-small")
+        return name, rv_run(art, table, work / ("rv-" + re.sub(r"[^A-Za-z0-9]+", "_", name) + ".elf"), core, flags)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(one, RV_BUILDS.items()))
+
+
+@needs_rv
+@pytest.mark.parametrize("build", RV_BUILDS)
+def test_riscv_with_cmakes_flags_gives_hcexports_bits(setup, rv_runs, build):
+    policy, _, _, obs, _, ref = setup
+    rc, st, mx = rv_runs[build]
+    assert int(st.group(1)) == 0 and rc == 0, f"{build}: self-test {st.group(0)}"
+    if RV_BUILDS[build][0] != "rv32imafc":  # table-small/
+        per, _ = record_words(policy)
+        obs, ref = obs[SMALL], ref.reshape(-1, per)[SMALL].ravel()
+    assert int(mx.group(1)) == len(obs)
+    assert int(mx.group(2), 16) == subsampled_crc(ref, policy), f"{build}: the outputs' CRC differs from the host's"
+
+
+@needs_rv
+def test_riscv_without_the_barrier_is_caught(setup):
+    """Planted: the kernels without their barrier, rv32imafc -O2 with gcc's defaults (fmadd.s)."""
+    policy, art, work, _, _, ref = setup
+    planted = work / "planted" if (work / "planted").exists() else planted_no_barrier(art, work / "planted")
+    rc, st, mx = rv_run(planted, work / "table", work / "rv-planted.elf", "rv32imafc", ["-O2"])
     assert rc != 0 and int(st.group(1)) > 0 and st.group(3) in ("action", "logit"), st.group(0)
     assert int(mx.group(2), 16) != subsampled_crc(ref, policy)
 
