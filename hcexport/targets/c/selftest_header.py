@@ -205,7 +205,7 @@ def c_bits(policy: PiecewiseLinearPolicy, obs: np.ndarray, fma_gate: bool = Fals
     arguments replay the variants a build could run instead: ``VARIANTS``)."""
     x = np.ascontiguousarray(np.asarray(obs, F32).reshape(-1, policy.obs_dim))
     n = len(x)
-    finite = np.isfinite(x).all(axis=1)
+    finite = np.asarray(np.isfinite(x).all(axis=1))
     xs = np.where(finite[:, None], x, F32(0)).astype(F32)  # non-finite rows never reach the arithmetic
     if policy.tree is not None:
         k = policy.tree.choose(xs)
@@ -222,7 +222,7 @@ def c_bits(policy: PiecewiseLinearPolicy, obs: np.ndarray, fma_gate: bool = Fals
     logits = np.where(finite[:, None], logits, F32(0)).astype(F32)
     if policy.range_guard:
         r = policy.need_ranges("the range guard")
-        outside = ~((xs >= r.min) & (xs <= r.max)).all(axis=1)
+        outside = ~np.asarray(((xs >= r.min) & (xs <= r.max)).all(axis=1))
         k = np.where((k >= 0) & outside, np.int64(-6), k)
     kk = np.clip(k, 0, None)
     pre = dot_pre(np.asarray(policy.coefficients, F32)[kk], policy.bias, xs, fma=fma_dot, reverse=reverse_dot)
@@ -285,7 +285,7 @@ def _tanh_sensitive(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> np.ndarra
         differs = action_map(hc[idx], low, high).view(U32) != action_map(cr[idx], low, high).view(U32)
     out = np.zeros(flat.shape, bool)
     out[idx[differs]] = True
-    return out.reshape(pre.shape).any(axis=2)
+    return np.asarray(out.reshape(pre.shape).any(axis=2))
 
 
 def _safe_candidates(policy: PiecewiseLinearPolicy, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
