@@ -344,14 +344,15 @@ def build_parser() -> argparse.ArgumentParser:
     ds.set_defaults(func=_cmd_distill)
 
     fw = sub.add_parser("firmware", formatter_class=_HELP,
-                        help="a make project running the controller on an emulated Cortex-M board; --run measures it")
+                        help="a make project running the controller on an emulated board (Cortex-M, RISC-V, AArch64); "
+                             "--run measures it")
     fw.add_argument("artifact", type=Path, help="compiled artifact folder (hcexport compile MODEL --target c -o DIR)")
     fw.add_argument("--board", required=True,  # checked by the library, which lists the boards
-                    help=f"qemu-system-arm board: {', '.join(f'{n} ({b.core})' for n, b in BOARDS.items())}")
+                    help=f"emulated board: {', '.join(f'{n} ({b.core})' for n, b in BOARDS.items())}")
     fw.add_argument("-o", "--output", type=Path, required=True, help="project folder to write (atomically)")
-    fw.add_argument("--opt", default="-Os", help="arm-none-eabi-gcc optimisation: -O0, -O1, -O2, -O3, -Os, -Oz, -Og")
+    fw.add_argument("--opt", default="-Os", help="the compiler's optimisation: -O0, -O1, -O2, -O3, -Os, -Oz, -Og")
     fw.add_argument("--run", action="store_true",
-                    help="build with make, run under qemu-system-arm -icount shift=0 and print the figures")
+                    help="build with make, run under the board's qemu -icount shift=0 and print the figures")
     fw.add_argument("--json", type=Path, help="with --run: write the figures here")
     fw.add_argument("--timeout", type=float, default=120.0, help="with --run: seconds the board may run")
     fw.add_argument("--force", action="store_true", help="replace an existing output folder")

@@ -1,5 +1,6 @@
-"""`hcexport firmware`: the project builds with make on every board without warnings, runs
-under qemu-system-arm with its self-test and CRC passing, and reports plausible figures; and the
+"""`hcexport firmware`: the project builds with make on every Cortex-M board without warnings, runs
+under qemu-system-arm with its self-test and CRC passing, and reports plausible figures (the RISC-V
+and AArch64 boards: tests/test_boards_riscv_aarch64.py); and the
 failures: a header altered in the project (the board's self-test and CRC catch it), a tampered
 artifact (refused before anything is written), an unknown board, a missing compiler, a board
 that never answers (stopped, no qemu left).
@@ -29,6 +30,7 @@ from conftest import REPO
 from factories import random_checkpoint
 
 MODEL = REPO / "examples" / "cartpole_swingup_hc8.pt"
+CORTEX_M = [name for name, b in BOARDS.items() if b.arch == "cortex-m"]
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +50,7 @@ def cli(capfd, *argv) -> tuple[int, str, str]:
     return rc, out, err
 
 
-@pytest.mark.parametrize("board", BOARDS)
+@pytest.mark.parametrize("board", CORTEX_M)
 def test_project_builds_with_make_without_warnings(art, tmp_path, capfd, board):
     out = tmp_path / "fw"
     rc, stdout, err = cli(capfd, "firmware", art, "--board", board, "-o", out)
@@ -93,7 +95,7 @@ STEP_INSNS = {"mps2-an386": (8_000, 60_000), "mps2-an500": (8_000, 60_000),  # 1
               "mps2-an385": (200_000, 1_000_000), "microbit": (400_000, 2_000_000)}
 
 
-@pytest.mark.parametrize("board", BOARDS)
+@pytest.mark.parametrize("board", CORTEX_M)
 def test_run_on_the_board_passes_and_reports_its_figures(art, tmp_path, capfd, board):
     out, report = tmp_path / "fw", tmp_path / "fw.json"
     rc, stdout, err = cli(capfd, "firmware", art, "--board", board, "-o", out, "--run", "--json", report)

@@ -27,6 +27,46 @@ static uint32_t now(void)
     return TIMER_MASK - systick[2];
 }
 
+#elif defined(HC_TIMER_RISCV_MINSTRET)
+
+/* minstret, the instructions-retired CSR, read in machine mode: its low 32 bits, counting up.
+ * (`.option arch, +zicsr`: GCC 12's -march=rv32imac leaves Zicsr to the assembler's default.) */
+#define TIMER_MASK 0xffffffffu
+
+const char *hc_timer_start(void)
+{
+    return "minstret CSR";
+}
+
+static uint32_t now(void)
+{
+    uint32_t v;
+    __asm__ volatile(".option push\n\t.option arch, +zicsr\n\tcsrr %0, minstret\n\t.option pop" : "=r"(v));
+    return v;
+}
+
+#elif defined(HC_TIMER_AARCH64_PMCCNTR)
+
+/* PMCCNTR_EL0, the PMU's cycle counter, read at EL1: PMCR_EL0.E enables the counters,
+ * PMCNTENSET_EL0 bit 31 the cycle counter. Its low 32 bits, counting up. */
+#define TIMER_MASK 0xffffffffu
+
+const char *hc_timer_start(void)
+{
+    uint64_t pmcr;
+    __asm__ volatile("mrs %0, pmcr_el0" : "=r"(pmcr));
+    __asm__ volatile("msr pmcr_el0, %0\n\tmsr pmcntenset_el0, %1\n\tisb" : : "r"(pmcr | 1u),
+                     "r"((uint64_t)1u << 31));
+    return "PMCCNTR_EL0";
+}
+
+static uint32_t now(void)
+{
+    uint64_t v;
+    __asm__ volatile("isb\n\tmrs %0, pmccntr_el0" : "=r"(v));
+    return (uint32_t)v;
+}
+
 #else
 
 /* nRF51 TIMER0 (nRF51 Series Reference Manual, TIMER): tasks START 0x000, CLEAR 0x00C,
@@ -121,8 +161,13 @@ void hc_print_summary(const char *label, uint32_t *insns, size_t count)
 
 __attribute__((noinline)) uint32_t hc_stack_peak(int (*volatile fn)(void))
 {
-    uint32_t sp, *p, *deepest, *bottom;
+    uintptr_t sp;
+    uint32_t *p, *deepest, *bottom;
+#if defined(__riscv)
+    __asm__ volatile("mv %0, sp" : "=r"(sp));
+#else /* Arm, A32/T32 and A64 */
     __asm__ volatile("mov %0, sp" : "=r"(sp));
+#endif
     bottom = (uint32_t *)(sp - HC_PAINT_BYTES);
     if ((uintptr_t)bottom < (uintptr_t)&_ebss) {
         bottom = &_ebss;
@@ -138,7 +183,7 @@ __attribute__((noinline)) uint32_t hc_stack_peak(int (*volatile fn)(void))
             break;
         }
     }
-    return sp - (uint32_t)(uintptr_t)deepest;
+    return (uint32_t)(sp - (uintptr_t)deepest);
 }
 
 char *hc_put_str(char *p, const char *s)

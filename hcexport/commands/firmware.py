@@ -1,9 +1,9 @@
-"""`hcexport firmware`: an artifact in, a make project for an emulated Cortex-M board out, and
-(--run) what the controller costs on that board.
+"""`hcexport firmware`: an artifact in, a make project for an emulated board (Cortex-M, RISC-V or
+AArch64) out, and (--run) what the controller costs on that board.
 
     ARTIFACT --trusted.open_artifact--> the checked C --Project.files--> DIR/ (atomically)
-                                                      --run_project--> make, arm-none-eabi-size, nm,
-                                                                       qemu-system-arm -icount shift=0
+                                                      --run_project--> make, the board's size and nm,
+                                                                       its qemu-system-* -icount shift=0
                                                       --> one table, --json, DIR/README.md's figures
 
 A tampered artifact is refused (every file regenerated and compared) before anything is
@@ -31,7 +31,6 @@ from hcexport.formats.fsutil import atomic_dir, atomic_write_bytes
 from hcexport.targets.firmware import build, project
 from hcexport.targets.firmware.boards import Board, board
 
-RUN_TOOLS = ("arm-none-eabi-gcc", "make", "arm-none-eabi-size", "arm-none-eabi-nm", "qemu-system-arm")
 CONTROLLER_METHOD = ("firmware.elf minus baseline.elf: the same main.c built with -DHC_FIRMWARE_BASELINE, the "
                      "controller and its self-test replaced by stubs (so it counts what they pull in from libgcc "
                      "and libm too)")
@@ -73,8 +72,7 @@ def check_options(opts: FirmwareOptions) -> Board:
         raise BadInput(f"output {str(opts.output)!r} and artifact {str(opts.artifact)!r} overlap; "
                        "write the project elsewhere")
     if opts.run:
-        for name in RUN_TOOLS:
-            build.tool(name)
+        build.tools(b, make_too=True)
     return b
 
 
@@ -100,10 +98,10 @@ def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0, int
     answer within ``timeout_s`` or prints no result. ``int8``: a --precision int8 header, which
     has no self-test and no CRC (both None in the report), so it passes when the run completed."""
     folder = Path(folder)
-    build.make(folder)
+    build.make(folder, board=b)
     elf, base = folder / project.ELF, folder / project.BASELINE_ELF
-    full, baseline = _regions(b, build.section_sizes(elf)), _regions(b, build.section_sizes(base))
-    symbols = build.symbol_sizes(elf)
+    full, baseline = _regions(b, build.section_sizes(elf, b)), _regions(b, build.section_sizes(base, b))
+    symbols = build.symbol_sizes(elf, b)
     vectors = f"{name}_firmware_obs"
     rc, text = build.run_qemu(b, elf, timeout_s)
     figures = project.parse_output(text)
@@ -131,8 +129,9 @@ def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0, int
         "stack_bytes": figures.get("stack_bytes"), "stack_method": STACK_METHOD.replace("NAME", name),
         "timer": {**timer, "resolution_insns": timer.get("insns_per_tick")},
         "steps": figures.get("steps", {}), "qemu_exit_status": rc, "pass": passed,
-        "toolchain": _first_line([build.tool("arm-none-eabi-gcc"), "--version"]),
-        "qemu": _first_line([build.tool("qemu-system-arm"), "--version"]),
+        "compiler": b.toolchain.cc, "libc": b.toolchain.libc, "qemu_machine": b.qemu_machine,
+        "toolchain": _first_line([build.tool(b.toolchain.cc), "--version"]),
+        "qemu": _first_line([build.tool(b.toolchain.qemu), "--version"]),
     }
 
 
@@ -229,8 +228,9 @@ def write_project(opts: FirmwareOptions) -> tuple[Path, dict | None]:
 def show(report: dict, json_path: Path | None = None, say: Callable[[str], None] = print) -> int:
     """Print the table (and write ``json_path``); 0 when the board passed, else 1 with one line
     on stderr saying what failed."""
-    say(f"hcexport firmware: {report['name']} on {report['board']} ({report['core']}), arm-none-eabi-gcc "
-        f"{report.get('opt', '')}, newlib-nano -> {report['project']}/")
+    say(f"hcexport firmware: {report['name']} on {report['board']} ({report['core']}), "
+        f"{report.get('compiler', 'arm-none-eabi-gcc')} {report.get('opt', '')}, {report.get('libc', 'newlib-nano')} "
+        f"-> {report['project']}/")
     rows = figure_rows(report)
     width = max(len(what) for what, _ in rows)
     for what, figure in rows:
@@ -250,6 +250,6 @@ def run(opts: FirmwareOptions, say: Callable[[str], None] = print) -> int:
     if report is None:
         b = board(opts.board)
         say(f"wrote {out}/ for {b.name} ({b.core}): build it with `make -C {out}`, run it with `make -C {out} run` "
-            f"(qemu-system-arm); or pass --run")
+            f"({b.toolchain.qemu}); or pass --run")
         return 0
     return show(report, opts.json, say)

@@ -1,15 +1,18 @@
-"""Build a bare-metal ELF for a board and run it under qemu-system-arm.
+"""Build a bare-metal ELF for a board and run it under QEMU.
 
-    build_elf(board, [main.c], [header dirs], out.elf)  ->  out.elf    (arm-none-eabi-gcc, newlib)
+    build_elf(board, [main.c], [header dirs], out.elf)  ->  out.elf    (the board's gcc and C library)
     run_qemu(board, elf, timeout_s)                      ->  (exit status, semihosting text)
     make(project dir)                                    ->  a firmware project's ELFs (its Makefile)
-    section_sizes(elf), symbol_sizes(elf)                ->  arm-none-eabi-size -A, arm-none-eabi-nm
+    section_sizes(elf), symbol_sizes(elf)                ->  SIZE -A, NM of the board's binutils
 
-The start-up (vector table, reset handler, FPU enable, semihosting write and exit) is
-c_runtime/firmware/startup.c; the memory map is templates/firmware/link.ld.j2 rendered for the
-board. The firmware talks to the host through semihosting, so no UART model is needed. A run
-that does not finish within its limit is killed with its whole process group: no qemu is left
-behind.
+Cortex-M: arm-none-eabi-gcc, newlib (newlib-nano in a project), qemu-system-arm. RISC-V:
+riscv64-unknown-elf-gcc with picolibc (--specs=picolibc.specs), qemu-system-riscv32. AArch64:
+aarch64-linux-gnu-gcc -ffreestanding -nostdlib with libgcc, qemu-system-aarch64 (boards.Toolchain).
+The start-up (vector table or trap vector, reset, FPU enable, semihosting write and exit) is
+c_runtime/firmware/startup.c (Cortex-M), startup_riscv.c or startup_aarch64.c; the memory map is
+the board's templates/firmware/link*.ld.j2. The firmware talks to the host through semihosting on
+every board, so no UART model is needed. A run that does not finish within its limit is killed
+with its whole process group: no qemu is left behind.
 """
 
 from __future__ import annotations
@@ -27,7 +30,13 @@ from hcexport.targets.firmware.boards import Board
 
 TOOLS = {"arm-none-eabi-gcc": "gcc-arm-none-eabi (and libnewlib-arm-none-eabi)",
          "arm-none-eabi-size": "binutils-arm-none-eabi", "arm-none-eabi-nm": "binutils-arm-none-eabi",
-         "qemu-system-arm": "qemu-system-arm", "make": "make"}
+         "qemu-system-arm": "qemu-system-arm", "make": "make",
+         "riscv64-unknown-elf-gcc": "gcc-riscv64-unknown-elf (and picolibc-riscv64-unknown-elf)",
+         "riscv64-unknown-elf-size": "binutils-riscv64-unknown-elf",
+         "riscv64-unknown-elf-nm": "binutils-riscv64-unknown-elf", "qemu-system-riscv32": "qemu-system-misc",
+         "aarch64-linux-gnu-gcc": "gcc-aarch64-linux-gnu", "aarch64-linux-gnu-size": "binutils-aarch64-linux-gnu",
+         "aarch64-linux-gnu-nm": "binutils-aarch64-linux-gnu", "qemu-system-aarch64": "qemu-system-arm"}
+LIBC_PACKAGES = {"picolibc.specs": "picolibc-riscv64-unknown-elf"}
 """Each tool and the Debian package that provides it."""
 STRICT_FLAGS = ("-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wdouble-promotion", "-Wshadow",
                 "-Wvla", "-Wstrict-prototypes", "-Wmissing-prototypes", "-Wcast-qual")
@@ -36,8 +45,9 @@ C_FLAGS = ("-std=c99", "-ffp-contract=off", "-ffunction-sections", "-fdata-secti
 BASE_FLAGS = (*C_FLAGS, "-nostartfiles")
 LINK_FLAGS = ("-Wl,--gc-sections",)
 NANO_SPECS = "--specs=nano.specs"
-"""newlib-nano: what a firmware project (hcexport firmware) links; build_elf links full newlib."""
+"""newlib-nano: what a Cortex-M firmware project (hcexport firmware) links; build_elf links full newlib."""
 LIBS = ("-lm", "-lc", "-lgcc")
+"""Cortex-M's libraries (boards.Toolchain.libs: each architecture's)."""
 
 
 def tool(name: str) -> str:
@@ -49,19 +59,38 @@ def tool(name: str) -> str:
     return path
 
 
-def startup_c() -> Path:
-    return resources.c_runtime_dir() / "firmware" / "startup.c"
+def tools(board: Board, make_too: bool = False) -> None:
+    """Every tool a board's --run needs, and its C library, or the one-line error naming the
+    first that is missing and its Debian package."""
+    t = board.toolchain
+    for name in (t.cc, *(["make"] if make_too else []), t.size, t.nm, t.qemu):
+        tool(name)
+    if t.libc_file is not None:
+        try:
+            found = subprocess.run([tool(t.cc), f"-print-file-name={t.libc_file}"], capture_output=True, text=True,
+                                   timeout=60).stdout.strip()
+        except subprocess.TimeoutExpired:
+            found = ""
+        if not os.path.isabs(found) or not os.path.isfile(found):
+            raise BadInput(f"{t.cc} finds no {t.libc_file}; install the Debian package "
+                           f"{LIBC_PACKAGES[t.libc_file]} (scripts/setup.sh --dev does)")
+
+
+def startup_c(board: Board | None = None) -> Path:
+    """The board's hand-written start-up (Cortex-M's startup.c without a board)."""
+    return resources.c_runtime_dir() / "firmware" / (board.toolchain.startup if board else "startup.c")
 
 
 def link_script(board: Board) -> str:
-    return render_template("firmware/link.ld.j2", board=board)
+    return render_template(board.toolchain.link_template, board=board)
 
 
 def compile_command(board: Board, sources: list[Path], include_dirs: list[Path], out: Path, link_ld: Path,
                     opt: str = "-Os", extra: tuple[str, ...] = ()) -> list[str]:
-    return [tool("arm-none-eabi-gcc"), *board.cflags, *BASE_FLAGS, opt, *STRICT_FLAGS, *extra,
-            "-T", str(link_ld), *LINK_FLAGS, *(f"-I{d}" for d in include_dirs),
-            str(startup_c()), *map(str, sources), *LIBS, "-o", str(out)]
+    t = board.toolchain
+    return [tool(t.cc), *board.cflags, *t.c_flags, *BASE_FLAGS, opt, *STRICT_FLAGS, *extra,
+            "-T", str(link_ld), *t.link_flags, *LINK_FLAGS, *(f"-I{d}" for d in include_dirs),
+            str(startup_c(board)), *map(str, sources), *t.libs, "-o", str(out)]
 
 
 def build_elf(board: Board, sources: list[Path], include_dirs: list[Path], out: Path, opt: str = "-Os",
@@ -74,21 +103,21 @@ def build_elf(board: Board, sources: list[Path], include_dirs: list[Path], out: 
                           capture_output=True, text=True, timeout=300)
     if proc.returncode != 0:
         first = next((line for line in proc.stderr.splitlines() if "error" in line), proc.stderr.strip()[:300])
-        raise CompileError(f"arm-none-eabi-gcc failed for {board.name}: {first}")
+        raise CompileError(f"{board.toolchain.cc} failed for {board.name}: {first}")
     return out
 
 
 def qemu_args(board: Board, icount: bool = True) -> list[str]:
-    """qemu-system-arm's arguments before -kernel. -icount shift=0: one emulated instruction
-    per ns of virtual time, so a timer counts instructions (not cycles), deterministically.
-    (The MPS2 boards' Ethernet model warns that it has no peer; nothing else is connected.)"""
-    return ["-M", board.name, "-nodefaults", "-display", "none", "-monitor", "none",
+    """QEMU's arguments before -kernel. -icount shift=0: one emulated instruction per ns of
+    virtual time, so a timer counts instructions (not cycles), deterministically. (The MPS2
+    boards' Ethernet model warns that it has no peer; nothing else is connected.)"""
+    return ["-M", board.qemu_machine, *board.qemu_extra, "-nodefaults", "-display", "none", "-monitor", "none",
             "-serial", "null", "-semihosting-config", "enable=on,target=native",
             *(["-icount", "shift=0"] if icount else [])]
 
 
 def qemu_command(board: Board, elf: Path, icount: bool = True) -> list[str]:
-    return [tool("qemu-system-arm"), *qemu_args(board, icount), "-kernel", str(elf)]
+    return [tool(board.toolchain.qemu), *qemu_args(board, icount), "-kernel", str(elf)]
 
 
 def run_qemu(board: Board, elf: Path, timeout_s: float = 60.0, icount: bool = True) -> tuple[int, str]:
@@ -105,10 +134,10 @@ def run_qemu(board: Board, elf: Path, timeout_s: float = 60.0, icount: bool = Tr
     return proc.returncode, out + err
 
 
-def make(project: Path, timeout_s: float = 300.0) -> None:
+def make(project: Path, timeout_s: float = 300.0, board: Board | None = None) -> None:
     """Run ``make`` in a firmware project (hcexport firmware): its own Makefile, so what is
     built is what the project's README says. A failure is one CompileError line."""
-    for name in ("make", "arm-none-eabi-gcc"):
+    for name in ("make", board.toolchain.cc if board else "arm-none-eabi-gcc"):
         tool(name)
     try:
         proc = subprocess.run([tool("make"), "-C", str(project)], capture_output=True, text=True, timeout=timeout_s,
@@ -121,13 +150,15 @@ def make(project: Path, timeout_s: float = 300.0) -> None:
         raise CompileError(f"make failed in {project}: {first.strip()[:300]}")
 
 
-NON_ALLOC = (".comment", ".ARM.attributes", ".debug", ".stab", ".gnu.attributes")
-"""Sections of an ELF that are not loaded (arm-none-eabi-size -A lists them at address 0)."""
+NON_ALLOC = (".comment", ".ARM.attributes", ".debug", ".stab", ".gnu.attributes", ".riscv.attributes")
+"""Sections of an ELF that are not loaded (SIZE -A lists them at address 0)."""
 
 
-def section_sizes(elf: Path) -> dict[str, tuple[int, int]]:
-    """{section: (bytes, address)} of the loaded sections of ``elf`` (arm-none-eabi-size -A)."""
-    out = subprocess.run([tool("arm-none-eabi-size"), "-A", str(elf)], capture_output=True, text=True, check=True,
+def section_sizes(elf: Path, board: Board | None = None) -> dict[str, tuple[int, int]]:
+    """{section: (bytes, address)} of the loaded sections of ``elf`` (the board's SIZE -A;
+    arm-none-eabi-size without a board)."""
+    size = board.toolchain.size if board else "arm-none-eabi-size"
+    out = subprocess.run([tool(size), "-A", str(elf)], capture_output=True, text=True, check=True,
                          timeout=60).stdout
     found = {}
     for line in out.splitlines():
@@ -138,9 +169,11 @@ def section_sizes(elf: Path) -> dict[str, tuple[int, int]]:
     return found
 
 
-def symbol_sizes(elf: Path) -> dict[str, int]:
-    """{symbol: bytes} of every sized symbol of ``elf`` (arm-none-eabi-nm --size-sort -S)."""
-    out = subprocess.run([tool("arm-none-eabi-nm"), "--size-sort", "-S", str(elf)], capture_output=True, text=True,
+def symbol_sizes(elf: Path, board: Board | None = None) -> dict[str, int]:
+    """{symbol: bytes} of every sized symbol of ``elf`` (the board's NM --size-sort -S;
+    arm-none-eabi-nm without a board)."""
+    nm = board.toolchain.nm if board else "arm-none-eabi-nm"
+    out = subprocess.run([tool(nm), "--size-sort", "-S", str(elf)], capture_output=True, text=True,
                          check=True, timeout=60).stdout
     sizes: dict[str, int] = {}
     for line in out.splitlines():

@@ -2,13 +2,14 @@
 
     checked C (NAME.h, hc_runtime.h, NAME_selftest.h)  --Project.files-->  {main.c, NAME_vectors.h,
     + board + -Os                                                          Makefile, link.ld, README.md,
-                                                                           startup.c, hc_measure.[ch],
-                                                                           the checked C}
+                                                                           the board's start-up,
+                                                                           hc_measure.[ch], the checked C}
     what the firmware prints  --parse_output-->  self-test, CRC, stack, instructions per step
 
 Every generated file comes from one template of templates/firmware/ (main.c.j2, vectors.h.j2,
-Makefile.j2, README.md.j2, link.ld.j2); the hand-written C (startup.c, hc_measure.c and .h) is
-copied from c_runtime/firmware/; the controller's headers are the bytes hcexport.trusted
+Makefile.j2, README.md.j2, the board's link*.ld.j2); the hand-written C (the board's start-up:
+startup.c on Cortex-M, startup_riscv.c, startup_aarch64.c; hc_measure.c and .h) is copied from
+c_runtime/firmware/; the controller's headers are the bytes hcexport.trusted
 checked, never re-read from the artifact folder. The compiler and warning flags are
 targets.firmware.build's, so the project builds as the tests build firmware.
 """
@@ -33,13 +34,18 @@ VECTORS_N = 1000
 """Observations timed besides the self-test vectors."""
 VECTORS_SEED = 0
 HAND_WRITTEN = ("startup.c", "hc_measure.c", "hc_measure.h")
-"""Copied from c_runtime/firmware/."""
+"""Copied from c_runtime/firmware/ (a Cortex-M project; hand_written(board) for any board)."""
 GENERATED = ("main.c", "link.ld", "Makefile", "README.md")
 ELF, BASELINE_ELF = "firmware.elf", "baseline.elf"
 INT8_RUNTIME_HEADER = "hc_runtime_q.h"
 STEPS_NOT_VECTORS = ("overhead", "selftest", "all", "act_q")
 """The steps lines that are not NAME_act over the timed observations."""
 UNIT = "emulated instructions (QEMU -icount), not cycles"
+
+
+def hand_written(board: Board) -> tuple[str, ...]:
+    """The files a project for ``board`` copies from c_runtime/firmware/."""
+    return (board.toolchain.startup, "hc_measure.c", "hc_measure.h")
 
 
 def check_opt(opt: str) -> str:
@@ -90,7 +96,7 @@ class Project:
         missing = [h for h in self.header_names if h not in self.headers]
         if missing:
             raise BadInput(f"the artifact holds no {', '.join(missing)}; compile it with --target c")
-        ours = [*HAND_WRITTEN, *GENERATED]
+        ours = [*HAND_WRITTEN, *hand_written(self.board), *GENERATED]
         clash = sorted(set(ours) & {*self.header_names, self.vectors_header})
         if clash:
             raise BadInput(f"C name {self.name!r} makes {clash[0]}, a file the firmware project holds already; "
@@ -112,7 +118,7 @@ class Project:
 
     def qemu_command(self, elf: str = ELF) -> list[str]:
         """The command the README gives (tool names, not paths)."""
-        return ["qemu-system-arm", *build.qemu_args(self.board), "-kernel", elf]
+        return [self.board.toolchain.qemu, *build.qemu_args(self.board), "-kernel", elf]
 
     def _context(self) -> dict:
         obs, label, source = timing_observations(self.policy)
@@ -134,6 +140,7 @@ class Project:
             "firmware/device.h.j2", name=self.name, NAME=self.names.macro, board=self.board, opt=self.opt,
             command=_text(self.command or f"hcexport firmware ARTIFACT --board {self.board.name} --run"),
             toolchain=_text(report["toolchain"]), qemu_version=_text(report["qemu"]), timer=self.board.timer_name,
+            libc=self.board.toolchain.libc,
             insns_per_tick=f"{self.board.insns_per_tick:g}", flash=report["flash"]["controller"],
             ram=report["ram"]["controller"], stack=report["stack_bytes"], steps=chosen,
             steps_what="drawn inside the training ranges" if key == "in_range" else "drawn at random (no ranges)",
@@ -145,28 +152,30 @@ class Project:
         """{file name: bytes} of the whole project; ``figures`` (what, figure) go into the README."""
         ctx = self._context()
         b = self.board
-        sources = ["main.c", "startup.c", "hc_measure.c"]
+        t = b.toolchain
+        sources = ["main.c", t.startup, "hc_measure.c"]
         headers = [*self.header_names, self.vectors_header, "hc_measure.h"]
         text = {
             "main.c": render_template("firmware/main.c.j2", **ctx),
             self.vectors_header: render_template("firmware/vectors.h.j2", **ctx),
             "link.ld": build.link_script(b),
             "Makefile": render_template(
-                "firmware/Makefile.j2", **ctx, cpu_flags=b.cflags, warnings=build.STRICT_FLAGS, c_flags=build.C_FLAGS,
-                defines=b.timer_defines,
-                ld_flags=[build.NANO_SPECS, "-nostartfiles", *build.LINK_FLAGS], libs=build.LIBS, sources=sources,
-                headers=headers, qemu_flags=build.qemu_args(b)),
+                "firmware/Makefile.j2", **ctx, cpu_flags=b.cflags, warnings=build.STRICT_FLAGS,
+                c_flags=(*t.c_flags, *build.C_FLAGS), defines=b.timer_defines,
+                ld_flags=[*t.project_link_flags, "-nostartfiles", *build.LINK_FLAGS], libs=t.libs, sources=sources,
+                headers=headers, qemu_flags=build.qemu_args(b), toolchain=t),
             "README.md": render_template(
                 "firmware/README.md.j2", **ctx, task=comment_text(self.policy.env),
                 source_sha256=self.policy.source_sha256,
                 command=_text(self.command or f"hcexport firmware ARTIFACT --board {b.name} -o DIR --opt {self.opt}"),
                 qemu_command=self.qemu_command(), timer=b.timer_name, timer_hz=b.timer_hz,
                 insns_per_tick=f"{b.insns_per_tick:g}", checked_headers=self.header_names, figures=figures or [],
+                toolchain_tools=t, hand_written=hand_written(b),
                 toolchain=_text(toolchain), qemu_version=_text(qemu_version)),
         }
         out = {k: v.encode("ascii") for k, v in text.items()}
         firmware_dir = resources.c_runtime_dir() / "firmware"
-        for f in HAND_WRITTEN:
+        for f in hand_written(b):
             out[f] = (firmware_dir / f).read_bytes()
         for h in self.header_names:
             out[h] = self.headers[h]
