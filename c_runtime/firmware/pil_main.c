@@ -4,7 +4,9 @@
  *
  * Transport: semihosting. The firmware opens ":tt" for reading (QEMU's standard input) and for
  * writing (its standard output) and moves whole frames with SYS_READ and SYS_WRITE: one trap
- * per frame, on every Cortex-M core and every board alike (no UART driver per board).
+ * per frame, on every board alike (no UART driver per board): `bkpt 0xab` on Cortex-M, the
+ * `slli; ebreak; srai` sequence on RISC-V, `hlt #0xf000` on AArch64, whose parameter blocks are
+ * of 64-bit words (uintptr_t here).
  *
  * Frames, both ways, little-endian, every field 4-byte aligned:
  *
@@ -24,9 +26,12 @@
  *                                            'H' (seq 0, at start-up) hello: see send_hello
  *                                            'E' u32 fault, u32 seq received, u32 seq expected
  *
- * ticks are SysTick ticks (processor clock, counting down) around the one call; under QEMU's
- * -icount shift=0 one instruction is one nanosecond, so the host turns ticks into emulated
- * instructions with the calibration of the hello frame (a loop of a known instruction count).
+ * ticks are the board's counter around the one call: SysTick ticks on Cortex-M (processor clock,
+ * counting down), minstret on RISC-V, PMCCNTR_EL0 on AArch64 (both counting up; QEMU 7.2 counts
+ * them in ns of virtual time). Under QEMU's -icount shift=0 one instruction is one nanosecond,
+ * so the host turns ticks into emulated instructions with the calibration of the hello frame (a
+ * loop of a known instruction count; where a tick is one instruction, the cost of reading the
+ * counter, timed on an empty pair of reads, is taken off the calibration).
  *
  * The C prefix of the policy comes from the command line (-DHC_PIL_NAME=NAME -DHC_PIL_MACRO=
  * NAME_in_capitals -DHC_PIL_HEADER="NAME.h" -DNAME_IN_CAPITALS_IMPLEMENTATION); without them, hc_policy.
@@ -70,17 +75,29 @@
 #define OPEN_READ 0u  /* "r" */
 #define OPEN_WRITE 4u /* "w" */
 
+#define CALIBRATION_LOOPS 4194304u /* 2 instructions each: 8.4 M, a clock to better than 1 kHz */
+
+int main(void); /* called by hc_reset_handler (the board's start-up) */
+void hc_write(const char *text);
+
+#if defined(__arm__)
+
 /* SysTick (ARMv6-M and ARMv7-M): 24 bits, counting down. */
 #define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
 #define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
 #define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
 #define SYST_MASK 0x00FFFFFFu
-#define CALIBRATION_LOOPS 4194304u /* 2 instructions each: 8.4 M, a clock to better than 1 kHz */
+#define TIMER_READ() SYST_CVR
+#define TIMER_TICKS(t0, t1) (((t0) - (t1)) & SYST_MASK)
 
-int main(void); /* called by hc_reset_handler (startup.c) */
-void hc_write(const char *text);
+static void timer_start(void)
+{
+    SYST_RVR = SYST_MASK;
+    SYST_CVR = 0u;
+    SYST_CSR = 5u; /* enable, processor clock, no interrupt */
+}
 
-static uint32_t semihost(uint32_t op, const void *arg)
+static uintptr_t semihost(uint32_t op, const void *arg)
 {
     register uint32_t r0 __asm__("r0") = op;
     register const void *r1 __asm__("r1") = arg;
@@ -88,15 +105,118 @@ static uint32_t semihost(uint32_t op, const void *arg)
     return r0;
 }
 
-static uint32_t tt_in, tt_out;
+/* SysTick ticks of a loop of 2 * CALIBRATION_LOOPS instructions (subs, bne). */
+static uint32_t calibrate(void)
+{
+    register uint32_t n __asm__("r0") = CALIBRATION_LOOPS;
+    uint32_t t0 = SYST_CVR, t1;
+#if defined(__thumb2__)
+    __asm__ volatile("1:\n\tsubs %0, %0, #1\n\tbne 1b" : "+l"(n) : : "cc", "memory");
+#else /* ARMv6-M: GCC's inline assembly is in divided syntax, where this sub sets the flags */
+    __asm__ volatile("1:\n\tsub %0, #1\n\tbne 1b" : "+l"(n) : : "cc", "memory");
+#endif
+    t1 = SYST_CVR;
+    return (t0 - t1) & SYST_MASK;
+}
+
+#elif defined(__riscv)
+
+/* minstret, machine mode, its low 32 bits, counting up. */
+static uint32_t timer_read(void)
+{
+    uint32_t v;
+    __asm__ volatile(".option push\n\t.option arch, +zicsr\n\tcsrr %0, minstret\n\t.option pop" : "=r"(v));
+    return v;
+}
+#define TIMER_READ() timer_read()
+#define TIMER_TICKS(t0, t1) ((t1) - (t0))
+
+static void timer_start(void)
+{
+}
+
+static uintptr_t semihost(uintptr_t op, const void *arg)
+{
+    register uintptr_t a0 __asm__("a0") = op;
+    register const void *a1 __asm__("a1") = arg;
+    __asm__ volatile(".option push\n\t.option norvc\n\t.balign 16\n\t"
+                     "slli x0, x0, 0x1f\n\tebreak\n\tsrai x0, x0, 7\n\t.option pop"
+                     : "+r"(a0)
+                     : "r"(a1)
+                     : "memory");
+    return a0;
+}
+
+/* Ticks of a loop of 2 * CALIBRATION_LOOPS instructions (addi, bnez), less those of an empty
+ * pair of reads: the loop's instructions exactly, one tick each. */
+static uint32_t calibrate(void)
+{
+    uint32_t n = CALIBRATION_LOOPS, a, b, c;
+    __asm__ volatile(".option push\n\t.option arch, +zicsr\n\t"
+                     "csrr %1, minstret\n\tcsrr %2, minstret\n\t"
+                     "1:\n\taddi %0, %0, -1\n\tbnez %0, 1b\n\t"
+                     "csrr %3, minstret\n\t.option pop"
+                     : "+r"(n), "=&r"(a), "=&r"(b), "=&r"(c)
+                     :
+                     : "memory");
+    return (c - b) - (b - a);
+}
+
+#elif defined(__aarch64__)
+
+/* PMCCNTR_EL0 at EL1, its low 32 bits, counting up. */
+static uint32_t timer_read(void)
+{
+    uint64_t v;
+    __asm__ volatile("isb\n\tmrs %0, pmccntr_el0" : "=r"(v));
+    return (uint32_t)v;
+}
+#define TIMER_READ() timer_read()
+#define TIMER_TICKS(t0, t1) ((t1) - (t0))
+
+static void timer_start(void)
+{
+    uint64_t pmcr;
+    __asm__ volatile("mrs %0, pmcr_el0" : "=r"(pmcr));
+    __asm__ volatile("msr pmcr_el0, %0\n\tmsr pmcntenset_el0, %1\n\tisb" : : "r"(pmcr | 1u),
+                     "r"((uint64_t)1u << 31));
+}
+
+static uintptr_t semihost(uintptr_t op, const void *arg)
+{
+    register uintptr_t x0 __asm__("x0") = op;
+    register const void *x1 __asm__("x1") = arg;
+    __asm__ volatile("hlt #0xf000" : "+r"(x0) : "r"(x1) : "memory");
+    return x0;
+}
+
+/* As on RISC-V: a loop of 2 * CALIBRATION_LOOPS instructions (subs, b.ne), less an empty pair
+ * of reads. */
+static uint32_t calibrate(void)
+{
+    uint64_t n = CALIBRATION_LOOPS, a, b, c;
+    __asm__ volatile("mrs %1, pmccntr_el0\n\tmrs %2, pmccntr_el0\n\t"
+                     "1:\n\tsubs %0, %0, #1\n\tb.ne 1b\n\t"
+                     "mrs %3, pmccntr_el0"
+                     : "+r"(n), "=&r"(a), "=&r"(b), "=&r"(c)
+                     :
+                     : "cc", "memory");
+    return (uint32_t)((c - b) - (b - a));
+}
+
+#else
+#error "pil_main.c runs on Cortex-M, RISC-V and AArch64 boards"
+#endif
+
+static uintptr_t tt_in, tt_out;
 static uint8_t in_frame[PIL_HEADER_BYTES + PIL_IN_MAX + 4u];
 static uint8_t out_frame[PIL_HEADER_BYTES + PIL_OUT_MAX + 4u];
 
-static uint32_t open_tt(uint32_t mode)
+static uintptr_t open_tt(uint32_t mode)
 {
     static const char tt[] = ":tt";
-    uint32_t block[3];
-    block[0] = (uint32_t)(uintptr_t)tt;
+    uintptr_t block[3]; /* semihosting's parameter blocks: 32-bit words, 64-bit on AArch64 */
+    block[0] = (uintptr_t)tt;
     block[1] = mode;
     block[2] = 3u;
     return semihost(SYS_OPEN, block);
@@ -105,26 +225,27 @@ static uint32_t open_tt(uint32_t mode)
 /* Reads exactly n bytes (a pipe may return fewer per call); 0 when the host has closed it. */
 static int read_bytes(uint8_t *dst, uint32_t n)
 {
-    uint32_t block[3], got = 0u;
+    uintptr_t block[3];
+    uint32_t got = 0u;
     while (got < n) {
-        uint32_t left;
+        uintptr_t left;
         block[0] = tt_in;
-        block[1] = (uint32_t)(uintptr_t)(dst + got);
+        block[1] = (uintptr_t)(dst + got);
         block[2] = n - got;
         left = semihost(SYS_READ, block);
         if (left >= n - got) {
             return 0; /* end of file, or an error */
         }
-        got += (n - got) - left;
+        got += (n - got) - (uint32_t)left;
     }
     return 1;
 }
 
 static void write_bytes(const uint8_t *src, uint32_t n)
 {
-    uint32_t block[3];
+    uintptr_t block[3];
     block[0] = tt_out;
-    block[1] = (uint32_t)(uintptr_t)src;
+    block[1] = (uintptr_t)src;
     block[2] = n;
     (void)semihost(SYS_WRITE, block);
 }
@@ -181,20 +302,6 @@ static void put_answer(int k, uint32_t ticks, const float *x, uint32_t n)
     for (i = 0u; i < n; ++i) {
         put_u32(out_frame + PIL_HEADER_BYTES + 8u + 4u * i, hc_float_bits(x[i]));
     }
-}
-
-/* SysTick ticks of a loop of 2 * CALIBRATION_LOOPS instructions (subs, bne). */
-static uint32_t calibrate(void)
-{
-    register uint32_t n __asm__("r0") = CALIBRATION_LOOPS;
-    uint32_t t0 = SYST_CVR, t1;
-#if defined(__thumb2__)
-    __asm__ volatile("1:\n\tsubs %0, %0, #1\n\tbne 1b" : "+l"(n) : : "cc", "memory");
-#else /* ARMv6-M: GCC's inline assembly is in divided syntax, where this sub sets the flags */
-    __asm__ volatile("1:\n\tsub %0, #1\n\tbne 1b" : "+l"(n) : : "cc", "memory");
-#endif
-    t1 = SYST_CVR;
-    return (t0 - t1) & SYST_MASK;
 }
 
 /* Hello: u32 protocol, obs_dim, act_dim, num_subpolicies, tables crc (computed now), tables crc
@@ -254,13 +361,11 @@ int main(void)
 
     tt_in = open_tt(OPEN_READ);
     tt_out = open_tt(OPEN_WRITE);
-    if (tt_in == 0xFFFFFFFFu || tt_out == 0xFFFFFFFFu) {
+    if (tt_in == (uintptr_t)-1 || tt_out == (uintptr_t)-1) {
         hc_write("pil: cannot open :tt through semihosting\n");
         return 1;
     }
-    SYST_RVR = SYST_MASK;
-    SYST_CVR = 0u;
-    SYST_CSR = 5u; /* enable, processor clock, no interrupt */
+    timer_start();
     send_hello();
     for (;;) {
         uint32_t word, type, length, seq, need, i, t0, t1;
@@ -316,23 +421,23 @@ int main(void)
         }
         /* The timed region: the one call, between two reads of the counter. */
         if (type == 'A') {
-            t0 = SYST_CVR;
+            t0 = TIMER_READ();
             k = PIL_FN(_act)(obs, out);
-            t1 = SYST_CVR;
-            put_answer(k, (t0 - t1) & SYST_MASK, out, ACT_DIM);
+            t1 = TIMER_READ();
+            put_answer(k, TIMER_TICKS(t0, t1), out, ACT_DIM);
             send('a', seq, 8u + 4u * ACT_DIM);
         } else if (type == 'L') {
-            t0 = SYST_CVR;
+            t0 = TIMER_READ();
             k = PIL_FN(_logits)(obs, out);
-            t1 = SYST_CVR;
-            put_answer(k, (t0 - t1) & SYST_MASK, out, NUM_SUBPOLICIES);
+            t1 = TIMER_READ();
+            put_answer(k, TIMER_TICKS(t0, t1), out, NUM_SUBPOLICIES);
             send('l', seq, 8u + 4u * NUM_SUBPOLICIES);
         } else {
             const int forced = (int)get_u32(in_frame + PIL_HEADER_BYTES);
-            t0 = SYST_CVR;
+            t0 = TIMER_READ();
             k = PIL_FN(_act_subpolicy)(forced, obs, out);
-            t1 = SYST_CVR;
-            put_answer(k, (t0 - t1) & SYST_MASK, out, ACT_DIM);
+            t1 = TIMER_READ();
+            put_answer(k, TIMER_TICKS(t0, t1), out, ACT_DIM);
             send('s', seq, 8u + 4u * ACT_DIM);
         }
     }

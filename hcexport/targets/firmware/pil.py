@@ -1,15 +1,16 @@
 """Processor-in-the-loop: the compiled controller on an emulated board, as a backend.
 
-    checked C folder --build_elf(c_runtime/firmware/pil_main.c)--> pil.elf --qemu-system-arm (once)-->
+    checked C folder --build_elf(c_runtime/firmware/pil_main.c)--> pil.elf --the board's qemu (once)-->
     PilPolicy.act(obs [N, obs_dim]): one observation frame out, one answer frame back, per row, in order
 
 The firmware (c_runtime/firmware/pil_main.c, which documents the frames) reads frames from QEMU's
 standard input and writes its answers to QEMU's standard output through semihosting
 (SYS_OPEN ":tt", SYS_READ, SYS_WRITE): one trap per frame, the same on every board. A frame is a
 magic word, its type and length, a sequence number, the payload (float32 bits, little-endian)
-and a CRC-32. The answer to an action frame carries k, the action and the SysTick ticks that
-hc_policy_act took, which the hello frame's calibration loop turns into emulated instructions
-(QEMU -icount shift=0: one instruction per virtual nanosecond).
+and a CRC-32. The answer to an action frame carries k, the action and the ticks that
+hc_policy_act took (SysTick on Cortex-M, minstret on RISC-V, PMCCNTR_EL0 on AArch64), which the
+hello frame's calibration loop turns into emulated instructions (QEMU -icount shift=0: one
+instruction per virtual nanosecond).
 
 A batch (verify's open loop: an episode's observations; the probes) keeps up to WINDOW frames in
 flight, still one frame per row and answered in order; the closed loop sends one observation
@@ -163,10 +164,10 @@ class Hello:
         hz = self.systick_hz
         return CORE_HZ / hz if hz > 0 else float("nan")
 
-    def problem(self, dims: tuple[int, int, int], icount: bool) -> str | None:
+    def problem(self, dims: tuple[int, int, int], icount: bool, timer: str = "SysTick") -> str | None:
         """What is wrong with this hello frame for a controller of ``dims`` (obs_dim, act_dim, d_G),
         field by field, or None. Its calibration's ticks are checked only under -icount, where
-        SysTick runs on emulated time."""
+        the board's ``timer`` (SysTick, 24 bits, on Cortex-M) runs on emulated time."""
         got = (self.obs_dim, self.act_dim, self.num_subpolicies)
         if self.protocol != PROTOCOL or got != dims:
             return (f"the firmware speaks protocol {self.protocol} for (obs_dim, act_dim, d_G) = {got}; "
@@ -178,14 +179,14 @@ class Hello:
             return None
         ticks = self.calibration_ticks
         if ticks == 0:
-            return "its SysTick does not count (0 ticks in the calibration)"
-        if ticks > SYSTICK_MAX:
+            return f"its {timer} does not count (0 ticks in the calibration)"
+        if timer == "SysTick" and ticks > SYSTICK_MAX:
             return f"its hello frame reports {ticks} calibration ticks; a 24-bit SysTick counts at most {SYSTICK_MAX}"
         if ticks > self.calibration_instructions:
-            return (f"its SysTick ticked {ticks} times in {self.calibration_instructions} instructions, faster than "
+            return (f"its {timer} ticked {ticks} times in {self.calibration_instructions} instructions, faster than "
                     f"the core's {CORE_HZ // 1_000_000} MHz under -icount shift=0")
         if self.systick_hz <= 0:
-            return f"its SysTick counts at under 1 kHz ({ticks} ticks in {self.calibration_instructions} instructions)"
+            return f"its {timer} counts at under 1 kHz ({ticks} ticks in {self.calibration_instructions} instructions)"
         return None
 
 
@@ -254,7 +255,7 @@ class PilPolicy:
         timing = Timing()
         workdir = Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
-        build.tool("qemu-system-arm")
+        build.tools(board)
         t = time.perf_counter()
         host = CPolicy.build(c_dir, c_name, obs_dim, act_dim, num_subpolicies, workdir / "host")
         timing.host_build_s = time.perf_counter() - t
@@ -357,14 +358,15 @@ class PilPolicy:
         if frame.kind != "H" or len(frame.payload) != 32:
             raise self._fail(f"its first frame is {frame.kind!r} of {len(frame.payload)} bytes, not a hello")
         hello = Hello(*struct.unpack("<8I", frame.payload))
-        problem = hello.problem((self.obs_dim, self.act_dim, self.num_subpolicies), self.icount)
+        timer = self.board.pil_timer_name
+        problem = hello.problem((self.obs_dim, self.act_dim, self.num_subpolicies), self.icount, timer)
         if problem:
             raise self._fail(problem)
         if not self.icount:
             return hello
-        expected = self.board.systick_hz
+        expected = self.board.pil_timer_hz
         if expected and hello.systick_hz != expected:
-            raise self._fail(f"its SysTick counts at {hello.systick_hz} Hz under -icount shift=0, not {expected} Hz")
+            raise self._fail(f"its {timer} counts at {hello.systick_hz} Hz under -icount shift=0, not {expected} Hz")
         return hello
 
     def exchange(self, kind: str, payload: bytes = b"") -> Frame:
