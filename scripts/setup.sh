@@ -42,6 +42,8 @@ if [ "$dev" = 1 ]; then
   command -v riscv64-unknown-elf-gcc >/dev/null || need_apt+=(gcc-riscv64-unknown-elf)
   [ -e /usr/lib/picolibc/riscv64-unknown-elf/picolibc.specs ] || need_apt+=(picolibc-riscv64-unknown-elf)
   command -v qemu-system-riscv32 >/dev/null || need_apt+=(qemu-system-misc)
+  # the firmware boards sifive-e, riscv32-virt (the tools above) and aarch64-virt (qemu-system-aarch64)
+  command -v qemu-system-aarch64 >/dev/null || need_apt+=(qemu-system-arm)
 fi
 if [ "${#need_apt[@]}" -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
