@@ -194,6 +194,10 @@ BAD = {
                             r"a tensor of size \[4\] with stride \[0\] would expand its storage of 1 values; refused"),
     "overlapping_strides_expand": (lambda: {"t": tensor(Storage(numel=3), size=(2, 2), stride=(1, 1))},
                                    {"0": b"\0" * 12}, r"size \[2, 2\] with stride \[1, 1\] would expand its storage of 3"),
+    "size_past_int64": (lambda: {"t": tensor(size=(0, 2 ** 63), stride=(1, 1))}, {},
+                        r"a tensor of size \(0, 9223372036854775808\) and stride \(1, 1\)"),
+    "no_array_can_have_that_shape": (lambda: {"t": tensor(size=(0, 2 ** 62, 2 ** 62), stride=(1, 1, 1))}, {},
+                                     r"of size \[0, 4611686018427387904, 4611686018427387904\], which no array can have"),
     "tuple_key": (lambda: {("a", 1): 2}, {}, r"a dict key of type tuple \(a checkpoint's keys are strings\)"),
     "integer_past_uint64": (lambda: {"n": 2 ** 64}, {}, r"an integer of 65 bits, outside the 64-bit range"),
     "integer_below_int64": (lambda: {"n": -2 ** 63 - 1}, {}, r"an integer of 64 bits, outside the 64-bit range"),
@@ -304,6 +308,21 @@ def test_overlapping_strides_within_the_storage_read_as_torch_reads_them(tmp_pat
     """Refused is a tensor with more elements than its storage; overlap alone is read (as torch does)."""
     path = archive(tmp_path, {"t": tensor(size=(2, 2), stride=(1, 1))})
     same(read(path), torch.load(path, weights_only=True))
+
+
+def test_a_stride_no_element_steps_by_is_read_as_torch_reads_it(tmp_path):
+    """The fuzz's seed 8611: a (1, 256) actor weight with stride (2^63 - 1, 1) made numpy's byte
+    stride overflow a C long (OverflowError, a traceback from load). A dimension of size 1, or a
+    tensor of no elements, never steps by its stride: read as torch reads it."""
+    obj = {"row": tensor(size=(1, 4), stride=(2 ** 63 - 1, 1)), "none": tensor(size=(0, 3), stride=(2 ** 62, 1))}
+    path = archive(tmp_path, obj)
+    same(read(path), torch.load(path, weights_only=True))
+    good = random_checkpoint(tmp_path / "good.pt", seed=6)
+    d = torch.load(good, weights_only=True)
+    bias = d["actor"]["bias"]
+    d["actor"]["bias"] = torch.empty(0).set_(bias.untyped_storage(), 0, (1,), (2 ** 62,))
+    torch.save(d, tmp_path / "s.pt")
+    assert checkpoint.load(tmp_path / "s.pt").actor["bias"].tobytes() == bias.numpy().tobytes()
 
 
 def _torchs_opcodes():
@@ -455,3 +474,26 @@ def test_read_plain_bounds_the_object_torch_loads(tmp_path):
         with pytest.raises(BadCheckpoint, match=says):
             checkpoint.read_plain(saved(tmp_path, obj))
     assert checkpoint.read_plain(saved(tmp_path, {"x": payloads().doubling_lists(20), "t": torch.zeros(3)}))[0]["x"]
+
+
+def test_the_checkpoint_fuzz():
+    """benchmarks/fuzz_checkpoint.py's mutations of the bundled checkpoint, seeds 0..1499, in this
+    process: no exception but BadCheckpoint, no input past its 10 s alarm, nothing hcexport reads
+    that torch refuses, and everything both read the same values (load: the actor byte for byte,
+    training and evaluation; the reader alone: the whole object). The mutations must reach the
+    unpickler: more than a quarter of them are read by both."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("fuzz_checkpoint", REPO / "benchmarks" / "fuzz_checkpoint.py")
+    fuzz = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("fuzz_checkpoint", fuzz)  # (its dataclasses look their module up there)
+    spec.loader.exec_module(fuzz)
+    c = fuzz.run(range(1500))
+    assert c.inputs == 1500
+    assert c.tracebacks == [], c.tracebacks[:10]
+    assert c.hangs == [], c.hangs[:10]
+    assert c.accepted_torch_refused == [], c.accepted_torch_refused[:10]
+    assert c.differ == [], c.differ[:10]
+    assert c.both_read["load"] > 400 and c.both_read["reader"] > 400, c
+    assert set(c.kinds) == set(fuzz.KINDS)

@@ -138,8 +138,12 @@ class Tensor:
     @functools.cached_property
     def values(self) -> np.ndarray:
         st, numel, width = self.storage, math.prod(self.shape), self.storage.itemsize
+        # A dimension of size 1 (or a tensor of no elements) never steps by its stride, which may be
+        # anything below 2^63 (a (1, 256) weight with stride (2^63 - 1, 1) was the fuzz's seed 8611):
+        # numpy is given 0 there, where the byte stride would overflow a C long.
+        strides = tuple(s * width if d > 1 and numel else 0 for d, s in zip(self.shape, self.stride))
         view = np.lib.stride_tricks.as_strided(st[self.offset:] if numel else st[:0], shape=self.shape,
-                                               strides=tuple(s * width for s in self.stride), writeable=False)
+                                               strides=strides, writeable=False)
         values = np.ascontiguousarray(view)
         values.flags.writeable = False
         return values
@@ -492,6 +496,21 @@ def _scan_pickle(path: Path, data: bytes) -> None:
     if len(data) > MAX_PICKLE_BYTES:
         raise _fail(path, f"has a pickle of {len(data):,} bytes, over the {MAX_PICKLE_BYTES:,}-byte limit (tensors are "
                           "kept in storages, not in the pickle); refused")
+    try:
+        with warnings.catch_warnings():
+            # decoding a text-protocol STRING warns of an invalid escape ("\\q"): a refusal here, never a warning
+            warnings.simplefilter("error")
+            _scan_ops(path, data)
+    except BadCheckpoint:
+        raise
+    except Warning as e:  # (its class's name would read as a warning on stderr)
+        raise _fail(path, f"has a corrupt pickle ({_first_line(e)})") from None
+    except Exception as e:  # pickletools raises ValueError and others on garbage
+        raise _fail(path, f"has a corrupt pickle ({type(e).__name__}: {_first_line(e)})") from None
+
+
+def _scan_ops(path: Path, data: bytes) -> None:
+    """_scan_pickle's walk over the opcodes."""
     stack: list[object] = []
     marks: list[list[object]] = []
     memo: dict[int, object] = {}
@@ -503,53 +522,48 @@ def _scan_pickle(path: Path, data: bytes) -> None:
         del stack[len(stack) - n:]
         return taken
 
-    try:
-        for count, (op, arg_, _) in enumerate(pickletools.genops(data)):
-            name = op.name
-            arg: Any = arg_
-            if count >= MAX_PICKLE_OPS:
-                raise _fail(path, f"its pickle runs more than {MAX_PICKLE_OPS:,} opcodes; refused")
-            if name in _CODE_OPS:
-                raise _fail(path, f"pickle uses the {name} opcode, which can run code; refused")
-            if name in _STRING_OPS:
-                stack.append(arg if isinstance(arg, str) else bytes(arg).decode("latin-1"))
-            elif name == "MARK":
-                marks.append(stack)
-                stack = []
-            elif name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE"):
-                if not stack:
-                    raise _fail(path, "has a malformed pickle (memo write on an empty stack); refused")
-                memo[len(memo) if name == "MEMOIZE" else int(arg)] = stack[-1]
-            elif name in ("GET", "BINGET", "LONG_BINGET"):
-                if int(arg) not in memo:
-                    raise _fail(path, f"has a malformed pickle (memo entry {arg} read before it was written); refused")
-                stack.append(memo[int(arg)])
-            elif name == "DUP":
-                stack.append(pop(1)[0])
-                stack.append(stack[-1])
-            elif name == "GLOBAL":
-                module, _, attr = str(arg).partition(" ")
-                _check_global(path, module, attr)
-                stack.append(_OPAQUE)
-            elif name == "STACK_GLOBAL":
-                module_obj, attr_obj = pop(2)
-                if not (isinstance(module_obj, str) and isinstance(attr_obj, str)):
-                    raise _fail(path, "pickle builds a global from a computed name, which could run code; refused")
-                _check_global(path, module_obj, attr_obj)
-                stack.append(_OPAQUE)
-            elif pickletools.markobject in op.stack_before:
-                if not marks:
-                    raise _fail(path, f"has a malformed pickle ({name} without MARK); refused")
-                stack = marks.pop()
-                pop(op.stack_before.index(pickletools.markobject))
-                stack.extend([_OPAQUE] * len(op.stack_after))
-            else:
-                pop(len(op.stack_before))
-                stack.extend([_OPAQUE] * len(op.stack_after))
-    except BadCheckpoint:
-        raise
-    except Exception as e:  # pickletools raises ValueError and others on garbage
-        raise _fail(path, f"has a corrupt pickle ({type(e).__name__}: {_first_line(e)})") from None
+    for count, (op, arg_, _) in enumerate(pickletools.genops(data)):
+        name = op.name
+        arg: Any = arg_
+        if count >= MAX_PICKLE_OPS:
+            raise _fail(path, f"its pickle runs more than {MAX_PICKLE_OPS:,} opcodes; refused")
+        if name in _CODE_OPS:
+            raise _fail(path, f"pickle uses the {name} opcode, which can run code; refused")
+        if name in _STRING_OPS:
+            stack.append(arg if isinstance(arg, str) else bytes(arg).decode("latin-1"))
+        elif name == "MARK":
+            marks.append(stack)
+            stack = []
+        elif name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE"):
+            if not stack:
+                raise _fail(path, "has a malformed pickle (memo write on an empty stack); refused")
+            memo[len(memo) if name == "MEMOIZE" else int(arg)] = stack[-1]
+        elif name in ("GET", "BINGET", "LONG_BINGET"):
+            if int(arg) not in memo:
+                raise _fail(path, f"has a malformed pickle (memo entry {arg} read before it was written); refused")
+            stack.append(memo[int(arg)])
+        elif name == "DUP":
+            stack.append(pop(1)[0])
+            stack.append(stack[-1])
+        elif name == "GLOBAL":
+            module, _, attr = str(arg).partition(" ")
+            _check_global(path, module, attr)
+            stack.append(_OPAQUE)
+        elif name == "STACK_GLOBAL":
+            module_obj, attr_obj = pop(2)
+            if not (isinstance(module_obj, str) and isinstance(attr_obj, str)):
+                raise _fail(path, "pickle builds a global from a computed name, which could run code; refused")
+            _check_global(path, module_obj, attr_obj)
+            stack.append(_OPAQUE)
+        elif pickletools.markobject in op.stack_before:
+            if not marks:
+                raise _fail(path, f"has a malformed pickle ({name} without MARK); refused")
+            stack = marks.pop()
+            pop(op.stack_before.index(pickletools.markobject))
+            stack.extend([_OPAQUE] * len(op.stack_after))
+        else:
+            pop(len(op.stack_before))
+            stack.extend([_OPAQUE] * len(op.stack_after))
 
 
 def _check_global(path: Path, module: str, name: str) -> None:
@@ -787,7 +801,7 @@ class _Unpickler:
             raise _Refused("_rebuild_tensor_v2 with arguments other than (storage, offset, size, stride, "
                            "requires_grad, {})")
         st, offset, size, stride = args[0], args[1], args[2], args[3]
-        if not (len(size) == len(stride) <= MAX_DIMS and all(type(v) is int and v >= 0 for v in (*size, *stride))):
+        if not (len(size) == len(stride) <= MAX_DIMS and all(type(v) is int and 0 <= v < 2 ** 63 for v in (*size, *stride))):
             raise _Unreadable(f"a tensor of size {short_repr(size)} and stride {short_repr(stride)}")
         n = len(st.values)
         numel = math.prod(size)
@@ -798,6 +812,8 @@ class _Unpickler:
         if numel > n:  # zero or overlapping strides: torch makes a view, a contiguous copy would be larger
             raise _Bound(f"a tensor of size {short_repr(list(size), 80)} with stride {short_repr(list(stride), 80)} "
                          f"would expand its storage of {n} values; refused")
+        if math.prod(d for d in size if d) * st.values.itemsize >= 2 ** 63:  # of no elements, but no array can be that shape
+            raise _Unreadable(f"a tensor of size {short_repr(list(size), 80)}, which no array can have")
         return Tensor(st.dtype, tuple(size), st.values, offset, tuple(stride))
 
 
@@ -818,7 +834,9 @@ def _unpickle(path: Path, archive: _Archive) -> Any:
     if order != b"little":
         raise _fail(path, f"could not be read (its storages are {order[:20]!r}-endian; expected little-endian)")
     try:
-        return _Unpickler(archive).load(archive.pickle)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # as in _scan_pickle: a warning while decoding is a refusal
+            return _Unpickler(archive).load(archive.pickle)
     except _Refused as e:
         raise _fail(path, f"refused by hcexport's weights-only unpickler ({str(e)[:160]})") from None
     except _Unreadable as e:

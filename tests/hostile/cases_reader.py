@@ -11,7 +11,8 @@
          in the manifest encoder; reader-memoize_opcode-*: MEMOIZE, which torch refuses too
 
 and the same bounds from other sides: a 1,599-bit integer torch does read (LONG1), a list that
-holds itself, one 100,000-character string referenced 200 times.
+holds itself, one 100,000-character string referenced 200 times; and a text-protocol string
+whose decoding warns (found by benchmarks/fuzz_checkpoint.py): a refusal, never a warning.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ BUILDERS = {
     "long1_integer": (payloads.long1_integer, r"an integer of 1599 bits, outside the 64-bit range"),
     "self_containing_list": (payloads.self_containing_list, r"training holds a value that contains itself"),
     "shared_string": (payloads.shared_string, r"evaluation expands to more than 8,000,000 values and characters"),
+    "bad_escape_string": (payloads.bad_escape_string,
+                          r"has a corrupt pickle \(invalid escape sequence '\\q'\)$"),
 }
 """name -> (build(good checkpoint, out path), what the refusal says)."""
 EVERY_COMMAND = ("stride_zero_tensor", "doubling_lists", "long4_integer")

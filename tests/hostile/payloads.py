@@ -493,3 +493,9 @@ def shared_string(good: Path, out: Path, chars: int = 100_000, copies: int = 200
     ops = (EMPTY_LIST + MARK + binunicode("n" * chars) + b"r\x00\x00\x00\x7f" + b"j\x00\x00\x00\x7f" * (copies - 1)
            + b"e")
     return with_value(good, out, "evaluation", "notes", ops)
+
+
+def bad_escape_string(good: Path, out: Path) -> Path:
+    """A text-protocol STRING with an invalid escape (S'\\q'): decoding it warns (DeprecationWarning),
+    which the scan must turn into its refusal rather than print."""
+    return with_value(good, out, "training", "text", b"S'\\q'\n")
