@@ -25,8 +25,8 @@ import numpy as np
 
 from hcexport import __version__, resources
 from hcexport.errors import BadInput
-from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.sensors import MAX_TEXT
+from hcexport.policy import PiecewiseLinearPolicy, TaskContract
+from hcexport.sensors import MAX_TEXT, FeatureRanges, SensorContract
 from hcexport.targets.c.names import RUNTIME_HEADERS, CNames, c_identifiers, c_string, comment_text
 
 # -- exact literals ------------------------------------------------------------------------
@@ -226,6 +226,43 @@ def tree_context(policy: PiecewiseLinearPolicy, idents: list[str]) -> dict:
             "thresholds": tree_thresholds(policy).tolist() or [0.0], "table_size": max(1, tree.splits), "rules": rules}
 
 
+def contract_context(names: CNames, task: TaskContract, safe: np.ndarray, sensors: SensorContract | None,
+                     ranges: FeatureRanges | None, range_guard: bool, sha256: str) -> dict:
+    """What templates/_contract.j2 reads, for the float header and the int8 header alike: the
+    features (index, name, identifier, unit, source, meaning, training range) and actions (index,
+    name, identifier, bounds, safe action, unit, what it drives), the contract and the ranges."""
+    features = []
+    for i, (n, ident) in enumerate(zip(task.feature_names, _feature_identifiers(task.feature_names))):
+        f = {"index": i, "name": n, "ident": ident, "unit": "unknown", "source": ["unknown"], "meaning": ["unknown"],
+             "range": None}
+        if sensors is not None:
+            info = sensors.features[i]
+            f.update(unit=_comment_lines(info.unit)[0], source=_comment_lines(info.source),
+                     meaning=_comment_lines(info.meaning))
+        if ranges is not None:
+            f["range"] = {"min": ranges.min[i], "max": ranges.max[i], "p0_1": ranges.p0_1[i], "p99_9": ranges.p99_9[i]}
+        features.append(f)
+    low, high = task.action_low, task.action_high
+    actions = []
+    for i, (n, ident) in enumerate(zip(task.action_names, c_identifiers(task.action_names))):
+        a = {"index": i, "name": n, "ident": ident, "low": low[i], "high": high[i], "safe": safe[i],
+             "unit": "unknown", "drives": ["unknown"]}
+        if sensors is not None:
+            a.update(unit=_comment_lines(sensors.actions[i].unit)[0], drives=_comment_lines(sensors.actions[i].drives))
+        actions.append(a)
+    return {
+        "name": names.prefix, "NAME": names.macro, "version": __version__, "sha256": sha256,
+        "env": task.env, "observation_keys": task.observation_keys,
+        "features": features, "actions": actions, "hex": c_float_literal, "dec": c_decimal_literal,
+        "sensors": sensors, "ranges": ranges, "range_guard": range_guard,
+        "derived_from": None if sensors is None else _comment_lines(sensors.derived_from, 200)[0],
+        "range_source": None if ranges is None else _comment_lines(ranges.source)[0],
+        "control_period": None if sensors is None else repr(float(sensors.control_period_s)),
+        "control_period_literal": None if sensors is None else repr(float(sensors.control_period_s)) + "f",
+        "physics_timestep": None if sensors is None else repr(float(sensors.physics_timestep_s)),
+    }
+
+
 def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
     layers = []
     for index, layer in enumerate(policy.gate if policy.tree is None else ()):
@@ -239,46 +276,19 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
         })
     max_width = max(layer.out_dim for layer in policy.gate) if policy.tree is None else policy.num_subpolicies
     assert policy.scratch_bytes == 2 * 4 * max_width
-    sensors, ranges = policy.sensors, policy.ranges
-    features = []
-    for i, (n, ident) in enumerate(zip(policy.feature_names, _feature_identifiers(policy.feature_names))):
-        f = {"index": i, "name": n, "ident": ident, "unit": "unknown", "source": ["unknown"], "meaning": ["unknown"],
-             "range": None}
-        if sensors is not None:
-            info = sensors.features[i]
-            f.update(unit=_comment_lines(info.unit)[0], source=_comment_lines(info.source),
-                     meaning=_comment_lines(info.meaning))
-        if ranges is not None:
-            f["range"] = {"min": ranges.min[i], "max": ranges.max[i], "p0_1": ranges.p0_1[i], "p99_9": ranges.p99_9[i]}
-        features.append(f)
-    low, high, safe = policy.action_low, policy.action_high, safe_action(policy)
-    actions = []
-    for i, (n, ident) in enumerate(zip(policy.action_names, c_identifiers(policy.action_names))):
-        a = {"index": i, "name": n, "ident": ident, "low": low[i], "high": high[i], "safe": safe[i],
-             "unit": "unknown", "drives": ["unknown"]}
-        if sensors is not None:
-            a.update(unit=_comment_lines(sensors.actions[i].unit)[0], drives=_comment_lines(sensors.actions[i].drives))
-        actions.append(a)
+    contract = contract_context(names, policy.task, safe_action(policy), policy.sensors, policy.ranges,
+                                policy.range_guard, policy.source_sha256)
     return {
-        "name": names.prefix, "NAME": names.macro, "version": __version__, "sha256": policy.source_sha256,
-        "env": policy.env, "observation_keys": policy.observation_keys,
+        **contract,
         "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "num_subpolicies": policy.num_subpolicies,
         "gate_widths": [policy.obs_dim] + [layer.out_dim for layer in policy.gate],
         "macs": policy.macs_per_step, "weight_bytes": policy.weight_bytes,
         "scratch_bytes": policy.scratch_bytes, "max_width": max_width,
         "layers": layers, "logits_buffer": f"scratch[{(len(layers) - 1) % 2}]" if layers else "scratch[0]",
-        "tree": None if policy.tree is None else tree_context(policy, [str(f["ident"]) for f in features]),
-        "features": features, "actions": actions, "table": _coefficient_table(policy),
+        "tree": None if policy.tree is None else tree_context(policy, [str(f["ident"]) for f in contract["features"]]),
+        "table": _coefficient_table(policy),
         "coefficients": policy.coefficients.tolist(), "bias": policy.bias.tolist(),
-        "runtime_headers": RUNTIME_HEADERS, "hex": c_float_literal, "dec": c_decimal_literal,
-        "tables_crc32": f"0x{tables_crc32(policy):08x}u",
-        "sensors": sensors, "ranges": ranges, "range_guard": policy.range_guard,
-        "derived_from": None if sensors is None else _comment_lines(sensors.derived_from, 200)[0],
-        "range_source": None if ranges is None else _comment_lines(ranges.source)[0],
-        "control_period": None if sensors is None else repr(float(sensors.control_period_s)),
-        "control_period_literal": None if sensors is None else repr(float(sensors.control_period_s)) + "f",
-        "physics_timestep": None if sensors is None else repr(float(sensors.physics_timestep_s)),
-        "tanh": tanh,
+        "runtime_headers": RUNTIME_HEADERS, "tables_crc32": f"0x{tables_crc32(policy):08x}u", "tanh": tanh,
     }
 
 
