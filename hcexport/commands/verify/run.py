@@ -345,7 +345,8 @@ def pil_report(backend: PilPolicy, identity: BitIdentity, instructions: list[int
         "tables_crc32": {"computed": f"{h.tables_crc32:#010x}", "expected": f"{h.tables_crc32_expected:#010x}",
                          "ok": backend.tables_crc_ok},
         "instructions_per_step": {
-            "what": "emulated instructions of one hc_policy_act (QEMU -icount shift=0, counted by SysTick), "
+            "what": f"emulated instructions of one hc_policy_act (QEMU -icount shift=0, counted by "
+                    f"{backend.board.pil_timer_name}), "
                     "over the episodes' open- and closed-loop steps",
             "steps": int(len(ins)), "min": int(ins.min()) if len(ins) else None,
             "median": float(np.median(ins)) if len(ins) else None, "max": int(ins.max()) if len(ins) else None,
@@ -619,6 +620,8 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
             "num_subpolicies": reference.num_subpolicies,
             "visited_in_episodes": visited,
             "chosen_on_probes": sorted(set().union(*pr.chosen.values())),
+            "chosen_on_physical_probes": (None if pr.chosen_in_domain is None
+                                          else sorted(set().union(*pr.chosen_in_domain.values()))),
             "chosen": chosen,
             "forced": list(range(reference.num_subpolicies)),
             "exercised": reference.num_subpolicies,
