@@ -6,6 +6,11 @@ Each verdict kind is planted and must be found:
   * two identical logit rows                           -> boundary-only
   * a time limit too short                             -> unknown, never unreachable
 and the bundled cartpole's proof is checked against a million random physical observations.
+Issue 31: the outer polygons hold the whole band of the on-circle tolerance (planted: the circle's
+polygon alone misses it); the widening margin is bracketed on a planted gate whose sub-policy 6
+turns reachable at a known box scale, never counts an "unknown" scale as holding, and its witness
+is held to every backend; --box episodes:5 agrees with a brute-force sample of its box; a union
+is the smallest box holding its parts; a tree gate's margins are exact.
 """
 
 import dataclasses
@@ -13,7 +18,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hcexport.analysis import bounds, milp, radii, reach
+from hcexport.analysis import bounds, milp, radii, reach, tree_reach
 from hcexport.analysis import domain as dm
 from hcexport.backends import NumpyPolicy
 from hcexport.commands.prove.run import check_witnesses
@@ -317,6 +322,24 @@ def test_prove_command_end_to_end(tmp_path, capsys):
     e = r["radii"]["exact_sample"][0]
     assert e["status"] != "exact" or e["certified"] <= e["exact"] + 1e-9
     assert "   6  unreachable   branch-and-bound" in out and "the proof rests on:" in out
+    # issue 31: every verdict names its box and says how much wider it still holds; sub-policy 6 of
+    # the bundled cartpole becomes reachable between 0 % and 5 % wider (the audit: at 5 %), with a
+    # witness at the first scale it is reachable, run on every backend
+    assert r["domain"]["name"] == "the training box" and r["domain"]["on_circle_tolerance"] == dm.ON_CIRCLE
+    assert all(v["widening"]["kind"] == "monotone" for v in r["verdicts"] if v["verdict"] == "reachable")
+    w = r["verdicts"][6]["widening"]
+    assert w["kind"] == "bisected" and w["broken_by"] == "reachable" and w["bracketed"] and not w["undecided"]
+    assert 0 <= w["holds_up_to"] < w["breaks_at"] <= 0.05 and w["breaks_at"] - w["holds_up_to"] <= w["resolution"] + 1e-12
+    assert w["chosen_by"] == {"torch": 6, "onnx": 6, "c": 6}
+    x = np.array([w["witness"]], np.float32)
+    training = dm.training_domain(open_source(CARTPOLE).policy, ((1, 2),))
+    assert dm.grow(training, w["breaks_at"]).physical32(x)[0] and not training.physical32(x)[0]
+    assert not dm.grow(training, w["holds_up_to"]).physical32(x)[0]  # above the margin, as it must be
+    assert reach.certified(open_source(CARTPOLE).policy, x, 6)[0] and w["witness_margin"] > w["delta_at_break"]
+    assert (f"      unreachable over the training box, and up to {100 * w['holds_up_to']:.3g} % wider; reachable at "
+            f"{100 * w['breaks_at']:.3g} % (witness cart_position") in out
+    assert out.count("reachable over the training box, and so over every wider box") == 7
+    assert "cos/sin pairs (1, 2) on the unit circle within 1e-06" in out
 
 
 def test_explain_card_shows_the_verdicts_and_radii(tmp_path):
@@ -331,6 +354,13 @@ def test_explain_card_shows_the_verdicts_and_radii(tmp_path):
     card = " ".join((tmp_path / "ex" / "card.html").read_text().split())
     assert "reachable 7, unreachable 1, boundary-only 0, unknown 0" in card
     assert "Noise radius of a visited step" in card
+    # issue 31: the widening margins, computed within explain's short time limit
+    text = u["reachability"]["widening_text"]
+    assert text[:6] == ["every wider box"] * 6 and text[7] == "every wider box"
+    w = u["reachability"]["widening"][6]
+    assert w["breaks_at"] is not None and 0 < w["breaks_at"] <= 0.05 and text[6] in card
+    assert text[6].startswith("up to ") and "reachable at" in text[6]
+    assert "each cos/sin pair on the unit circle within 1e-06" in card
 
 
 def test_explain_without_ranges_says_why(tmp_path):
@@ -397,3 +427,214 @@ def test_a_box_as_wide_as_float32_is_proved_not_refused(tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     verdicts = json.loads((tmp_path / "r.json").read_text())["verdicts"]
     assert len(verdicts) == 4 and all(v["verdict"] != "unknown" for v in verdicts), verdicts
+
+
+# -- the circle's tolerance, the widening margin, boxes from episodes (issue 31) ----------------
+
+def _inside(poly, pts):
+    """bool [N]: points inside the convex polygon (any vertex order)."""
+    centre = poly.mean(0)
+    v = poly[np.argsort(np.arctan2(*(poly - centre).T[::-1]))]
+    ok = np.ones(len(pts), bool)
+    for p, q in zip(v, np.roll(v, -1, axis=0)):
+        ok &= (q[0] - p[0]) * (pts[:, 1] - p[1]) - (q[1] - p[1]) * (pts[:, 0] - p[0]) >= -1e-15
+    return ok
+
+
+def _band_points(rng, a, b, tol, count=4000):
+    """float64 points r (cos t, sin t), a <= t <= b, with r^2 = 1 +- tol and uniform in between,
+    half of them on the band's two edges."""
+    t = rng.uniform(a, b, count)
+    r2 = np.concatenate([1 + tol * rng.choice([-1.0, 1.0], count // 2), 1 + tol * rng.uniform(-1, 1, count - count // 2)])
+    return np.sqrt(r2)[:, None] * np.c_[np.cos(t), np.sin(t)]
+
+
+def test_arc_polygons_hold_the_band_that_counts_as_physical():
+    """Every point within the on-circle tolerance, |c^2 + s^2 - 1| <= ON_CIRCLE, over the arc, is in
+    its outer polygon: the band's edges, and float32 pairs that physical32 accepts (each a float32
+    cos/sin moved by up to 8 ulps). Planted: the polygon of the circle alone (tolerance 0) misses
+    points of the same band, so the check can fail."""
+    rng = np.random.default_rng(31)
+    missed_without_band = 0
+    d = dm.Domain(np.array([-1.0, -1.0]), np.array([1.0, 1.0]), (dm.Circle(0, 1),), "circle")
+    for i in range(150):
+        a = rng.uniform(-np.pi, np.pi)
+        b = a + (rng.uniform(1e-6, 2 * np.pi) if i % 3 else rng.uniform(1e-7, 1e-3))
+        box = (-1.5, 1.5, -1.5, 1.5) if i % 2 else tuple(sorted(rng.uniform(-1.2, 1.2, 2))) + tuple(
+            sorted(rng.uniform(-1.2, 1.2, 2)))
+        pts = _band_points(rng, a, b, dm.ON_CIRCLE)
+        t = rng.uniform(a, b, 2000)
+        f32 = np.c_[np.cos(t), np.sin(t)].astype(np.float32)
+        steps = rng.integers(-8, 9, size=f32.shape).astype(np.float32)
+        f32 = (f32 + steps * np.spacing(np.abs(f32))).astype(np.float32)
+        f32 = f32[d.physical32(f32)].astype(np.float64)
+        f32 = f32[np.abs(np.angle(np.exp(1j * (np.arctan2(f32[:, 1], f32[:, 0]) - (a + b) / 2)))) <= (b - a) / 2]
+        pts = np.concatenate([pts, f32])
+        pts = pts[(pts[:, 0] >= box[0]) & (pts[:, 0] <= box[1]) & (pts[:, 1] >= box[2]) & (pts[:, 1] <= box[3])]
+        if not len(pts):
+            continue
+        poly = dm.arc_polygon(a, b, box)
+        assert len(poly) >= 3 and _inside(poly, pts).all(), (a, b, box)
+        missed_without_band += int((~_inside(dm.arc_polygon(a, b, box, tolerance=0.0), pts)).sum())
+    assert missed_without_band > 100
+
+
+def linear_gate(policy, s0, k=6, feature=4):
+    """The bundled gate's shape (8 logits over the 5 features) replaced by one whose sub-policy k's
+    margin over the training box grown by s is, at its maximum, exactly s - s0: z_k = (x_f - hi_f)
+    / w_f - s0 against z_0 = 0, every other logit -10, through a ReLU layer that is the identity
+    shifted (x - lo + 3 w > 0 on every box grown by up to 100 %)."""
+    lo, hi = policy.ranges.min.astype(np.float64), policy.ranges.max.astype(np.float64)
+    w = hi - lo
+    shift = lo - 3 * w
+    first = DenseLayer(np.eye(5, dtype=np.float32), (-shift).astype(np.float32))
+    weight = np.zeros((8, 5))
+    bias = np.full(8, -10.0)
+    bias[0] = 0.0
+    weight[k, feature] = 1 / w[feature]
+    bias[k] = -(hi[feature] - shift[feature]) / w[feature] - s0
+    return dataclasses.replace(policy, gate=(first, DenseLayer(weight.astype(np.float32), bias.astype(np.float32))))
+
+
+@pytest.mark.parametrize("s0", [0.3013, 0.0731])
+def test_a_planted_margin_is_bracketed_within_the_resolution(cartpole, domain, s0):
+    """Sub-policy 6 of the planted gate becomes reachable exactly at box scale s0: the bisection
+    brackets it, proven below, a witness above, within the stated resolution; the witness lies in
+    the grown box, outside the training box, and the reference chooses 6 there."""
+    planted = linear_gate(cartpole, s0)
+    base = reach.decide(planted, domain, 30.0, samples=20_000, subpolicies=(6,)).verdicts[0]
+    assert base.verdict == "unreachable"
+    w = reach.widen(planted, domain, base, 60.0, samples=20_000)
+    assert w.kind == "bisected" and w.broken_by == "reachable" and not w.undecided, w
+    assert w.holds_up_to <= s0 <= w.breaks_at and w.breaks_at - w.holds_up_to <= w.resolution + 1e-12, w
+    assert w.bracketed and w.resolution == reach.WIDEN_RESOLUTION
+    grown = dm.grow(domain, w.breaks_at)
+    assert grown.physical32(w.witness[None])[0] and not domain.physical32(w.witness[None])[0]
+    assert reach.certified(planted, w.witness[None], 6)[0]
+    assert np.argmax(NumpyPolicy(planted).logits(w.witness[None]), axis=1)[0] == 6
+    # a proven verdict is proven at every scale it claims: decided again at holds_up_to
+    again = reach.decide(planted, dm.grow(domain, w.holds_up_to), 30.0, samples=20_000, subpolicies=(6,))
+    assert again.verdicts[0].verdict == "unreachable"
+
+
+def _fake(hold_below, unknown_below):
+    """A decider for bisect_scale: unreachable below hold_below, unknown up to unknown_below,
+    reachable above, and the scales it was asked about."""
+    asked = []
+
+    def at(scale, seconds):
+        asked.append(scale)
+        v = "unreachable" if scale < hold_below else "unknown" if scale < unknown_below else "reachable"
+        return reach.Verdict(6, v, "fake", 0.0, witness=np.zeros(5, np.float32) if v == "reachable" else None,
+                             witness_margin=1.0 if v == "reachable" else None), 0.01
+    return at, asked
+
+
+def test_the_bisection_never_reads_unknown_as_holding():
+    """The bisection alone, on deciders whose answers are known: the bracket is exact on a clean
+    crossing; a band of "unknown" is never counted as holding (holds_up_to stays below it, and the
+    margin is not called bracketed); unknown everywhere above 0 proves nothing beyond the box; no
+    time, no tries; a reachable verdict is not bisected."""
+    base = reach.Verdict(6, "unreachable", "branch-and-bound", 0.0)
+    at, asked = _fake(0.3013, 0.3013)
+    w = reach.bisect_scale(at, base, 10.0)
+    assert (w.holds_up_to, w.breaks_at) == (0.3, 0.305) and w.bracketed and asked[0] == 1.0 and len(asked) <= 9
+    at, asked = _fake(0.2, 0.4)
+    w = reach.bisect_scale(at, base, 10.0)
+    assert w.holds_up_to < 0.2 and (w.breaks_at is None or w.breaks_at >= 0.4) and not w.bracketed
+    assert w.undecided and all(0.2 <= u < 0.4 for u in w.undecided)
+    assert all(s.scale < 0.2 for s in w.steps if s.verdict == "unreachable")
+    at, _ = _fake(0.0, 2.0)
+    w = reach.bisect_scale(at, base, 10.0)
+    assert w.holds_up_to == 0.0 and w.breaks_at is None and w.undecided and not w.bracketed
+    at, asked = _fake(0.5, 0.5)
+    w = reach.bisect_scale(at, base, 0.0)
+    assert w.holds_up_to == 0.0 and w.breaks_at is None and not asked
+    at, _ = _fake(2.0, 2.0)
+    assert reach.bisect_scale(at, base, 10.0).holds_up_to == 1.0  # holds over the widest box tried
+    assert reach.bisect_scale(None, dataclasses.replace(base, verdict="reachable"), 10.0).kind == "monotone"
+    assert reach.bisect_scale(None, dataclasses.replace(base, verdict="unknown"), 10.0).kind == "not sought"
+
+
+def test_grown_domains_hold_the_box_and_keep_cosines_physical(domain):
+    g = dm.grow(domain, 0.25)
+    width = domain.high - domain.low
+    assert (g.low <= domain.low).all() and (g.high >= domain.high).all()
+    assert np.allclose(g.low[[0, 3, 4]], (domain.low - 0.25 * width)[[0, 3, 4]])
+    assert g.low[1] == -1.0 and g.high[1] == 1.0 and g.low[2] == -1.0 and g.high[2] == 1.0
+    assert g.circles == domain.circles and "grown by 25 %" in g.source
+    top = float(np.finfo(np.float32).max)  # no observation lies beyond float32's range
+    huge = dm.grow(dm.Domain(np.array([-top, -1, -1, 0, top / 2]), np.array([top, 1, 1, 0, top]), domain.circles, "f"), 1)
+    assert (huge.low == [-top, -1, -1, 0, 0]).all() and (huge.high == [top, 1, 1, 0, top]).all()
+
+
+def test_a_widening_witness_a_backend_does_not_choose_fails(proof):
+    """check_witnesses also holds every backend to the reachable witness above each margin."""
+    w = reach.Widening(6, "unreachable", "bisected", 0.005, 1.0, holds_up_to=0.02, breaks_at=0.025,
+                       broken_by="reachable", witness=np.zeros(5, np.float32), witness_margin=0.05)
+    plain = {"c": [0, 1, 2, 3, 4, 5, 7]}
+    check_witnesses(proof, plain, (w,), {"c": [6]})
+    with pytest.raises(VerificationFailed, match=r"backend c chose sub-policy 7 at the widening witness \(box 2\.5 % "
+                                                 r"wider\) of sub-policy 6"):
+        check_witnesses(proof, plain, (w,), {"c": [7]})
+
+
+def test_a_box_of_episodes_agrees_with_a_brute_force_sample_of_it(cartpole):
+    """--box episodes:5: the range of 5 episodes (the compile --ranges-from-episodes recipe),
+    proved; 10^5 physical observations of that box never choose a sub-policy proven unreachable,
+    and every reachable one's witness lies in the box."""
+    from hcexport.commands.prove.run import ProveOptions, run
+    from hcexport.sim import ranges
+
+    r = run(ProveOptions(CARTPOLE, box="episodes:5", episodes=0, time_limit=60.0, backends=("numpy",), widen=False))
+    m = ranges.measure(cartpole, 5, 0)
+    assert r["domain"]["low"] == m.min.astype(np.float64).tolist() and r["domain"]["high"] == m.max.astype(
+        np.float64).tolist()
+    assert r["domain"]["name"] == "the box of episodes:5" and "task seeds 0 .. 4: 3 deterministic, 2 with action noise" \
+        in r["domain"]["source"]
+    assert r["counts"]["unknown"] == 0
+    box = dm.Domain(np.array(r["domain"]["low"]), np.array(r["domain"]["high"]), (dm.Circle(1, 2),), "episodes:5")
+    x = box.sample(110_000, np.random.default_rng(5))[:100_000]
+    assert len(x) == 100_000
+    chosen = set(np.unique(np.argmax(bounds.Gate.of(cartpole).forward(x.astype(np.float64)), axis=1)).tolist())
+    dead = {v["k"] for v in r["verdicts"] if v["verdict"] == "unreachable"}
+    assert dead and not chosen & dead
+    for v in r["verdicts"]:
+        if v["verdict"] == "reachable":
+            assert box.physical32(np.array([v["witness"]], np.float32))[0]
+
+
+def test_a_union_is_the_smallest_box_holding_its_parts(cartpole, tmp_path):
+    import json
+
+    from hcexport.commands.prove import box as box_spec
+
+    lo, hi = cartpole.ranges.min.astype(np.float64), cartpole.ranges.max.astype(np.float64)
+    wide = [[float(a), float(b)] for a, b in zip(lo, hi)]
+    wide[4] = [-9.0, 0.0]
+    (tmp_path / "b.json").write_text(json.dumps(wide))
+    spec = box_spec.parse(f"union:training,{tmp_path / 'b.json'}", cartpole)
+    d, parts = box_spec.domain(spec, cartpole, ((1, 2),))
+    assert d.low[4] == -9.0 and d.high[4] == hi[4] and (d.low[:4] == lo[:4]).all()
+    assert [p["box"] for p in parts] == ["training", str(tmp_path / "b.json")]
+    assert d.source == "the smallest box holding training ranges (episodes:20); box file b.json"
+    assert box_spec.name(spec) == f"the box union:training,{tmp_path / 'b.json'}"[:len("the box ") + 80]
+
+
+def test_a_tree_gate_widening_is_exact_and_bracketed():
+    """A tree gate's verdicts over grown boxes are exact (leaf boxes), so its margins are bracketed
+    with nothing undecided; the tree itself chooses k at each witness above a margin."""
+    tree = open_source(REPO / "examples" / "cartpole_swingup_hc8_tree.pt").policy
+    d = dm.training_domain(tree, ((1, 2),))
+    result, _ = tree_reach.decide(tree, d)
+    wide = reach.widen_all(tree, d, result, 30.0, exact=lambda dom: tree_reach.decide(tree, dom)[0])
+    bisected = [w for w in wide if w.kind == "bisected"]
+    assert bisected and all(w.kind == "monotone" for w, v in zip(wide, result.verdicts) if v.verdict == "reachable")
+    for w in bisected:
+        assert not w.undecided and (w.breaks_at is None and w.holds_up_to == 1.0 or w.bracketed)
+        if w.breaks_at is not None:
+            assert dm.grow(d, w.breaks_at).physical32(w.witness[None])[0] and not d.physical32(w.witness[None])[0]
+            assert tree.tree.choose(w.witness[None])[0] == w.k
+        else:  # holds over the widest box: 10^5 physical points of it never choose k
+            x = dm.grow(d, w.max_scale).sample(100_000, np.random.default_rng(w.k))
+            assert len(x) > 90_000 and not (tree.tree.choose(x) == w.k).any()

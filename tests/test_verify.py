@@ -351,6 +351,16 @@ def test_every_reachable_subpolicy_is_chosen_by_every_backend_at_its_witness(tmp
     assert ("proven reachable 7, unreachable 1; every reachable one chosen by every backend at its witness)"
             in out)
     assert "7 reachability witnesses" in out
+    # issue 31: the probes in the training domain (physical) apart from the others, which a verdict
+    # over that domain says nothing about; no physical probe point chooses the unreachable 6
+    cov = r["coverage"]
+    inside = cov["probes"]["in_domain"]
+    assert inside["witness"] == 7 and 0 < sum(inside.values()) < sum(cov["probes"]["counts"].values())
+    assert 6 not in cov["chosen_on_physical_probes"] and set(cov["chosen_on_physical_probes"]) <= {0, 1, 2, 3, 4, 5, 7}
+    physical = len(cov["chosen_on_physical_probes"])
+    assert (f"{physical} at the {sum(inside.values())} physical probe points (in the training domain: the box, each "
+            f"cos/sin pair on the circle), {len(cov['chosen'])} with all {sum(cov['probes']['counts'].values())} "
+            "probe points and the episodes") in " ".join(out.split())
 
 
 def lowered_at_witness(good):

@@ -17,6 +17,15 @@ the clip (about 1e-16) with a wide margin; a proof rests on that.
 
 A witness is a float32 observation: the box features inside [lo, hi], each pair
 (float32(cos phi), float32(sin phi)) inside the box and on the circle within ``ON_CIRCLE``.
+That is also what prove and verify call physical (``physical32``), and such a pair lies up to
+5e-7 off the circle, so each polygon holds the whole band 1 - ON_CIRCLE <= c^2 + s^2 <= 1 +
+ON_CIRCLE over its arc, not only the arc (``band``): a proof over the domain is then a statement
+about exactly the points ``physical32`` accepts, every float32 observation that counts as
+physical included.
+
+A domain can be grown (``grow``): every bound moved out by s times the box's width, a cos/sin
+feature clipped to [-1, 1], where its physics bounds it. Prove's widening margin (``reach.widen``)
+decides its verdicts again over grown domains.
 """
 
 from __future__ import annotations
@@ -33,6 +42,10 @@ WIDEN = 1e-9
 """rad added to each end of an arc before its outer triangle is built (covers float64 rounding)."""
 ON_CIRCLE = 1e-6
 """A witness's |cos^2 + sin^2 - 1| must be at most this (float32 rounding gives about 1.2e-7)."""
+BAND_SLACK = 1e-12
+"""Added to the band's outer radius and taken from its inner one, on top of sqrt(1 +- ON_CIRCLE):
+physical32 sums the squares in float64 (relative error about 2e-16), so a point it accepts has a
+true radius within 1e-15 of the band."""
 ROOT_ARC = math.pi / 8
 """The longest arc one triangle of an outer polygon covers (the polygon of a whole circle is the
 circumscribed 16-gon)."""
@@ -110,8 +123,10 @@ class Domain:
         if not self.circles:
             return "the box itself (no relaxation)"
         pairs = ", ".join(f"({c.cos}, {c.sin})" for c in self.circles)
-        return (f"the box, with feature pairs {pairs} on the unit circle; each arc is bounded by the "
-                f"triangle of its chord and end tangents (arcs widened by {WIDEN:g} rad), clipped by the box")
+        return (f"the box, with feature pairs {pairs} on the unit circle within {ON_CIRCLE:g} (|cos^2 + sin^2 - 1| "
+                f"<= {ON_CIRCLE:g}: every float32 pair prove and verify call physical); each arc, with that band "
+                f"around it, is bounded by the polygon of its chords and end tangents (arcs widened by {WIDEN:g} rad), "
+                "clipped by the box")
 
     def features(self, params: np.ndarray) -> np.ndarray:
         """float64 [N, n] observations at parameter points [N, n_params]."""
@@ -154,21 +169,34 @@ def root_arcs(domain: Domain, c: Circle) -> list[tuple[float, float]]:
     return [(float(a), float(b)) for a, b in zip(edges[:-1], edges[1:]) if len(arc_polygon(a, b, box))]
 
 
-def arc_polygon(a: float, b: float, box: tuple[float, float, float, float]) -> np.ndarray:
-    """float64 [V, 2]: a convex polygon holding every point (cos phi, sin phi), a <= phi <= b
-    (b - a <= 2 pi), that lies in box = (cos_lo, cos_hi, sin_lo, sin_hi); empty [0, 2] if none can.
+def band(tolerance: float = ON_CIRCLE) -> tuple[float, float]:
+    """(inner, outer) radius of the band of points (c, s) with |c^2 + s^2 - 1| <= tolerance, each
+    moved out by BAND_SLACK: every point physical32 accepts lies between them."""
+    return math.sqrt(1.0 - tolerance) - BAND_SLACK, math.sqrt(1.0 + tolerance) + BAND_SLACK
 
-    The arc is cut into pieces of at most ROOT_ARC; each piece lies in the triangle of its chord
-    and the tangents at its ends, whose apex is at the piece's middle angle, at radius
-    1 / cos(half the piece). The hull of the arc's ends, the pieces' ends and the apexes holds
-    every triangle, so it holds the arc."""
+
+def arc_polygon(a: float, b: float, box: tuple[float, float, float, float],
+                tolerance: float = ON_CIRCLE) -> np.ndarray:
+    """float64 [V, 2]: a convex polygon holding every point r (cos phi, sin phi), a <= phi <= b
+    (b - a <= 2 pi), |r^2 - 1| <= tolerance (the band of ``band``), that lies in box = (cos_lo,
+    cos_hi, sin_lo, sin_hi); empty [0, 2] if none can.
+
+    The arc is cut into pieces of at most ROOT_ARC; each piece of the outer arc (radius r_out)
+    lies in the triangle of its chord and the tangents at its ends, whose apex is at the piece's
+    middle angle, at radius r_out / cos(half the piece). The hull of the pieces' ends on the
+    outer arc and on the inner arc (radius r_in) and the apexes holds every such triangle, so it
+    holds the outer arc; and on each ray phi of a piece it holds the point of the inner ends' chord
+    (radius <= r_in) and the outer arc's point, so, being convex, the whole band between them."""
     a, b = a - WIDEN, b + WIDEN
+    inner, outer = band(tolerance)
     pieces = max(1, math.ceil((b - a) / ROOT_ARC))
     step = (b - a) / pieces
     ends = a + step * np.arange(pieces + 1)
     mids = a + step * (np.arange(pieces) + 0.5)
-    r = 1.0 / math.cos(step / 2)
-    pts = [(math.cos(t), math.sin(t)) for t in ends] + [(r * math.cos(t), r * math.sin(t)) for t in mids]
+    r = outer / math.cos(step / 2)
+    pts = ([(outer * math.cos(t), outer * math.sin(t)) for t in ends]
+           + [(inner * math.cos(t), inner * math.sin(t)) for t in ends]
+           + [(r * math.cos(t), r * math.sin(t)) for t in mids])
     return clip(_hull(np.array(pts)), box)
 
 
@@ -258,6 +286,22 @@ def relax(domain: Domain, plo: np.ndarray, phi: np.ndarray) -> tuple[Relaxed, np
 def boxes(low: np.ndarray, high: np.ndarray) -> Relaxed:
     """Plain boxes of feature space [R, n] (no circles), as bound propagation takes them."""
     return Relaxed(np.asarray(low, np.float64), np.asarray(high, np.float64), (), ())
+
+
+def grow(domain: Domain, scale: float) -> Domain:
+    """``domain`` grown by ``scale`` times its box's width on each side of every feature; a cos/sin
+    feature is clipped to [-1, 1], and every feature to float32's finite range (an observation is
+    float32), never inside the domain's own box, so the grown box holds the domain's."""
+    if not (math.isfinite(scale) and scale >= 0):
+        raise BadInput(f"box scale {scale!r}, expected a number >= 0")
+    width = domain.high - domain.low
+    top = float(np.finfo(np.float32).max)
+    low = np.minimum(domain.low, np.maximum(domain.low - scale * width, -top))
+    high = np.maximum(domain.high, np.minimum(domain.high + scale * width, top))
+    for i in (i for c in domain.circles for i in (c.cos, c.sin)):
+        low[i] = min(domain.low[i], max(low[i], -1.0))
+        high[i] = max(domain.high[i], min(high[i], 1.0))
+    return Domain(low, high, domain.circles, f"{domain.source}, grown by {100 * scale:.4g} % of its width on each side")
 
 
 def training_domain(policy: PiecewiseLinearPolicy, circles: tuple[tuple[int, int], ...]) -> Domain:

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hcexport.analysis import bounds, milp
-from hcexport.analysis.domain import Domain, arc_polygon, relax, root_arcs
+from hcexport.analysis.domain import Domain, arc_polygon, grow, relax, root_arcs
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.reference import gate_error_over_box, gate_forward
 
@@ -326,8 +326,10 @@ class _Search:
 
 
 def decide(policy: PiecewiseLinearPolicy, domain: Domain, time_limit: float, samples: int = 100_000,
-           seed: int = 0, progress=None, milp_fallback: bool = True) -> Reachability:
-    """One verdict per sub-policy over ``domain`` within ``time_limit`` seconds in all."""
+           seed: int = 0, progress=None, milp_fallback: bool = True,
+           subpolicies: tuple[int, ...] | None = None) -> Reachability:
+    """One verdict per sub-policy over ``domain`` within ``time_limit`` seconds in all (only those
+    of ``subpolicies``, in order of k, if given)."""
     t0 = time.monotonic()
     deadline = t0 + time_limit
     delta = rounding_delta(policy, domain)
@@ -340,7 +342,10 @@ def decide(policy: PiecewiseLinearPolicy, domain: Domain, time_limit: float, sam
     verdicts: dict[int, Verdict] = {}
     ties: dict[int, np.ndarray | None] = {}
     best: dict[int, float] = {}
-    for k in range(d_g):
+    wanted = sorted(set(range(d_g) if subpolicies is None else subpolicies))
+    if any(not 0 <= k < d_g for k in wanted):
+        raise ValueError(f"sub-policies {wanted} outside 0 .. {d_g - 1}")
+    for k in wanted:
         t = time.monotonic()
         order = np.argsort(-m_all[:, k])
         best[k] = float(m_all[order[0], k]) if len(x) else -np.inf
@@ -354,11 +359,11 @@ def decide(policy: PiecewiseLinearPolicy, domain: Domain, time_limit: float, sam
         near = np.flatnonzero(m_all[:, k] >= -delta)
         ties[k] = x[near[0]] if len(near) else None
         if w is not None:
-            verdicts[k] = Verdict(k, "reachable", method, sample_seconds / d_g + time.monotonic() - t,
+            verdicts[k] = Verdict(k, "reachable", method, sample_seconds / len(wanted) + time.monotonic() - t,
                                   witness=w, witness_margin=float(search.margin(w[None], k)[0]), best_margin=best[k])
             if progress:
                 progress(verdicts[k])
-    rest = [k for k in range(d_g) if k not in verdicts]
+    rest = [k for k in wanted if k not in verdicts]
     for i, k in enumerate(rest):
         t = time.monotonic()
         share = max((deadline - t) / (len(rest) - i), 0.0)
@@ -376,4 +381,179 @@ def decide(policy: PiecewiseLinearPolicy, domain: Domain, time_limit: float, sam
                               upper_bound=ub, best_margin=b, regions=count)
         if progress:
             progress(verdicts[k])
-    return Reachability(tuple(verdicts[k] for k in range(d_g)), delta, len(x), time.monotonic() - t0, domain)
+    return Reachability(tuple(verdicts[k] for k in wanted), delta, len(x), time.monotonic() - t0, domain)
+
+
+# -- the widening margin -------------------------------------------------------------------
+
+WIDEN_RESOLUTION = 0.005
+"""The widening margin's resolution: the scales tried are multiples of 0.5 % of the box's width."""
+WIDEN_MAX_SCALE = 1.0
+"""The widest box tried: grown by 100 % of its width on each side (three times as wide)."""
+HOLDS = {"unreachable": ("unreachable",), "boundary-only": ("boundary-only", "unreachable")}
+"""Per verdict over the box itself, the verdicts over a grown box under which it still holds."""
+BREAKS = {"unreachable": ("reachable", "boundary-only"), "boundary-only": ("reachable",)}
+"""Per verdict, the verdicts over a grown box that refute it there: a certified witness, or (for
+unreachable) a point where k ties within rounding. "unknown" is neither."""
+
+
+@dataclass(frozen=True)
+class Step:
+    """One decision over a grown box."""
+
+    scale: float
+    verdict: str
+    method: str
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Widening:
+    """How far sub-policy k's verdict over a domain holds when its box grows (``domain.grow``).
+
+    A reachable verdict holds over every wider box: its witness lies in all of them
+    (``kind`` "monotone"). An unreachable or boundary-only one is decided again over grown boxes
+    (``kind`` "bisected"), each by the same sound search: ``holds_up_to`` is the largest scale at
+    which it was proven again (0: only the box itself), ``breaks_at`` the smallest at which it was
+    refuted (a reachable witness there, or for unreachable a tie within rounding), None if none
+    was up to ``max_scale``. Every scale in between is one where the search ran out of time
+    (``undecided``): such a scale never counts as holding. Both verdicts are monotone in the scale
+    (a grown box holds the smaller one, and its rounding bound delta is no smaller), so the margin
+    is bracketed: holds_up_to < true margin <= breaks_at, to ``resolution`` when nothing was left
+    undecided."""
+
+    k: int
+    verdict: str
+    """The verdict over the domain itself."""
+    kind: str
+    """"monotone" (reachable), "bisected" (unreachable, boundary-only), "not sought" (unknown)."""
+    resolution: float
+    max_scale: float
+    holds_up_to: float | None = None
+    breaks_at: float | None = None
+    broken_by: str | None = None
+    """The verdict at breaks_at: "reachable" or "boundary-only"."""
+    witness: np.ndarray | None = None
+    """float32 [n]: at breaks_at, a physical observation of the grown domain where every float32
+    backend must choose k (reachable), or where k ties within rounding (boundary-only)."""
+    witness_margin: float | None = None
+    delta: float | None = None
+    """The rounding bound over the box at breaks_at."""
+    undecided: tuple[float, ...] = ()
+    steps: tuple[Step, ...] = ()
+    note: str = ""
+
+    @property
+    def bracketed(self) -> bool:
+        """The margin is pinned to ``resolution``: refuted at breaks_at, proven just below it."""
+        return (self.holds_up_to is not None and self.breaks_at is not None
+                and self.breaks_at - self.holds_up_to <= self.resolution + 1e-12)
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "verdict": self.verdict,
+                "scale": "the box grown by scale x its width on each side of every feature, a cos/sin feature "
+                         "clipped to [-1, 1]",
+                "resolution": self.resolution, "max_scale": self.max_scale, "holds_up_to": self.holds_up_to,
+                "breaks_at": self.breaks_at, "broken_by": self.broken_by,
+                "witness": None if self.witness is None else [float(v) for v in self.witness],
+                "witness_margin": self.witness_margin, "delta_at_break": self.delta, "bracketed": self.bracketed,
+                "undecided": list(self.undecided),
+                "steps": [{"scale": s.scale, "verdict": s.verdict, "method": s.method, "seconds": round(s.seconds, 3)}
+                          for s in self.steps],
+                "note": self.note}
+
+
+def bisect_scale(decide_at, base: Verdict, time_limit: float, resolution: float = WIDEN_RESOLUTION,
+                 max_scale: float = WIDEN_MAX_SCALE) -> Widening:
+    """The widening margin of ``base`` (k's verdict over the box itself), by bisection on the grid
+    of multiples of ``resolution`` in [0, max_scale]. ``decide_at(scale, seconds)`` is k's
+    verdict over the box grown by ``scale`` (a ``Verdict``, with the rounding bound of that box as
+    a second value), decided soundly within ``seconds``; the first try is max_scale, then the
+    middle of the bracket, each with an equal share of what is left of ``time_limit``."""
+    if base.verdict == "reachable":
+        return Widening(base.k, base.verdict, "monotone", resolution, max_scale,
+                        note="reachable over every wider box: its witness lies in all of them")
+    if base.verdict not in HOLDS:
+        return Widening(base.k, base.verdict, "not sought", resolution, max_scale,
+                        note="the verdict over the box itself is unknown: nothing to widen")
+    deadline = time.monotonic() + time_limit
+    top = max(1, round(max_scale / resolution))
+
+    def scale(j: int) -> float:  # 4 * 0.005 is 0.02, not 0.020000000000000004
+        return round(j * resolution, 12)
+
+    lo, hi = 0, top + 1  # grid indices: proven at lo; hi: the smallest not proven (top + 1: none tried)
+    steps: list[Step] = []
+    undecided: list[int] = []
+    broken: tuple[int, Verdict, float] | None = None
+    j = top
+    while hi - lo > 1:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        tries = 1 + max(0, int(np.ceil(np.log2(max(hi - lo, 2) - 1))))  # this one and the halvings after it
+        t = time.monotonic()
+        v, delta = decide_at(scale(j), left / tries)
+        steps.append(Step(scale(j), v.verdict, v.method, time.monotonic() - t))
+        if v.verdict in HOLDS[base.verdict]:
+            lo = j
+        else:
+            hi = j
+            if v.verdict in BREAKS[base.verdict]:
+                if broken is None or j < broken[0]:
+                    broken = (j, v, delta)
+            else:  # unknown: never counted as holding; the bracket closes on the proven side
+                undecided.append(j)
+        j = (lo + hi) // 2
+    if hi - lo > 1:  # stopped by the time limit before the bracket closed
+        note = "the time limit came before the bracket closed"
+    else:
+        note = ""
+    holds = scale(lo)
+    if broken is None:
+        return Widening(base.k, base.verdict, "bisected", resolution, max_scale, holds_up_to=holds,
+                        undecided=tuple(scale(u) for u in sorted(undecided)), steps=tuple(steps),
+                        note=note or ("holds over the widest box tried" if lo == top else
+                                      "undecided above the proven scale (time limit)"))
+    jb, vb, db = broken
+    return Widening(base.k, base.verdict, "bisected", resolution, max_scale, holds_up_to=holds,
+                    breaks_at=scale(jb), broken_by=vb.verdict, witness=vb.witness,
+                    witness_margin=vb.witness_margin, delta=db,
+                    undecided=tuple(scale(u) for u in sorted(undecided) if u < jb), steps=tuple(steps), note=note)
+
+
+def widen(policy: PiecewiseLinearPolicy, domain: Domain, base: Verdict, time_limit: float,
+          resolution: float = WIDEN_RESOLUTION, max_scale: float = WIDEN_MAX_SCALE, samples: int = 100_000,
+          seed: int = 0, milp_fallback: bool = True) -> Widening:
+    """``bisect_scale`` with ``decide`` over ``grow(domain, scale)`` for sub-policy base.k alone."""
+    def decide_at(scale: float, seconds: float) -> tuple[Verdict, float]:
+        r = decide(policy, grow(domain, scale), seconds, samples=samples, seed=seed, milp_fallback=milp_fallback,
+                   subpolicies=(base.k,))
+        return r.verdicts[0], r.delta
+
+    return bisect_scale(decide_at, base, time_limit, resolution, max_scale)
+
+
+def widen_all(policy: PiecewiseLinearPolicy, domain: Domain, result: Reachability, time_limit: float,
+              resolution: float = WIDEN_RESOLUTION, max_scale: float = WIDEN_MAX_SCALE, samples: int = 100_000,
+              seed: int = 0, exact=None) -> tuple[Widening, ...]:
+    """The widening margin of every verdict of ``result``, in its order. The verdicts to bisect
+    share ``time_limit``, each taking an equal share of what the earlier ones left. Each is
+    ``widen`` (``decide`` over the grown domain), or, given ``exact(domain) -> Reachability``, an
+    exact decision of every verdict that needs no time limit (a tree gate's leaf boxes:
+    ``lambda d: tree_reach.decide(policy, d)[0]``)."""
+    todo = [v for v in result.verdicts if v.verdict in HOLDS]
+    deadline = time.monotonic() + max(time_limit, 0.0)
+    out = {}
+    for i, v in enumerate(todo):
+        share = max(deadline - time.monotonic(), 0.0) / (len(todo) - i)
+        if exact is None:
+            out[v.k] = widen(policy, domain, v, share, resolution, max_scale, samples=samples, seed=seed)
+            continue
+
+        def decide_at(scale: float, _seconds: float, k: int = v.k) -> tuple[Verdict, float]:
+            r = exact(grow(domain, scale))
+            return next(u for u in r.verdicts if u.k == k), r.delta
+
+        out[v.k] = bisect_scale(decide_at, v, share, resolution, max_scale)
+    return tuple(out.get(v.k) or bisect_scale(None, v, 0.0, resolution, max_scale) for v in result.verdicts)

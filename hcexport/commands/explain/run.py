@@ -26,6 +26,7 @@ import csv
 import io
 import json
 import tempfile
+import time
 import unicodedata
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from matplotlib.colors import to_hex
 
 from hcexport import __version__, resources, trusted
 from hcexport.analysis import radii, reach, tree_reach
-from hcexport.analysis.domain import training_domain
+from hcexport.analysis.domain import ON_CIRCLE, training_domain
 from hcexport.backends import NumpyPolicy, Policy
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
@@ -442,6 +443,30 @@ def contract_rows(p: PiecewiseLinearPolicy) -> dict[str, Any]:
 
 REACH_TIME_LIMIT = 30.0
 """Seconds explain gives the reachability verdicts (hcexport prove gives more)."""
+WIDEN_TIME_LIMIT = 10.0
+"""Seconds explain gives the widening margins of the verdicts together (prove gives them what its
+--time-limit leaves); a scale left undecided in them never counts as holding."""
+WIDEN_SAMPLES = 20_000
+"""Random physical observations per grown box (prove: --samples)."""
+
+
+def widening_text(w: reach.Widening) -> str:
+    """A verdict's widening margin in a few words, for the card."""
+    def pct(s: float) -> str:
+        return f"{100 * s:.3g} %"
+
+    if w.kind == "monotone":
+        return "every wider box"
+    if w.kind == "not sought" or w.holds_up_to is None:
+        return "not sought"
+    held = f"up to {pct(w.holds_up_to)} wider" if w.holds_up_to else "the box only"
+    if w.breaks_at is None:
+        if w.undecided:
+            return f"{held}; undecided at {pct(w.undecided[0])} (time limit)"
+        return f"{held} (the widest box tried)" if w.holds_up_to >= w.max_scale else f"{held}; {w.note}"
+    gap = f"; undecided at {pct(w.undecided[0])}" if w.undecided else ""
+    what = "reachable" if w.broken_by == "reachable" else "ties within rounding"
+    return f"{held}{gap}; {what} at {pct(w.breaks_at)}"
 
 
 def prove_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
@@ -454,14 +479,21 @@ def prove_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
     except BadInput as e:
         return {"reachability": {"absent": str(e)}, "noise_radii": {"absent": str(e)}}
     circles = contract.circles(p.env) if p.env in envs.TASKS else ()
+    domain = training_domain(p, circles)
     if p.tree is not None:  # exact, by leaf boxes (hcexport.analysis.tree_reach)
-        result = tree_reach.decide(p, training_domain(p, circles))[0]
+        result = tree_reach.decide(p, domain)[0]
     else:
-        result = reach.decide(p, training_domain(p, circles), REACH_TIME_LIMIT)
+        result = reach.decide(p, domain, REACH_TIME_LIMIT)
+    t = time.monotonic()
+    wide = reach.widen_all(p, domain, result, WIDEN_TIME_LIMIT, samples=WIDEN_SAMPLES,
+                           exact=None if p.tree is None else lambda d: tree_reach.decide(p, d)[0])
     out["reachability"] = {"verdicts": [v.verdict for v in result.verdicts], "methods": [v.method for v in result.verdicts],
                            "delta": result.delta, "seconds": round(result.seconds, 3),
                            "counts": {name: result.count(name) for name in reach.VERDICTS},
-                           "circles": [[c.cos, c.sin] for c in result.domain.circles]}
+                           "circles": [[c.cos, c.sin] for c in result.domain.circles],
+                           "on_circle_tolerance": ON_CIRCLE,
+                           "widening": [w.to_dict() for w in wide], "widening_text": [widening_text(w) for w in wide],
+                           "widening_time_limit": WIDEN_TIME_LIMIT, "widening_seconds": round(time.monotonic() - t, 3)}
     r = radii.certified_radii(p, obs, widths) if p.tree is None else tree_reach.exact_radii(p, obs, widths)
     summary = r.summary()
     per_k = {}

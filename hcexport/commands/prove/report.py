@@ -30,6 +30,39 @@ def verdict_line(v: dict[str, Any], delta: float, checks: dict[str, list[int]], 
                    f"{_num(v['upper_bound'])} ({v['regions']} regions)")
 
 
+def _pct(scale: float) -> str:
+    return f"{100 * scale:.3g} %"
+
+
+def widening_line(v: dict[str, Any], box: str, names: list[str], tree: bool = False) -> str:
+    """What one verdict was proved over, and how much wider its box may grow with it holding:
+    "unreachable over the training box, and up to 2 % wider; reachable at 2.5 % (witness ...)"."""
+    w = v.get("widening")
+    head = f"{v['verdict']} over {box}"
+    if w is None:
+        return head
+    if w["kind"] == "monotone":
+        return head + ", and so over every wider box (its witness lies in each)"
+    if w["kind"] == "not sought":
+        return head + " (time limit): no widening margin sought"
+    held = w["holds_up_to"]
+    out = head + (f", and up to {_pct(held)} wider" if held else " only (proven at no wider scale tried)")
+    if w["breaks_at"] is None:
+        if w["undecided"]:
+            return out + f"; undecided at {_pct(w['undecided'][0])} (time limit)"
+        if held >= w["max_scale"]:
+            return out + " (the widest box tried)"
+        return out + f"; {w['note'] or 'not decided above it'}"
+    if w["undecided"]:
+        out += f"; undecided at {', '.join(_pct(u) for u in w['undecided'])} (time limit)"
+    at = ", ".join(f"{n} {x:.4g}" for n, x in zip(names, w["witness"])) if w["witness"] else "none"
+    if w["broken_by"] == "reachable":
+        chosen = ", ".join(f"{b} {k}" for b, k in w.get("chosen_by", {}).items()) or "no backend run"
+        margin = "" if tree else f"; margin {w['witness_margin']:.4g} > delta {w['delta_at_break']:.4g}"
+        return out + f"; reachable at {_pct(w['breaks_at'])} (witness {at}{margin}; chosen there by {chosen})"
+    return out + f"; ties within rounding at {_pct(w['breaks_at'])} (at {at})"
+
+
 def _num(v: float | None) -> str:
     return "none" if v is None else f"{v:.4g}"
 
@@ -39,25 +72,32 @@ def lines(report: dict[str, Any]) -> list[str]:
     gate = (f"gate: decision tree, depth {report['tree']['depth']}, {report['tree']['leaves']} leaves (distilled from "
             f"the MLP gate {report['gate_hidden']})" if report.get("gate") == "tree" else f"gate {report['gate_hidden']}")
     out = [f"prove {report['source']}: {report['env']}, {report['num_subpolicies']} sub-policies, {gate}",
-           f"domain: {d['source']}; {len(d['low'])} features"
-           + (f", cos/sin pairs {', '.join(f'({a}, {b})' for a, b in d['circles'])} on the unit circle" if d["circles"] else ""),
+           f"domain: {d.get('name', 'the box')} (--box {d.get('box', 'training')}): {d['source']}; {len(d['low'])} features"
+           + (f", cos/sin pairs {', '.join(f'({a}, {b})' for a, b in d['circles'])} on the unit circle within "
+              f"{d['on_circle_tolerance']:g} (every float32 pair prove and verify call physical)" if d["circles"] else ""),
            f"delta (certified float32 rounding bound of two logits over the box): {report['delta']:.6g}",
            "   k  verdict       method              time   evidence"]
     index = 0
+    box = d.get("name", "the box")
+    names = report.get("feature_names") or [f"x{i}" for i in range(len(d["low"]))]
     for v in report["verdicts"]:
         has = v["verdict"] == "reachable"
         out.append(verdict_line(v, report["delta"], report["witness_backends"], index if has else None,
                                 tree=report.get("gate") == "tree"))
+        out.append("      " + widening_line(v, box, names, tree=report.get("gate") == "tree"))
         index += has
     for leaf in report.get("tree", {}).get("leaf_verdicts", []):
         w = "" if leaf["witness"] is None else " at " + ", ".join(f"{x:.6g}" for x in leaf["witness"])
         out.append(f"    leaf {leaf['leaf']:>3} -> B{leaf['k']}: {leaf['verdict']}{w}")
     c = report["counts"]
-    out.append(f"{len(report['verdicts'])} verdicts in {report['reachability_seconds']:.2f} s "
+    out.append(f"{len(report['verdicts'])} verdicts over {box} in {report['reachability_seconds']:.2f} s "
                f"(limit {report['time_limit_s']:g} s): reachable {c['reachable']}, unreachable {c['unreachable']}, "
-               f"boundary-only {c['boundary-only']}, unknown {c['unknown']}")
+               f"boundary-only {c['boundary-only']}, unknown {c['unknown']}"
+               + (f"; widening margins in {report['widening_seconds']:.2f} s" if "widening_seconds" in report else ""))
     if report["witness_backends"]:
-        out.append(f"every witness was run on {', '.join(report['witness_backends'])}: each chose its sub-policy")
+        wide = sum("chosen_by" in v.get("widening", {}) for v in report["verdicts"])
+        out.append(f"every witness{' (and every widening witness)' if wide else ''} was run on "
+                   f"{', '.join(report['witness_backends'])}: each chose its sub-policy")
     out.append("the proof rests on:")
     out += [f"  - {line}" for line in report["rests_on"]]
     r = report.get("radii")

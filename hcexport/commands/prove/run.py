@@ -1,10 +1,16 @@
 """`hcexport prove`: which sub-policies can ever be chosen, and how much sensor noise changes the
 choice, decided over a domain of observations rather than sampled from episodes.
 
-    MODEL.pt | ARTIFACT/ --> PiecewiseLinearPolicy --> domain (training box, or --box FILE.json,
-                                                        with the task's cos/sin pairs on the circle)
+    MODEL.pt | ARTIFACT/ --> PiecewiseLinearPolicy --> domain (--box: the training box, the range of
+                                                        episodes, a file, a union of them; ``prove.box``;
+                                                        the task's cos/sin pairs on the circle within
+                                                        the tolerance physical32 accepts)
                          --> analysis.reach.decide: one verdict per sub-policy, with witnesses
-                         --> the witnesses run on every backend (torch, onnx, c): each must choose k
+                         --> analysis.reach.widen_all: how much wider each verdict's box may grow with
+                             it still proven, by bisection with the same search, in what the
+                             verdicts left of --time-limit
+                         --> the witnesses, and the reachable witnesses just above the margins, run
+                             on every backend (torch, onnx, c): each must choose k
                          --> analysis.radii over the visited states of N deterministic episodes,
                              with analysis.milp.exact_radius on a sample
 
@@ -14,7 +20,6 @@ calibrated from (its own flips are bounded by the quantisation bound, issue 12).
 
 from __future__ import annotations
 
-import json
 import math
 import tempfile
 import time
@@ -28,13 +33,13 @@ from hcexport import trusted
 from hcexport.analysis import bounds, milp, radii, reach, tree_reach
 from hcexport.analysis import domain as dm
 from hcexport.backends import NumpyPolicy
+from hcexport.commands.prove import box as box_spec
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats.fsutil import check_json_path
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.sim import contract, envs
 from hcexport.sim.rollout import rollout, single
 
-MAX_BOX_BYTES = 1 << 20
 EXACT_TIME_LIMIT = 10.0
 """Seconds for the MILPs of one exact radius."""
 
@@ -43,9 +48,11 @@ EXACT_TIME_LIMIT = 10.0
 class ProveOptions:
     source: Path
     box: str = "training"
-    """"training" (the policy's training ranges) or a JSON file of per-feature [lo, hi]."""
+    """"training" (the policy's training ranges), "episodes:N[:SEED]", "union:BOX,..." or a JSON file
+    of per-feature [lo, hi] (``prove.box``)."""
     time_limit: float = 300.0
-    """Seconds for all the reachability verdicts together."""
+    """Seconds for all the reachability verdicts together, and their widening margins in what the
+    verdicts leave."""
     samples: int = 100_000
     seed: int = 0
     episodes: int = 5
@@ -55,86 +62,14 @@ class ProveOptions:
     max_steps: int | None = None
     backends: tuple[str, ...] = field(default=())
     """Backends that must choose k at each witness (default: torch for a checkpoint, onnx, c)."""
+    widen: bool = True
+    """Find each verdict's widening margin (``reach.widen``)."""
+    widen_resolution: float = reach.WIDEN_RESOLUTION
+    widen_max_scale: float = reach.WIDEN_MAX_SCALE
 
 
-FLOAT32_MAX = float(np.finfo(np.float32).max)
-"""The largest bound a box may give: an observation is float32, so a bound beyond its range
-describes no observation (and would overflow the analysis's float64 products and samplers)."""
-MAX_INT_DIGITS = 39
-"""The most digits an integer bound may have (FLOAT32_MAX has 39); a longer one is refused as
-text, before Python converts it (json's own limit, 4,300 digits, raises)."""
-
-
-def _bounded_int(text: str) -> int:
-    """json's parse_int: refuse an integer too long for any float32 before converting it."""
-    digits = len(text.lstrip("-"))
-    if digits > MAX_INT_DIGITS:
-        raise BadInput(f"--box holds an integer of {digits} digits, outside float32's range "
-                       f"(|bound| <= {FLOAT32_MAX:.8g}): an observation is float32")
-    return int(text)
-
-
-def _finite_pair(value: Any, where: str) -> tuple[float, float]:
-    if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise BadInput(f"{where} is {json.dumps(value)[:40]}, expected [lo, hi]")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise BadInput(f"{where} holds {json.dumps(v)[:40]}, expected a number")
-        if isinstance(v, float) and not math.isfinite(v):
-            raise BadInput(f"{where} holds {v!r}, expected a finite number")
-        if abs(v) > FLOAT32_MAX:  # an int is compared exactly, never converted first
-            raise BadInput(f"{where} holds {float(v):.8g}, outside float32's range (|bound| <= {FLOAT32_MAX:.8g}): "
-                           "an observation is float32")
-        out.append(float(v))
-    if out[0] > out[1]:
-        raise BadInput(f"{where} has lo {out[0]!r} > hi {out[1]!r}")
-    return out[0], out[1]
-
-
-def read_box(path: Path, policy: PiecewiseLinearPolicy) -> tuple[np.ndarray, np.ndarray]:
-    """A box file: a JSON list of one [lo, hi] per feature, in order, or an object mapping every
-    feature name to [lo, hi]."""
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise BadInput(f"--box {str(path)!r}: {e.strerror or e}") from None
-    if len(raw) > MAX_BOX_BYTES:
-        raise BadInput(f"--box {str(path)!r} is {len(raw)} bytes, over the limit of {MAX_BOX_BYTES}")
-
-    def constant(name: str) -> float:
-        raise BadInput(f"--box {str(path)!r} holds {name}, expected finite numbers")
-
-    try:
-        data = json.loads(raw.decode("utf-8"), parse_constant=constant, parse_int=_bounded_int)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise BadInput(f"--box {str(path)!r} is not JSON: {str(e).splitlines()[0][:80]}") from None
-    names = policy.feature_names
-    if isinstance(data, dict):
-        unknown = sorted(str(k) for k in data if k not in names)
-        if unknown:
-            raise BadInput(f"--box names feature {unknown[0][:40]!r}, which the policy does not have")
-        missing = [n for n in names if n not in data]
-        if missing:
-            raise BadInput(f"--box gives {len(data)} of the policy's {len(names)} features; {missing[0]!r} is missing")
-        pairs = [_finite_pair(data[n], f"--box feature {n!r}") for n in names]
-    elif isinstance(data, list):
-        if len(data) != len(names):
-            raise BadInput(f"--box gives {len(data)} features; the policy has {len(names)}")
-        pairs = [_finite_pair(v, f"--box feature {i} ({names[i]!r})") for i, v in enumerate(data)]
-    else:
-        raise BadInput(f"--box {str(path)!r} is a JSON {type(data).__name__}, expected a list of [lo, hi] "
-                       "or an object of feature name: [lo, hi]")
-    return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
-
-
-def build_domain(policy: PiecewiseLinearPolicy, box: str) -> dm.Domain:
-    """The domain of the proof: the box, with the task's cos/sin pairs on the unit circle."""
-    circles = contract.circles(policy.env) if policy.env in envs.TASKS else ()
-    if box == "training":
-        return dm.training_domain(policy, circles)
-    low, high = read_box(Path(box), policy)
-    return dm.Domain(low, high, tuple(dm.Circle(i, j) for i, j in circles), f"box file {Path(box).name}")
+def _circles(policy: PiecewiseLinearPolicy) -> tuple[tuple[int, int], ...]:
+    return contract.circles(policy.env) if policy.env in envs.TASKS else ()
 
 
 def check(opts: ProveOptions) -> None:
@@ -153,37 +88,53 @@ def check(opts: ProveOptions) -> None:
     for name in opts.backends:
         if name not in trusted.BACKENDS and not name.startswith("pil:"):
             raise BadInput(f"unknown backend {name!r}; expected one of {', '.join(trusted.BACKENDS)} or pil:BOARD")
+    for name, number, least, most in (("widen_resolution", opts.widen_resolution, 1e-6, 1.0),
+                                      ("widen_max_scale", opts.widen_max_scale, 1e-6, 100.0)):
+        if isinstance(number, bool) or not isinstance(number, (int, float)) or not least <= number <= most:
+            raise BadInput(f"{name} is {number!r}, expected a number in {least:g} .. {most:g}")
     if opts.max_steps is not None and (isinstance(opts.max_steps, bool) or not isinstance(opts.max_steps, int)
                                        or opts.max_steps < 1):
         raise BadInput(f"--max-steps is {opts.max_steps!r}, expected an integer >= 1")
 
 
-def _witness_checks(src: trusted.Source, result: reach.Reachability, names: tuple[str, ...]) -> dict[str, list[int]]:
-    """Each backend's choice at every witness, in verdict order."""
+def _witness_checks(src: trusted.Source, result: reach.Reachability, names: tuple[str, ...],
+                    widenings: tuple[reach.Widening, ...] = ()) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    """Each backend's choice at every witness, in verdict order, and at every widening witness
+    (a reachable one, just above a margin), in widening order."""
     w = result.witnesses()
-    if not len(w):
-        return {}
+    above = [v.witness for v in widenings if v.broken_by == "reachable" and v.witness is not None]
+    x = np.concatenate([w, np.array(above, np.float32).reshape(-1, result.domain.n)])
+    if not len(x):
+        return {}, {}
     t = src.art if src.art is not None else trusted.from_policy(src.policy)
     out: dict[str, list[int]] = {}
     with tempfile.TemporaryDirectory(prefix="hcexport-prove-") as tmp:
         for name in names:
             backend = trusted.make_backend(name, t, Path(tmp), ckpt=src.ckpt)
-            _, k = backend.act(w)
+            _, k = backend.act(x)
             out[name] = [int(v) for v in k]
-    return out
+    return ({name: ks[:len(w)] for name, ks in out.items()} if len(w) else {},
+            {name: ks[len(w):] for name, ks in out.items()} if above else {})
 
 
-def check_witnesses(result: reach.Reachability, checks: dict[str, list[int]]) -> None:
-    """Every backend must choose k at k's reachable witness (every float32 evaluation must)."""
-    rows = [v for v in result.verdicts if v.verdict == "reachable"]
-    for name, ks in checks.items():
-        for v, got in zip(rows, ks):
-            if got != v.k:
-                assert v.witness is not None
-                raise VerificationFailed(
-                    f"backend {name} chose sub-policy {got} at the witness of sub-policy {v.k} "
-                    f"({np.array2string(v.witness, precision=9, separator=', ')}), where every float32 "
-                    f"evaluation must choose {v.k}")
+def check_witnesses(result: reach.Reachability, checks: dict[str, list[int]],
+                    widenings: tuple[reach.Widening, ...] = (), above: dict[str, list[int]] | None = None) -> None:
+    """Every backend must choose k at k's reachable witness (every float32 evaluation must), and
+    at the reachable witness just above each widening margin."""
+    rows = [(v.k, v.witness, "the witness") for v in result.verdicts if v.verdict == "reachable"]
+    wide = [(v.k, v.witness, f"the widening witness (box {100 * (v.breaks_at or 0):.4g} % wider)")
+            for v in widenings if v.broken_by == "reachable" and v.witness is not None]
+    for group, table in ((rows, checks), (wide, above or {})):
+        for name, ks in table.items():
+            if len(ks) != len(group):
+                raise VerificationFailed(f"backend {name} gave {len(ks)} choices for {len(group)} witnesses")
+            for (k, x, what), got in zip(group, ks):
+                if got != k:
+                    assert x is not None
+                    raise VerificationFailed(
+                        f"backend {name} chose sub-policy {got} at {what} of sub-policy {k} "
+                        f"({np.array2string(x, precision=9, separator=', ')}), where every float32 "
+                        f"evaluation must choose {k}")
 
 
 def default_backends(src: trusted.Source) -> tuple[str, ...]:
@@ -200,11 +151,15 @@ def run(opts: ProveOptions, json_path: Path | None = None, progress=None) -> dic
     check_json_path(json_path)
     src = trusted.open_source(opts.source)
     policy = src.policy
-    domain = build_domain(policy, opts.box)
+    spec = box_spec.parse(opts.box, policy)  # every file read, before anything runs
+    box_spec.check_runnable(spec, policy)
     names = opts.backends or default_backends(src)
     if opts.episodes:  # refused before the proof, not after it
         envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
         radii.training_widths(policy)
+    t_box = time.monotonic()
+    domain, parts = box_spec.domain(spec, policy, _circles(policy))
+    box_seconds = time.monotonic() - t_box
     t0 = time.monotonic()
     leaves = None
     if policy.tree is not None:  # exact: one box per leaf (hcexport.analysis.tree_reach)
@@ -214,18 +169,35 @@ def run(opts: ProveOptions, json_path: Path | None = None, progress=None) -> dic
     else:
         result = reach.decide(policy, domain, float(opts.time_limit), samples=opts.samples, seed=opts.seed,
                               progress=progress)
-    checks = _witness_checks(src, result, names)
-    check_witnesses(result, checks)
+    wide: tuple[reach.Widening, ...] = ()
+    t_wide = time.monotonic()
+    if opts.widen:
+        wide = reach.widen_all(policy, domain, result, float(opts.time_limit) - (time.monotonic() - t0),
+                               opts.widen_resolution, opts.widen_max_scale, samples=opts.samples, seed=opts.seed,
+                               exact=None if policy.tree is None else lambda d: tree_reach.decide(policy, d)[0])
+    widen_seconds = time.monotonic() - t_wide
+    checks, above = _witness_checks(src, result, names, wide)
+    check_witnesses(result, checks, wide, above)
+    verdicts = [v.to_dict() for v in result.verdicts]
+    at = 0
+    for d, w in zip(verdicts, wide):
+        d["widening"] = w.to_dict()
+        if w.broken_by == "reachable" and w.witness is not None:
+            d["widening"]["chosen_by"] = {name: ks[at] for name, ks in above.items()}
+            at += 1
     report: dict[str, Any] = {
         "source": str(opts.source), "env": policy.env, "num_subpolicies": policy.num_subpolicies,
-        "gate_hidden": list(policy.gate_hidden),
-        "domain": {"source": domain.source, "low": domain.low.tolist(), "high": domain.high.tolist(),
+        "gate_hidden": list(policy.gate_hidden), "feature_names": list(policy.feature_names),
+        "domain": {"box": spec.text, "name": box_spec.name(spec), "source": domain.source,
+                   "low": domain.low.tolist(), "high": domain.high.tolist(), "parts": parts,
+                   "seconds": round(box_seconds, 3),
                    "circles": [[c.cos, c.sin] for c in domain.circles], "relaxation": domain.relaxation(),
                    "on_circle_tolerance": dm.ON_CIRCLE},
         "delta": result.delta, "time_limit_s": float(opts.time_limit), "samples": result.samples,
-        "verdicts": [v.to_dict() for v in result.verdicts],
+        "verdicts": verdicts,
         "counts": {name: result.count(name) for name in reach.VERDICTS},
         "reachability_seconds": round(result.seconds, 3),
+        "widening_seconds": round(widen_seconds, 3),
         "witness_backends": {name: ks for name, ks in checks.items()},
         "rests_on": rests_on(result) if leaves is None else tree_rests_on(result),
     }
@@ -252,7 +224,15 @@ def rests_on(result: reach.Reachability) -> list[str]:
         out.append("branch and bound uses no solver: CROWN bounds in float64 and the outer polygons above")
     out.append(f"a witness is a float32 observation in the box with each cos/sin pair on the circle within "
                f"{dm.ON_CIRCLE:g}, certified by the float64 reference and its rounding bound at that point")
+    out.append(WIDENING_RESTS_ON)
     return out
+
+
+WIDENING_RESTS_ON = ("each widening margin: the same search over the box grown by s times its width on each side "
+                     "(a cos/sin feature clipped to [-1, 1]), s bisected on multiples of "
+                     f"{100 * reach.WIDEN_RESOLUTION:g} % up to {100 * reach.WIDEN_MAX_SCALE:g} %, a share of what the "
+                     "verdicts left of --time-limit; a scale it left undecided never counts as holding, and a "
+                     "reachable witness above a margin is run on every backend")
 
 
 def tree_rests_on(result: reach.Reachability) -> list[str]:
@@ -261,7 +241,8 @@ def tree_rests_on(result: reach.Reachability) -> list[str]:
             "(the physical float32 observations)",
             "the tree's float32 comparisons: each leaf's observations are exactly a box of float32 intervals, "
             "so a leaf is reachable iff its box meets the domain (decided exactly, no solver, no rounding bound)",
-            "a witness is a float32 observation in its leaf's box and the domain, checked by the tree itself"]
+            "a witness is a float32 observation in its leaf's box and the domain, checked by the tree itself",
+            WIDENING_RESTS_ON]
 
 
 def noise_radii(policy: PiecewiseLinearPolicy, opts: ProveOptions) -> dict[str, Any]:

@@ -75,6 +75,8 @@ class Witnesses:
     relaxation: str | None = None
     skipped: str | None = None
     """Why no verdict was sought (no training ranges, a task hcexport does not offer), else None."""
+    space: dm.Domain | None = field(default=None, repr=False)
+    """The training domain itself, which tells physical probe points from the others."""
 
     def count(self, verdict: str) -> int:
         return sum(v.verdict == verdict for v in self.verdicts)
@@ -110,7 +112,7 @@ def reachability(policy: PiecewiseLinearPolicy, time_limit: float = REACH_TIME_L
     ties = np.array([v.witness for v in r.verdicts if v.verdict == "boundary-only" and v.witness is not None],
                     np.float32).reshape(-1, n)
     return Witnesses(r.verdicts, x[ok], k[ok], ties, time.perf_counter() - t0, time_limit, r.delta, domain.source,
-                     domain.relaxation())
+                     domain.relaxation(), space=domain)
 
 
 def check_witnesses(w: Witnesses, k: np.ndarray) -> dict[str, Any]:
@@ -136,6 +138,11 @@ class Probes:
     """Per set, the sub-policies the float64 reference chooses on it."""
     unreached: list[int] = field(default_factory=list)
     """Sub-policies no probe observation chose (the search found no region)."""
+    in_domain: dict[str, int] | None = None
+    """Per set, how many of its points are physical: in the training domain (the box, each cos/sin
+    pair on the circle within ON_CIRCLE), the set a reachability verdict is about; None without one."""
+    chosen_in_domain: dict[str, list[int]] | None = None
+    """Per set, the sub-policies the float64 reference chooses at its physical points."""
 
     @property
     def forced(self) -> np.ndarray:
@@ -144,7 +151,8 @@ class Probes:
     def to_json(self) -> dict:
         return {"counts": {k: int(len(v)) for k, v in self.sets.items()},
                 "box_low": [float(v) for v in self.box_low], "box_high": [float(v) for v in self.box_high],
-                "chosen": self.chosen, "unreached": self.unreached, "forced_observations": int(len(self.forced))}
+                "chosen": self.chosen, "unreached": self.unreached, "forced_observations": int(len(self.forced)),
+                "in_domain": self.in_domain, "chosen_in_domain": self.chosen_in_domain}
 
 
 def bisect(policy: PiecewiseLinearPolicy, a: np.ndarray, b: np.ndarray, iterations: int = BISECTIONS) -> np.ndarray:
@@ -264,5 +272,13 @@ def probes(policy: PiecewiseLinearPolicy, visited: np.ndarray, seed: int = 0,
     chosen = {name: sorted({int(v) for v in (ks[name] if name in ks else choices(policy, x))})
               for name, x in sets.items()}
     reached = set().union(*chosen.values())
+    in_domain = chosen_in = None
+    space = witnesses.space if witnesses is not None else None
+    if space is not None:  # physical points apart: a verdict speaks of them only
+        inside = {name: space.physical32(x) if len(x) else np.zeros(0, bool) for name, x in sets.items()}
+        in_domain = {name: int(v.sum()) for name, v in inside.items()}
+        chosen_in = {name: sorted({int(v) for v in (ks[name][inside[name]] if name in ks else
+                                                     choices(policy, x[inside[name]]))})
+                     for name, x in sets.items()}
     return Probes(sets, low.astype(np.float32), high.astype(np.float32), chosen,
-                  [k for k in range(policy.num_subpolicies) if k not in reached])
+                  [k for k in range(policy.num_subpolicies) if k not in reached], in_domain, chosen_in)

@@ -148,13 +148,28 @@ def _checks(report: dict[str, Any]) -> list[str]:
     lines += [_arbitration_line(k, v) for k, v in b.items()]
     d = cov["num_subpolicies"]
     lines.append(f"sub-policies exercised: {cov['exercised']} of {d} (chosen by the gate: "
-                 f"{len(cov['visited_in_episodes'])} in the episodes, {len(cov['chosen'])} with the probes; all {d} "
+                 f"{len(cov['visited_in_episodes'])} in the episodes, {_probe_choices(cov)}; all {d} "
                  f"forced through act_subpolicy on {cov['probes']['forced_observations']} observations"
                  + (_reachability(reach) if reach else "") + ")")
     lines.append("gate rounding actually met: max |logit - float64 logit| "
                  + ", ".join(f"{v['max_abs_logit_diff']:.1e} ({k})" for k, v in b.items())
                  + f"; certified flip bound up to {max(v['max_flip_bound'] for v in b.values()):.1e}")
     return lines
+
+
+def _probe_choices(cov: dict[str, Any]) -> str:
+    """The coverage line's probe part, physical probe points apart from the others: a verdict over
+    the training domain speaks of the physical ones only."""
+    everywhere = f"{len(cov['chosen'])} with the probes"
+    p = cov["probes"]
+    inside = p.get("in_domain")
+    if inside is None or cov.get("chosen_on_physical_probes") is None:
+        return everywhere
+    total = sum(p["counts"].values())
+    n_in = sum(inside.values())
+    return (f"{len(cov['chosen_on_physical_probes'])} at the {n_in} physical probe points (in the training domain: "
+            f"the box, each cos/sin pair on the circle), {len(cov['chosen'])} with all {total} probe points and the "
+            f"episodes ({total - n_in} points outside that domain)")
 
 
 def _reachability(r: dict[str, Any]) -> str:
