@@ -187,6 +187,16 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         force=args.force, timeout_s=args.timeout, command="hcexport " + shlex.join(args.argv)))
 
 
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    import json
+
+    from hcexport.commands import tasks
+
+    table = tasks.rows()
+    print(json.dumps(table, indent=1) if args.json else "\n".join(tasks.lines(table)))
+    return 0
+
+
 def _opt_values_attached(argv: list[str]) -> list[str]:
     """``firmware --opt -O2`` as ``--opt=-O2``: argparse would read -O2 as an unknown flag."""
     out: list[str] = []
@@ -359,6 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     fw.add_argument("--timeout", type=float, default=120.0, help="with --run: seconds the board may run")
     fw.add_argument("--force", action="store_true", help="replace an existing output folder")
     fw.set_defaults(func=_cmd_firmware)
+
+    tk = sub.add_parser("tasks", formatter_class=_HELP,
+                        help="list every task (dm_control's domain_task, Gymnasium's gym:ID) with its observation and "
+                             "action sizes, control period and how its feature names were made")
+    tk.add_argument("--json", action="store_true", help="print the list as JSON")
+    tk.set_defaults(func=_cmd_tasks)
 
     e = sub.add_parser("evaluate", formatter_class=_HELP,
                        help="deterministic returns of a checkpoint in its task")
