@@ -46,6 +46,7 @@ nav:
   - Interpretability: interpretability.md
   - Training and sweeps: training.md
   - Bad input, threat model, exit codes: bad-input.md
+  - The checkpoint schema: checkpoint-schema.md
   - Performance: performance.md
   - Development: development.md
   - Python API: api.md

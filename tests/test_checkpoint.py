@@ -130,6 +130,137 @@ def test_schema_errors(tmp_path, good, name, fn, message, capsys):
     assert main(["evaluate", str(bad)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "bad.pt" in err
+    assert err.rstrip().endswith(f"; see {checkpoint.SCHEMA_PAGE}"), err  # every schema error points to the page
+
+
+def test_every_missing_key_is_counted_in_the_one_line(tmp_path, good):
+    data = raw(good)
+    for key in ("actor", "task", "training"):
+        del data[key]
+    with pytest.raises(BadCheckpoint, match=r"missing key 'actor' \(and 2 more: task, training\); see docs/checkpoint-"):
+        checkpoint.load(resave(tmp_path, data))
+
+
+# -- the schema, as a page and as a JSON Schema ------------------------------------------------
+
+BUNDLED = ("cartpole_swingup_hc8.pt", "walker_walk_hc8.pt", "cartpole_swingup_hc8_tree.pt")
+
+
+def _schema():
+    import json
+
+    return json.loads(checkpoint.schema_path().read_text())
+
+
+def _validator():
+    import jsonschema
+
+    schema = _schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_the_json_schema_accepts_the_bundled_checkpoints(name):
+    from hcexport.resources import examples_dir
+
+    view = checkpoint.plain_view(raw(examples_dir() / name))
+    errors = sorted(str(e.message) for e in _validator().iter_errors(view))
+    assert errors == []
+    assert view["actor"]["coef_map.weight"]["shape"] == [checkpoint.load(examples_dir() / name).arch.act_dim
+                                                         * checkpoint.load(examples_dir() / name).arch.obs_dim, 8]
+
+
+@pytest.mark.parametrize("fault", ["missing_task", "extra_key", "float64_tensor", "odd_actor_name", "arch_extra",
+                                   "bad_format", "gate_without_tree"])
+def test_the_json_schema_refuses_what_the_reader_refuses(fault, tmp_path):
+    """Each fault is refused by both, so the schema is no looser than the reader on these."""
+    from hcexport.resources import examples_dir
+
+    data = raw(examples_dir() / "cartpole_swingup_hc8.pt")
+    if fault == "missing_task":
+        del data["task"]
+    elif fault == "extra_key":
+        data["surprise"] = 1
+    elif fault == "float64_tensor":
+        data["actor"]["bias"] = data["actor"]["bias"].double()
+    elif fault == "odd_actor_name":
+        data["actor"]["gate.1.weight"] = torch.zeros(2, 2)
+    elif fault == "arch_extra":
+        data["architecture"]["depth"] = 3
+    elif fault == "bad_format":
+        data["format"] = "hcexport-checkpoint/2"
+    elif fault == "gate_without_tree":
+        data["gate"] = "tree"
+    assert list(_validator().iter_errors(checkpoint.plain_view(data)))
+    with pytest.raises(BadCheckpoint, match="; see docs/checkpoint-schema.md"):
+        checkpoint.load(resave(tmp_path, data))
+
+
+def test_the_json_schema_requires_the_readers_keys():
+    """The JSON Schema's required keys are the reader's constants (a key added to one and not the
+    other fails here)."""
+    from hcexport.sensors import FeatureRanges
+
+    schema = _schema()
+    props = schema["properties"]
+    assert schema["required"] == list(checkpoint.TOP_KEYS)
+    assert set(props) == {*checkpoint.TOP_KEYS, *checkpoint.TREE_KEYS}
+    assert props["architecture"]["required"] == list(checkpoint.ARCH_KEYS)
+    assert props["task"]["required"] == list(checkpoint.TASK_KEYS)
+    assert props["tree"]["required"] == list(checkpoint.TREE_ENTRY_KEYS)
+    assert schema["$defs"]["ranges"]["required"] == list(FeatureRanges.KEYS)
+    assert checkpoint.RANGES_KEY in props["training"]["properties"]
+
+
+def test_the_page_lists_every_key_the_reader_requires():
+    from hcexport.policy import Architecture
+    from hcexport.sensors import FeatureRanges
+
+    from conftest import REPO
+
+    page = (REPO / checkpoint.SCHEMA_PAGE).read_text(encoding="utf-8")
+    keys = [*checkpoint.TOP_KEYS, *checkpoint.TREE_KEYS, *checkpoint.ARCH_KEYS, *checkpoint.TASK_KEYS,
+            *checkpoint.TREE_ENTRY_KEYS, f"training.{checkpoint.RANGES_KEY}", *FeatureRanges.KEYS,
+            "feature", "threshold", "left", "right", "leaf"]
+    # the actor's tensors, with the layer index written as the page writes it ({2i})
+    shapes = checkpoint.expected_actor_shapes(Architecture(obs_dim=3, act_dim=2, num_subpolicies=4))
+    keys += sorted({__import__("re").sub(r"\.[0-9]+\.", ".{2i}.", k) for k in shapes})
+    missing = [k for k in keys if f"`{k}`" not in page]
+    assert missing == []
+    assert "W[a * n + j, k] + c[a * n + j]" in page  # the coefficient map's layout, written out
+
+
+def test_the_schema_file_is_package_data():
+    """pyproject's package-data pattern for the hcexport package matches the schema's path, so the
+    wheel carries it (tests/test_packaging.py builds a wheel)."""
+    import fnmatch
+
+    import tomllib
+
+    from conftest import REPO
+
+    patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["hcexport"]
+    rel = checkpoint.schema_path().relative_to(REPO / "hcexport").as_posix()
+    assert any(fnmatch.fnmatch(rel, p) for p in patterns), (rel, patterns)
+
+
+def test_the_documented_coefficient_layout_is_to_policys(tmp_path):
+    """docs/checkpoint-schema.md's formula, element by element, against to_policy and against the torch
+    actor's own coef_map(one-hot), on a policy with several actions (the layout matters only there)."""
+    ckpt = checkpoint.load(random_checkpoint(tmp_path / "m.pt", obs_dim=4, act_dim=3, num_subpolicies=5, gate_hidden=(8,)))
+    W, c = ckpt.actor["coef_map.weight"], ckpt.actor["coef_map.bias"]
+    coefficients = checkpoint.to_policy(ckpt).coefficients
+    actor = checkpoint.build_actor(ckpt)
+    d_g, a_dim, n = coefficients.shape
+    assert (d_g, a_dim, n) == (5, 3, 4)
+    with torch.no_grad():
+        theta = actor.coef_map(torch.eye(d_g)).view(d_g, a_dim, n).numpy()
+    for k in range(d_g):
+        for a in range(a_dim):
+            for j in range(n):
+                want = np.float32(W[a * n + j, k] + c[a * n + j])
+                assert coefficients[k, a, j] == want == theta[k, a, j], (k, a, j)
 
 
 def file_cases(tmp_path, good):

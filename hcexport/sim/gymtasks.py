@@ -59,7 +59,16 @@ def _gymnasium() -> Any:
 def _make(gid: str) -> tuple[Any, Any]:
     """The unwrapped MujocoEnv of ``gid`` and its EnvSpec."""
     gymnasium = _gymnasium()
-    env = gymnasium.make(gid)
+    from absl import logging as absl_logging
+
+    # Hopper's and Walker2d's models use a compiler attribute MuJoCo 4 deprecates ("settotalmass"):
+    # a warning about Gymnasium's files, not the user's input, kept off stderr
+    verbosity = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    try:
+        env = gymnasium.make(gid)
+    finally:
+        absl_logging.set_verbosity(verbosity)
     return env.unwrapped, env.spec
 
 
