@@ -201,6 +201,93 @@ HC_Q_INLINE void hc_q_subpolicy(size_t obs_dim, size_t act_dim, const int32_t *c
     }
 }
 
+/*
+ * NAME_explain's view of one action of sub-policy k, the same integers as hc_q_subpolicy:
+ * products[i] = coef[i] * obs32[i] (int64, the terms of acc), and the Q20 u that the tanh reads,
+ * RDBP64(bias + sum products, pre_shift) clamped to [-8 * 2^20, 8 * 2^20].
+ */
+HC_Q_INLINE int32_t hc_q_pre_terms(size_t obs_dim, const int32_t *coef, int64_t bias, int pre_shift,
+                                   const int32_t *obs32, int64_t *products)
+{
+    const int64_t limit = (int64_t)HC_Q_TANH_LIMIT << HC_Q_TANH_IN_FRAC;
+    int64_t acc = bias, u;
+    size_t i;
+    for (i = 0; i < obs_dim; ++i) {
+        products[i] = (int64_t)coef[i] * (int64_t)obs32[i];
+        acc += products[i];
+    }
+    u = hc_q_rdbp64(acc, pre_shift);
+    u = u < -limit ? -limit : u;
+    u = u > limit ? limit : u;
+    return (int32_t)u;
+}
+
+/* The first maximum of v[0..n) other than v[skip] (strict '>'), or -1 when n == 1. */
+HC_Q_INLINE int hc_q_runner_up(size_t n, const int32_t *v, size_t skip)
+{
+    int best = -1;
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        if (i != skip && (best < 0 || v[i] > v[best])) {
+            best = (int)i;
+        }
+    }
+    return best;
+}
+
+/*
+ * CRC-32 (zlib's: reflected 0xEDB88320, start at 0xFFFFFFFF and finish with ^ 0xFFFFFFFF) of the
+ * low `bytes` bytes of v, least significant first: the little-endian bytes of a two's complement
+ * integer, whatever the core's byte order. Bitwise, no table.
+ */
+HC_Q_INLINE uint32_t hc_q_crc32_word(uint32_t crc, uint64_t v, unsigned bytes)
+{
+    unsigned byte, bit;
+    for (byte = 0u; byte < bytes; ++byte) {
+        crc ^= (uint32_t)((v >> (8u * byte)) & 0xFFu);
+        for (bit = 0u; bit < 8u; ++bit) {
+            crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+        }
+    }
+    return crc;
+}
+
+HC_Q_INLINE uint32_t hc_q_crc32_i8(uint32_t crc, size_t n, const int8_t *x)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        crc = hc_q_crc32_word(crc, (uint64_t)(uint8_t)x[i], 1u);
+    }
+    return crc;
+}
+
+HC_Q_INLINE uint32_t hc_q_crc32_i16(uint32_t crc, size_t n, const int16_t *x)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        crc = hc_q_crc32_word(crc, (uint64_t)(uint16_t)x[i], 2u);
+    }
+    return crc;
+}
+
+HC_Q_INLINE uint32_t hc_q_crc32_i32(uint32_t crc, size_t n, const int32_t *x)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        crc = hc_q_crc32_word(crc, (uint64_t)(uint32_t)x[i], 4u);
+    }
+    return crc;
+}
+
+HC_Q_INLINE uint32_t hc_q_crc32_i64(uint32_t crc, size_t n, const int64_t *x)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        crc = hc_q_crc32_word(crc, (uint64_t)x[i], 8u);
+    }
+    return crc;
+}
+
 /* The gate's int16 input of an obs32 element: clamp(RDBP(x, 16), -32768, 32767). */
 HC_Q_INLINE int16_t hc_q_gate_input(int32_t x)
 {
@@ -312,6 +399,32 @@ HC_Q_INLINE int hc_q_first_outside(size_t n, const float *x, const float *lo, co
 HC_Q_INLINE float hc_q_to_float(int16_t q, float mid, float scale)
 {
     return mid + hc_q_keep(scale * (float)q);
+}
+
+/* The bits of a float (for the CRC and the self-test), through a union. */
+HC_Q_INLINE uint32_t hc_q_float_bits(float x)
+{
+    union { float f; uint32_t u; } v;
+    v.f = x;
+    return v.u;
+}
+
+/* hc_q_crc32_i32 of the floats' bits: zlib.crc32 of their little-endian float32 bytes. */
+HC_Q_INLINE uint32_t hc_q_crc32_f32(uint32_t crc, size_t n, const float *x)
+{
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        crc = hc_q_crc32_word(crc, (uint64_t)hc_q_float_bits(x[i]), 4u);
+    }
+    return crc;
+}
+
+/* The real value of an integer v of unit `unit` (a power of two, or the logit scale): v
+ * converted to float32 (rounded to nearest, ties to even, as every IEEE conversion), then one
+ * product, rounded once. For NAME_explain and NAME_logits only. */
+HC_Q_INLINE float hc_q_real(int64_t v, float unit)
+{
+    return hc_q_keep((float)v) * unit;
 }
 
 #endif /* HC_RUNTIME_Q_H */

@@ -518,3 +518,148 @@ def test_the_libm_header_is_not_freestanding(setup, tmp_path):
                            "-I", str(setup[2] / "table"), str(MAIN), "-lgcc", "-o", str(tmp_path / "fs")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "undefined reference to `tanhf'" in proc.stderr, proc.stderr
+
+
+# -- the int8 header: the same program, the same flags, numpy-int8's bits ---------------------------
+
+INT8_HOST = {name: HOST[name] for name in ("gcc c99 contract=off O0", "gcc gnu99 contract=fast O2",
+                                           "gcc gnu11 contract=fast O3-native", "gcc c99 contract=fast Os",
+                                           "clang c99 contract=off O2", "clang gnu11 contract=fast O3-native",
+                                           "g++ c++11 O2-native", "clang++ c++17 O2-native")}
+"""A representative subset of HOST: each compiler at -O0 to -O3 -march=native, ISO and GNU C, C++11
+(the 9-digit decimal literals) and C++17; scripts/int8_build_matrix.sh builds all of HOST."""
+
+
+def int8_words(qp, obs: np.ndarray) -> np.ndarray:
+    """What matrix_main.c records of the int8 header, from numpy-int8 (hcexport.quant.scheme): the
+    float API over the integer step, each real value an integer converted to float32 times its unit."""
+    from hcexport.quant import scheme
+
+    f32, i64 = np.float32, np.int64
+    x = np.ascontiguousarray(obs, f32)
+    n, a, d = qp.obs_dim, qp.act_dim, qp.num_subpolicies
+    bad = scheme.nonfinite_rows(x)
+    obs32 = scheme.quantize_obs32(qp, x).astype(i64)
+    obs32[bad] = 0
+    logits_q = scheme.gate_q(qp, scheme.gate_input(obs32))[1]
+    kg = scheme.argmax_first(logits_q)
+    action, k = scheme.act(qp, x)
+    scale, pre_unit = f32(qp.logit_scale), f32(2.0 ** -qp.pre_frac)
+    cols = [k[:, None].astype(np.int32).view(np.uint32), action.view(np.uint32),
+            np.where(bad, -1, kg)[:, None].astype(np.int32).view(np.uint32),
+            np.where(bad[:, None], f32(0), logits_q.astype(f32) * scale).astype(f32).view(np.uint32)]
+    for j in range(d):
+        sub = scheme.dequantize_action(qp, scheme.act_subpolicy_q32(qp, j, obs32))
+        sub[bad] = qp.safe_action
+        cols += [np.where(bad, -1, j)[:, None].astype(np.int32).view(np.uint32), sub.view(np.uint32)]
+    ok = k >= 0
+    others = np.where(np.arange(d)[None] == kg[:, None], np.iinfo(i64).min, logits_q)
+    runner = np.argmax(others, axis=1) if d > 1 else np.full(len(x), -1)
+    margin = (logits_q[np.arange(len(x)), kg] - others[np.arange(len(x)), runner]).astype(f32) * scale if d > 1 \
+        else np.zeros(len(x), f32)
+    pre = scheme.pre_q32(qp, kg, obs32).astype(f32) * f32(2.0 ** -scheme.TANH_IN_FRAC)
+    bias = np.broadcast_to(qp.bias.astype(f32) * pre_unit, (len(x), a))
+    contrib = (qp.coefficients.astype(i64)[kg] * obs32[:, None, :]).astype(f32) * pre_unit
+    zero = ~ok[:, None]
+    cols += [k[:, None].astype(np.int32).view(np.uint32),
+             np.where(ok, runner, -1)[:, None].astype(np.int32).view(np.uint32),
+             np.where(ok, margin, f32(0))[:, None].astype(f32).view(np.uint32),
+             np.where(zero, f32(0), pre).astype(f32).view(np.uint32), np.where(zero, f32(0), bias).astype(f32).view(np.uint32),
+             np.where(zero, f32(0), contrib.reshape(len(x), a * n)).astype(f32).view(np.uint32), action.view(np.uint32)]
+    return np.concatenate(cols, axis=1).astype("<u4").ravel()
+
+
+@pytest.fixture(scope="module")
+def int8_setup(setup, tmp_path_factory):
+    """(quantised policy, int8 artifact, work folder, its words from numpy-int8): the bundled
+    cartpole's integer controller as compile --precision int8 calibrates it (without the agreement
+    report, which only adds comment lines), on the same observations as the float rows."""
+    from hcexport.commands.compile import calibrate_policy, compile_policy
+
+    policy, _, _, obs, obs_file, _ = setup
+    work = tmp_path_factory.mktemp("matrix-int8")
+    compile_policy(policy, work / "art", quant=calibrate_policy(policy))
+    t = trusted.open_artifact(work / "art")
+    return t.quant, work / "art", work, int8_words(t.quant, obs)
+
+
+def test_int8_hcexports_build_is_numpy_int8_word_for_word(setup, int8_setup):
+    """matrix_main.c, written against the float header, builds unchanged against the int8 one, passes
+    its self-test (the integer bits of 32 vectors) and records numpy-int8's words on every output of
+    the 10,000 observations, the self-test's vectors and the non-finite and huge rows."""
+    policy, _, _, obs, obs_file, _ = setup
+    qp, art, work, want = int8_setup
+    proc = compile_main(OWN, art, work / "own")
+    assert proc.returncode == 0, proc.stderr[:3000]
+    m, words = run_hosted(work / "own", obs_file, work / "own.bin")
+    assert int(m.group(1)) == 0, m.group(0)
+    assert np.array_equal(words, want), first_difference(words, want, policy, obs)
+
+
+@pytest.fixture(scope="module")
+def int8_host_builds(int8_setup):
+    _, art, work, _ = int8_setup
+
+    def one(item):
+        name, cmd = item
+        exe = work / ("h-" + re.sub(r"[^A-Za-z0-9]+", "_", name))
+        return name, (compile_main(cmd, art, exe), exe)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(one, INT8_HOST.items()))
+
+
+@pytest.mark.parametrize("build", INT8_HOST)
+def test_int8_host_build_gives_numpy_int8s_bits(setup, int8_setup, int8_host_builds, build):
+    policy, _, _, obs, obs_file, _ = setup
+    _, _, work, want = int8_setup
+    proc, exe = int8_host_builds[build]
+    assert proc.returncode == 0, f"{INT8_HOST[build]}: {proc.stderr[:2000]}"
+    m, words = run_hosted(exe, obs_file, work / f"{exe.name}.bin")
+    assert int(m.group(1)) == 0, f"{build}: self-test {m.group(0)}"
+    assert np.array_equal(words, want), f"{build}: {first_difference(words, want, policy, obs)}"
+
+
+def test_int8_cortex_m4f_with_cmakes_defaults_gives_numpy_int8s_bits(setup, int8_setup):
+    """arm-none-eabi-gcc with the core's flags alone (CMake's empty build type: no -std, no -O), on
+    QEMU mps2-an386: the self-test passes and the outputs' CRC is numpy-int8's."""
+    policy, _, work_f, _, _, _ = setup
+    _, art, work, want = int8_setup
+    tool("qemu-system-arm")
+    rc, st, mx = run_target(m4f_elf(art, work_f / "table", work / "m4f.elf", []))
+    assert int(st.group(1)) == 0 and rc == 0, f"self-test {st.group(0)}"
+    assert int(mx.group(2), 16) == subsampled_crc(want, policy), "the outputs' CRC differs from numpy-int8's"
+
+
+INT8_PLANTS = {
+    "SRDHM's negative nudge rounding half up": ("hc_runtime_q.h", "(int64_t)1 - ((int64_t)1 << 30)", "((int64_t)1 << 30)"),
+    "RDBP's negative ties up": ("hc_runtime_q.h", "uint32_t threshold = (mask >> 1) + (x < 0 ? 1u : 0u)",
+                                "uint32_t threshold = (mask >> 1)"),
+    "tanh interpolation truncating": ("hc_runtime_q.h", " + (1 << (HC_Q_TANH_STEP_BITS - 1))) >>", ") >>"),
+    "one gate weight off by one": ("hc_policy.h", None, None),
+}
+
+
+@pytest.mark.parametrize("plant", INT8_PLANTS)
+def test_int8_selftest_catches_a_planted_fault_naming_the_vector(setup, int8_setup, plant, tmp_path):
+    """Each fault, built with hcexport's own flags: the self-test fails, naming a vector, an output
+    and the expected and received bits; a weight off by one also fails the tables' CRC."""
+    policy, _, _, obs, obs_file, _ = setup
+    _, art, _, want = int8_setup
+    planted = tmp_path / "art"
+    shutil.copytree(art, planted)
+    file_name, old, new = INT8_PLANTS[plant]
+    text = (planted / file_name).read_text()
+    if old is None:  # the first weight of layer 0's first row, one up (or down at 127)
+        start = text.index("/* out 0 */", text.index("hc_policy_q_weight0[")) + len("/* out 0 */\n    ")
+        value = re.match(r"-?\d+", text[start:]).group(0)
+        text = text[:start] + str(int(value) + (1 if int(value) < 127 else -1)) + text[start + len(value):]
+    else:
+        assert text.count(old) == 1, plant
+        text = text.replace(old, new)
+    (planted / file_name).write_text(text)
+    proc = compile_main(OWN, planted, tmp_path / "exe")
+    assert proc.returncode == 0, proc.stderr[:2000]
+    m, words = run_hosted(tmp_path / "exe", obs_file, tmp_path / "out.bin")
+    assert int(m.group(1)) > 0 and int(m.group(2)) >= 0 and m.group(3) in ("action", "logit", "action_q"), m.group(0)
+    assert m.group(5) != m.group(6) and not np.array_equal(words, want)

@@ -47,8 +47,8 @@ def _copy(src: Path, dst: Path) -> Path:
 def test_compile_int8_writes_an_artifact_that_regenerates(int8_dir, capsys):
     t = trusted.open_artifact(int8_dir)  # every file regenerated and compared byte for byte
     assert t.quant is not None and t.c_name == "hc_policy"
-    assert sorted(t.files) == ["bias.npy", "coefficients.npy", "gate.onnx", "hc_policy.h", "hc_runtime_q.h",
-                               "manifest.json", "quant.json"]
+    assert sorted(t.files) == ["bias.npy", "coefficients.npy", "gate.onnx", "hc_policy.h", "hc_policy_selftest.h",
+                               "hc_runtime_q.h", "manifest.json", "quant.json"]
     m = json.loads(t.files[artifact.MANIFEST])
     assert m["precision"] == "int8" and m["quant"]["calibration"]["episode_seeds"] == [1000, 1001, 1002, 1003, 1004]
     header = t.files["hc_policy.h"].decode()
@@ -63,6 +63,30 @@ def test_compile_int8_writes_an_artifact_that_regenerates(int8_dir, capsys):
         flips, explained = (int(x) for x in
                             (rec.split("flips ")[1].split(",")[0], rec.split("explained by the bound ")[1].split(";")[0]))
         assert flips == explained, rec
+
+
+def test_the_readme_program_builds_and_runs_unchanged_against_the_int8_header(int8_dir, tmp_path):
+    """The README's program and build line (as tests/test_readme.py extracts them), written against
+    the float header, against `compile --precision int8`'s folder: it builds with every warning an
+    error, its start-up CRC and self-test (the integer bits) pass, and it drives the int8 step."""
+    import re
+    import subprocess
+
+    from conftest import WARNINGS
+
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    program = [b for b in re.findall(r"```c\n(.*?)```", text, flags=re.DOTALL) if "int main" in b]
+    build = [b.strip() for b in re.findall(r"```sh\n(.*?)```", text, flags=re.DOTALL) if "main.c" in b]
+    assert len(program) == 1 and len(build) == 1
+    shutil.copytree(int8_dir, tmp_path / "out" / "cartpole")
+    (tmp_path / "main.c").write_text(program[0])
+    strict = build[0].replace("cc ", f"cc {' '.join(WARNINGS)} ", 1)
+    r = subprocess.run(["sh", "-c", strict], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (strict, r.stdout, r.stderr)
+    assert re.fullmatch(r"sub-policy [0-7], action\[0\] = -?\d+\.\d+\n", r.stdout), r.stdout
+    header = (tmp_path / "out" / "cartpole" / "hc_policy.h").read_text()
+    assert '#define HC_POLICY_PRECISION "int8"' in header and "#define HC_POLICY_CONTROL_PERIOD_S 0.01f" in header
+    assert '#define HC_POLICY_TASK "cartpole_swingup"' in header and "#define HC_POLICY_FEATURE_CART_POSITION 0" in header
 
 
 def test_c_int8_and_numpy_int8_are_bit_identical(int8_dir, tmp_path):
@@ -191,16 +215,17 @@ def test_verify_int8_catches_a_consistent_forgery_by_calibrating_again(int8_dir,
 
 
 def test_verify_int8_fails_when_numpy_int8_and_the_c_disagree(int8_dir, monkeypatch, capsys):
+    from hcexport.backends import QuantNumpyPolicy
     from hcexport.quant import scheme
-    real = scheme.act
 
-    def planted(qp, obs):  # one weight of layer 0 off by one, in the numpy reference only
+    def planted(self, obs):  # one weight of layer 0 off by one, in the numpy-int8 backend only (not in
+        qp = self.qp         # the self-test's expected bits, which trusted regenerates first)
         layer = qp.layers[0]
         w = layer.weight.copy()
         w[3, 1] = w[3, 1] + (1 if w[3, 1] < 127 else -1)
-        return real(dataclasses.replace(qp, layers=(dataclasses.replace(layer, weight=w), *qp.layers[1:])), obs)
+        return scheme.act(dataclasses.replace(qp, layers=(dataclasses.replace(layer, weight=w), *qp.layers[1:])), obs)
 
-    monkeypatch.setattr(scheme, "act", planted)
+    monkeypatch.setattr(QuantNumpyPolicy, "act", planted)
     assert main([*VERIFY, "--artifact", str(int8_dir)]) == 1
     out = capsys.readouterr()
     assert "c-int8 is not bit-identical to numpy-int8" in out.out + out.err

@@ -5,13 +5,15 @@
                                              manifest.json}                          (last: hashes of all)
     + QuantizedPolicy (--precision int8)  --> {gate.onnx, coefficients.npy, bias.npy, quant.json,
                                              NAME.h (the fixed-point header), hc_runtime_q.h,
+                                             NAME_selftest.h (its integer bits),
                                              manifest.json}
 
 With --precision int8, NAME.h IS the integer controller (templates/policy_q.h.j2 beside
-c_runtime/hc_runtime_q.h): one header, the one that ships. The float header and its self-test
-are left out, so an int8 artifact cannot be mistaken for, or built as, the float one. gate.onnx,
-coefficients.npy and bias.npy stay: they are the float policy the integers were calibrated from,
-which verify compares with the checkpoint bit for bit and calibrates again.
+c_runtime/hc_runtime_q.h), and NAME_selftest.h its self-test (targets/c_fixed/selftest.py): one
+header, the one that ships, with the float header's API. The float header is left out, so an
+int8 artifact cannot be mistaken for, or built as, the float one. gate.onnx, coefficients.npy
+and bias.npy stay: they are the float policy the integers were calibrated from, which verify
+compares with the checkpoint bit for bit and calibrates again.
 
 This one function defines the artifact: ``hcexport compile`` writes its result, and
 hcexport.trusted regenerates it to check an artifact byte for byte.
@@ -28,6 +30,7 @@ from hcexport.targets.c import generate as cgen
 from hcexport.targets.c import selftest_header as ondevice
 from hcexport.targets.c.names import CNames
 from hcexport.targets.c_fixed import generate as qgen
+from hcexport.targets.c_fixed import selftest as qselftest
 
 TARGETS = ("onnx", "c")
 DEFAULT_NAME = "hc_policy"
@@ -49,7 +52,7 @@ def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = D
     controller calibrated from ``policy`` (--precision int8; target c only)."""
     check_options(target, name, tanh)
     files = artifact.array_files(policy, opset)
-    c_info = None
+    c_info: dict[str, object] | None = None
     if quant is not None and policy.tree is not None:
         raise BadInput("--precision int8 quantises the neural gate's arithmetic; a tree gate only compares float32 "
                        "values and has none to quantise: compile it as float32")
@@ -60,7 +63,8 @@ def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = D
         files[artifact.QUANT] = artifact.quant_bytes(quant)
         for file_name, text in qgen.render(quant, name, policy).items():
             files[file_name] = text.encode("ascii")
-        c_info = {"name": names.prefix, "header": names.header, "runtime": qgen.RUNTIME_HEADER}
+        files[names.selftest_header] = qselftest.render(quant, policy, name).encode("ascii")
+        c_info = {**names.manifest_entry(), "runtime": qgen.RUNTIME_HEADER}
     elif target == "c":
         names = CNames(name)
         for file_name, text in cgen.render(policy, name, tanh).items():

@@ -316,10 +316,17 @@ def _sensitive(policy: PiecewiseLinearPolicy, rng: np.random.Generator, count: i
     cand, k, ratio = _safe_candidates(policy, np.concatenate([many[rows], pool]))
     if len(cand) == 0:
         return np.zeros((0, policy.obs_dim), F32), np.zeros(0)
-    mask = _changed(policy, cand)
+    picked = cover(_changed(policy, cand), k, policy.num_subpolicies, count)
+    return cand[picked], ratio[picked]
+
+
+def cover(mask: np.ndarray, k: np.ndarray, num_subpolicies: int, count: int) -> list[int]:
+    """Up to ``count`` rows of ``mask`` (bool [N, V]: which variants change each candidate's bits),
+    picked one at a time: the row that meets the most variants still caught fewer than twice, then
+    the one that catches the most, then the least used sub-policy ``k`` (negative codes count as 0)."""
     need = np.full(mask.shape[1], 2)
-    used = np.zeros(policy.num_subpolicies, int)
-    free = np.ones(len(cand), bool)
+    used = np.zeros(num_subpolicies, int)
+    free = np.ones(len(mask), bool)
     picked: list[int] = []
     while len(picked) < count and free.any():
         unmet = (mask & (need > 0)[None]).sum(axis=1)
@@ -329,7 +336,19 @@ def _sensitive(policy: PiecewiseLinearPolicy, rng: np.random.Generator, count: i
         free[best] = False
         need -= mask[best]
         used[max(int(k[best]), 0)] += 1
-    return cand[picked], ratio[picked]
+    return picked
+
+
+def spread(k: np.ndarray, num_subpolicies: int, count: int) -> list[int]:
+    """Up to ``count`` indices of ``k``, taken round-robin over the sub-policies (each in order),
+    so that as many sub-policies as possible are exercised."""
+    by_k = [list(np.nonzero(k == j)[0]) for j in range(num_subpolicies)]
+    picked: list[int] = []
+    while len(picked) < count and any(by_k):
+        for pool in by_k:
+            if pool and len(picked) < count:
+                picked.append(int(pool.pop(0)))
+    return picked
 
 
 _CACHE: dict[tuple[str, int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
@@ -382,13 +401,7 @@ def _vectors(policy: PiecewiseLinearPolicy, count: int, seed: int) -> tuple[np.n
         candidates[::2] = np.clip(inside.astype(np.float32), r.min, r.max)
     candidates, k, ratio = _safe_candidates(policy, candidates)
     sensitive, sensitive_ratio = _sensitive(policy, np.random.default_rng([seed, 1]), min(SENSITIVE, count - NONFINITE))
-    by_k = [list(np.nonzero(k == j)[0]) for j in range(policy.num_subpolicies)]
-    picked: list[int] = []
-    regular = count - NONFINITE - len(sensitive)
-    while len(picked) < regular and any(by_k):
-        for pool in by_k:
-            if pool and len(picked) < regular:
-                picked.append(int(pool.pop(0)))
+    picked = spread(k, policy.num_subpolicies, count - NONFINITE - len(sensitive))
     obs = np.concatenate([candidates[picked], sensitive])
     actions, ks = policy.guard(obs, *act(policy, obs))
     # +Inf in the middle element, NaN in the last: a guard that tests only obs[0] fails both.
@@ -408,11 +421,11 @@ def catches(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> list[list[str]]:
     return [[names[j] for j in np.nonzero(row)[0]] for row in mask]
 
 
-def _hex_bits(a: np.ndarray) -> list[list[str]]:
+def hex_bits(a: np.ndarray) -> list[list[str]]:
     return [[f"0x{int(v):08x}u" for v in row] for row in np.ascontiguousarray(a, F32).view(U32)]
 
 
-def _literal(x: float, decimal: bool, names: CNames) -> str:
+def obs_literal(x: float, decimal: bool, names: CNames) -> str:
     """An observation's literal; NaN and +-Inf as the header's own macros (builtins where the
     compiler has them, <math.h> elsewhere)."""
     f = np.float32(x)
@@ -434,11 +447,11 @@ def render(policy: PiecewiseLinearPolicy, name: str) -> str:
         "selftest.h.j2", name=names.prefix, NAME=names.macro, version=__version__, sha256=policy.source_sha256,
         count=len(obs), margin_factor=f"{MARGIN_FACTOR:g}", min_ratio=f"{min_ratio:.3g}",
         tolerance=cgen.c_decimal_literal(np.float32(TOLERANCE)), tolerance_text=f"{TOLERANCE:g}",
-        obs={mode: [[_literal(x, mode == "dec", names) for x in row] for row in obs] for mode in ("hex", "dec")},
+        obs={mode: [[obs_literal(x, mode == "dec", names) for x in row] for row in obs] for mode in ("hex", "dec")},
         ks=[int(k) for k in ks],
         actions={mode: [[cgen.c_value_literal(x, decimal=mode == "dec") for x in row] for row in actions]
                  for mode in ("hex", "dec")},
-        action_bits=_hex_bits(bit_actions), logit_bits=_hex_bits(bit_logits),
+        action_bits=hex_bits(bit_actions), logit_bits=hex_bits(bit_logits),
         regular=regular, sensitive=len(caught), nonfinite=NONFINITE,
         caught=[{"index": regular + i, "lines": textwrap.wrap("; ".join(c) or "none found", 88)}
                 for i, c in enumerate(caught)],
