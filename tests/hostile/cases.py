@@ -25,6 +25,30 @@ Where each defect of the hostile audit (issue "verify must trust nothing") is re
     D15  tests/test_fsutil.py (a run killed after the exchange, and between the fallback's renames)
     D16  checkpoint-path_folder-*, op-compile-non-artifact-folder, artifact-not_an_artifact_*,
          artifact-manifest_version_is_a_dict-*, checkpoint-schema_version_is_a_dict-*
+
+Where each defect of the second audit (issue 24, "nothing on disk is trusted either") is
+reproduced; the cases of tests/hostile/cases_*.py run through this corpus's harness:
+
+    N1   test_kernel_cache.py::test_n1_*, ::test_n1b_*, ::test_n1c_* (another uid: os.chown 65534)
+    N2   test_kernel_cache.py::test_n2_*   N3  test_kernel_cache.py::test_n3_*, ::test_n3b_*
+    N4   reader-stride_zero_tensor-* (cases_reader.py); test_reader_caps.py (512 MiB over the corpus)
+    N5   reader-doubling_lists-*; test_reader_caps.py (each read under a 10 s hang guard)
+    N6   train-resume-*-shared-dag-44 (cases_train.py)
+    N7   tests/test_sweep.py::test_a_stale_forged_or_malformed_cell_is_not_reused (31 kinds of cell
+         folder, no Ray), ::test_a_killed_worker_is_retried_and_the_cell_resumes (a forged record
+         with every hash right, through Ray); op-sweep-cell-* (cases_sweep.py)
+    N8   test_train_outputs.py::test_a_second_run_into_a_held_output_*, ::test_another_process_s_lock_*
+    N9   test_train_outputs.py::test_links_planted_as_side_files_*; train-output-*, train-lock-*
+    N10  test_train_outputs.py::test_a_snapshot_of_the_last_step_writes_its_checkpoint
+    N11  train-resume-trainer-updates-*, -trainer-info-*, -history-* (cases_train.py)
+    N12  train-resume-actor-nan, -replay-nan, -log-alpha-1e30, ... (cases_train.py)
+    N13  reader-long4_integer-*, reader-memoize_opcode-* (cases_reader.py)
+    N14  flag-sweep-address-* (cases_sweep.py); tests/test_sweep.py (result.json of {}, [], wrong types)
+    N15  op-sweep-a-cell-fails-on-ray (cases_sweep.py: one line, none of Ray's); tests/test_sweep.py
+         (a sweep with a killed worker: nothing on stderr)
+    N16  flag-prove-box-* (cases_prove.py)
+    N17  tests/test_pil.py::test_a_bad_hello_frame_is_one_line_*, ::test_a_zero_calibration_hello_*
+         (a board process that sends crafted hello frames, no qemu)
 """
 
 from __future__ import annotations
