@@ -11,6 +11,9 @@ Nothing in the artifact folder is compiled, loaded or re-read after that compari
   private temporary folder (mode 0700) and built there. An appended constructor function, a
   removed NaN guard or an ``#include "/etc/passwd"`` is a byte difference, refused before any
   compiler runs.
+* The build-system packages (CMakeLists.txt, module.yml, library.json, library.properties) are
+  regenerated and compared like the C (a CMakeLists.txt is code CMake runs at configure time); the
+  manifest's "c.packages" says whether the artifact has them (compile --no-packages).
 * gate.onnx is given to onnxruntime from memory.
 * The self-test header is built into an executable and run in a subprocess, never loaded into
   this process (``run_selftest``).
@@ -119,11 +122,14 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
         raise BadArtifact(f"{art.path / artifact.MANIFEST}: an int8 artifact must name its C ('c')")
     if tanh not in cgen.TANH:
         raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.tanh' is {str(tanh)[:20]!r}; expected one of {list(cgen.TANH)}")
+    packages = art.manifest["c"].get("packages", False) if name else False
+    if packages is not True and packages is not False:
+        raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.packages' is {str(packages)[:20]!r}; expected true or false")
     # the range guard is the float policy's (the manifest's), applied by the integer controller too
     quant = guarded(art.quant, art.policy) if art.quant is not None else None
     try:
         expected = render_files(art.policy, "c" if name else "onnx", name or DEFAULT_NAME,
-                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=quant)
+                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=quant, packages=packages)
     except BadInput as e:
         raise BadArtifact(f"{art.path}: its arrays cannot be compiled again ({e})") from None
     got = art.files

@@ -47,8 +47,9 @@ def _copy(src: Path, dst: Path) -> Path:
 def test_compile_int8_writes_an_artifact_that_regenerates(int8_dir, capsys):
     t = trusted.open_artifact(int8_dir)  # every file regenerated and compared byte for byte
     assert t.quant is not None and t.c_name == "hc_policy"
-    assert sorted(t.files) == ["bias.npy", "coefficients.npy", "gate.onnx", "hc_policy.h", "hc_policy_selftest.h",
-                               "hc_runtime_q.h", "manifest.json", "quant.json"]
+    assert sorted(t.files) == ["CMakeLists.txt", "bias.npy", "coefficients.npy", "gate.onnx", "hc_policy.h",
+                               "hc_policy_selftest.h", "hc_runtime_q.h", "library.json", "library.properties",
+                               "manifest.json", "module.yml", "quant.json"]
     m = json.loads(t.files[artifact.MANIFEST])
     assert m["precision"] == "int8" and m["quant"]["calibration"]["episode_seeds"] == [1000, 1001, 1002, 1003, 1004]
     header = t.files["hc_policy.h"].decode()

@@ -170,11 +170,11 @@ def report_record(rep: qcal.QuantReport, command: str) -> dict:
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
                    name: str = DEFAULT_NAME, force: bool = False, tanh: str = "builtin",
                    notices: tuple[str, ...] = (), quant: QuantizedPolicy | None = None,
-                   quant_lines: tuple[str, ...] = ()) -> CompileResult:
+                   quant_lines: tuple[str, ...] = (), packages: bool = True) -> CompileResult:
     check_options(target, name, tanh)
     out_dir = Path(out_dir)
     # before the staging folder: an error leaves nothing
-    files = render_files(policy, target, name, tanh=tanh, quant=quant)
+    files = render_files(policy, target, name, tanh=tanh, quant=quant, packages=packages)
     with atomic_dir(out_dir, force=force) as stage:
         for file_name in sorted(files, key=lambda f: f == artifact.MANIFEST):  # manifest last
             with open(stage / file_name, "xb") as f:
@@ -189,14 +189,15 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
 def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False, safe_action: list[float] | None = None,
                  ranges_from_episodes: int | None = None, range_guard: str | None = None,
-                 tanh: str = "builtin", precision: str = "float32") -> CompileResult:
+                 tanh: str = "builtin", precision: str = "float32", packages: bool = True) -> CompileResult:
     """``safe_action``: the action written on every error, one value per action inside its
     range (default: kept from an artifact source, else the middle of the range).
     ``ranges_from_episodes``: measure the training ranges from that many episodes (task seeds
     0 ..), replacing any the source holds. ``range_guard``: "safe" makes NAME_act refuse an
     observation outside them (default: kept from an artifact source, else "off"). ``tanh``:
     "builtin" (hc_runtime.h's) or "libm". ``precision``: "float32", or "int8" (the fixed-point C,
-    calibrated here: needs the training ranges and --target c)."""
+    calibrated here: needs the training ranges and --target c). ``packages``: the build-system
+    files beside the C (targets.render.PACKAGES; --no-packages leaves them out)."""
     check_options(target, name, tanh)
     check_precision(precision)
     if precision != "float32" and target != "c":
@@ -243,7 +244,7 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
         quant = dataclasses.replace(quant, calibration={**quant.calibration, **record})
         lines = tuple(rep.lines()) + (f"return kept: {returns['return_kept']}", f"  {returns['return_per_seed']}")
     return compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices),
-                          quant=quant, quant_lines=lines)
+                          quant=quant, quant_lines=lines, packages=packages)
 
 
 def contract_lines(policy: PiecewiseLinearPolicy) -> list[str]:
