@@ -14,6 +14,8 @@ import copy
 import io
 import json
 import math
+import os
+import shlex
 import time
 from collections.abc import Callable
 from dataclasses import asdict, fields
@@ -383,6 +385,36 @@ def _validate(cfg: TrainConfig) -> None:
             raise BadInput(f"{flag(name)} is {getattr(cfg, name)!r}: every hidden width must be >= 1")
 
 
+def shareable_command(command: str, cwd: Path | None = None) -> str:
+    """``command`` with every absolute path in it made shareable: relative to the working folder
+    ``cwd`` when it lies under it, else its file name alone (``--output=/home/me/m.pt`` too).
+    The checkpoint, its snapshot and model.command.txt record this, never a private folder."""
+    here = Path(os.path.abspath(cwd if cwd is not None else Path.cwd()))
+
+    def share(value: str) -> str:
+        if not os.path.isabs(value):
+            return value
+        p = Path(os.path.abspath(value))
+        for base in {here, here.resolve()}:
+            for q in {p, p.resolve()}:
+                if q.is_relative_to(base):
+                    return str(q.relative_to(base)) if q != base else "."
+        return p.name or "."
+
+    def token(word: str) -> str:
+        if word.startswith("-") and "=" in word:
+            flag, value = word.split("=", 1)
+            return f"{flag}={share(value)}"
+        return share(word)
+
+    try:
+        words = shlex.split(command)
+    except ValueError:  # not shell words: recorded as given
+        return command
+    shared = [token(w) for w in words]
+    return command if shared == words else shlex.join(shared)
+
+
 def train(cfg: TrainConfig, out: Path, command: str = "",
           progress: Callable[[int, dict[str, Any] | None], None] | None = None,
           resume: bool = False, announce: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -466,6 +498,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
     else:
         snap_path.unlink(missing_ok=True)  # a stale snapshot of an earlier run is never resumed into this one
         write_log()
+        command = shareable_command(command) if command else command
         if command:
             atomic_write_bytes(out.with_suffix(".command.txt"), (command + "\n").encode())
         ts = env.reset()

@@ -1,0 +1,44 @@
+"""The details a researcher meets first (issue 32): no private paths in shared files, quiet
+means quiet, one line for a bad flag, the wrong task named, one default per option, readable
+small coefficients, the pendulum's phase portrait and TensorBoard logs."""
+
+from __future__ import annotations
+
+import os
+import shlex
+
+import pytest
+
+from hcexport.cli import main
+from hcexport.formats import checkpoint
+from hcexport.learn.train import shareable_command
+
+TINY = ["train", "--env", "pendulum_swingup", "--subpolicies", "2", "--steps", "60", "--seed", "1",
+        "--seed-steps", "40", "--eval-every", "60", "--eval-episodes", "1", "--final-eval-episodes", "1",
+        "--batch-size", "8", "--gate-hidden", "4", "--critic-hidden", "8", "--logstd-hidden", "4"]
+"""The smallest real training run: 60 steps, one evaluation episode."""
+
+
+def test_the_recorded_command_and_the_card_hold_no_absolute_path(tmp_path, monkeypatch):
+    from hcexport.commands.explain import run as explain
+
+    work = tmp_path / "work"
+    (work / "runs").mkdir(parents=True)
+    monkeypatch.chdir(work)
+    out = work / "runs" / "m.pt"
+    assert main([*TINY, "--quiet", "-o", str(out)]) == 0
+    recorded = checkpoint.load(out).training["command"]
+    assert recorded == "hcexport " + shlex.join([*TINY, "--quiet", "-o", "runs/m.pt"])
+    assert (work / "runs" / "m.command.txt").read_text() == recorded + "\n"
+    explain.run(out, work / "card", episodes=1, max_steps=20)
+    html = (work / "card" / "card.html").read_text("utf-8")
+    assert shlex.join(["-o", "runs/m.pt"]) in html
+    assert str(tmp_path) not in html and os.path.realpath(tmp_path) not in html
+
+
+def test_a_path_outside_the_working_folder_is_recorded_by_its_name(tmp_path):
+    here = tmp_path / "here"
+    assert shareable_command("hcexport train -o /elsewhere/me/m.pt --output=/x/y/n.pt", here) == \
+        "hcexport train -o m.pt --output=n.pt"
+    assert shareable_command(f"hcexport train -o {here}/a/m.pt", here) == "hcexport train -o a/m.pt"
+    assert shareable_command("hcexport train -o m.pt --steps 5", here) == "hcexport train -o m.pt --steps 5"
