@@ -42,3 +42,12 @@ def test_a_path_outside_the_working_folder_is_recorded_by_its_name(tmp_path):
         "hcexport train -o m.pt --output=n.pt"
     assert shareable_command(f"hcexport train -o {here}/a/m.pt", here) == "hcexport train -o a/m.pt"
     assert shareable_command("hcexport train -o m.pt --steps 5", here) == "hcexport train -o m.pt --steps 5"
+
+
+@pytest.mark.parametrize("flags", [["--steps", "-5"], ["--batch-size", "0"], ["--resume"]],
+                         ids=["steps-negative", "batch-size-0", "resume-without-snapshot"])
+def test_a_refused_run_prints_one_line_in_all(flags, tmp_path, capfd):
+    capfd.readouterr()
+    assert main(["train", *flags, "-o", str(tmp_path / "m.pt")]) == 2
+    out, err = capfd.readouterr()
+    assert out == "" and len(err.splitlines()) == 1, (out, err)

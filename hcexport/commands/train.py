@@ -12,25 +12,36 @@ from hcexport.learn.train import train
 def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, resume: bool = False) -> dict[str, Any]:
     """Train with a progress bar (none when ``quiet``) and a log line per evaluation and per
     snapshot (printed even when ``quiet``); ``resume`` continues from the run's snapshot.
+    The bar starts at the first step, after every check of the flags, the output and the
+    snapshot: a run refused (exit 2) prints its one error line and nothing else.
     Returns the final evaluation's log row."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                TextColumn("eval return {task.fields[ret]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, disable=quiet, transient=False) as bar:
-        task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
+    bar = Progress(*columns, disable=quiet, transient=False)
+    task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
+    started = False
 
-        def announce(line: str) -> None:
-            if quiet:
-                print(line, flush=True)
-            else:
-                bar.console.log(line)
+    def announce(line: str) -> None:
+        if quiet:
+            print(line, flush=True)
+        else:
+            bar.console.log(line)
 
-        def progress(step: int, row: dict[str, Any] | None) -> None:
-            if row is not None:
-                bar.update(task, ret=f"{row['mean_return']:.1f}")
-                if step < cfg.steps:
-                    bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
-            bar.update(task, completed=step)
+    def progress(step: int, row: dict[str, Any] | None) -> None:
+        nonlocal started
+        if not started:  # the first step: every check has passed
+            bar.start()
+            started = True
+        if row is not None:
+            bar.update(task, ret=f"{row['mean_return']:.1f}")
+            if step < cfg.steps:
+                bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
+        bar.update(task, completed=step)
 
+    try:
         return train(cfg, Path(out), command=command, progress=progress, resume=resume, announce=announce)
+    finally:
+        if started:
+            bar.stop()
