@@ -117,6 +117,9 @@ def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: Pie
         policy = dataclasses.replace(reference, sensors=contract.for_policy(reference))
         return trusted.from_policy(policy, "c", quant=calibrate_policy(policy) if int8 else None)
     art = trusted.open_artifact(Path(path))
+    if art.policy.env != reference.env:  # the cause, named before the tensors it makes differ
+        raise BadInput(f"the artifact is for {art.policy.env}, not {reference.env}: {Path(path)} was compiled from a "
+                       f"checkpoint of {art.policy.env} (verify --env {art.policy.env} --model <that checkpoint>)")
     diffs = artifact.differences(reference, art.policy)
     if diffs:
         more = f" ({len(diffs) - 1} more difference{'s' * (len(diffs) > 2)})" if len(diffs) > 1 else ""
