@@ -41,6 +41,7 @@ nav:
   - The artifact and the C API: artifact.md
   - Firmware and PIL: firmware.md
   - int8: int8.md
+  - Porting to your firmware: porting.md
   - verify: verify.md
   - prove: prove.md
   - Interpretability: interpretability.md
