@@ -18,8 +18,16 @@ from hcexport.errors import HcexportError
 from hcexport.learn.config import TrainConfig, field_docs
 from hcexport.targets.firmware.boards import BOARDS
 
-_HELP = argparse.ArgumentDefaultsHelpFormatter
-"""Every command's --help shows each flag's default."""
+
+class _HELP(argparse.ArgumentDefaultsHelpFormatter):
+    """Every command's --help shows each flag's default, once: a help text that states its own
+    default ("default: the controller bundled for ENV") gets no "(default: None)" after it;
+    neither does a required option, nor one whose default is None (it says nothing)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.required or action.default is None or (action.help and "default:" in action.help):
+            return action.help
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):

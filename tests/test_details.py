@@ -51,3 +51,30 @@ def test_a_refused_run_prints_one_line_in_all(flags, tmp_path, capfd):
     assert main(["train", *flags, "-o", str(tmp_path / "m.pt")]) == 2
     out, err = capfd.readouterr()
     assert out == "" and len(err.splitlines()) == 1, (out, err)
+
+
+def _parsers(parser):
+    """Every parser under ``parser``: each subcommand's, and theirs (import torch, import arrays)."""
+    import argparse
+
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _parsers(sub)
+
+
+def test_no_help_prints_two_defaults_for_one_option():
+    from hcexport.cli import build_parser
+
+    twice = []
+    for parser in _parsers(build_parser()):
+        formatter = parser._get_formatter()
+        for action in parser._actions:
+            if action.help and action.help != "==SUPPRESS==":
+                text = formatter._expand_help(action)
+                if text.count("default:") > 1:  # "(default: X)", "; default: X"
+                    twice.append(f"{parser.prog} {'/'.join(action.option_strings) or action.dest}: {text}")
+    assert not twice, "\n".join(twice)
+    verify = next(p for p in _parsers(build_parser()) if p.prog == "hcexport verify").format_help()
+    assert "(default: the controller bundled for ENV)" in verify and "(default: None)" not in verify
