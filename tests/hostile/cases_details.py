@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from cases import ENV, Case, Env, verify_argv
 
-from factories import random_checkpoint
 from hcexport.commands.compile import compile_file
+
+from factories import random_checkpoint
 
 
 def _other_task_artifact(target: str):
