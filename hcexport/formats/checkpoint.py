@@ -663,6 +663,12 @@ torch 2.13), less four it runs that torch.save never writes for tensors and plai
 BUILD, EMPTY_SET, SHORT_BINSTRING). Every other opcode is refused, as torch refuses it:
 FRAME, MEMOIZE, STACK_GLOBAL, SHORT_BINUNICODE, BINUNICODE8, the BINBYTES family, LONG4, POP,
 POP_MARK, DUP, DICT, LIST, the text protocol, INST, OBJ, EXT, out-of-band buffers."""
+_STATE_DICT_OPCODES = frozenset({"BUILD"})
+"""Run in one form only: BUILD as torch.save writes it for a module's ``state_dict()`` (an
+OrderedDict whose ``_metadata`` attribute, a dict of plain data, records each submodule's version),
+so that ``hcexport import torch`` reads a plain state dict. The state must be exactly
+{"_metadata": a dict} and its target an OrderedDict; it is then ignored (no attribute is set: the
+state dict is its items). Any other BUILD is refused, as "Unsupported operand BUILD"."""
 
 
 class _Unpickler:
@@ -701,7 +707,7 @@ class _Unpickler:
         for count, (op, arg_, _) in enumerate(pickletools.genops(data)):
             name = op.name
             arg: Any = arg_
-            if name not in _OPCODES:
+            if name not in _OPCODES and name not in _STATE_DICT_OPCODES:
                 raise _Refused(f"Unsupported operand {name}")
             if count >= MAX_PICKLE_OPS:
                 raise _Bound(f"its pickle runs more than {MAX_PICKLE_OPS:,} opcodes; refused")
@@ -763,6 +769,13 @@ class _Unpickler:
             elif name == "REDUCE":
                 func, args = pop(2)
                 stack.append(self._reduce(func, args))
+            elif name == "BUILD":
+                (state,) = pop(1)
+                if not (stack and type(stack[-1]) is collections.OrderedDict and type(state) is dict
+                        and list(state) == ["_metadata"] and type(state["_metadata"]) in (dict, collections.OrderedDict)):
+                    raise _Refused("Unsupported operand BUILD (run only as a state_dict() writes it: an OrderedDict's "
+                                   "_metadata)")
+                # the module versions in _metadata are not needed: ignored, nothing is set
             else:  # (unreachable: _OPCODES names every branch above)
                 raise _Refused(f"Unsupported operand {name}")
         raise _Refused("no STOP")
@@ -1056,6 +1069,37 @@ def read_plain(path: Path, limit: int = MAX_FILE_BYTES) -> tuple[Any, str]:
     except PlainDataProblem as e:
         raise _fail(path, f"its object {e}; refused") from None
     return data, hashlib.sha256(raw).hexdigest()
+
+
+def read_state_dict(path: str | Path, limit: int = MAX_FILE_BYTES) -> tuple[dict[str, Tensor], str, int]:
+    """A plain ``torch.save(module.state_dict(), path)`` file, read as a checkpoint is read (the file
+    once, the zip and pickle checks, hcexport's weights-only unpickler, which runs BUILD only for the
+    state dict's ``_metadata``, the bounds): its tensors by name, described and not yet built
+    (``Tensor.values`` builds one), the bytes' sha256, and their length (no tensor is larger than its
+    storage, and the caller builds at most that many bytes). For ``hcexport import torch``; every
+    problem is one BadCheckpoint line."""
+    path = Path(path)
+    raw = _read_bytes(path, limit)
+    archive = _archive(path, raw, limit)
+    _scan_pickle(path, archive.pickle)
+    data = _unpickle(path, archive)
+    _check_bounded(path, data)
+    if isinstance(data, dict) and isinstance(data.get("format"), str) and data["format"].startswith(FORMAT_PREFIX):
+        raise _fail(path, "is an hcexport checkpoint already, not a state dict (compile, verify or explain it as it is)")
+    if not isinstance(data, dict):
+        raise _fail(path, f"holds a {type(data).__name__}, expected a state dict (torch.save(module.state_dict(), "
+                          "path): names to tensors)")
+    for key, value in data.items():
+        if not isinstance(key, str):
+            raise _fail(path, f"holds the key {short_repr(key)}; a state dict's keys are parameter names")
+        if not isinstance(value, Tensor):
+            raise _fail(path, f"holds {short_repr(key, 60)}, a {type(value).__name__}, not a tensor; save the module's "
+                              "state_dict() alone (names to tensors)")
+    built = sum(t.nbytes for t in data.values())
+    if built > len(raw):
+        raise _fail(path, f"its tensors would take {built:,} bytes, more than the {len(raw):,}-byte file holds (tensors "
+                          "that share one storage); refused")
+    return dict(data), hashlib.sha256(raw).hexdigest(), len(raw)
 
 
 def load(path: str | Path) -> Checkpoint:
