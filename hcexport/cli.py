@@ -196,6 +196,19 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
         force=args.force, timeout_s=args.timeout, command="hcexport " + shlex.join(args.argv)))
 
 
+def _cmd_import(args: argparse.Namespace) -> int:
+    from hcexport.commands import import_
+
+    if args.source == "torch":
+        r = import_.run_torch(args.file, args.architecture, args.env, args.output, mapping=args.map, force=args.force)
+    else:
+        r = import_.run_arrays(args.file, args.env, args.output, force=args.force)
+    print(f"wrote {r['output']}: {r['env']}, {r['obs_dim']} features, {r['act_dim']} actions, {r['num_subpolicies']} "
+          f"sub-policies, gate {r['gate_hidden']}; log-sigma network {r['imported']['logstd_net'].split(':')[0]} "
+          f"(source sha256 {r['imported']['source_sha256'][:12]}...)")
+    return 0
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     import json
 
@@ -380,6 +393,29 @@ def build_parser() -> argparse.ArgumentParser:
     fw.add_argument("--timeout", type=float, default=120.0, help="with --run: seconds the board may run")
     fw.add_argument("--force", action="store_true", help="replace an existing output folder")
     fw.set_defaults(func=_cmd_firmware)
+
+    im = sub.add_parser("import", formatter_class=_HELP,
+                        help="a checkpoint from a policy trained elsewhere: a PyTorch HC actor's state dict, or arrays "
+                             "(docs/checkpoint-schema.md)")
+    im_sub = im.add_subparsers(dest="source", metavar="SOURCE", parser_class=_Parser, required=True,
+                              help="torch (a state dict) or arrays (an .npz)")
+    it = im_sub.add_parser("torch", formatter_class=_HELP,
+                           help="torch.save(module.state_dict()) of an HC actor: gate.{2i}.*, coef_map.*, bias "
+                                "[, logstd_net.{2i}.*]")
+    it.add_argument("file", help="the state dict (.pt), read by hcexport's safe reader")
+    it.add_argument("--architecture", required=True,
+                    help="JSON: num_subpolicies, gate_hidden [, logstd_hidden, log_std_min, log_std_max, temperature, "
+                         "obs_dim, act_dim]")
+    it.add_argument("--map", help="NEW=OLD,... (hcexport's name = the state dict's), or a JSON file of them")
+    ia = im_sub.add_parser("arrays", formatter_class=_HELP,
+                           help=".npz of gate.{2i}.weight, gate.{2i}.bias, coefficients [d_G, |A|, n], bias, action_low, "
+                                "action_high, feature_names [, action_names]")
+    ia.add_argument("file", help="the .npz (np.savez), read with allow_pickle=False")
+    for q in (it, ia):
+        q.add_argument("--env", required=True, help="the task it acts in (hcexport tasks lists them)")
+        q.add_argument("-o", "--output", required=True, help="checkpoint to write")
+        q.add_argument("--force", action="store_true", help="replace an existing output file")
+        q.set_defaults(func=_cmd_import)
 
     tk = sub.add_parser("tasks", formatter_class=_HELP,
                         help="list every task (dm_control's domain_task, Gymnasium's gym:ID) with its observation and "
