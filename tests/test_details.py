@@ -78,3 +78,24 @@ def test_no_help_prints_two_defaults_for_one_option():
     assert not twice, "\n".join(twice)
     verify = next(p for p in _parsers(build_parser()) if p.prog == "hcexport verify").format_help()
     assert "(default: the controller bundled for ENV)" in verify and "(default: None)" not in verify
+
+
+def test_small_coefficients_never_read_as_zero_in_the_heatmap(tmp_path, monkeypatch):
+    """Coefficients all below 0.05 (about 1e-2, some 1e-4): every cell label the heatmap gives
+    matplotlib is non-zero where the coefficient is, and within 0.5 % of it."""
+    import numpy as np
+
+    from hcexport.commands.explain import plots
+
+    rng = np.random.default_rng(0)
+    coef = (rng.uniform(-0.049, 0.049, (3, 1, 5)) * np.array([1, 1, 1, 0.01, 1])).astype(np.float32)
+    assert np.abs(coef).max() < 0.05 and np.all(coef != 0)
+    drawn = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: drawn.append(fig))
+    plots.coefficients_heatmap(tmp_path / "c.png", coef, np.zeros(1, np.float32), [f"f{i}" for i in range(5)],
+                               ["a"], np.full(3, 1 / 3))
+    texts = [t.get_text() for ax in drawn[0].axes for t in ax.texts]
+    assert len(texts) == coef.size
+    values = np.array([float(t) for t in texts])
+    assert np.all(values != 0), texts
+    assert np.allclose(values, coef[:, 0, :].T.ravel(), rtol=5e-3, atol=0), texts

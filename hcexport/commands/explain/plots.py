@@ -49,6 +49,12 @@ def plot_label(name: str, limit: int = 28) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "\u2026"
 
 
+def coefficient_label(v: float) -> str:
+    """A heatmap cell's label: 3 significant digits, so that a small coefficient (1e-2, 1e-5)
+    never reads as 0.00; only an exact zero is "0"."""
+    return "0" if v == 0 else f"{v:.3g}"
+
+
 def _pct(share: float) -> str:
     return "unused" if share == 0 else "<1%" if share < 0.01 else f"{100 * share:.0f}%"
 
@@ -62,7 +68,8 @@ def coefficients_heatmap(path: Path, coefficients: np.ndarray, bias: np.ndarray,
     """Fig. 2 (right): every sub-policy's coefficient per feature, one panel per action.
 
     Rows are features, columns sub-policies (tick labels carry each one's share of steps).
-    One colour scale, centred on 0, is shared by all panels so that they can be compared.
+    One colour scale, centred on 0, is shared by all panels so that they can be compared; cells
+    are labelled with 3 significant digits (coefficient_label).
     """
     d, a, n = coefficients.shape
     ncols = min(a, 3 if d <= 16 else 1)
@@ -94,7 +101,7 @@ def coefficients_heatmap(path: Path, coefficients: np.ndarray, bias: np.ndarray,
             for r in range(n):
                 for c in range(d):
                     v = m[r, c]
-                    ax.text(c, r, f"{v:.2f}", ha="center", va="center", fontsize=7,
+                    ax.text(c, r, coefficient_label(v), ha="center", va="center", fontsize=6,
                             color="white" if abs(v) > 0.6 * lim else "black")
     assert im is not None
     fig.colorbar(im, ax=axes, shrink=0.8, label="coefficient")
