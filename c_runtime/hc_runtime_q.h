@@ -252,41 +252,21 @@ HC_Q_INLINE uint32_t hc_q_crc32_word(uint32_t crc, uint64_t v, unsigned bytes)
     return crc;
 }
 
-HC_Q_INLINE uint32_t hc_q_crc32_i8(uint32_t crc, size_t n, const int8_t *x)
-{
-    size_t i;
-    for (i = 0; i < n; ++i) {
-        crc = hc_q_crc32_word(crc, (uint64_t)(uint8_t)x[i], 1u);
+/* hc_q_crc32_i8, _i16, _i32, _i64: hc_q_crc32_word of each element's two's complement bytes. */
+#define HC_Q_CRC32_ARRAY(NAME, TYPE, UTYPE, BYTES)                               \
+    HC_Q_INLINE uint32_t NAME(uint32_t crc, size_t n, const TYPE *x)             \
+    {                                                                            \
+        size_t i;                                                                \
+        for (i = 0; i < n; ++i) {                                                \
+            crc = hc_q_crc32_word(crc, (uint64_t)(UTYPE)x[i], BYTES);            \
+        }                                                                        \
+        return crc;                                                              \
     }
-    return crc;
-}
-
-HC_Q_INLINE uint32_t hc_q_crc32_i16(uint32_t crc, size_t n, const int16_t *x)
-{
-    size_t i;
-    for (i = 0; i < n; ++i) {
-        crc = hc_q_crc32_word(crc, (uint64_t)(uint16_t)x[i], 2u);
-    }
-    return crc;
-}
-
-HC_Q_INLINE uint32_t hc_q_crc32_i32(uint32_t crc, size_t n, const int32_t *x)
-{
-    size_t i;
-    for (i = 0; i < n; ++i) {
-        crc = hc_q_crc32_word(crc, (uint64_t)(uint32_t)x[i], 4u);
-    }
-    return crc;
-}
-
-HC_Q_INLINE uint32_t hc_q_crc32_i64(uint32_t crc, size_t n, const int64_t *x)
-{
-    size_t i;
-    for (i = 0; i < n; ++i) {
-        crc = hc_q_crc32_word(crc, (uint64_t)x[i], 8u);
-    }
-    return crc;
-}
+HC_Q_CRC32_ARRAY(hc_q_crc32_i8, int8_t, uint8_t, 1u)
+HC_Q_CRC32_ARRAY(hc_q_crc32_i16, int16_t, uint16_t, 2u)
+HC_Q_CRC32_ARRAY(hc_q_crc32_i32, int32_t, uint32_t, 4u)
+HC_Q_CRC32_ARRAY(hc_q_crc32_i64, int64_t, uint64_t, 8u)
+#undef HC_Q_CRC32_ARRAY
 
 /* The gate's int16 input of an obs32 element: clamp(RDBP(x, 16), -32768, 32767). */
 HC_Q_INLINE int16_t hc_q_gate_input(int32_t x)

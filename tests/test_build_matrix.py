@@ -205,18 +205,21 @@ def test_hcexports_build_is_cpolicy_and_the_selftests_replay(setup, tmp_path):
     assert np.array_equal(e_logits.view(np.uint32), logits.view(np.uint32))
 
 
-@pytest.fixture(scope="module")
-def host_builds(setup):
-    """{build: (compile result, exe)}: every HOST build, compiled in a pool of two."""
-    _, art, work, _, _, _ = setup
-
+def compile_all(builds: dict[str, list[str]], art: Path, work: Path) -> dict:
+    """{build: (compile result, exe)}: matrix_main.c against ``art`` for each build, in a pool of two."""
     def one(item):
         name, cmd = item
         exe = work / ("h-" + re.sub(r"[^A-Za-z0-9]+", "_", name))
         return name, (compile_main(cmd, art, exe), exe)
 
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(pool.map(one, HOST.items()))
+        return dict(pool.map(one, builds.items()))
+
+
+@pytest.fixture(scope="module")
+def host_builds(setup):
+    """{build: (compile result, exe)}: every HOST build."""
+    return compile_all(HOST, setup[1], setup[2])
 
 
 @pytest.mark.parametrize("build", HOST)
@@ -598,15 +601,7 @@ def test_int8_hcexports_build_is_numpy_int8_word_for_word(setup, int8_setup):
 
 @pytest.fixture(scope="module")
 def int8_host_builds(int8_setup):
-    _, art, work, _ = int8_setup
-
-    def one(item):
-        name, cmd = item
-        exe = work / ("h-" + re.sub(r"[^A-Za-z0-9]+", "_", name))
-        return name, (compile_main(cmd, art, exe), exe)
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(pool.map(one, INT8_HOST.items()))
+    return compile_all(INT8_HOST, int8_setup[1], int8_setup[2])
 
 
 @pytest.mark.parametrize("build", INT8_HOST)
