@@ -141,6 +141,17 @@ def _cmd_distill(args: argparse.Namespace) -> int:
     return run_distill(opts, json_path=args.json, quiet=args.quiet)
 
 
+def _cmd_imitate(args: argparse.Namespace) -> int:
+    from hcexport.commands.imitate import run_cli
+    from hcexport.learn.imitate import ImitateConfig
+
+    cfg = ImitateConfig(env=args.env, subpolicies=args.subpolicies, iterations=args.iterations, episodes=args.episodes,
+                        epochs=args.epochs, seed=args.seed, gate_hidden=tuple(args.gate_hidden),
+                        eval_episodes=args.eval_episodes, max_steps=args.max_steps)
+    return run_cli(args.teacher, cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), force=args.force,
+                   json_path=args.json, quiet=args.quiet)
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.live import Live
@@ -378,6 +389,25 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--json", type=Path, help="write the machine-readable report here")
     ds.add_argument("--quiet", action="store_true", help="no line per iteration as it runs")
     ds.set_defaults(func=_cmd_distill)
+
+    ig = sub.add_parser("imitate", formatter_class=_HELP,
+                        help="an HC controller that acts like a trained policy (DAgger): an SB3 SAC/TD3/PPO zip, an ONNX "
+                             "actor or an hcexport checkpoint (docs/imitation.md)")
+    ig.add_argument("teacher", help="SB3 zip (model.save), ONNX file (observation -> action) or hcexport checkpoint")
+    ig.add_argument("--env", required=True, help="the task both act in (hcexport tasks lists them)")
+    ig.add_argument("--subpolicies", type=int, required=True, help="d_G: the student's linear sub-policies")
+    ig.add_argument("--iterations", type=int, default=6, help="DAgger iterations (the first on the teacher's states)")
+    ig.add_argument("--episodes", type=int, default=2, help="episodes per iteration, on fresh task seeds from 10000")
+    ig.add_argument("--epochs", type=int, default=40, help="passes over the aggregated states after each iteration")
+    ig.add_argument("--seed", type=int, default=0, help="torch's seed: initial weights, Gumbel draws, minibatch order")
+    ig.add_argument("--gate-hidden", type=_ints, default=[64, 64], help="the gate MLP's hidden widths")
+    ig.add_argument("--eval-episodes", type=int, default=10, help="held-out episodes (task seeds 0 ..) of the report")
+    ig.add_argument("--max-steps", type=int, help="truncate every episode (for quick checks)")
+    ig.add_argument("-o", "--output", required=True, help="checkpoint to write (MODEL.pt)")
+    ig.add_argument("--force", action="store_true", help="replace an existing output file")
+    ig.add_argument("--json", type=Path, help="write the machine-readable report here")
+    ig.add_argument("--quiet", action="store_true", help="no line per iteration as it runs")
+    ig.set_defaults(func=_cmd_imitate)
 
     fw = sub.add_parser("firmware", formatter_class=_HELP,
                         help="a make project running the controller on an emulated board (Cortex-M, RISC-V, AArch64); "

@@ -274,7 +274,8 @@ SB3_MODULES = {"stable_baselines3.sac.policies": "sac", "stable_baselines3.td3.p
                "stable_baselines3.common.policies": "ppo"}
 """The policy class's module (data's policy_class.__module__) -> the algorithm: SAC's and TD3's
 MlpPolicy, and the ActorCriticPolicy PPO's MlpPolicy is."""
-ACTIVATIONS = {"ReLU": lambda h: np.maximum(h, np.float32(0)), "Tanh": np.tanh}
+ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"ReLU": lambda h: np.maximum(h, np.float32(0)),
+                                                            "Tanh": np.tanh}
 DEFAULT_ACTIVATION = {"sac": "ReLU", "td3": "ReLU", "ppo": "Tanh"}
 """SB3's default activation_fn for each MlpPolicy (sac/policies.py, td3/policies.py:
 nn.ReLU; common/policies.ActorCriticPolicy: nn.Tanh)."""
