@@ -99,3 +99,29 @@ def test_small_coefficients_never_read_as_zero_in_the_heatmap(tmp_path, monkeypa
     values = np.array([float(t) for t in texts])
     assert np.all(values != 0), texts
     assert np.allclose(values, coef[:, 0, :].T.ravel(), rtol=5e-3, atol=0), texts
+
+
+def test_the_pendulum_gets_its_phase_portrait(tmp_path, monkeypatch):
+    """pendulum_swingup has one cos/sin pair (orientation[0], [1]) and one angular velocity
+    (velocity[0], rad/s): the states picture is its angle/velocity portrait, not a PCA."""
+    import numpy as np
+
+    from hcexport.commands.explain import plots
+    from hcexport.commands.explain import run as explain
+
+    from factories import random_checkpoint
+
+    model = random_checkpoint(tmp_path / "p.pt", obs_dim=3, act_dim=1, num_subpolicies=3, gate_hidden=(8,), seed=4,
+                              env="pendulum_swingup")
+    drawn = []
+    save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path: (drawn.append((path.name, fig)), save(fig, path)))
+    summary = explain.run(model, tmp_path / "out", episodes=1, max_steps=50)
+    figure = summary["figures"]["states.png"]
+    assert figure["mode"] == "phase" and figure["panels"] == 1, figure
+    (ax,) = dict(drawn)["states.png"].axes[:1]
+    assert "angle atan2(sin, cos)" in ax.get_xlabel() and ax.get_ylabel() == "velocity[0] [rad/s]"
+    assert "0 (up)" in [t.get_text() for t in ax.get_xticklabels()]
+    obs = np.load(tmp_path / "out" / "episodes.npz")["obs_0"]
+    x = ax.collections[0].get_offsets()
+    assert np.allclose(x[:, 0], np.arctan2(obs[:, 1], obs[:, 0])) and np.allclose(x[:, 1], obs[:, 2])

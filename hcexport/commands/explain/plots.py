@@ -12,6 +12,8 @@ reach matplotlib only through ``plot_label`` (no mathtext, no control characters
 from __future__ import annotations
 
 import unicodedata
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -251,14 +253,37 @@ def _pca2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return proj, var[:2]
 
 
-def states(path: Path, obs: np.ndarray, k: np.ndarray, feature_names, d: int) -> dict:
+@dataclass(frozen=True)
+class PhaseAxes:
+    """One phase portrait: the angle atan2(obs[sin], obs[cos]) against obs[velocity]."""
+
+    cos: int
+    sin: int
+    velocity: int
+    body: str
+    """What turns (a body's name from the sensor contract), for the labels."""
+    upright: bool
+    """Angle 0 is upright (cos is the body's z-z rotation entry)."""
+
+
+def states(path: Path, obs: np.ndarray, k: np.ndarray, feature_names, d: int,
+           phases: Sequence[PhaseAxes] = ()) -> dict:
     """Visited states coloured by chosen sub-policy: for cartpole the phase portraits of the
-    pole (angle = atan2(sin, cos) against angular velocity) and of the cart; otherwise a PCA
-    projection of the standardised states."""
+    pole (angle = atan2(sin, cos) against angular velocity) and of the cart; for another task
+    with ``phases`` (a cos/sin pair and its angular velocity, from its contract) one portrait
+    each; otherwise a PCA projection of the standardised states."""
     colors = np.array(subpolicy_colors(d))
     names = list(feature_names)
     cart = {"pole_angle_sin", "pole_angle_cos", "pole_angular_velocity"} <= set(names)
-    if cart:
+    upright = True
+    if not cart and phases:
+        pairs = [(np.arctan2(obs[:, a.sin], obs[:, a.cos]), obs[:, a.velocity],
+                  f"{plot_label(a.body, 24)} angle atan2(sin, cos) [rad]",
+                  f"{plot_label(names[a.velocity], 24)} [rad/s]", f"Phase portrait of {plot_label(a.body, 24)}")
+                 for a in phases]
+        upright = phases[0].upright
+        mode = "phase"
+    elif cart:
         idx = {f: names.index(f) for f in names}
         angle = np.arctan2(obs[:, idx["pole_angle_sin"]], obs[:, idx["pole_angle_cos"]])
         pairs = [(angle, obs[:, idx["pole_angular_velocity"]], "pole angle atan2(sin, cos) [rad]",
@@ -276,19 +301,20 @@ def states(path: Path, obs: np.ndarray, k: np.ndarray, feature_names, d: int) ->
     axes = fig.subplots(1, len(pairs), squeeze=False)[0]
     for ax, (x, y, xl, yl, title) in zip(axes, pairs):
         ax.scatter(x, y, c=colors[k], s=5, lw=0, zorder=2)
-        ax.set_xlabel(xl, fontsize=8)
-        ax.set_ylabel(yl, fontsize=8)
-        ax.set_title(title, fontsize=9)
+        ax.set_xlabel(xl, fontsize=8, **NAME_TEXT)
+        ax.set_ylabel(yl, fontsize=8, **NAME_TEXT)
+        ax.set_title(title, fontsize=9, **NAME_TEXT)
         ax.tick_params(labelsize=7)
-        if mode == "phase" and ax is axes[0]:
-            ax.set_xticks(np.pi * np.array([-1, -0.5, 0, 0.5, 1]), ["-\u03c0", "-\u03c0/2", "0 (up)", "\u03c0/2", "\u03c0"])
+        if mode == "phase" and (ax is axes[0] or (phases and not cart)):
+            ax.set_xticks(np.pi * np.array([-1, -0.5, 0, 0.5, 1]),
+                          ["-\u03c0", "-\u03c0/2", "0 (up)" if upright else "0", "\u03c0/2", "\u03c0"])
     used = [i for i in range(d) if np.any(k == i)]
     if len(used) <= 24:
         handles = [Patch(color=colors[i], label=f"B{i}") for i in used]
         fig.legend(handles=handles, loc="outside right upper", fontsize=7, frameon=False, title="sub-policy",
                    title_fontsize=7)
     _save(fig, path)
-    return {"panels": len(pairs), "mode": mode}
+    return {"panels": len(pairs), "mode": mode, "titles": [title for *_, title in pairs]}
 
 
 def tree_diagram(path: Path, tree, feature_names, units, leaf_rows: dict[int, dict], d: int) -> dict:

@@ -25,6 +25,7 @@ import base64
 import csv
 import io
 import json
+import re
 import tempfile
 import time
 import unicodedata
@@ -367,6 +368,40 @@ def feature_units(p: PiecewiseLinearPolicy) -> list[str] | None:
     return [f.unit for f in s.features] if s is not None else None
 
 
+MAX_PHASE_PORTRAITS = 2
+"""A task with more cos/sin pairs (walker's seven bodies) is shown by its PCA instead."""
+
+
+def phase_axes(p: PiecewiseLinearPolicy) -> list[plots.PhaseAxes]:
+    """The angle/velocity axes of the states picture: each cos/sin pair of the task's observation
+    (sim.contract.circles) with the angular velocity (unit rad/s) of the same body, from the
+    sensor contract. The element that is the body's z-z rotation entry is the cosine, so that
+    angle 0 is upright; the only rad/s feature goes with the only pair. [] when the policy has
+    no contract, no pair has a velocity, or there are more than MAX_PHASE_PORTRAITS pairs."""
+    s = p.sensors or contract.for_policy(p)
+    if s is None or p.env not in envs.TASKS:
+        return []
+    pairs = contract.circles(p.env)
+    if not pairs or len(pairs) > MAX_PHASE_PORTRAITS:
+        return []
+    feats = s.features
+    rates = [i for i, f in enumerate(feats) if f.unit == "rad/s"]
+    out: list[plots.PhaseAxes] = []
+    for i, j in pairs:
+        found = re.match(r"xmat\[body '([^']*)'\]", feats[i].source) if feats[i].source else None
+        body = found.group(1) if found else None
+        mine = [r for r in rates if body is not None and f"'{body}'" in feats[r].meaning]
+        if not mine and len(pairs) == 1 and len(rates) == 1:
+            mine = rates
+        if len(mine) != 1:
+            continue
+        zz = [e for e in (i, j) if feats[e].source.endswith("(zz)")]
+        cos, sin = (zz[0], j if zz[0] == i else i) if len(zz) == 1 else (i, j)
+        out.append(plots.PhaseAxes(cos=cos, sin=sin, velocity=mine[0], body=body or p.feature_names[i],
+                                   upright=len(zz) == 1))
+    return out
+
+
 def tree_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
     """usage.json's and the card's "tree": the rules (if/else, thresholds in the features' units),
     each leaf's sub-policy, share of the visited steps and fidelity to the neural gate it was
@@ -551,7 +586,7 @@ def run(source: Path, out_dir: Path, env: str | None = None, episodes: int = 5, 
             "transitions.png": plots.transitions(stage / "transitions.png", np.asarray(use["transitions"])),
             "states.png": plots.states(stage / "states.png", np.concatenate([ep.obs for ep in eps]),
                                        np.concatenate([ep.k for ep in eps]).astype(int), p.feature_names,
-                                       p.num_subpolicies),
+                                       p.num_subpolicies, phase_axes(p)),
         }
         arrays = {"seeds": np.arange(seed, seed + episodes)}
         for e, ep in enumerate(eps):
