@@ -24,10 +24,18 @@ pins the action and logit bits of its own vectors.
 Planted, each check fails: the kernels without their barrier, built for the host in GNU mode
 with -march=native and for the M4F, AArch64 and rv32imafc with CMake's defaults, give other bits
 and fail the self-test naming the vector; the --tanh libm header does not build freestanding.
+
+The int8 header (issue 25, item 4), with the same matrix_main.c, written for the float header:
+hcexport's flags, a subset of HOST (all of it with HCEXPORT_INT8_FULL_MATRIX=1) and the M4F with
+CMake's defaults; every build passes the int8 self-test (the integer bits of its vectors) and
+gives numpy-int8's words (``int8_words``: the float API over hcexport.quant.scheme). Planted in
+the int8 C, each fails the self-test naming the vector: SRDHM's negative nudge, RDBP's tie rule,
+the tanh interpolation's rounding, one gate weight off by one.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -525,12 +533,12 @@ def test_the_libm_header_is_not_freestanding(setup, tmp_path):
 
 # -- the int8 header: the same program, the same flags, numpy-int8's bits ---------------------------
 
-INT8_HOST = {name: HOST[name] for name in ("gcc c99 contract=off O0", "gcc gnu99 contract=fast O2",
-                                           "gcc gnu11 contract=fast O3-native", "gcc c99 contract=fast Os",
-                                           "clang c99 contract=off O2", "clang gnu11 contract=fast O3-native",
-                                           "g++ c++11 O2-native", "clang++ c++17 O2-native")}
+INT8_HOST = HOST if os.environ.get("HCEXPORT_INT8_FULL_MATRIX") == "1" else {
+    name: HOST[name] for name in ("gcc c99 contract=off O0", "gcc gnu99 contract=fast O2", "gcc gnu11 contract=fast O3-native",
+                                  "gcc c99 contract=fast Os", "clang c99 contract=off O2",
+                                  "clang gnu11 contract=fast O3-native", "g++ c++11 O2-native", "clang++ c++17 O2-native")}
 """A representative subset of HOST: each compiler at -O0 to -O3 -march=native, ISO and GNU C, C++11
-(the 9-digit decimal literals) and C++17; scripts/int8_build_matrix.sh builds all of HOST."""
+(the 9-digit decimal literals) and C++17; HCEXPORT_INT8_FULL_MATRIX=1 builds all 54 of HOST."""
 
 
 def int8_words(qp, obs: np.ndarray) -> np.ndarray:
