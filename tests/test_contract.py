@@ -139,6 +139,16 @@ def _scalar(expr: str, physics, actions) -> tuple[float, str]:
     if r := re.fullmatch(r"(log1p|arcsinh|tanh)\((.+)\)", expr):
         x, unit = _scalar(r[2], physics, actions)
         return float(getattr(np, r[1])(x)), "1" if unit != UNKNOWN else UNKNOWN
+    if r := re.fullmatch(r"(sin|cos)\(qpos\[(\d+)\]\)", expr):
+        i = int(r[2])
+        j, _ = _joint_at(m, i, m.jnt_qposadr)
+        unit = "1" if int(m.jnt_type[j]) == _J.mjJNT_HINGE else UNKNOWN
+        return float(getattr(np, r[1])(d.qpos[i])), unit
+    if r := re.fullmatch(r"qfrc_constraint\[(\d+)\]", expr):
+        i = int(r[1])
+        j, _ = _joint_at(m, i, m.jnt_dofadr)
+        unit = {int(_J.mjJNT_SLIDE): "N", int(_J.mjJNT_HINGE): "N*m"}.get(int(m.jnt_type[j]), UNKNOWN)
+        return float(d.qfrc_constraint[i]), unit
     if r := re.fullmatch(r"(qpos|qvel|act|sensordata)\[(\d+)\]", expr):
         i = int(r[2])
         value = float(getattr(d, r[1])[i])
@@ -206,6 +216,8 @@ def random_state(name: str, env, seed: int) -> np.ndarray:
 
 def load(name: str, seed: int = 99):
     domain, task = envs.resolve(name)
+    if domain == "gym":
+        return envs.load(name, seed)  # Gymnasium's task behind dm_control's interface
     return suite.load(domain, task, task_kwargs={"random": seed})
 
 
@@ -549,7 +561,30 @@ def test_every_task_contract_reproduces_its_observation_at_a_new_state(name):
     assert c.physics_steps_per_control * c.physics_timestep_s == pytest.approx(c.control_period_s, rel=1e-12)
     # nothing but the finger's signed distance to its target (a norm) is left unknown
     unknown = [spec.feature_names[i] for i, f in enumerate(c.features) if f.unit == UNKNOWN]
-    assert unknown == (["dist_to_target[0]"] if name.startswith("finger_turn") else [])
+    # and InvertedDoublePendulum's clipped constraint force on the cart, zero unless at the rail's end
+    assert unknown == (["dist_to_target[0]"] if name.startswith("finger_turn") else
+                       ["observation[8]"] if name == "gym:InvertedDoublePendulum-v5" else [])
+
+
+def test_gymnasium_contracts_follow_the_observation_code():
+    """InvertedPendulum-v5's observation is concatenate([qpos, qvel]) (frame_skip 2 of 0.02 s);
+    InvertedDoublePendulum-v5's is qpos[:1], sin(qpos[1:]), cos(qpos[1:]), clip(qvel, -10, 10), ...;
+    Hopper-v5 clips every velocity to [-10, 10]."""
+    c = contract.derive("gym:InvertedPendulum-v5")
+    assert [f.source for f in c.features] == ["qpos[0] (slide joint 'slider')", "qpos[1] (hinge joint 'hinge')",
+                                              "qvel[0] (slide joint 'slider')", "qvel[1] (hinge joint 'hinge')"]
+    assert [f.unit for f in c.features] == ["m", "rad", "m/s", "rad/s"]
+    assert (c.control_period_s, c.physics_steps_per_control, c.physics_timestep_s) == (0.04, 2, 0.02)
+    assert c.actions[0].force_per_unit == 100.0 and c.actions[0].force_unit == "N"
+    assert c.derived_from.startswith("gymnasium ")
+    d = contract.derive("gym:InvertedDoublePendulum-v5")
+    assert [f.source.split(" (")[0] for f in d.features[:5]] == ["qpos[0]", "sin(qpos[1])", "sin(qpos[2])",
+                                                                  "cos(qpos[1])", "cos(qpos[2])"]
+    assert all(f.source.endswith(", clipped to [-10, 10])") for f in d.features[5:8])
+    assert contract.circles("gym:InvertedDoublePendulum-v5") == ((1, 3), (2, 4))
+    h = contract.derive("gym:Hopper-v5")
+    assert all("the task clips it to [-10, 10]" in f.meaning for f in h.features[5:])
+    assert not any("clip" in f.meaning for f in h.features[:5])
 
 
 def test_a_task_that_needs_gl_is_derived_without_a_reset():

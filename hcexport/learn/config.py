@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields
 @dataclass
 class TrainConfig:
     env: str = "cartpole_swingup"
-    """dm_control task, domain_task."""
+    """The task: dm_control's domain_task, or gym:ID for a Gymnasium MuJoCo task (hcexport tasks lists them)."""
     subpolicies: int = 8
     """d_G, the number of linear sub-policies."""
     steps: int = 100_000

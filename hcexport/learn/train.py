@@ -119,7 +119,8 @@ class Replay:
 
 
 def evaluate(actor: HCActor, task: str, seeds: list[int], keys: tuple[str, ...]) -> tuple[list[float], np.ndarray]:
-    """Deterministic returns on the given task seeds, and the sub-policy usage counts.
+    """Deterministic returns on the given task seeds, and the sub-policy usage counts (an episode
+    ends at the time limit, or where a Gymnasium task terminates).
 
     The action is the deployed one (model.deployed_action, as every backend computes it), so
     these returns are those hcexport verify's torch reference gets.
@@ -486,6 +487,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
 
     if resumed is not None:
         obs = learn_state.restore(snap_path, resumed, agent=agent, replay=replay, rng=rng, env=env)
+        envs.resumed(env)
         first = resumed["step"] + 1
         command = resumed["command"]  # the run's command: the checkpoints record how the run began
         # the rows up to the snapshot, but a final evaluation's: it is made again below
@@ -539,8 +541,9 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
             action = agent.explore(obs)
         ts = env.step(scale_action(action.astype(np.float64), low, high))
         next_obs = envs.flatten(ts.observation, keys).astype(np.float32)
-        # dm_control episodes end by a time limit only: bootstrap through it (not done).
-        replay.add(obs, action, float(ts.reward or 0.0), next_obs, done=False)
+        # bootstrap through a time limit (not done), never through a termination (a Gymnasium
+        # task's terminated; dm_control's episodes end by their time limit, but lqr's at its goal)
+        replay.add(obs, action, float(ts.reward or 0.0), next_obs, done=envs.terminated(ts))
         obs = next_obs
         if ts.last():
             ts = env.reset()

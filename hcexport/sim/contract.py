@@ -1,6 +1,10 @@
 """The sensor contract of a task, derived from its MuJoCo model and dm_control's task.
 
     derive("cartpole_swingup") -> hcexport.sensors.SensorContract
+    derive("gym:InvertedPendulum-v5")     a Gymnasium task, the same way: its ``_get_obs`` is the
+                                          task's observation code (sim/gymtasks), its MjData the
+                                          states are set in; the control period is frame_skip times
+                                          the model's timestep
 
 What each observation element is, is found by experiment, not read from a table. The task's
 own ``get_observation`` is called in STATES random physics states. Each state resets the task
@@ -40,8 +44,12 @@ Source notation (tests/test_contract.py evaluates it); a note in parentheses may
                           mj_objectVelocity in the world frame: linear velocity of a body's
                           origin, of its centre of mass, its angular velocity, of a site, a geom
     log1p(x)  arcsinh(x)  tanh(x)  where(x == -1, 1, tanh(x))
+    sin(qpos[i])  cos(qpos[i])  qfrc_constraint[i]       a hinge's angle's sine and cosine, the constraint
+                                                         force on a dof (matched last: Gymnasium's tasks)
     V . F[:, k]  (A - B)[k]  (A - B) . F[:, k]           as above
     -X                                                   the negation of X
+    (..., clipped to [lo, hi])                           the task's observation clips a velocity (found with
+                                                         every qvel at +-CLIP_PROBE: Hopper-v5's [-10, 10])
     an unnamed object is written by its id: body #3
 
 Actions: each actuator's transmission, gain, bias and dynamics, read from model.actuator_*. A
@@ -135,7 +143,7 @@ class _State:
 
 
 _CARTESIAN = ("xpos", "xmat", "xipos", "subtree_com", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat")
-_ARRAYS = ("qpos", "qvel", "act", "sensordata", *_CARTESIAN)
+_ARRAYS = ("qpos", "qvel", "act", "sensordata", *_CARTESIAN, "qfrc_constraint")
 _MODEL_PARAMS = ("wrap_prm", "actuator_gainprm", "actuator_biasprm", "actuator_gear", "actuator_dynprm")
 
 
@@ -624,7 +632,69 @@ def _find_sources(model: Any, states: list[_State], actions: tuple[Actuator, ...
             _match_all(todo, values, functools.partial(_signed, describe), found)
     if todo:
         _find_vector_sources(model, states, todo, found)
+    if todo:  # last, so that no element matched before changes (Gymnasium's observation code uses these)
+        qpos = family("qpos")
+        hinge = np.array([_JOINT_KIND[int(model.jnt_type[_joint_of(i, np.asarray(model.jnt_qposadr))[0]])] == "hinge"
+                          for i in range(model.nq)], dtype=bool)
+        late: list[tuple[np.ndarray, Callable[[int], _Found | None]]] = [
+            (np.where(hinge, np.sin(qpos), np.nan), functools.partial(_trig_found, model, "sin")),
+            (np.where(hinge, np.cos(qpos), np.nan), functools.partial(_trig_found, model, "cos")),
+            (family("qfrc_constraint"), functools.partial(_constraint_found, model)),
+        ]
+        for values, describe in late:
+            if todo and values.shape[1]:
+                _match_all(todo, values, functools.partial(_signed, describe), found)
     return found
+
+
+def _trig_found(model: Any, fn: str, i: int) -> _Found:
+    """sin or cos of a hinge joint's angle (qpos[i])."""
+    j, _ = _joint_of(i, np.asarray(model.jnt_qposadr))
+    _, jn, bn = _joint_words(model, j)
+    word, zero = ("sine", "0") if fn == "sin" else ("cosine", "1")
+    meaning = (f"{word} of the angle of hinge joint {jn} (qpos[{i}], about its axis {_vec(model.jnt_axis[j])} in body "
+               f"{bn}'s frame, right-handed); {zero} at angle 0, the model's reference pose")
+    return _Found(f"{fn}(qpos[{i}]) (hinge joint {jn})", "1", meaning, ("trig", fn, j))
+
+
+def _constraint_found(model: Any, i: int) -> _Found | None:
+    """Entry i of qfrc_constraint: the constraint force (contacts, limits, equalities) on dof i."""
+    j, _ = _joint_of(i, np.asarray(model.jnt_dofadr))
+    kind, jn, _ = _joint_words(model, j)
+    unit = {"slide": "N", "hinge": "N*m"}.get(kind)
+    if unit is None:
+        return None
+    meaning = (f"generalized constraint force on {kind} joint {jn} (qfrc_constraint[{i}]: contacts, joint limits and "
+               f"equality constraints together), {unit}; 0 when no constraint acts")
+    return _Found(f"qfrc_constraint[{i}] ({kind} joint {jn})", unit, meaning, ("qfrc_constraint", j))
+
+
+CLIP_PROBE = 1e3
+"""|qvel| of the two states in which clipped velocity observations are looked for."""
+
+
+def _velocity_clips(name: str, env: Any, keys: tuple[str, ...], found: dict[int, _Found]) -> dict[int, tuple[float, float]]:
+    """Elements matched to a qvel entry that the task's observation code clips (Hopper-v5 and
+    Walker2d-v5 clip qvel to [-10, 10]): in two states with every qvel at +CLIP_PROBE and
+    -CLIP_PROBE, such an element reads a constant below the value; {element: (low, high)}."""
+    model, data = env.physics.model, env.physics.data
+    qvel_of = {i: f.key for i, f in found.items() if f.key[:1] == ("qvel",) or f.key[:2] == ("neg", "qvel")}
+    if not qvel_of:
+        return {}
+    seen = []
+    for sign in (1.0, -1.0):
+        next(_each_state(name, env, 1))
+        data.qvel[:] = sign * CLIP_PROBE
+        mujoco.mj_forward(model.ptr, data.ptr)
+        seen.append(envs.flatten(env.task.get_observation(env.physics), keys))
+    out = {}
+    for i in qvel_of:
+        hi, lo = (float(x[i]) for x in seen)
+        neg = qvel_of[i][0] == "neg"
+        hi, lo = (-lo, -hi) if neg else (hi, lo)
+        if abs(hi) < CLIP_PROBE / 2 and abs(lo) < CLIP_PROBE / 2 and lo < hi:
+            out[i] = (lo, hi)
+    return out
 
 
 def _find_vector_sources(model: Any, states: list[_State], todo: dict[int, np.ndarray],
@@ -891,8 +961,8 @@ def _timing(env: Any) -> tuple[float, int, float]:
 def derive(task_name: str) -> SensorContract:
     """The sensor contract of task ``task_name`` (see the module docstring for the method).
     Tasks of envs.NEEDS_GL are not reset, so no OpenGL is needed."""
-    domain, task = envs.resolve(task_name)
-    env = envs.suite.load(domain, task, task_kwargs={"random": 0})
+    domain, _ = envs.resolve(task_name)
+    env = envs.load_unreset(task_name)
     model = env.physics.model
     before = {k: np.array(getattr(model, k), dtype=np.float64) for k in _MODEL_PARAMS}
     states = _states(task_name, env, tuple(env.observation_spec()))
@@ -902,9 +972,16 @@ def derive(task_name: str) -> SensorContract:
         getattr(model, k)[:] = before[k]
     actions = tuple(_actuator(model, a, redrawn) for a in range(model.nu))
     found = _find_sources(model, states, actions)
+    for i, (lo, hi) in _velocity_clips(task_name, env, tuple(env.observation_spec()), found).items():
+        f = found[i]
+        source = f.source[:-1] + f", clipped to [{_num(lo)}, {_num(hi)}])" if f.source.endswith(")") else \
+            f.source + f" (clipped to [{_num(lo)}, {_num(hi)}])"
+        found[i] = _Found(source, f.unit,
+                          f.meaning + f"; the task clips it to [{_num(lo)}, {_num(hi)}]", f.key)
     features = tuple(_feature(domain, model, found.get(i)) for i in range(len(states[0].obs)))
     control, steps, physics = _timing(env)
-    versions = f"dm_control {importlib.metadata.version('dm_control')} {task_name}, MuJoCo {mujoco.__version__}"
+    suite = "gymnasium" if domain == "gym" else "dm_control"
+    versions = f"{suite} {importlib.metadata.version(suite)} {task_name}, MuJoCo {mujoco.__version__}"
     return SensorContract(features=features, actions=actions, control_period_s=control,
                           physics_steps_per_control=steps, physics_timestep_s=physics, derived_from=versions)
 
@@ -933,8 +1010,7 @@ def circles(task_name: str) -> tuple[tuple[int, int], ...]:
     entries). Found by experiment, like the contract: random qpos and qvel, mj_forward, then the
     task's own observation (no noise is added to the Cartesian arrays here). Each element is in
     at most one pair; a task that has none gives ()."""
-    domain, task = envs.resolve(task_name)
-    env = envs.suite.load(domain, task, task_kwargs={"random": 0})
+    env = envs.load_unreset(task_name)
     keys = tuple(env.observation_spec())
     x = np.array([envs.flatten(env.task.get_observation(env.physics), keys)
                   for _ in _each_state(task_name, env, CIRCLE_STATES, clean=True)], dtype=np.float64)

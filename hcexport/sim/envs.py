@@ -104,6 +104,21 @@ def load_unreset(name: str) -> Any:
     return suite.load(domain, task, task_kwargs={"random": 0})
 
 
+def resumed(env: Any) -> None:
+    """After a snapshot restored a loaded environment's state (hcexport.learn.state): for a
+    Gymnasium task, its next reset draws its seed from the restored RandomState (the run's first
+    reset, reset(seed=SEED), was before the snapshot). dm_control's needs nothing."""
+    if isinstance(env, gymtasks.GymTask):
+        env.resumed()
+
+
+def terminated(ts: Any) -> bool:
+    """Whether a TimeStep ends its episode by termination (dm_env's discount 0: a Gymnasium task's
+    ``terminated``, dm_control's lqr reaching its goal), not by the time limit (discount 1): the
+    trainer bootstraps through a time limit only."""
+    return bool(ts.last() and ts.discount is not None and ts.discount == 0.0)
+
+
 def reseed(env: Any, seed: int | None) -> None:
     """Put a loaded environment back where ``load(name, seed)`` starts from: its next reset is
     the first episode of task seed ``seed``."""

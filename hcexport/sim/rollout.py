@@ -1,4 +1,6 @@
-"""One rollout: a deterministic episode of a dm_control task driven by any backend.
+"""One rollout: a deterministic episode of a task (dm_control's, or Gymnasium's through
+sim/gymtasks) driven by any backend. An episode ends at the task's time limit or, for a
+Gymnasium task, when it terminates (``terminated``: the pendulum fell): then it is shorter.
 
     rollout(task, seed, single(policy), keys)  ->  Episode(obs, k, actions, rewards)
     rollouts(task, seed, [act_a, act_b], keys) ->  [Episode, Episode]   (one model loaded)
@@ -71,7 +73,7 @@ def rollouts(env_name: str, seed: int, acts: Sequence[Act], keys: tuple[str, ...
     out = []
     for i, act in enumerate(acts):
         if i:
-            env.task.random.seed(seed)  # what envs.load(seed=seed) starts from: RandomState(seed)
+            envs.reseed(env, seed)  # back to what envs.load(seed=seed) starts from
         out.append(_episode(env, act, keys, max_steps))
     return out
 
