@@ -54,7 +54,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     row = train.run(cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), quiet=args.quiet,
-                    resume=args.resume)
+                    resume=args.resume, tensorboard=args.tensorboard)
     print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
           f"(task seeds {row['seeds'][0]}-{row['seeds'][-1]}), usage {row['subpolicy_usage']}")
     return 0
@@ -260,13 +260,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     t = sub.add_parser("train", formatter_class=_HELP,
-                       help="train an HC actor with SAC on a task (dm_control's, or Gymnasium's gym:ID)")
+                       help="train an HC actor with SAC on a dm_control task")
     _train_flags(t)
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.add_argument("--resume", action="store_true",
                    help="continue the run from its last snapshot (beside -o), with the flags it began with; exit 2 "
                         "when there is none or it is corrupt")
+    t.add_argument("--tensorboard", type=Path, metavar="DIR",
+                   help="also write TensorBoard event files here: per evaluation the returns, losses, alpha, "
+                        "assignment entropy and the sub-policy usage histogram (pip install 'hcexport[tensorboard]')")
     t.set_defaults(func=_cmd_train)
 
     c = sub.add_parser("compile", formatter_class=_HELP,
@@ -297,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", formatter_class=_HELP,
                        help="run MuJoCo episodes: torch vs onnxruntime vs compiled C, open and closed loop")
-    v.add_argument("--env", required=True, help="the task: dm_control's domain_task, or gym:ID (hcexport tasks)")
+    v.add_argument("--env", required=True, help="dm_control task, domain_task")
     v.add_argument("--model", type=Path, help="checkpoint (default: the controller bundled for ENV)")
     v.add_argument("--artifact", type=Path, help="compiled artifact folder to check (default: compile MODEL)")
     v.add_argument("--episodes", type=int, default=10, help="episodes, on task seeds SEED, SEED + 1, ...")

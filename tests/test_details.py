@@ -125,3 +125,25 @@ def test_the_pendulum_gets_its_phase_portrait(tmp_path, monkeypatch):
     obs = np.load(tmp_path / "out" / "episodes.npz")["obs_0"]
     x = ax.collections[0].get_offsets()
     assert np.allclose(x[:, 0], np.arctan2(obs[:, 1], obs[:, 0])) and np.allclose(x[:, 1], obs[:, 2])
+
+
+def test_tensorboard_event_files_hold_the_scalars_and_the_usage_histogram(tmp_path):
+    import json
+
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    argv = [*TINY, "--eval-every", "30", "--quiet", "--tensorboard", str(tmp_path / "tb"), "-o", str(tmp_path / "m.pt")]
+    assert main(argv) == 0
+    rows = [json.loads(line) for line in (tmp_path / "m.train.jsonl").read_text().splitlines()]
+    acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"histograms": 0, "scalars": 0})
+    acc.Reload()
+    scalars = set(acc.Tags()["scalars"])
+    assert {"eval/mean_return", "eval/std_return", "train/critic_loss", "train/actor_loss", "train/alpha",
+            "train/assignment_entropy"} <= scalars, scalars
+    assert [(e.step, e.value) for e in acc.Scalars("eval/mean_return")] == \
+        [(r["step"], pytest.approx(r["mean_return"], rel=1e-6)) for r in rows]
+    assert [e.step for e in acc.Scalars("train/alpha")] == [60]  # the updates begin after 40 seed steps
+    hist = acc.Histograms("eval/subpolicy_usage")
+    assert [h.step for h in hist] == [30, 60]
+    assert [list(h.histogram_value.bucket) for h in hist] == [r["subpolicy_usage"] for r in rows]

@@ -9,12 +9,13 @@ from hcexport.learn.config import TrainConfig
 from hcexport.learn.train import train
 
 
-def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, resume: bool = False) -> dict[str, Any]:
+def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, resume: bool = False,
+        tensorboard: Path | None = None) -> dict[str, Any]:
     """Train with a progress bar (none when ``quiet``) and a log line per evaluation and per
     snapshot (printed even when ``quiet``); ``resume`` continues from the run's snapshot.
     The bar starts at the first step, after every check of the flags, the output and the
     snapshot: a run refused (exit 2) prints its one error line and nothing else.
-    Returns the final evaluation's log row."""
+    ``tensorboard``: also write TensorBoard event files there. Returns the final evaluation's log row."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     columns = [TextColumn("[bold]train {task.fields[env]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -41,7 +42,8 @@ def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, res
         bar.update(task, completed=step)
 
     try:
-        return train(cfg, Path(out), command=command, progress=progress, resume=resume, announce=announce)
+        return train(cfg, Path(out), command=command, progress=progress, resume=resume, announce=announce,
+                     tensorboard=tensorboard)
     finally:
         if started:
             bar.stop()

@@ -416,9 +416,55 @@ def shareable_command(command: str, cwd: Path | None = None) -> str:
     return command if shared == words else shlex.join(shared)
 
 
+class TensorBoardLog:
+    """TensorBoard event files of a run (``train(tensorboard=DIR)``): per evaluation the returns,
+    the last update's losses, alpha and assignment entropy as scalars, and the sub-policy usage
+    histogram (bucket k = the evaluation steps sub-policy k acted). torch's SummaryWriter, made
+    at the first row, so that a refused run leaves no folder; the tensorboard package is optional
+    (pip install 'hcexport[tensorboard]')."""
+
+    SCALARS = {"mean_return": "eval/mean_return", "std_return": "eval/std_return",
+               "distinct_subpolicies": "eval/distinct_subpolicies", "critic_loss": "train/critic_loss",
+               "actor_loss": "train/actor_loss", "alpha": "train/alpha",
+               "assignment_entropy": "train/assignment_entropy"}
+
+    def __init__(self, folder: Path) -> None:
+        try:
+            import tensorboard  # noqa: F401  # torch.utils.tensorboard needs it
+        except ImportError:
+            raise BadInput(f"--tensorboard {str(folder)!r} needs the tensorboard package: "
+                           "pip install 'hcexport[tensorboard]'") from None
+        if Path(folder).exists() and not Path(folder).is_dir():
+            raise BadInput(f"--tensorboard {str(folder)!r} is not a folder")
+        self.folder = Path(folder)
+        self.writer: Any = None
+
+    def row(self, row: dict[str, Any]) -> None:
+        if self.writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(log_dir=str(self.folder))
+        step = row["step"]
+        for key, tag in self.SCALARS.items():
+            if row.get(key) is not None:
+                self.writer.add_scalar(tag, float(row[key]), step)
+        counts = np.asarray(row["subpolicy_usage"], np.int64)
+        d = len(counts)
+        self.writer.add_histogram_raw(
+            "eval/subpolicy_usage", min=0.0, max=float(d - 1), num=int(counts.sum()),
+            sum=float(np.arange(d) @ counts), sum_squares=float((np.arange(d) ** 2) @ counts),
+            bucket_limits=[k + 0.5 for k in range(d)], bucket_counts=counts.tolist(), global_step=step)
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
 def train(cfg: TrainConfig, out: Path, command: str = "",
           progress: Callable[[int, dict[str, Any] | None], None] | None = None,
-          resume: bool = False, announce: Callable[[str], None] | None = None) -> dict[str, Any]:
+          resume: bool = False, announce: Callable[[str], None] | None = None,
+          tensorboard: Path | None = None) -> dict[str, Any]:
     """Train, evaluate every ``eval_every`` steps, and write ``out`` plus its logs beside it.
 
     Beside ``out`` (say model.pt): model.train.jsonl (one line per evaluation, with the
@@ -435,9 +481,11 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     of it is corrupt, or when this command's flags differ from the run's.
     ``progress(step, row)`` is called after every environment step, with the evaluation's log
     row when one was just made (else None); ``announce(line)`` gets one line per snapshot
-    written or resumed from. The UI is the caller's.
+    written or resumed from. The UI is the caller's. ``tensorboard``: a folder to write
+    TensorBoard event files into as well (TensorBoardLog); not part of the run's identity.
     """
     _validate(cfg)
+    board = TensorBoardLog(Path(tensorboard)) if tensorboard is not None else None
     out = Path(out)
     if not out.parent.is_dir():
         raise BadInput(f"output folder {str(out.parent)!r} does not exist")
@@ -451,11 +499,15 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
         raise BadInput(f"output {str(out)!r} ends in {clash!r}, the name of a file train writes beside a "
                        f"checkpoint; choose another -o (model.pt)")
     with lock.hold(out):
-        return _train(cfg, out, command, progress, resume, announce)
+        try:
+            return _train(cfg, out, command, progress, resume, announce, board)
+        finally:
+            if board is not None:
+                board.close()
 
 
 def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, dict[str, Any] | None], None] | None,
-           resume: bool, announce: Callable[[str], None] | None) -> dict[str, Any]:
+           resume: bool, announce: Callable[[str], None] | None, board: TensorBoardLog | None = None) -> dict[str, Any]:
     """train's run, as the only writer of ``out`` and its side files."""
     snap_path = snapshot.path_for(out)
     resumed = snapshot.read(snap_path) if resume else None
@@ -529,6 +581,8 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
                **{k: float(v) for k, v in info.items()}}
         history.append(row)  # its keys are those formats/snapshot.ROW_KEYS and INFO_KEYS name
         write_log()
+        if board is not None:
+            board.row(row)
         save(returns, seeds, step)
 
     low, high = np.array(spec.action_low, np.float64), np.array(spec.action_high, np.float64)
