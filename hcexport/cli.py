@@ -260,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     t = sub.add_parser("train", formatter_class=_HELP,
-                       help="train an HC actor with SAC on a dm_control task")
+                       help="train an HC actor with SAC on a task (dm_control's, or Gymnasium's gym:ID)")
     _train_flags(t)
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -300,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", formatter_class=_HELP,
                        help="run MuJoCo episodes: torch vs onnxruntime vs compiled C, open and closed loop")
-    v.add_argument("--env", required=True, help="dm_control task, domain_task")
+    v.add_argument("--env", required=True, help="the task: dm_control's domain_task, or gym:ID (hcexport tasks)")
     v.add_argument("--model", type=Path, help="checkpoint (default: the controller bundled for ENV)")
     v.add_argument("--artifact", type=Path, help="compiled artifact folder to check (default: compile MODEL)")
     v.add_argument("--episodes", type=int, default=10, help="episodes, on task seeds SEED, SEED + 1, ...")
