@@ -55,8 +55,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     row = train.run(cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), quiet=args.quiet,
                     resume=args.resume, tensorboard=args.tensorboard)
-    print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
-          f"(task seeds {row['seeds'][0]}-{row['seeds'][-1]}), usage {row['subpolicy_usage']}")
+    if not args.quiet:
+        print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
+              f"(task seeds {row['seeds'][0]}-{row['seeds'][-1]}), usage {row['subpolicy_usage']}")
     return 0
 
 
@@ -263,7 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="train an HC actor with SAC on a task (dm_control's, or Gymnasium's gym:ID)")
     _train_flags(t)
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--quiet", action="store_true",
+                   help="no progress bar, evaluation lines or summary: only a line per snapshot")
     t.add_argument("--resume", action="store_true",
                    help="continue the run from its last snapshot (beside -o), with the flags it began with; exit 2 "
                         "when there is none or it is corrupt")

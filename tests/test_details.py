@@ -147,3 +147,13 @@ def test_tensorboard_event_files_hold_the_scalars_and_the_usage_histogram(tmp_pa
     hist = acc.Histograms("eval/subpolicy_usage")
     assert [h.step for h in hist] == [30, 60]
     assert [list(h.histogram_value.bucket) for h in hist] == [r["subpolicy_usage"] for r in rows]
+
+
+def test_quiet_prints_no_evaluation_line_and_no_summary(tmp_path, capfd):
+    """train --quiet on success: no bar, no rich log line per evaluation, no summary line; only
+    a snapshot's line (none here: snapshots every 10,000 steps by default) would be printed."""
+    capfd.readouterr()
+    assert main([*TINY, "--eval-every", "30", "--quiet", "-o", str(tmp_path / "m.pt")]) == 0
+    out, err = capfd.readouterr()
+    assert (out, err) == ("", "")
+    assert (tmp_path / "m.pt").is_file()

@@ -11,8 +11,9 @@ from hcexport.learn.train import train
 
 def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, resume: bool = False,
         tensorboard: Path | None = None) -> dict[str, Any]:
-    """Train with a progress bar (none when ``quiet``) and a log line per evaluation and per
-    snapshot (printed even when ``quiet``); ``resume`` continues from the run's snapshot.
+    """Train with a progress bar and a log line per evaluation (neither when ``quiet``) and a
+    line per snapshot written or resumed from (plain, printed even when ``quiet``: what a
+    supervisor of the run follows); ``resume`` continues from the run's snapshot.
     The bar starts at the first step, after every check of the flags, the output and the
     snapshot: a run refused (exit 2) prints its one error line and nothing else.
     ``tensorboard``: also write TensorBoard event files there. Returns the final evaluation's log row."""
@@ -37,7 +38,7 @@ def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, res
             started = True
         if row is not None:
             bar.update(task, ret=f"{row['mean_return']:.1f}")
-            if step < cfg.steps:
+            if step < cfg.steps and not quiet:
                 bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
         bar.update(task, completed=step)
 
