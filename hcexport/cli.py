@@ -403,7 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     ig.add_argument("--subpolicies", type=int, required=True, help="d_G: the student's linear sub-policies")
     ig.add_argument("--iterations", type=int, default=6, help="DAgger iterations (the first on the teacher's states)")
     ig.add_argument("--episodes", type=int, default=2, help="episodes per iteration, on fresh task seeds from 10000")
-    ig.add_argument("--epochs", type=int, default=40, help="passes over the aggregated states after each iteration")
+    ig.add_argument("--epochs", type=int, default=100, help="passes over the aggregated states after each iteration")
     ig.add_argument("--seed", type=int, default=0, help="torch's seed: initial weights, Gumbel draws, minibatch order")
     ig.add_argument("--gate-hidden", type=_ints, default=[64, 64], help="the gate MLP's hidden widths")
     ig.add_argument("--eval-episodes", type=int, default=10, help="held-out episodes (task seeds 0 ..) of the report")

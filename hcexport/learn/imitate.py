@@ -64,11 +64,11 @@ class ImitateConfig:
     """Task the teacher and the student act in."""
     subpolicies: int = 8
     """d_G: the student's linear sub-policies."""
-    iterations: int = 5
+    iterations: int = 6
     """DAgger iterations (the first on the teacher's own states)."""
-    episodes: int = 3
+    episodes: int = 2
     """Episodes per iteration, on fresh task seeds from 10000."""
-    epochs: int = 20
+    epochs: int = 100
     """Passes over the aggregated data set after each iteration."""
     seed: int = 0
     """torch's seed (initial weights, Gumbel draws, minibatch order)."""

@@ -25,7 +25,6 @@ def imitate_argv(e: Env, teacher: Path, *more: str) -> list[str]:
 def onnx_teacher(path: Path, n_in: int = 5, n_out: int = 1, elem: int | None = None, weight: float = 0.1,
                  external: bool = False, batch: object = "N") -> Path:
     """y = x @ W (W [n_in, n_out] of ``weight``), self-contained unless ``external``."""
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     elem = TensorProto.FLOAT if elem is None else elem
