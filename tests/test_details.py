@@ -150,10 +150,14 @@ def test_tensorboard_event_files_hold_the_scalars_and_the_usage_histogram(tmp_pa
 
 
 def test_quiet_prints_no_evaluation_line_and_no_summary(tmp_path, capfd):
-    """train --quiet on success: no bar, no rich log line per evaluation, no summary line; only
-    a snapshot's line (none here: snapshots every 10,000 steps by default) would be printed."""
+    """train --quiet on success: no bar, no rich log line per evaluation, no summary line, and
+    nothing on stderr; only a plain line per snapshot written (test_resume follows them)."""
+    import re
+
     capfd.readouterr()
     assert main([*TINY, "--eval-every", "30", "--quiet", "-o", str(tmp_path / "m.pt")]) == 0
     out, err = capfd.readouterr()
-    assert (out, err) == ("", "")
+    assert err == "" and all(re.fullmatch(r"step \d+: snapshot m\.snapshot\.pt, .*", line) for line in
+                             out.splitlines()), out
+    assert "eval return" not in out and "wrote" not in out
     assert (tmp_path / "m.pt").is_file()
