@@ -262,7 +262,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{checkout} is a repository's main working tree; mutation runs only in a linked worktree "
                          "(git worktree add), never where people work")
     t0 = time.monotonic()
-    rows = []
+    rows: list[Row] = []
+    equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.exists() else {}
+    equivalent = {k: v for k, v in equivalent.items() if not k.startswith("_")}
+    command = "python scripts/mutation.py" + "".join(f" --only {o}" for o in args.only)
     try:
         for t in targets:
             print(f"mutating {t if isinstance(t, str) else t.module} ...", flush=True)
@@ -270,12 +273,11 @@ def main(argv: list[str] | None = None) -> int:
             r = rows[-1]
             print(f"  {r.mutants} mutants, {r.killed} killed, {len(r.survived)} survived, {r.timed_out} timed out "
                   f"({r.seconds:.0f} s)", flush=True)
+            args.out.write_text(table(rows, equivalent, command, time.monotonic() - t0))  # so far
     finally:
         if made is not None:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(made)], capture_output=True)
-    equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.exists() else {}
-    command = "python scripts/mutation.py" + "".join(f" --only {o}" for o in args.only)
-    text = table(rows, {k: v for k, v in equivalent.items() if not k.startswith("_")}, command, time.monotonic() - t0)
+    text = table(rows, equivalent, command, time.monotonic() - t0)
     args.out.write_text(text)
     print(text)
     return 0
