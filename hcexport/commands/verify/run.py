@@ -599,8 +599,6 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         "artifact": str(opts.artifact) if opts.artifact else None,
         "artifact_check": {
             "files": sorted(art.files),
-            "regenerated_identical": True,
-            "tensors_equal_checkpoint": True,
             "compiled_in_memory": opts.artifact is None,
             "sensor_contract": ("none (not a task hcexport derives one for)" if art.policy.sensors is None
                                 else f"derived from {art.policy.sensors.derived_from}: identical"),
