@@ -359,7 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "seed SEED, default 0, as compile --ranges-from-episodes measures it); 'union:BOX,...' (the "
                          "smallest box holding each BOX, any form but a union); or a JSON file: a list of [lo, hi] "
                          "per feature, or an object of feature name: [lo, hi]")
-    pr.add_argument("--time-limit", type=float, default=300.0, help="seconds for all the reachability verdicts and their widening margins together")
+    pr.add_argument("--time-limit", type=float, default=300.0,
+                    help="seconds for all the reachability verdicts and their widening margins together")
     pr.add_argument("--samples", type=int, default=100_000, help="random physical observations tried as witnesses")
     pr.add_argument("--seed", type=int, default=0, help="seed of the samples, and first task seed of the episodes")
     pr.add_argument("--episodes", type=int, default=5, help="deterministic episodes whose states get noise radii (0: none)")
