@@ -67,6 +67,8 @@ import payloads
 import faults
 
 ENV = "cartpole_swingup"
+BOARDS = r"boards: mps2-an385, mps2-an386, mps2-an500, microbit, sifive-e, riscv32-virt, aarch64-virt$"
+"""Every board firmware and PIL offer, as their unknown-board message lists them."""
 
 
 @dataclass
@@ -671,7 +673,7 @@ def flag_cases() -> list[Case]:
         ("verify-backends-torch-only", v("--backends", "torch"), "nothing to compare"),
         ("verify-backends-unknown", v("--backends", "torch,tflite"), "unknown backend 'tflite'"),
         ("verify-backends-pil-unknown-board", v("--backends", "torch,pil:nope"),
-         r"backend 'pil:nope': unknown board 'nope'; boards: mps2-an385, mps2-an386, mps2-an500, microbit, sifive-e, riscv32-virt, aarch64-virt$"),
+         r"backend 'pil:nope': unknown board 'nope'; " + BOARDS),
         ("verify-backends-pil-no-board", v("--backends", "torch,pil:"), r"unknown board ''; boards: mps2-an385"),
         ("verify-env-unknown", lambda e: ["verify", "--env", "cartpole_swing", "--model", ck(e)], "cartpole_swing"),
         ("verify-env-mismatch", lambda e: ["verify", "--env", "walker_walk", "--model", ck(e)], "trained on"),
@@ -779,7 +781,7 @@ def flag_cases() -> list[Case]:
         ("train-resume-snapshot-is-a-checkpoint", snap(None, "--resume"),
          r"snapshot '.*t\.snapshot\.pt': format is 'hcexport-checkpoint/1', expected 'hcexport-snapshot/1'"),
         ("firmware-board-unknown", fw("--board", "nope"),
-         r"unknown board 'nope'; boards: mps2-an385, mps2-an386, mps2-an500, microbit, sifive-e, riscv32-virt, aarch64-virt$"),
+         r"unknown board 'nope'; " + BOARDS),
         ("firmware-board-missing", lambda e: ["firmware", str(e.art()), "-o", str(e.out)], "--board"),
         ("firmware-opt-unknown", fw("--board", "microbit", "--opt", "-O9"), r"--opt is '-O9'; expected one of"),
         ("firmware-opt-text", fw("--board", "microbit", "--opt=fast"), r"--opt is 'fast'"),
