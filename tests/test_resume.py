@@ -29,7 +29,7 @@ from hcexport.learn.config import TrainConfig
 
 STEPS = 3000
 ARGS = ["train", "--env", "cartpole_swingup", "--subpolicies", "3", "--steps", str(STEPS), "--seed", "2",
-        "--seed-steps", "500", "--eval-every", "1000", "--eval-episodes", "1", "--final-eval-episodes", "1",
+        "--seed-steps", "500", "--eval-every", "1000", "--eval-episodes", "1", "--final-eval-episodes", "2",
         "--batch-size", "16", "--gate-hidden", "8", "--critic-hidden", "16,16", "--logstd-hidden", "8",
         "--snapshot-every", "500", "--quiet", "-o", "m.pt"]
 COMMAND = "hcexport " + shlex.join(ARGS)  # what the CLI records for ARGS
@@ -38,7 +38,7 @@ TIMING = ("elapsed_s", "updates_per_s", "steps_per_s")  # measured, so never the
 
 def config() -> TrainConfig:
     return TrainConfig(env="cartpole_swingup", subpolicies=3, steps=STEPS, seed=2, seed_steps=500, eval_every=1000,
-                       eval_episodes=1, final_eval_episodes=1, batch_size=16, gate_hidden=[8], critic_hidden=[16, 16],
+                       eval_episodes=1, final_eval_episodes=2, batch_size=16, gate_hidden=[8], critic_hidden=[16, 16],
                        logstd_hidden=[8], snapshot_every=500)
 
 
@@ -173,6 +173,77 @@ def test_resume_refusals_exit_2_and_write_nothing(crashed, tmp_path, capsys):
     assert main([*base, "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--env" not in err and "is of a run with --subpolicies 3; this command has 8" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.snapshot.pt"]
+
+
+# -- extending a finished run (issue 29, item 5) ------------------------------------------------
+
+SHORT = 2000  # a finished run of the same flags with --steps 2000, extended to STEPS
+
+
+def _payload(path: Path) -> dict:
+    import torch
+
+    return torch.load(path, weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("finished")
+    short = [a if a != str(STEPS) else str(SHORT) for a in ARGS]
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        assert main(short) == 0
+    finally:
+        os.chdir(cwd)
+    data = snapshot.read(folder / "m.snapshot.pt")
+    assert data["step"] == SHORT and data["history"][-1]["step"] == SHORT  # its last step, after the final eval
+    assert len(data["history"][-1]["returns"]) == 2  # final_eval_episodes
+    return folder
+
+
+def test_extending_a_finished_run_gives_the_larger_runs_tensors_and_log(uninterrupted, finished, tmp_path, capsys):
+    """--resume --steps 3000 of a finished 2000-step run: every tensor, the evaluation, the ranges and
+    the config are the 3000-step run's, bit for bit; the log's rows too (the final evaluation at 2000,
+    of final_eval_episodes, is made again with eval_episodes, as the 3000-step run made it); only
+    training.command differs (the extending command, --resume in it)."""
+    for name in ("m.pt", "m.snapshot.pt", "m.train.jsonl", "m.command.txt"):
+        (tmp_path / name).write_bytes((finished / name).read_bytes())
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert main([*ARGS, "--resume"]) == 0
+    finally:
+        os.chdir(cwd)
+    out = capsys.readouterr().out
+    assert f"resumed m.snapshot.pt at step {SHORT} ({SHORT} transitions in the replay buffer, extending --steps " \
+           f"{SHORT} to {STEPS})" in out
+    got, want = _payload(tmp_path / "m.pt"), _payload(uninterrupted / "m.pt")
+    assert set(got["actor"]) == set(want["actor"])
+    for k in want["actor"]:
+        assert got["actor"][k].numpy().tobytes() == want["actor"][k].numpy().tobytes(), k
+    assert got["evaluation"] == want["evaluation"]
+    assert {k: v for k, v in got["training"].items() if k != "command"} == \
+           {k: v for k, v in want["training"].items() if k != "command"}
+    assert got["training"]["command"] == COMMAND + " --resume" != want["training"]["command"]
+    assert rows(tmp_path) == rows(uninterrupted)
+    assert (tmp_path / "m.command.txt").read_text().splitlines() == [
+        COMMAND.replace(str(STEPS), str(SHORT)), COMMAND + " --resume"]
+
+
+def test_a_run_is_not_shortened(finished, tmp_path, capsys):
+    (tmp_path / "m.snapshot.pt").write_bytes((finished / "m.snapshot.pt").read_bytes())
+    shorter = [a if a != str(STEPS) else "1500" for a in ARGS]
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert main([*shorter, "--resume"]) == 2
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is of a run with --steps 2000; this command has 1500: a run can be " \
+                                           "extended (a larger --steps), not shortened" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.snapshot.pt"]
 
 

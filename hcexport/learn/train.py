@@ -477,8 +477,11 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     write to its end, and a second run into the same output is refused (exit 2) naming the
     first one's pid. ``resume`` continues from the snapshot, with the result an uninterrupted
     run would have had, byte for byte (a snapshot of the last step gets its final evaluation
-    and checkpoint); it refuses (exit 2, before any step) when there is none, when any field
-    of it is corrupt, or when this command's flags differ from the run's.
+    and checkpoint); with a larger --steps than the run's it extends the run, finished or not (the
+    run's last step is snapshotted too), to what a run begun with that --steps gives, but for the
+    command the checkpoint records (docs/training.md); it refuses (exit 2, before any step) when
+    there is none, when any field of it is corrupt, or when this command's flags differ from the
+    run's (--steps: when it is smaller).
     ``progress(step, row)`` is called after every environment step, with the evaluation's log
     row when one was just made (else None); ``announce(line)`` gets one line per snapshot
     written or resumed from. The UI is the caller's. ``tensorboard``: a folder to write
@@ -533,6 +536,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
     updates, t_updates, t_learning = 0, 0.0, 0.0
     info: dict[str, Any] = {}
     first = 1
+    extending = resumed is not None and resumed["config"]["steps"] < cfg.steps  # --resume with a larger --steps
 
     def write_log() -> None:
         atomic_write_bytes(log_path, "".join(json.dumps(row) + "\n" for row in history).encode())
@@ -541,14 +545,23 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
         obs = learn_state.restore(snap_path, resumed, agent=agent, replay=replay, rng=rng, env=env)
         envs.resumed(env)
         first = resumed["step"] + 1
-        command = resumed["command"]  # the run's command: the checkpoints record how the run began
-        # the rows up to the snapshot, but a final evaluation's: it is made again below
-        history = [row for row in resumed["history"] if row["step"] < cfg.steps]
+        old_steps = int(resumed["config"]["steps"])
+        if extending and command:  # the command that set the run's new target; the first one stays in command.txt
+            text = out.with_suffix(".command.txt")
+            before = text.read_text() if text.is_file() else ""
+            atomic_write_bytes(text, (before + command + "\n").encode())
+        else:
+            command = resumed["command"]  # the run's command: the checkpoints record how the run began
+        # the rows up to the snapshot, but a final evaluation's: it is made again below (or, extending a
+        # finished run, the evaluation a run begun with the larger --steps made at that step)
+        history = [row for row in resumed["history"] if row["step"] < min(cfg.steps, old_steps)]
         updates = resumed["trainer"]["updates"]
         info = dict(resumed["trainer"]["info"])
         write_log()  # drop rows after the snapshot
         if announce:
-            announce(f"resumed {snap_path} at step {resumed['step']} ({replay.size} transitions in the replay buffer)")
+            more = f", extending --steps {old_steps} to {cfg.steps}" if extending else ""
+            announce(f"resumed {snap_path} at step {resumed['step']} ({replay.size} transitions in the replay "
+                     f"buffer{more})")
     else:
         snap_path.unlink(missing_ok=True)  # a stale snapshot of an earlier run is never resumed into this one
         write_log()
@@ -587,6 +600,11 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
 
     low, high = np.array(spec.action_low, np.float64), np.array(spec.action_high, np.float64)
     updates_here = learned_here = 0  # in this process: the rates are of this process's work
+    if extending and first - 1 == old_steps and old_steps % cfg.eval_every == 0:
+        # a finished run, extended: its last step had the final evaluation (final_eval_episodes); a run
+        # begun with the larger --steps evaluated there with eval_episodes. No evaluation draws from a
+        # generator or changes the trainer, so making that one now gives the larger run's log row.
+        run_eval(old_steps, cfg.eval_episodes)
     for step in range(first, cfg.steps + 1):
         t_step = time.perf_counter()
         if step <= cfg.seed_steps:
@@ -617,7 +635,8 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
         if step == cfg.steps:
             run_eval(cfg.steps, cfg.final_eval_episodes)
             row = history[-1]
-        if step % cfg.snapshot_every == 0 and step < cfg.steps:
+        if (step % cfg.snapshot_every == 0 and step < cfg.steps) or step == cfg.steps:
+            # and after the final evaluation: a finished run can be extended (--resume, a larger --steps)
             data = learn_state.payload(config=asdict(cfg), command=command, step=step, agent=agent, replay=replay,
                                        rng=rng, env=env, obs=obs, updates=updates,
                                        info={k: float(v) for k, v in info.items()}, history=history)
@@ -634,13 +653,19 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
 
 
 def _check_same_run(path: Path, saved: Any, cfg: TrainConfig) -> None:
-    """--resume continues the run the snapshot is of: every flag must be the one it began with."""
+    """--resume continues the run the snapshot is of: every flag must be the one it began with, but
+    --steps, which may be larger (the run is extended; never smaller)."""
     now = asdict(cfg)
     if isinstance(saved, dict) and "kernels" not in saved:
         saved = {**saved, "kernels": "torch"}  # a snapshot from before --kernels: torch's kernels were all there was
     if not isinstance(saved, dict) or set(saved) != set(now):
         raise snapshot.fail(path, "was written by a trainer with other settings; start the run again without --resume")
     for name, value in now.items():
+        if name == "steps" and isinstance(saved[name], int) and value != saved[name]:
+            if value < saved[name]:
+                raise snapshot.fail(path, f"is of a run with --steps {saved[name]}; this command has {value}: a run can be "
+                                          "extended (a larger --steps), not shortened")
+            continue
         if saved[name] != value:
             raise snapshot.fail(path, f"is of a run with --{name.replace('_', '-')} {snapshot.show(saved[name])}; "
                                       f"this command has {value!r} (resume with the run's own flags)")
