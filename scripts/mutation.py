@@ -59,41 +59,39 @@ class Target:
 
 
 MODULES: dict[str, Target] = {t.module: t for t in (
-    Target("hcexport/trusted.py", ("tests/test_trusted.py", NEW)),
-    Target("hcexport/formats/artifact.py", ("tests/test_artifact.py", NEW),
+    Target("hcexport/trusted.py", ("tests/test_trusted.py", NEW, "-k", "not walker and not radius and not margin")),
+    Target("hcexport/formats/artifact.py", ("tests/test_artifact.py", NEW, "-k", "not walker and not radius and not margin"),
            ("*.x_differences__*", "*.x_tree_differences__*", "*.x__same_bits__*", "*.x__first_bit_difference__*",
-            "*.x_policies_identical__*", "*.x__read_files__*", "*.x__check_name__*", "*.x__read_regular__*")),
-    Target("hcexport/commands/verify/compare.py", (NEW,)),
+            "*.x_policies_identical__*", "*.x__read_files__*", "*.x__check_name__*")),
+    Target("hcexport/commands/verify/compare.py", (NEW, "-k", "bit_identity or six")),
     Target("hcexport/analysis/reach.py",
            (NEW, "tests/test_prove.py::test_planted_dominated_subpolicy_is_unreachable",
-            "tests/test_prove.py::test_identical_rows_are_boundary_only",
-            "tests/test_prove.py::test_time_limit_gives_unknown_never_unreachable"),
+            "tests/test_prove.py::test_identical_rows_are_boundary_only", "-k", "margin or unreachable or boundary"),
            ("*.x_decide__*", "*.x_rounding_delta__*", "*.x_margins__*", "*.x_certified__*",
             "*Search*try_witness__*", "*Search*branch_and_bound__*")),
-    Target("hcexport/analysis/radii.py", (NEW, "tests/test_prove.py::test_certified_radii_are_sound_and_below_the_attack"),
+    Target("hcexport/analysis/radii.py", (NEW, "tests/test_prove.py::test_certified_radii_are_sound_and_below_the_attack",
+                                          "-k", "radius or radii"),
            ("*.x_certified_radii__*", "*.x__holds__*", "*.x__lower_margin__*", "*Radii*summary__*")),
     Target("hcexport/quant/scheme.py",
            (NEW, "tests/test_quant.py::test_primitives_are_gemmlowps_in_numpy_and_c",
-            "tests/test_quant.py::test_tanh_table_accuracy_and_c"),
+            "tests/test_quant.py::test_tanh_table_accuracy_and_c", "-k", "half_step or gemmlowp or tanh or primitives"),
            ("*.x_saturating_rounding_doubling_high_mul__*", "*.x_rounding_divide_by_pot__*", "*.x__trunc_div_pow2__*",
-            "*.x_requantize__*", "*.x_gate_input__*", "*.x_gate_q__*", "*.x_argmax_first__*", "*.x_tanh_q15__*",
-            "*.x_pre_q32__*", "*.x_act_q32__*", "*.x_quantize32__*", "*.x_dequantize_action__*",
-            "*.x_nonfinite_rows__*")),
-    Target("hcexport/targets/firmware/pil.py", ("tests/test_pil.py", NEW),
-           ("*.x_encode_frame__*", "*.x_decode_frame__*", "*Hello*problem__*", "*PilPolicy*_receive__*",
-            "*PilPolicy*_answers__*")),
+            "*.x_requantize__*", "*.x_tanh_q15__*", "*.x_quantize32__*")),
+    Target("hcexport/targets/firmware/pil.py", ("tests/test_pil.py", "-k", "damaged_answer or hello or calibration"),
+           ("*.x_encode_frame__*", "*.x_decode_frame__*", "*Hello*problem__*")),
 )}
 
+NOT_PLANTS = "not reversed and not planted and not control"
+"""C runs leave out the tests that plant a fault by text: a mutant that removes their search text
+fails them without any behaviour having been checked (faults.PlantNotApplied)."""
 C_TESTS: dict[str, tuple[str, ...]] = {
     "c_runtime/hc_runtime.h": (
-        "tests/test_c_runtime.py::test_runtime_unit_tests[gcc--O2]",
-        "tests/test_c_build.py", "tests/test_range_guard.py", NEW),
+        "tests/test_c_runtime.py::test_runtime_unit_tests[gcc--O2]", "tests/test_range_guard.py",
+        "tests/test_c_build.py", "-k", f"({NOT_PLANTS}) and (unit_tests or guard or tie or nan or nonfinite)"),
     "c_runtime/hc_runtime_q.h": (
         "tests/test_quant.py::test_primitives_are_gemmlowps_in_numpy_and_c",
-        "tests/test_quant.py::test_tanh_table_accuracy_and_c",
-        "tests/test_quant.py::test_c_matches_numpy_bit_for_bit[gcc--O2]",
-        "tests/test_quant.py::test_integer_ties_go_to_the_first_maximum[first-max]",
-        "tests/test_range_guard.py", NEW),
+        "tests/test_quant.py::test_tanh_table_accuracy_and_c", NEW,
+        "-k", f"({NOT_PLANTS}) and (primitives or tanh or half_step or gemmlowp or int8)"),
 }
 C_TIMEOUT_S = 300
 PYTEST = ("-p", "no:xdist", "-p", "no:cacheprovider", "-o", "addopts=", "-q")

@@ -19,9 +19,25 @@ def rehash(art: Path) -> None:
     (art / "manifest.json").write_text(json.dumps(m, indent=2))
 
 
+class PlantNotApplied(AssertionError):
+    """A planted fault that changed nothing: its search text is gone or its edit is a no-op. A test
+    that fails with this has not shown anything about the behaviour it is there to check."""
+
+
+def replace_once(text: str, old: str, new: str) -> str:
+    """``text`` with its one occurrence of ``old`` replaced (PlantNotApplied if there is not
+    exactly one, or if the replacement changes nothing)."""
+    if text.count(old) != 1 or old == new:
+        raise PlantNotApplied(f"{text.count(old)} occurrences of the plant's text {old[:60]!r}; expected 1")
+    return text.replace(old, new)
+
+
 def _edit_npy(art: Path, name: str, fn) -> None:
     a = np.load(art / name, allow_pickle=False)
-    np.save(art / name, fn(a.copy()).astype("<f4"), allow_pickle=False)
+    b = fn(a.copy()).astype("<f4")
+    if a.shape == b.shape and np.array_equal(a.view(np.uint32), b.view(np.uint32)):
+        raise PlantNotApplied(f"the edit of {name} left every value as it was")
+    np.save(art / name, b, allow_pickle=False)
     rehash(art)
 
 
@@ -52,7 +68,8 @@ def alter_c_coefficient_literal(art: Path, header: str = "hc_policy.h", factor: 
     path = art / header
     text = path.read_text()
     found = list(re.finditer(r"(_coefficients\s*\[[^\]]*\]\s*\[[^\]]*\]\s*\[[^\]]*\]\s*=\s*\{)", text))
-    assert found, "coefficient array not found in the header"
+    if not found:
+        raise PlantNotApplied("coefficient array not found in the header")
 
     def scale(mm: re.Match) -> str:
         v = float.fromhex(mm.group(1)) if mm.group(1).lower().startswith(("0x", "-0x")) else float(mm.group(1))
@@ -63,7 +80,8 @@ def alter_c_coefficient_literal(art: Path, header: str = "hc_policy.h", factor: 
         end = text.index(";", start)
         body = text[start:end]
         new_body = re.sub(r"(-?0x[0-9a-fA-F.]+p[+-]?\d+|-?\d+\.\d*(?:e[+-]?\d+)?)f", scale, body)
-        assert new_body != body
+        if new_body == body:
+            raise PlantNotApplied("no literal of the coefficient table was changed")
         text = text[:start] + new_body + text[end:]
     path.write_text(text)
     rehash(art)
@@ -102,7 +120,5 @@ def c_kernels_with(monkeypatch, fault: str) -> None:
     from hcexport.learn import kernels
 
     old, new = C_KERNEL_FAULTS[fault]
-    text = kernels.source_text()
-    assert text.count(old) == 1, old
-    mutant = text.replace(old, new)
+    mutant = replace_once(kernels.source_text(), old, new)
     monkeypatch.setattr(kernels, "library", lambda: kernels.load(mutant))

@@ -443,6 +443,22 @@ def test_int8_edge_on_exact_half_steps_c_is_numpy(walker, walker_int8):
     assert np.array_equal(scheme.quantize_obs32(qp, x).astype(np.int64), want32)
 
 
+def test_a_plant_that_changes_nothing_says_so(small, tmp_path):
+    """faults' plant helpers refuse a no-op (PlantNotApplied), so a test can fail only because the
+    behaviour it checks changed, never because its search text vanished."""
+    import faults
+
+    art = tmp_path / "art"
+    shutil.copytree(small[1], art)
+    with pytest.raises(faults.PlantNotApplied):
+        faults.swap_subpolicies(art, 1, 1)
+    with pytest.raises(faults.PlantNotApplied):
+        faults.replace_once("if (x[i] > best_value)", "if (x[i] >= best)", "if (x[i] > best)")
+    faults.swap_subpolicies(art, 0, 1)  # a real one applies, and only the behavioural check sees it
+    with pytest.raises(BadArtifact, match="coefficients.npy|hc_policy.h"):
+        trusted.open_artifact(art)
+
+
 # -- bit identity per action element, six actions ----------------------------------------------
 
 def test_bit_identity_sees_one_element_of_six():
