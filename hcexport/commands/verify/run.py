@@ -586,7 +586,7 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
             backends[name]["passed"] = backends[name]["passed"] and quant[name].violations == 0
         if name == "c-int8" and q_ref is not None:
             backends[name]["bit_identity"] = {"reference": "numpy-int8", "passed": q_identity.passed,
-                                              "required": True, **q_identity.to_json()}
+                                              **q_identity.to_json()}
             backends[name]["passed"] = backends[name]["passed"] and q_identity.passed
         if not _witnesses_ok(at_witness[name]):
             backends[name]["passed"] = False
