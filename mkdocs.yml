@@ -46,6 +46,7 @@ nav:
   - prove: prove.md
   - Interpretability: interpretability.md
   - Training and sweeps: training.md
+  - Imitation: imitation.md
   - Bad input, threat model, exit codes: bad-input.md
   - The checkpoint schema: checkpoint-schema.md
   - Performance: performance.md
