@@ -3,7 +3,10 @@ bundled cartpole, float32 and int8, and reports its figures; `verify --backends 
 passes with every PIL step bit-identical to the host C; and the planted faults: a board whose
 firmware flips one bit of one action in its answer frames fails verify naming the step, a tables
 CRC that does not match fails the firmware run (exit 1), a trap is reported as a FAULT, and a
-missing compiler or C library names its Debian package.
+missing compiler or C library names its Debian package. The int8 artifact: its firmware runs the
+int8 self-test and the tables CRC on every board (Cortex-M mps2-an386 too), one int8 weight +1 in
+the project's header fails the run; `verify --backends torch,c-int8,pil:mps2-an386` passes with
+every board step bit-identical to c-int8, runs the int8 self-test, and fails on a one-bit flip.
 
     sifive-e      QEMU sifive_e, SiFive E31, rv32imac (no FPU), riscv64-unknown-elf-gcc + picolibc
     riscv32-virt  QEMU virt -cpu rv32,d=off, rv32imafc, riscv64-unknown-elf-gcc + picolibc
@@ -15,6 +18,7 @@ installed (scripts/setup.sh --dev installs them).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import stat
@@ -112,19 +116,133 @@ def test_firmware_run_passes_with_its_figures(arts, tmp_path, capfd, board):
     assert (out / "hc_policy.h").read_bytes() == (arts["float32"] / "hc_policy.h").read_bytes()
 
 
-@pytest.mark.parametrize("board", BOARD_PARAMS)
+@pytest.mark.parametrize("board", [needs("mps2-an386"), *BOARD_PARAMS])
 def test_firmware_run_of_an_int8_artifact_passes(arts, tmp_path, capfd, board):
+    """The int8 firmware runs the int8 self-test (the integer bits) and the tables CRC at start-up,
+    as the float one does, and reports them the same way."""
     report = tmp_path / "q.json"
     rc, stdout, err = cli(capfd, "firmware", arts["int8"], "--board", board, "-o", tmp_path / "q", "--run", "--json",
                           report)
     assert rc == 0 and not err, err
     r = json.loads(report.read_text())
-    assert r["pass"] and r["precision"] == "int8" and r["selftest"] is None and r["crc32"] is None
+    assert r["pass"] and r["precision"] == "int8" and r["crc32"]["match"]
+    assert r["crc32"]["expected"] == re.search(r"#define HC_POLICY_TABLES_CRC32 (0x[0-9a-f]{8})u",
+                                               (arts["int8"] / "hc_policy.h").read_text()).group(1)
+    assert r["selftest"] == {"failed": 0, "vectors": 32, "first_failure": None}
     assert 4_000 < r["flash"]["controller"] < 20_000  # int8 weights, a fifth of float32's
+    assert 0 < r["flash"]["selftest_symbols"] < r["flash"]["controller"]
     steps = r["steps"]
-    assert steps["in_range"]["n"] == steps["act_q"]["n"] == 1000
+    assert steps["in_range"]["n"] == steps["act_q"]["n"] == 1000 and steps["selftest"]["n"] == 32
     assert 5_000 < steps["act_q"]["min"] <= steps["act_q"]["median"] <= steps["act_q"]["max"] < 100_000, steps
-    assert "not in the int8 header" in stdout
+    assert "0 of 32 vectors failed: pass" in stdout and f"{r['crc32']['computed']}, expected" in stdout
+    assert "not in the int8 header" not in stdout
+
+
+def add_one_to_an_int8_weight(header) -> None:
+    """hc_policy_q_weight0[0] (the gate's first int8 weight) + 1, in a project's header."""
+    text = header.read_text(encoding="ascii")
+    start = text.index("const int8_t hc_policy_q_weight0[64 * 5] = {")
+    m = re.compile(r"/\* out 0 \*/\n\s*(-?\d+),").search(text, start)
+    w = int(m.group(1))
+    assert -128 <= w < 127
+    header.write_text(text[:m.start(1)] + str(w + 1) + text[m.end(1):], encoding="ascii")
+
+
+def test_an_int8_weight_plus_one_fails_the_firmware_run(arts, tmp_path, capfd):
+    """One int8 weight of the project's header +1 (its CRC macro left alone): the board's int8
+    self-test and its CRC both catch it, in one line, exit 1."""
+    board = next((b for b in ("mps2-an386", "riscv32-virt", "aarch64-virt") if missing(b) is None), None)
+    if board is None:
+        pytest.skip(missing("mps2-an386") or "")
+    out = tmp_path / "fw"
+    assert cli(capfd, "firmware", arts["int8"], "--board", board, "-o", out)[0] == 0
+    add_one_to_an_int8_weight(out / "hc_policy.h")
+    report = firmware.run_project(out, BOARDS[board], "hc_policy", timeout_s=60, int8=True)
+    assert not report["pass"] and report["qemu_exit_status"] == 1
+    assert report["selftest"]["failed"] > 0 and not report["crc32"]["match"], report
+    capfd.readouterr()
+    assert firmware.show(report) == 1
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "self-test failed" in err[0] and "CRC-32" in err[0], err
+
+
+def verify_int8(tmp_path, art, board: str) -> tuple[int, dict | None]:
+    report = tmp_path / "verify.json"
+    rc = main(["verify", "--env", "cartpole_swingup", "--artifact", str(art), "--backends",
+               f"torch,c-int8,pil:{board}", "--episodes", "1", "--max-steps", "20", "--quiet", "--json", str(report)])
+    return rc, (json.loads(report.read_text()) if report.exists() else None)
+
+
+FLIP_Q = """
+#ifdef HC_POLICY_IMPLEMENTATION
+/* Planted by tests/test_boards_riscv_aarch64.py: the fifth action answered has one bit flipped. */
+static int hc_planted_act(const float *obs, float *action)
+{
+    static unsigned calls;
+    union { float f; uint32_t u; } v;
+    const int k = hc_policy_act(obs, action);
+    if (++calls == 5u) {
+        v.f = action[0];
+        v.u ^= 1u;
+        action[0] = v.f;
+    }
+    return k;
+}
+#define hc_policy_act hc_planted_act
+#endif
+"""
+
+
+@pytest.mark.parametrize("planted", [False, True], ids=["identical", "one-bit-flipped"])
+def test_pil_of_an_int8_artifact_is_bit_identical_to_c_int8(arts, tmp_path, monkeypatch, planted):
+    """The board runs the int8 header; every step (k, action bits, logit bits), probe and forced
+    sub-policy equals c-int8's, the CRC is the header's and the self-test verify runs is the int8
+    one. Planted: the board's copy answers the fifth 'A' frame with one bit of its action flipped
+    (1 ulp, within the quantisation bound against torch): only bit identity catches it."""
+    board = "mps2-an386"
+    if missing(board) is not None:
+        pytest.skip(missing(board) or "")
+    if planted:
+        def plant(folder):
+            with open(folder / "hc_policy.h", "a", encoding="ascii") as f:
+                f.write(FLIP_Q)
+        monkeypatch.setattr(pil, "HEADER_HOOK", plant)
+    rc, r = verify_int8(tmp_path, arts["int8"], board)
+    b = r["backends"][f"pil:{board}"]
+    p = b["pil"]
+    bi = p["bit_identity"]
+    assert p["host"] == "c-int8" and p["tables_crc32"]["ok"] and bi["required"]
+    assert r["selftest"]["precision"] == "int8" and r["selftest"]["vectors"] == 32 and r["selftest"]["failed"] == 0
+    if not planted:
+        assert rc == 0 and r["passed"], r["summary"]
+        assert bi["passed"] and bi["identical"] == bi["steps"]
+        assert bi["by_phase"]["open_loop"] == {"identical": 20, "steps": 20}
+        assert bi["by_phase"]["closed_loop"] == {"identical": 20, "steps": 20}
+        assert bi["by_phase"]["forced"]["steps"] == 8 * 256 and bi["by_phase"]["probes"]["steps"] > 0
+        assert 5_000 < p["instructions_per_step"]["median"] < 100_000
+        return
+    assert rc == 1 and not r["passed"] and not bi["passed"]
+    assert b["first_failure"] is None  # within the quantisation bound against torch
+    assert bi["identical"] == bi["steps"] - 1
+    d = bi["first_difference"]
+    assert d["phase"] == "open_loop" and d["step"] == 4
+    assert int(d["host_c_bits"], 16) ^ int(d["backend_bits"], 16) == 1
+    assert f"pil:{board} is not bit-identical to c-int8 (the host's int8 C)" in r["summary"]
+
+
+def test_verify_runs_the_int8_self_test_of_an_int8_artifact(arts, tmp_path):
+    """verify's self-test of an int8 artifact is its own NAME_selftest.h (the integer bits): it
+    passes as generated and fails once one int8 weight of the header it builds is +1."""
+    from hcexport.commands.verify import run as verify_run
+    t = trusted.open_artifact(arts["int8"])
+    st = verify_run.verify_selftest(t, {"c-int8": None}, tmp_path / "a")
+    assert st["precision"] == "int8" and st["failed"] == 0 and st["vectors"] == 32
+    fw = tmp_path / "h"
+    fw.mkdir()
+    (fw / "hc_policy.h").write_bytes(t.files["hc_policy.h"])
+    add_one_to_an_int8_weight(fw / "hc_policy.h")
+    planted = dataclasses.replace(t, files={**t.files, "hc_policy.h": (fw / "hc_policy.h").read_bytes()})
+    assert verify_run.verify_selftest(planted, {"pil:mps2-an386": None}, tmp_path / "b")["failed"] > 0
 
 
 def verify(tmp_path, art, board: str, max_steps: int = 20) -> tuple[int, dict | None]:

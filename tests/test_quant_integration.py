@@ -243,16 +243,19 @@ def _firmware_run(art: Path, board: str, out: Path, capsys) -> dict:
 @pytest.mark.parametrize("board", ["microbit", "mps2-an386"])
 def test_firmware_runs_an_int8_artifact(int8_dir, tmp_path, capsys, board):
     r = _firmware_run(int8_dir, board, tmp_path / "fw", capsys)
-    assert r["pass"] and r["precision"] == "int8" and r["selftest"] is None and r["crc32"] is None
+    assert r["pass"] and r["precision"] == "int8" and r["crc32"]["match"]
+    assert r["selftest"] == {"failed": 0, "vectors": 32, "first_failure": None}  # the int8 self-test's vectors
     assert (tmp_path / "fw" / "hc_runtime_q.h").read_bytes() == (int8_dir / "hc_runtime_q.h").read_bytes()
-    assert not (tmp_path / "fw" / "hc_policy_selftest.h").exists() and 0 < r["stack_bytes"] < 4096
+    assert (tmp_path / "fw" / "hc_policy_selftest.h").read_bytes() == (int8_dir / "hc_policy_selftest.h").read_bytes()
+    assert 0 < r["stack_bytes"] < 4096
     q, f = r["steps"]["act_q"], r["steps"]["in_range"]
     assert q["n"] == f["n"] == 1000 and 0 < q["median"] < f["median"] and r["flash"]["controller"] > 0
     device = (tmp_path / "fw" / "hc_policy_device.h").read_text()
     assert f"#define HC_POLICY_DEVICE_STEP_Q_INSNS_MEDIAN {q['median']}\n" in device
-    assert "HC_POLICY_DEVICE_STEP_INSNS_MEDIAN" in device
+    assert "HC_POLICY_DEVICE_STEP_INSNS_MEDIAN" in device and "#define HC_POLICY_DEVICE_SELFTEST_FAILED 0\n" in device
     readme = (tmp_path / "fw" / "README.md").read_text()
-    assert "not in the int8 header" in readme and "act_q" in readme
+    assert "| self-test | 0 of 32 vectors failed: pass |" in readme and "act_q" in readme
+    assert "(the `--precision int8` header's: the integer bits of every vector)" in readme
     if board == "microbit":  # the int8 step on the M0: steady, and under a tenth of the float32 step
         assert q["max"] - q["min"] <= 0.02 * q["median"], q
         f32 = tmp_path / "f32"

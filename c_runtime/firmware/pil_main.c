@@ -208,6 +208,22 @@ static uint32_t calibrate(void)
 #error "pil_main.c runs on Cortex-M, RISC-V and AArch64 boards"
 #endif
 
+/* A float's bits and back, through a union (C99): hc_runtime.h's hc_float_bits is not in the
+ * int8 header's runtime (hc_runtime_q.h), and this file builds against either header. */
+static uint32_t pil_float_bits(float x)
+{
+    union { float f; uint32_t u; } v;
+    v.f = x;
+    return v.u;
+}
+
+static float pil_bits_float(uint32_t u)
+{
+    union { float f; uint32_t u; } v;
+    v.u = u;
+    return v.f;
+}
+
 static uintptr_t tt_in, tt_out;
 static uint8_t in_frame[PIL_HEADER_BYTES + PIL_IN_MAX + 4u];
 static uint8_t out_frame[PIL_HEADER_BYTES + PIL_OUT_MAX + 4u];
@@ -300,7 +316,7 @@ static void put_answer(int k, uint32_t ticks, const float *x, uint32_t n)
     put_u32(out_frame + PIL_HEADER_BYTES, (uint32_t)k);
     put_u32(out_frame + PIL_HEADER_BYTES + 4, ticks);
     for (i = 0u; i < n; ++i) {
-        put_u32(out_frame + PIL_HEADER_BYTES + 8u + 4u * i, hc_float_bits(x[i]));
+        put_u32(out_frame + PIL_HEADER_BYTES + 8u + 4u * i, pil_float_bits(x[i]));
     }
 }
 
@@ -417,7 +433,7 @@ int main(void)
             payload += 4;
         }
         for (i = 0u; i < OBS_DIM; ++i) {
-            obs[i] = hc_bits_float(get_u32(payload + 4u * i));
+            obs[i] = pil_bits_float(get_u32(payload + 4u * i));
         }
         /* The timed region: the one call, between two reads of the counter. */
         if (type == 'A') {

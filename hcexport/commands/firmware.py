@@ -95,8 +95,8 @@ def _regions(b: Board, sections: dict[str, tuple[int, int]]) -> dict[str, dict[s
 def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0, int8: bool = False) -> dict:
     """Build a project folder with its Makefile, measure its ELFs and run it on the emulated
     board. Returns the report; raises CompileError (one line) when it does not build, does not
-    answer within ``timeout_s`` or prints no result. ``int8``: a --precision int8 header, which
-    has no self-test and no CRC (both None in the report), so it passes when the run completed."""
+    answer within ``timeout_s`` or prints no result. ``int8``: a --precision int8 header (its
+    self-test pins the integer bits; it passes, as float32, on the self-test and the CRC)."""
     folder = Path(folder)
     build.make(folder, board=b)
     elf, base = folder / project.ELF, folder / project.BASELINE_ELF
@@ -117,10 +117,7 @@ def run_project(folder: Path, b: Board, name: str, timeout_s: float = 120.0, int
                                                 and s != vectors)
     memory["flash"]["selftest_symbols"] = sum(n for s, n in symbols.items() if s.startswith(name + "_selftest"))
     selftest, crc = figures.get("selftest"), figures.get("crc32")
-    if int8:
-        passed = bool(figures["pass"] and rc == 0)
-    else:
-        passed = bool(figures["pass"] and rc == 0 and selftest and selftest["failed"] == 0 and crc and crc["match"])
+    passed = bool(figures["pass"] and rc == 0 and selftest and selftest["failed"] == 0 and crc and crc["match"])
     timer = figures.get("timer", {})
     return {
         "board": b.name, "core": b.core, "project": str(folder), "name": name, "unit": project.UNIT,
@@ -157,19 +154,6 @@ def figure_rows(report: dict) -> list[tuple[str, str]]:
                                      f"{timer['insns_per_tick']:g} per tick (the resolution); timer reads and call "
                                      f"{_n(overhead.get('min'))} to {_n(overhead.get('max'))}, included")
                     if timer else "?")
-    if report.get("precision") == "int8":
-        n = _n(steps.get(vec, {}).get("n"))
-        return [
-            ("self-test", "not in the int8 header"),
-            ("tables CRC-32", "not in the int8 header"),
-            ("flash", f"{_n(f['total'])} B ({sections}); the controller's {_n(f['controller'])} B "
-                      "(firmware minus baseline)"),
-            ("RAM", f"{_n(r['total'])} B ({ram_sections}); the controller's {_n(r['controller'])} B"),
-            ("stack, one step", f"{_n(report['stack_bytes'])} B (stack painting)"),
-            (f"step, act (float edges), {n} obs. {vec_what}", _steps(steps.get(vec))),
-            (f"step, act_q (integers), {n} obs. {vec_what}", _steps(steps.get("act_q"))),
-            instructions,
-        ]
     return [
         ("self-test", f"{st['failed']} of {st['vectors']} vectors failed"
          + (f", first {st['first_failure']}" if st["failed"] else "") + (": pass" if st["failed"] == 0 else ": FAIL")),
@@ -180,6 +164,8 @@ def figure_rows(report: dict) -> list[tuple[str, str]]:
         ("stack, one step", f"{_n(report['stack_bytes'])} B (stack painting)"),
         (f"step, {st['vectors']} self-test vectors", _steps(steps.get("selftest"))),
         (f"step, {_n(steps.get(vec, {}).get('n'))} obs. {vec_what}", _steps(steps.get(vec))),
+        *([(f"step, act_q (integers), {_n(steps.get(vec, {}).get('n'))} obs. {vec_what}", _steps(steps.get("act_q")))]
+          if report.get("precision") == "int8" else []),
         instructions,
     ]
 

@@ -26,7 +26,10 @@ emulated board, one frame per step, open and closed loop alike. Beside the colum
 backend, its report holds the emulated instructions per step (min / median / max over the
 episodes' act calls), the tables CRC the firmware computed at start-up, its wall time, and its
 bit-identity to the host C built from the same checked header: the same k, action bits (and in
-open loop and on the probes, logit bits) on every episode step, probe and forced sub-policy.
+open loop and on the probes, logit bits) on every episode step, probe and forced sub-policy. Of an
+int8 artifact, the board runs the fixed-point header and the host C it must equal is c-int8; it is
+judged against torch by the quantisation bounds, as c-int8 is, and the self-test verify runs is
+the artifact's own (the int8 NAME_selftest.h: the integer bits).
 
 Verdict: pass iff the artifact is what hcexport generates from the checkpoint's tensors, the
 self-test passes, and on the episodes and the probes: no unexplained flip, |delta action| <=
@@ -315,10 +318,38 @@ def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path,
     made: dict[str, Policy] = {}
     for name in names:
         if name != "torch" and name not in made:
-            made[name] = backend = trusted.make_backend(name, art, workdir)
+            made[name] = backend = pil_int8(name, art, workdir) if is_pil_int8(name, art) else \
+                trusted.make_backend(name, art, workdir)
             if isinstance(backend, PilPolicy):
                 stack.callback(backend.close)
     return made
+
+
+def is_pil_int8(name: str, art: trusted.Trusted) -> bool:
+    return name.startswith(pil.PREFIX) and art.quant is not None
+
+
+def pil_int8(name: str, art: trusted.Trusted, workdir: Path) -> PilPolicy:
+    """An int8 artifact's "pil:BOARD": its checked fixed-point header (and int8 self-test) on the
+    board, paired with the host's c-int8 built from the same bytes (PilPolicy.build's
+    ``logit_scale``), the backend every board step must equal bit for bit."""
+    qp = art.quant
+    assert qp is not None and art.c_name is not None
+    c_dir = trusted.write_c(art, workdir)
+    return PilPolicy.build(boards.board(pil.pil_board(name)), c_dir, art.c_name, qp.obs_dim, qp.act_dim,
+                           qp.num_subpolicies, c_dir / "pil", logit_scale=qp.logit_scale)
+
+
+def verify_selftest(art: trusted.Trusted, others: dict[str, Policy], workdir: Path) -> dict | None:
+    """The self-test verify runs on the host: a float artifact's NAME_selftest.h when "c" is
+    checked; an int8 artifact's own NAME_selftest.h (the integer bits) when any C of it is
+    (c, c-int8 or a board). trusted.run_selftest builds the checked bytes as they are when told
+    the artifact is not quantised (else it builds the float C of its arrays)."""
+    if art.quant is None:
+        return trusted.run_selftest(art, workdir) if "c" in others else None
+    if not any(n in ("c", "c-int8") or n.startswith(pil.PREFIX) for n in others):
+        return None
+    return {**trusted.run_selftest(dataclasses.replace(art, quant=None), workdir), "precision": "int8"}
 
 
 def check_identical(identity: BitIdentity, backend: PilPolicy, phase: str, where: dict[str, Any], x: np.ndarray,
@@ -345,6 +376,7 @@ def pil_report(backend: PilPolicy, identity: BitIdentity, instructions: list[int
     return {
         "board": backend.board.name, "core": backend.board.core, "transport": pil.TRANSPORT,
         "protocol": pil.PROTOCOL, "opt": pil.OPT,
+        "host": "c-int8" if isinstance(backend.host, QuantCPolicy) else "c",
         "tables_crc32": {"computed": f"{h.tables_crc32:#010x}", "expected": f"{h.tables_crc32_expected:#010x}",
                          "ok": backend.tables_crc_ok},
         "instructions_per_step": {
@@ -509,7 +541,8 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         others = _backends(tuple(opts.backends), art, Path(tmp), boards_open)
         pils = {name: b for name, b in others.items() if isinstance(b, PilPolicy)}
         identity = {name: BitIdentity() for name in pils}
-        quant = {name: QuantCheck(art.quant) for name in others if name in INT8_BACKENDS and art.quant is not None}
+        quant = {name: QuantCheck(art.quant) for name in others
+                 if (name in INT8_BACKENDS or name in pils) and art.quant is not None}
         c_int8 = others.get("c-int8")
         q_ref = QuantNumpyPolicy(art.quant) if c_int8 is not None and art.quant is not None else None
         q_identity = BitIdentity()
@@ -519,7 +552,7 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         seeds = [opts.seed + e for e in range(opts.episodes)]
         with forked(job, seeds, workers(opts), lambda s: f"the episodes of task seed {s}") as pending:
             # with workers, the episodes run while the self-test and the reachability verdicts are computed here
-            selftest = trusted.run_selftest(art, Path(tmp)) if "c" in others else None
+            selftest = verify_selftest(art, others, Path(tmp))
             lap("selftest")
             witnesses = reachability(reference)
             lap("reachability")
@@ -648,7 +681,8 @@ def _at_witnesses(w: Witnesses, torch_policy: Policy, others: dict[str, Policy])
     out = {}
     for name, backend in {"torch": torch_policy, **others}.items():
         k = backend.act(w.x)[1] if len(w.k) else np.zeros(0, np.int64)
-        out[name] = {"required": name not in INT8_BACKENDS, **check_witnesses(w, k)}
+        int8 = name in INT8_BACKENDS or (isinstance(backend, PilPolicy) and isinstance(backend.host, QuantCPolicy))
+        out[name] = {"required": not int8, **check_witnesses(w, k)}
     return out
 
 
@@ -716,8 +750,9 @@ def pil_summary(name: str, p: dict[str, Any]) -> str:
              _where(d)) if "episode" in d else _where(d)
     crc = p["tables_crc32"]
     bad = bi["steps"] - bi["identical"]
-    return (f"{name} is not bit-identical to the host C built from the same header on {bad} of {bi['steps']} calls "
-            f"(episode steps, probes, forced sub-policies); first at {where}: sub-policy host C "
-            f"{d['host_c_subpolicy']} vs {name} {d['backend_subpolicy']}, action[{d['action_index']}] host C "
+    host, the_host = ("c-int8", "c-int8 (the host's int8 C)") if p.get("host") == "c-int8" else ("host C", "the host C")
+    return (f"{name} is not bit-identical to {the_host} built from the same header on {bad} of {bi['steps']} calls "
+            f"(episode steps, probes, forced sub-policies); first at {where}: sub-policy {host} "
+            f"{d['host_c_subpolicy']} vs {name} {d['backend_subpolicy']}, action[{d['action_index']}] {host} "
             f"{d['host_c_action']:.9g} ({d['host_c_bits']}) vs {name} {d['backend_action']:.9g} ({d['backend_bits']})"
             + ("" if crc["ok"] else f"; its tables CRC-32 is {crc['computed']}, the header's {crc['expected']}"))

@@ -20,7 +20,9 @@ the window hides that from batches.
 
 act, logits and act_subpolicy all run on the board (frame types 'A', 'L', 'S'), so verify's
 tie-rule check sees the MCU's own logits and its forced sub-policies are the MCU's. ``host`` is
-the host C built from the same checked header, for verify's bit-identity figure.
+the host C built from the same checked header, for verify's bit-identity figure: of a
+--precision int8 header, the host's c-int8 (hcexport.targets.c_fixed.build.QuantCPolicy; the
+header's float API speaks the same frames, so pil_main.c builds against it unchanged).
 
 A board that does not answer within ``timeout_s`` is killed with its whole process group
 (BoardError, one line, exit 1); close() (or the context manager, or atexit as a fallback) ends
@@ -50,6 +52,7 @@ from hcexport.errors import BadInput, HcexportError
 from hcexport.policy import as_batch
 from hcexport.targets.c.build import CPolicy
 from hcexport.targets.c.names import CNames
+from hcexport.targets.c_fixed.build import QuantCPolicy
 from hcexport.targets.firmware import build
 from hcexport.targets.firmware.boards import Board
 
@@ -85,6 +88,18 @@ writing while the other waits for it."""
 HEADER_HOOK: Callable[[Path], None] | None = None
 """Tests only: called with the firmware's private copy of the C folder before it is built, to
 plant a fault (an altered literal) that the host C, built from the checked copy, does not have."""
+
+
+class Int8Host(QuantCPolicy):
+    """c-int8 as the host of an int8 board: act, act_subpolicy and logits_q are c-int8's; logits
+    are NAME_logits' float32 bits, the ones the board answers 'L' frames with: (float)logits_q
+    times NAME_LOGIT_SCALE_F in float32 (hc_q_real), zeros where the step is refused (k < 0).
+    (QuantCPolicy.logits is the float64 product, for the comparison with torch.)"""
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        lq, k = self.logits_q(obs)
+        z = lq.astype(np.float32) * np.float32(self.logit_scale)
+        return np.where((k < 0)[:, None], np.float32(0), z).astype(np.float32)
 
 
 class BoardError(HcexportError):
@@ -222,7 +237,7 @@ class PilPolicy:
     are appended to ``step_instructions``.
     """
 
-    def __init__(self, board: Board, elf: Path, host: CPolicy, obs_dim: int, act_dim: int, num_subpolicies: int,
+    def __init__(self, board: Board, elf: Path, host: CPolicy | QuantCPolicy, obs_dim: int, act_dim: int, num_subpolicies: int,
                  workdir: Path, timeout_s: float | None = None, timing: Timing | None = None,
                  icount: bool = True) -> None:
         """Start qemu on ``elf`` and read its hello frame; ``timeout_s`` defaults to ANSWER_TIMEOUT_S.
@@ -249,15 +264,21 @@ class PilPolicy:
 
     @classmethod
     def build(cls, board: Board, c_dir: Path, c_name: str, obs_dim: int, act_dim: int, num_subpolicies: int,
-              workdir: Path, opt: str = OPT, timeout_s: float | None = None) -> PilPolicy:
+              workdir: Path, opt: str = OPT, timeout_s: float | None = None,
+              logit_scale: float | None = None) -> PilPolicy:
         """Build the host C from ``c_dir`` (the checked C), the firmware from a private copy of it,
-        and start the board."""
+        and start the board. ``logit_scale``: ``c_dir`` holds a --precision int8 header (its one
+        logit scale); the host is then c-int8 (QuantCPolicy), the backend the board must equal."""
         timing = Timing()
         workdir = Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
         build.tools(board)
         t = time.perf_counter()
-        host = CPolicy.build(c_dir, c_name, obs_dim, act_dim, num_subpolicies, workdir / "host")
+        host: CPolicy | QuantCPolicy
+        if logit_scale is None:
+            host = CPolicy.build(c_dir, c_name, obs_dim, act_dim, num_subpolicies, workdir / "host")
+        else:
+            host = Int8Host.build(c_dir, c_name, obs_dim, act_dim, num_subpolicies, logit_scale, workdir / "host")
         timing.host_build_s = time.perf_counter() - t
         t = time.perf_counter()
         fw_dir = workdir / "firmware"

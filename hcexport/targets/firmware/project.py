@@ -89,7 +89,9 @@ class Project:
     command: str = ""
     """The hcexport command line that wrote it (for the README)."""
     int8: bool = False
-    """A --precision int8 artifact: NAME.h and hc_runtime_q.h, no self-test, no CRC."""
+    """A --precision int8 artifact: NAME.h (the fixed-point header), hc_runtime_q.h and its
+    NAME_selftest.h (the integer bits); the firmware runs the self-test and the CRC as for
+    float32, and times NAME_act_q too."""
 
     def __post_init__(self) -> None:
         check_opt(self.opt)
@@ -109,7 +111,7 @@ class Project:
     @property
     def header_names(self) -> tuple[str, ...]:
         if self.int8:
-            return (self.names.header, INT8_RUNTIME_HEADER)
+            return (self.names.header, INT8_RUNTIME_HEADER, self.names.selftest_header)
         return (self.names.header, *RUNTIME_HEADERS, self.names.selftest_header)
 
     @property
@@ -144,7 +146,7 @@ class Project:
             insns_per_tick=f"{self.board.insns_per_tick:g}", flash=report["flash"]["controller"],
             ram=report["ram"]["controller"], stack=report["stack_bytes"], steps=chosen,
             steps_what="drawn inside the training ranges" if key == "in_range" else "drawn at random (no ranges)",
-            selftest_failed=None if self.int8 else report["selftest"]["failed"], int8=self.int8,
+            selftest_failed=report["selftest"]["failed"], int8=self.int8,
             steps_q=steps.get("act_q") or empty)
 
     def files(self, figures: list[tuple[str, str]] | None = None, toolchain: str = "",
