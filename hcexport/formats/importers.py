@@ -240,6 +240,22 @@ def _arch_problem(d: dict[str, Any]) -> str | None:
     return None
 
 
+def infer_architecture(tensors: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """num_subpolicies and gate_hidden read off a state dict's gate.{2i}.weight shapes (for
+    ``from_torch`` without an architecture); the rest as ``architecture`` defaults them."""
+    widths = []
+    i = 0
+    while f"gate.{2 * i}.weight" in tensors:
+        w = np.asarray(tensors[f"gate.{2 * i}.weight"])
+        if w.ndim != 2:
+            raise _bad("the state dict", f"gate.{2 * i}.weight has shape {list(w.shape)}, expected [out, in]")
+        widths.append(int(w.shape[0]))
+        i += 1
+    if not widths:
+        raise _bad("the state dict", f"missing tensor gate.0.weight; an HC actor's are {STATE_DICT_NAMES}")
+    return {"num_subpolicies": widths[-1], "gate_hidden": widths[:-1]}
+
+
 def _logstd_widths(tensors: Mapping[str, np.ndarray]) -> list[int]:
     """The hidden widths of a state dict's logstd_net (its weights' output sizes, the last one's
     excepted); [] when it has none."""
