@@ -197,8 +197,13 @@ def make_backend(name: str, trusted: Trusted, workdir: Path, ckpt=None) -> Polic
         return QuantCPolicy.build(c_dir, trusted.c_name, qp.obs_dim, qp.act_dim, qp.num_subpolicies, qp.logit_scale,
                                   c_dir / "build")
     if trusted.quant is not None and name.startswith(pil.PREFIX):
-        raise BadInput(f"{trusted.source or 'the policy'} is an int8 artifact: its C is the fixed-point header; "
-                       "use backend c-int8 (or numpy-int8), or c for the float C of its arrays")
+        # the checked fixed-point header (and its int8 self-test) on the board, paired with the
+        # host's c-int8 built from the same bytes: every board step must equal it bit for bit
+        qp = trusted.quant
+        assert trusted.c_name is not None
+        c_dir = write_c(trusted, Path(workdir))
+        return pil.PilPolicy.build(boards.board(pil.pil_board(name)), c_dir, trusted.c_name, qp.obs_dim, qp.act_dim,
+                                   qp.num_subpolicies, c_dir / "pil", logit_scale=qp.logit_scale)
     if name == "c":
         c_dir = write_c(trusted, Path(workdir), float_c=trusted.quant is not None)
         p = trusted.policy

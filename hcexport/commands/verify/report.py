@@ -81,7 +81,8 @@ def _pil_lines(name: str, p: dict[str, Any]) -> list[str]:
     i = p["instructions_per_step"]
     w = p["wall"]
     required = "" if bi["required"] else f" (not required with --tanh {bi['tanh']}: the C libraries' tanhf may differ)"
-    return [f"{name}: {same} of {n} episode steps bit-identical to the host C built from the same header "
+    host = "c-int8 (the host's int8 C)" if p.get("host") == "c-int8" else "the host C"
+    return [f"{name}: {same} of {n} episode steps bit-identical to {host} built from the same header "
             f"({'; '.join(parts)}){required}",
             f"  {name} ({p['core']}, {p['transport']}): tables CRC-32 {crc['computed']} "
             + ("as generated" if crc["ok"] else f"[red]differs from the header's {crc['expected']}[/]")

@@ -318,26 +318,10 @@ def _backends(names: tuple[str, ...], art: trusted.Trusted, workdir: Path,
     made: dict[str, Policy] = {}
     for name in names:
         if name != "torch" and name not in made:
-            made[name] = backend = pil_int8(name, art, workdir) if is_pil_int8(name, art) else \
-                trusted.make_backend(name, art, workdir)
+            made[name] = backend = trusted.make_backend(name, art, workdir)
             if isinstance(backend, PilPolicy):
                 stack.callback(backend.close)
     return made
-
-
-def is_pil_int8(name: str, art: trusted.Trusted) -> bool:
-    return name.startswith(pil.PREFIX) and art.quant is not None
-
-
-def pil_int8(name: str, art: trusted.Trusted, workdir: Path) -> PilPolicy:
-    """An int8 artifact's "pil:BOARD": its checked fixed-point header (and int8 self-test) on the
-    board, paired with the host's c-int8 built from the same bytes (PilPolicy.build's
-    ``logit_scale``), the backend every board step must equal bit for bit."""
-    qp = art.quant
-    assert qp is not None and art.c_name is not None
-    c_dir = trusted.write_c(art, workdir)
-    return PilPolicy.build(boards.board(pil.pil_board(name)), c_dir, art.c_name, qp.obs_dim, qp.act_dim,
-                           qp.num_subpolicies, c_dir / "pil", logit_scale=qp.logit_scale)
 
 
 def verify_selftest(art: trusted.Trusted, others: dict[str, Policy], workdir: Path) -> dict | None:
