@@ -236,3 +236,32 @@ def test_sb3_data_serialized_fields_are_never_read(sb3_models, tmp_path):
             z.writestr(n, b)
     x = np.ones((3, 5), np.float32)
     assert np.array_equal(teachers.read(p, 5, 1, LOW, HIGH).label(x)[0], teachers.read(path, 5, 1, LOW, HIGH).label(x)[0])
+
+
+def test_an_sb3_zip_with_a_nan_weight_is_refused(sb3_models, tmp_path):
+    import torch
+
+    model, _, cls = sb3_models["SAC"]
+    bad = cls("MlpPolicy", model.env, seed=0, device="cpu", policy_kwargs={"net_arch": [32, 32]})
+    with torch.no_grad():
+        bad.policy.actor.mu.weight[0, 3] = float("nan")
+    bad.save(tmp_path / "nan.zip")
+    with pytest.raises(BadInput, match=r"policy\.pth's 'actor\.mu\.weight' holds a non-finite value; refused$"):
+        teachers.read(tmp_path / "nan.zip", 5, 1, LOW, HIGH)
+
+
+def test_the_command_line_writes_the_student_and_its_report(tmp_path, capsys):
+    from hcexport.cli import main
+
+    argv = ["imitate", str(_onnx(tmp_path / "t.onnx")), "--env", ENV, "--subpolicies", "2", "--iterations", "2",
+            "--episodes", "1", "--epochs", "1", "--eval-episodes", "1", "--max-steps", "20", "-o",
+            str(tmp_path / "s.pt"), "--json", str(tmp_path / "r.json"), "--quiet"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"wrote {tmp_path / 's.pt'}: HC2 imitating onnx teacher") and "student return" in out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["teacher"]["kind"] == "onnx" and len(report["iterations"]) == 2
+    assert checkpoint.load(tmp_path / "s.pt").training["command"].startswith("hcexport imitate ")
+    before = (tmp_path / "s.pt").read_bytes()
+    assert main(argv) == 2  # an existing output is kept unless --force
+    assert "exists; pass --force" in capsys.readouterr().err and (tmp_path / "s.pt").read_bytes() == before
