@@ -265,3 +265,25 @@ def test_the_command_line_writes_the_student_and_its_report(tmp_path, capsys):
     before = (tmp_path / "s.pt").read_bytes()
     assert main(argv) == 2  # an existing output is kept unless --force
     assert "exists; pass --force" in capsys.readouterr().err and (tmp_path / "s.pt").read_bytes() == before
+
+
+def test_an_sb3_activation_named_in_policy_kwargs_is_read_or_refused(sb3_models, tmp_path):
+    """policy_kwargs with a class in it is written as :serialized: plus its plain entries: the
+    activation's name is read from those (Tanh run, on bounds [-2, 2]; ELU refused)."""
+    import torch
+
+    model, _, cls = sb3_models["SAC"]
+    gym = pytest.importorskip("gymnasium")
+    env = type(model.env.envs[0].unwrapped)()  # a fresh Box5, given bounds [-2, 2]
+    env.action_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+    for act, ok in ((torch.nn.Tanh, True), (torch.nn.ELU, False)):
+        m = cls("MlpPolicy", env, seed=0, device="cpu", policy_kwargs={"net_arch": [16], "activation_fn": act})
+        m.save(tmp_path / "m.zip")
+        if not ok:
+            with pytest.raises(BadInput, match=r"activation 'ELU'; this reader runs ReLU, Tanh$"):
+                teachers.read(tmp_path / "m.zip", 5, 1, 2 * LOW, 2 * HIGH)
+            continue
+        t = teachers.read(tmp_path / "m.zip", 5, 1, 2 * LOW, 2 * HIGH)
+        x = np.random.default_rng(2).normal(size=(20, 5)).astype(np.float32)
+        want, _ = m.predict(x, deterministic=True)
+        assert t.info["activation"] == "Tanh" and np.abs(2 * t.label(x)[0] - want).max() < 1e-6
