@@ -102,7 +102,10 @@ def _read(path: Path, what: str) -> bytes:
 def detect(path: Path) -> str:
     """The teacher kind of a file: an SB3 zip (``data`` and ``policy.pth`` at its top), an
     hcexport checkpoint (a torch.save zip), or ONNX (anything else is tried as ONNX)."""
-    head = path.read_bytes()[:4] if path.is_file() else b""
+    head = b""
+    if path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(4)
     if head[:2] == b"PK":
         try:
             with zipfile.ZipFile(path) as z:
