@@ -287,7 +287,8 @@ def test_certified_radii_are_sound_and_below_the_attack(cartpole, domain):
         if up is not None:
             assert r.radius[i] <= up
     s = r.summary()
-    assert s["observations"] == 60 and 0 <= s["min"] <= s["p1"] <= s["p50"]
+    assert s["observations"] == 60 and s["min"] == float(r.radius.min()) \
+        and s["p50"] == float(np.percentile(r.radius, 50)) and s["above_1%"] == float(np.mean(r.radius > 1e-2))
 
 
 def test_witness_check_catches_a_backend_that_chooses_otherwise(cartpole, proof, tmp_path):

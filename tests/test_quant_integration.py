@@ -184,7 +184,10 @@ def test_verify_int8_passes_with_identical_bits(int8_dir, tmp_path):
     assert main([*VERIFY, "--artifact", str(int8_dir), "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["passed"] and r["artifact_check"]["precision"] == "int8"
-    assert r["artifact_check"]["recalibration"]["tensors_identical"]
+    # the recalibration that gave the artifact's integer tensors again (a difference exits 1)
+    from hcexport.commands.compile import CALIBRATION_SEEDS
+
+    assert r["artifact_check"]["recalibration"]["episode_seeds"] == list(CALIBRATION_SEEDS)
     bi = r["backends"]["c-int8"]["bit_identity"]
     assert bi["passed"] and bi["identical"] == bi["steps"] > 0
     assert set(bi["by_phase"]) == {"open_loop", "closed_loop", "probes", "forced"}

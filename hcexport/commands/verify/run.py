@@ -293,7 +293,7 @@ def check_calibration(path: Path, art: trusted.Trusted, model: Path) -> dict[str
         raise VerificationFailed(f"{path}: its int8 tensors are not what calibrating {model.name} on task seeds "
                                  f"{seeds} gives: {diffs[0]}" + (f" ({len(diffs) - 1} more)" if len(diffs) > 1 else ""))
     return {"episode_seeds": seeds, "draw_seed": draw, "rounding": again.calibration["rounding"],
-            "tensors_identical": True, "seconds": round(time.perf_counter() - t0, 3)}
+            "seconds": round(time.perf_counter() - t0, 3)}
 
 
 def int8_identity(identity: BitIdentity, c: Policy, ref: QuantNumpyPolicy, phase: str, where: dict[str, Any],
