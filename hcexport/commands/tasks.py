@@ -17,10 +17,19 @@ from hcexport.sim import envs, gymtasks
 
 
 def rows() -> list[dict[str, Any]]:
-    """One row per task: dm_control's, then Gymnasium's where gymnasium is installed."""
+    """One row per task: dm_control's, then Gymnasium's where gymnasium is installed. (MuJoCo 4's
+    warnings about the tasks' own model files, a deprecated compiler attribute, are kept off stderr.)"""
+    from absl import logging as absl_logging
+
+    verbosity = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    try:
+        specs = envs.catalog()
+    finally:
+        absl_logging.set_verbosity(verbosity)
     return [{"name": s.env, "suite": s.suite, "obs_dim": s.obs_dim, "act_dim": s.act_dim,
              "control_period_s": s.control_period_s, "feature_names": s.names_from,
-             "observation_keys": list(s.observation_keys)} for s in envs.catalog()]
+             "observation_keys": list(s.observation_keys)} for s in specs]
 
 
 def lines(table: list[dict[str, Any]]) -> list[str]:
