@@ -150,3 +150,19 @@ def test_resume_without_the_seed_draw_differs(trained, crashed, tmp_path, monkey
     """Planted: after a restore the next reset uses reset(seed=SEED) again, as a fresh task would."""
     monkeypatch.setattr(envs, "resumed", lambda env: None)
     assert _resume_copy(crashed, tmp_path) != (trained / "m.pt").read_bytes()
+
+
+def test_the_shipped_controller_balances_as_the_docs_say():
+    """examples/gym_inverted_pendulum_hc8.pt: 1000.0 on task seeds 0-9 (docs/training.md), deploying
+    sub-policy 0 alone, with its command, log and curve beside it."""
+    from hcexport.learn.train import evaluate
+    from hcexport.resources import examples_dir
+
+    ckpt = checkpoint.load(examples_dir() / "gym_inverted_pendulum_hc8.pt")
+    assert ckpt.task.env == ENV and ckpt.arch.num_subpolicies == 8
+    returns, counts = evaluate(checkpoint.build_actor(ckpt), ENV, list(range(10)), ckpt.task.observation_keys)
+    assert returns == [1000.0] * 10 and counts.tolist() == [10000, 0, 0, 0, 0, 0, 0, 0]
+    assert ckpt.evaluation["returns"] == [1000.0] * 10
+    command = (examples_dir() / "gym_inverted_pendulum_hc8.command.txt").read_text().splitlines()
+    assert [c.split(" --steps ")[1].split()[0] for c in command] == ["30000", "100000"] and command[1].endswith("--resume")
+    assert (examples_dir() / "gym_inverted_pendulum_hc8.curve.png").read_bytes()[:4] == b"\x89PNG"
