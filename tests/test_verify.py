@@ -314,7 +314,10 @@ def test_verify_runs_on_every_task(tmp_path, task):
         rc = main(args)
     r = json.loads((tmp_path / "r.json").read_text())
     assert rc == 0, r["summary"]
-    assert r["steps"] == 10 and r["backends"]["c"]["steps"] == 10
+    # a dm_control episode runs to its time limit; a Gymnasium task's ends where the random policy
+    # falls (InvertedPendulum: after a few steps), and every backend is compared on the same steps
+    expected = r["steps"] if task.startswith("gym:") else 10
+    assert 1 <= r["steps"] == expected <= 10 and r["backends"]["c"]["steps"] == r["steps"]
 
 
 def test_bundled_six_action_walker_verifies(tmp_path):
