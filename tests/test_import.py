@@ -216,17 +216,19 @@ def test_the_task_contract_is_the_simulators():
 def test_the_python_api_is_the_commands(plain, tmp_path):
     """from_torch(module) (the architecture read off the gate's weights) and from_arrays(dict) give
     the checkpoints the command gives, tensor for tensor."""
+    import hcexport
     from hcexport.commands import import_
 
+    assert hcexport.from_torch is import_.from_torch and hcexport.from_arrays is import_.from_arrays
     m, d, mapping = plain
-    ckpt = import_.from_torch(m, "walker_walk", tmp_path / "api.pt")
+    ckpt = hcexport.from_torch(m, "walker_walk", tmp_path / "api.pt")
     assert (ckpt.arch.num_subpolicies, ckpt.arch.gate_hidden, ckpt.arch.logstd_hidden) == (5, (32,), ())
     assert main(["import", "torch", str(d / "sd.pt"), "--architecture", str(d / "arch.json"), "--env", "walker_walk",
                  "--map", mapping, "-o", str(tmp_path / "cli.pt")]) == 0
     cli = checkpoint.load(tmp_path / "cli.pt")
     assert all(ckpt.actor[k].tobytes() == cli.actor[k].tobytes() for k in cli.actor)
     src = checkpoint.to_policy(checkpoint.load(examples_dir() / "cartpole_swingup_hc8.pt"))
-    got = checkpoint.to_policy(import_.from_arrays(importers.arrays_of(src), "cartpole_swingup", tmp_path / "a.pt"))
+    got = checkpoint.to_policy(hcexport.from_arrays(importers.arrays_of(src), "cartpole_swingup", tmp_path / "a.pt"))
     assert got.coefficients.tobytes() == src.coefficients.tobytes()
     with pytest.raises(BadInput, match="holds no tensor 'nope'"):
         import_.from_torch(m, "walker_walk", tmp_path / "x.pt", mapping={"bias": "nope"})
