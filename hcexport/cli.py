@@ -265,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     _train_flags(t)
     t.add_argument("-o", "--output", required=True, help="checkpoint to write (logs go beside it)")
     t.add_argument("--quiet", action="store_true",
-                   help="no progress bar, evaluation lines or summary: only a line per snapshot")
+                   help="print nothing on success: no progress bar, evaluation or snapshot lines, no summary")
     t.add_argument("--resume", action="store_true",
                    help="continue the run from its last snapshot (beside -o), with the flags it began with; exit 2 "
                         "when there is none or it is corrupt")

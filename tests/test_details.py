@@ -149,15 +149,12 @@ def test_tensorboard_event_files_hold_the_scalars_and_the_usage_histogram(tmp_pa
     assert [list(h.histogram_value.bucket) for h in hist] == [r["subpolicy_usage"] for r in rows]
 
 
-def test_quiet_prints_no_evaluation_line_and_no_summary(tmp_path, capfd):
-    """train --quiet on success: no bar, no rich log line per evaluation, no summary line, and
-    nothing on stderr; only a plain line per snapshot written (test_resume follows them)."""
-    import re
-
+def test_quiet_prints_nothing_on_success(tmp_path, capfd):
+    """train --quiet on success writes nothing to stdout or stderr: no bar, no log line per
+    evaluation or snapshot, no summary (before: rich log lines with a source location, then
+    plain snapshot lines)."""
     capfd.readouterr()
     assert main([*TINY, "--eval-every", "30", "--quiet", "-o", str(tmp_path / "m.pt")]) == 0
     out, err = capfd.readouterr()
-    assert err == "" and all(re.fullmatch(r"step \d+: snapshot m\.snapshot\.pt, .*", line) for line in
-                             out.splitlines()), out
-    assert "eval return" not in out and "wrote" not in out
-    assert (tmp_path / "m.pt").is_file()
+    assert (out, err) == ("", "")
+    assert (tmp_path / "m.pt").is_file() and (tmp_path / "m.snapshot.pt").is_file()

@@ -11,9 +11,9 @@ from hcexport.learn.train import train
 
 def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, resume: bool = False,
         tensorboard: Path | None = None) -> dict[str, Any]:
-    """Train with a progress bar and a log line per evaluation (neither when ``quiet``) and a
-    line per snapshot written or resumed from (plain, printed even when ``quiet``: what a
-    supervisor of the run follows); ``resume`` continues from the run's snapshot.
+    """Train with a progress bar, a log line per evaluation and a line per snapshot written or
+    resumed from; ``quiet``: none of them, so a run that succeeds prints nothing at all (its log
+    is MODEL.train.jsonl). ``resume`` continues from the run's snapshot.
     The bar starts at the first step, after every check of the flags, the output and the
     snapshot: a run refused (exit 2) prints its one error line and nothing else.
     ``tensorboard``: also write TensorBoard event files there. Returns the final evaluation's log row."""
@@ -26,9 +26,7 @@ def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, res
     started = False
 
     def announce(line: str) -> None:
-        if quiet:
-            print(line, flush=True)
-        else:
+        if not quiet:
             bar.console.log(line)
 
     def progress(step: int, row: dict[str, Any] | None) -> None:
