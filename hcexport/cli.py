@@ -16,6 +16,7 @@ from typing import NoReturn
 from hcexport import __version__
 from hcexport.errors import HcexportError
 from hcexport.learn.config import TrainConfig, field_docs
+from hcexport.provenance import shareable_command
 from hcexport.targets.firmware.boards import BOARDS
 
 
@@ -35,6 +36,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _recorded(args: argparse.Namespace) -> str:
+    """The command as the files it writes record it (checkpoints, cards, firmware projects, which
+    people share): every absolute path made relative to the working folder, or its file name."""
+    return shareable_command("hcexport " + shlex.join(args.argv))
+
 def _numbers(kind: type, what: str) -> Callable[[str], list]:
     """An argparse type: comma-separated ``kind`` values ("64,64" -> [64, 64])."""
     def parse(text: str) -> list:
@@ -53,7 +59,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from hcexport.commands import train
 
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    row = train.run(cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), quiet=args.quiet,
+    row = train.run(cfg, Path(args.output), command=_recorded(args), quiet=args.quiet,
                     resume=args.resume, tensorboard=args.tensorboard)
     if not args.quiet:
         print(f"wrote {args.output}: final mean return {row['mean_return']:.1f} over {len(row['returns'])} episodes "
@@ -138,7 +144,7 @@ def _cmd_distill(args: argparse.Namespace) -> int:
                           iterations=args.iterations, episodes=args.episodes, select_seed=args.select_seed,
                           select_episodes=args.select_episodes, eval_seed=args.eval_seed,
                           eval_episodes=args.eval_episodes, weighting=args.weighting, max_steps=args.max_steps,
-                          seed=args.seed, force=args.force, command="hcexport " + shlex.join(args.argv))
+                          seed=args.seed, force=args.force, command=_recorded(args))
     return run_distill(opts, json_path=args.json, quiet=args.quiet)
 
 
@@ -149,7 +155,7 @@ def _cmd_imitate(args: argparse.Namespace) -> int:
     cfg = ImitateConfig(env=args.env, subpolicies=args.subpolicies, iterations=args.iterations, episodes=args.episodes,
                         epochs=args.epochs, seed=args.seed, gate_hidden=tuple(args.gate_hidden),
                         eval_episodes=args.eval_episodes, max_steps=args.max_steps)
-    return run_cli(args.teacher, cfg, Path(args.output), command="hcexport " + shlex.join(args.argv), force=args.force,
+    return run_cli(args.teacher, cfg, Path(args.output), command=_recorded(args), force=args.force,
                    json_path=args.json, quiet=args.quiet)
 
 
@@ -205,7 +211,7 @@ def _cmd_firmware(args: argparse.Namespace) -> int:
 
     return firmware.run(firmware.FirmwareOptions(
         artifact=args.artifact, board=args.board, output=args.output, opt=args.opt, run=args.run, json=args.json,
-        force=args.force, timeout_s=args.timeout, command="hcexport " + shlex.join(args.argv)))
+        force=args.force, timeout_s=args.timeout, command=_recorded(args)))
 
 
 def _cmd_import(args: argparse.Namespace) -> int:

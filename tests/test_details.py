@@ -11,7 +11,7 @@ import pytest
 
 from hcexport.cli import main
 from hcexport.formats import checkpoint
-from hcexport.learn.train import shareable_command
+from hcexport.provenance import shareable_command
 
 TINY = ["train", "--env", "pendulum_swingup", "--subpolicies", "2", "--steps", "60", "--seed", "1",
         "--seed-steps", "40", "--eval-every", "60", "--eval-episodes", "1", "--final-eval-episodes", "1",
@@ -158,3 +158,26 @@ def test_quiet_prints_nothing_on_success(tmp_path, capfd):
     out, err = capfd.readouterr()
     assert (out, err) == ("", "")
     assert (tmp_path / "m.pt").is_file() and (tmp_path / "m.snapshot.pt").is_file()
+
+
+def test_firmware_and_distill_record_no_private_folder(tmp_path, monkeypatch):
+    """Every command that records its command line (the firmware project's README, the distilled
+    checkpoint's provenance, which the card shows) records it shareable: an absolute path under
+    the working folder relative to it, any other its file name (before: as typed, absolute)."""
+    import json
+
+    from hcexport.formats import checkpoint
+
+    from factories import random_checkpoint
+
+    monkeypatch.chdir(tmp_path)
+    model = random_checkpoint(tmp_path / "m.pt", obs_dim=5, act_dim=1, num_subpolicies=4, gate_hidden=(8,), seed=7)
+    assert main(["compile", str(model), "-o", str(tmp_path / "art")]) == 0
+    assert main(["firmware", str(tmp_path / "art"), "--board", "mps2-an386", "-o", str(tmp_path / "fw")]) == 0
+    readme = (tmp_path / "fw" / "README.md").read_text()
+    assert "firmware art --board mps2-an386 -o fw" in readme and str(tmp_path) not in readme
+    assert main(["distill", str(model), "--max-depth", "2", "--iterations", "1", "--episodes", "1",
+                 "--select-episodes", "1", "--eval-episodes", "1", "--max-steps", "5", "--quiet",
+                 "-o", str(tmp_path / "tree.pt")]) == 0
+    recorded = json.dumps(checkpoint.load(tmp_path / "tree.pt").tree_info)
+    assert "distill m.pt" in recorded and str(tmp_path) not in recorded

@@ -11,7 +11,7 @@ PACKAGE = REPO / "hcexport"
 
 # Bottom to top. A module belongs to the longest prefix listed here.
 LAYERS = [
-    ("base", ["hcexport", "hcexport.errors", "hcexport.resources", "hcexport.data"]),
+    ("base", ["hcexport", "hcexport.errors", "hcexport.resources", "hcexport.provenance", "hcexport.data"]),
     ("description", ["hcexport.sensors", "hcexport.tree", "hcexport.policy"]),
     ("reference", ["hcexport.reference"]),
     ("quant", ["hcexport.quant"]),

@@ -14,8 +14,6 @@ import copy
 import io
 import json
 import math
-import os
-import shlex
 import time
 from collections.abc import Callable
 from dataclasses import asdict, fields
@@ -42,6 +40,7 @@ from hcexport.model import (
     orthogonal_init,
 )
 from hcexport.policy import scale_action
+from hcexport.provenance import shareable_command
 from hcexport.sensors import FeatureRanges
 from hcexport.sim import envs
 
@@ -386,36 +385,6 @@ def _validate(cfg: TrainConfig) -> None:
             raise BadInput(f"{flag(name)} is {getattr(cfg, name)!r}: every hidden width must be >= 1")
 
 
-def shareable_command(command: str, cwd: Path | None = None) -> str:
-    """``command`` with every absolute path in it made shareable: relative to the working folder
-    ``cwd`` when it lies under it, else its file name alone (``--output=/home/me/m.pt`` too).
-    The checkpoint, its snapshot and model.command.txt record this, never a private folder."""
-    here = Path(os.path.abspath(cwd if cwd is not None else Path.cwd()))
-
-    def share(value: str) -> str:
-        if not os.path.isabs(value):
-            return value
-        p = Path(os.path.abspath(value))
-        for base in {here, here.resolve()}:
-            for q in {p, p.resolve()}:
-                if q.is_relative_to(base):
-                    return str(q.relative_to(base)) if q != base else "."
-        return p.name or "."
-
-    def token(word: str) -> str:
-        if word.startswith("-") and "=" in word:
-            flag, value = word.split("=", 1)
-            return f"{flag}={share(value)}"
-        return share(word)
-
-    try:
-        words = shlex.split(command)
-    except ValueError:  # not shell words: recorded as given
-        return command
-    shared = [token(w) for w in words]
-    return command if shared == words else shlex.join(shared)
-
-
 class TensorBoardLog:
     """TensorBoard event files of a run (``train(tensorboard=DIR)``): per evaluation the returns,
     the last update's losses, alpha and assignment entropy as scalars, and the sub-policy usage
@@ -547,6 +516,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
         first = resumed["step"] + 1
         old_steps = int(resumed["config"]["steps"])
         if extending and command:  # the command that set the run's new target; the first one stays in command.txt
+            command = shareable_command(command)
             text = out.with_suffix(".command.txt")
             before = text.read_text() if text.is_file() else ""
             atomic_write_bytes(text, (before + command + "\n").encode())
