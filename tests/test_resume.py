@@ -33,14 +33,6 @@ ARGS = ["train", "--env", "cartpole_swingup", "--subpolicies", "3", "--steps", s
         "--batch-size", "16", "--gate-hidden", "8", "--critic-hidden", "16,16", "--logstd-hidden", "8",
         "--snapshot-every", "500", "-o", "m.pt"]
 """Not --quiet: these tests follow the run's snapshot lines (a --quiet run prints nothing)."""
-WIDE = {"COLUMNS": "1000"}
-"""rich's console width where stdout is no terminal: the run's lines, one line each."""
-
-
-@pytest.fixture(autouse=True)
-def _wide_console(monkeypatch):
-    for k, v in WIDE.items():
-        monkeypatch.setenv(k, v)
 COMMAND = "hcexport " + shlex.join(ARGS)  # what the CLI records for ARGS
 TIMING = ("elapsed_s", "updates_per_s", "steps_per_s")  # measured, so never the same twice
 
@@ -69,7 +61,7 @@ def uninterrupted(tmp_path_factory) -> Path:
 
 
 def _start(folder: Path, *extra: str) -> subprocess.Popen:
-    env = {**os.environ, "MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1", **WIDE}
+    env = {**os.environ, "MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen([sys.executable, "-m", "hcexport", *ARGS, *extra], cwd=folder, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

@@ -25,9 +25,13 @@ def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, res
     task = bar.add_task("train", total=cfg.steps, env=cfg.env, ret="-")
     started = False
 
+    def say(line: str) -> None:
+        """One plain line above the bar, whole at any console width (a log someone follows or greps)."""
+        bar.console.print(line, soft_wrap=True, markup=False, highlight=False)
+
     def announce(line: str) -> None:
         if not quiet:
-            bar.console.log(line)
+            say(line)
 
     def progress(step: int, row: dict[str, Any] | None) -> None:
         nonlocal started
@@ -37,7 +41,7 @@ def run(cfg: TrainConfig, out: Path, command: str = "", quiet: bool = False, res
         if row is not None:
             bar.update(task, ret=f"{row['mean_return']:.1f}")
             if step < cfg.steps and not quiet:
-                bar.console.log(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
+                say(f"step {step}: eval return {row['mean_return']:.1f}, usage {row['subpolicy_usage']}")
         bar.update(task, completed=step)
 
     try:

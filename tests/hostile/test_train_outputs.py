@@ -173,7 +173,6 @@ def test_a_snapshot_of_the_last_step_writes_its_checkpoint(tmp_path, monkeypatch
     those of the run below), resuming it makes the final evaluation and writes the checkpoint
     the uninterrupted 20-step run writes (N10: it exited 0 and wrote none)."""
     argv = ["train", *(f for f in flags(steps=20) if f != "--quiet"), "-o", "m.pt"]  # its "resumed" line
-    monkeypatch.setenv("COLUMNS", "1000")  # rich's width where stdout is no terminal: that line unwrapped
     whole, resumed = tmp_path / "whole", tmp_path / "resumed"
     whole.mkdir()
     resumed.mkdir()
