@@ -44,6 +44,10 @@ if [ "$dev" = 1 ]; then
   command -v qemu-system-riscv32 >/dev/null || need_apt+=(qemu-system-misc)
   # the firmware boards sifive-e, riscv32-virt (the tools above) and aarch64-virt (qemu-system-aarch64)
   command -v qemu-system-aarch64 >/dev/null || need_apt+=(qemu-system-arm)
+  # tests/test_packages.py: the artifact's CMake target, built as a firmware team's CMake project would
+  command -v cmake >/dev/null || need_apt+=(cmake)
+  # tests/test_firmware.py: the firmware project's Makefile
+  command -v make >/dev/null || need_apt+=(make)
 fi
 if [ "${#need_apt[@]}" -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
