@@ -48,15 +48,20 @@ def rows(folder: Path) -> list[dict]:
     return [{k: v for k, v in json.loads(line).items() if k not in TIMING} for line in lines]
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("uninterrupted")
+def main_in(folder: Path, argv: list[str]) -> int:
+    """hcexport's main(argv) run in ``folder`` (the runs record -o m.pt relative to it), then back."""
     cwd = os.getcwd()
     os.chdir(folder)
     try:
-        assert main(ARGS) == 0
+        return main(argv)
     finally:
         os.chdir(cwd)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("uninterrupted")
+    assert main_in(folder, ARGS) == 0
     return folder
 
 
@@ -93,12 +98,7 @@ def test_killed_twice_and_resumed_gives_the_uninterrupted_checkpoint(uninterrupt
     assert f"resumed m.snapshot.pt at step {first} ({first} transitions in the replay buffer)" in seen[0]
     second = snapshot.read(tmp_path / "m.snapshot.pt")["step"]
     assert first < second < STEPS
-    cwd = os.getcwd()
-    os.chdir(tmp_path)
-    try:
-        assert main([*ARGS, "--resume"]) == 0
-    finally:
-        os.chdir(cwd)
+    assert main_in(tmp_path, [*ARGS, "--resume"]) == 0
     assert f"resumed m.snapshot.pt at step {second}" in capsys.readouterr().out
     assert (tmp_path / "m.pt").read_bytes() == (uninterrupted / "m.pt").read_bytes(), (first, second)
     assert rows(tmp_path) == rows(uninterrupted)
@@ -192,12 +192,7 @@ def _payload(path: Path) -> dict:
 def finished(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("finished")
     short = [a if a != str(STEPS) else str(SHORT) for a in ARGS]
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
-        assert main(short) == 0
-    finally:
-        os.chdir(cwd)
+    assert main_in(folder, short) == 0
     data = snapshot.read(folder / "m.snapshot.pt")
     assert data["step"] == SHORT and data["history"][-1]["step"] == SHORT  # its last step, after the final eval
     assert len(data["history"][-1]["returns"]) == 2  # final_eval_episodes
@@ -211,12 +206,7 @@ def test_extending_a_finished_run_gives_the_larger_runs_tensors_and_log(uninterr
     training.command differs (the extending command, --resume in it)."""
     for name in ("m.pt", "m.snapshot.pt", "m.train.jsonl", "m.command.txt"):
         (tmp_path / name).write_bytes((finished / name).read_bytes())
-    cwd = os.getcwd()
-    os.chdir(tmp_path)
-    try:
-        assert main([*ARGS, "--resume"]) == 0
-    finally:
-        os.chdir(cwd)
+    assert main_in(tmp_path, [*ARGS, "--resume"]) == 0
     out = capsys.readouterr().out
     assert f"resumed m.snapshot.pt at step {SHORT} ({SHORT} transitions in the replay buffer, extending --steps " \
            f"{SHORT} to {STEPS})" in out
@@ -236,12 +226,7 @@ def test_extending_a_finished_run_gives_the_larger_runs_tensors_and_log(uninterr
 def test_a_run_is_not_shortened(finished, tmp_path, capsys):
     (tmp_path / "m.snapshot.pt").write_bytes((finished / "m.snapshot.pt").read_bytes())
     shorter = [a if a != str(STEPS) else "1500" for a in ARGS]
-    cwd = os.getcwd()
-    os.chdir(tmp_path)
-    try:
-        assert main([*shorter, "--resume"]) == 2
-    finally:
-        os.chdir(cwd)
+    assert main_in(tmp_path, [*shorter, "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "is of a run with --steps 2000; this command has 1500: a run can be " \
                                            "extended (a larger --steps), not shortened" in err
