@@ -25,6 +25,11 @@ Planted, each check fails: the kernels without their barrier, built for the host
 with -march=native and for the M4F, AArch64 and rv32imafc with CMake's defaults, give other bits
 and fail the self-test naming the vector; the --tanh libm header does not build freestanding.
 
+Through the artifact's CMake target (add_subdirectory, hcexport::hc_policy, CMake's flags for an
+empty build type, Release and MinSizeRel, gcc and clang), matrix_main.c gives the same words for the
+float32 and the int8 artifact; planted without the barrier, with -march=native in CMAKE_C_FLAGS, it
+does not.
+
 The int8 header (issue 25, item 4), with the same matrix_main.c, written for the float header:
 hcexport's flags, a subset of HOST (all of it with HCEXPORT_INT8_FULL_MATRIX=1) and the M4F with
 CMake's defaults; every build passes the int8 self-test (the integer bits of its vectors) and
@@ -666,3 +671,62 @@ def test_int8_selftest_catches_a_planted_fault_naming_the_vector(setup, int8_set
     m, words = run_hosted(tmp_path / "exe", obs_file, tmp_path / "out.bin")
     assert int(m.group(1)) > 0 and int(m.group(2)) >= 0 and m.group(3) in ("action", "logit", "action_q"), m.group(0)
     assert m.group(5) != m.group(6) and not np.array_equal(words, want)
+
+
+# -- through the artifact's CMake target, with CMake's own flags -------------------------------------
+
+CMAKE_BUILDS = {f"{cc} {bt or 'no build type'}": (cc, bt)
+                for cc, bt in (("gcc", ""), ("clang", ""), ("gcc", "Release"), ("clang", "MinSizeRel"))}
+"""How a CMake project builds the header: add_subdirectory(ARTIFACT) and target_link_libraries(app
+hcexport::hc_policy), the compiler chosen by CMAKE_C_COMPILER, the flags CMake's build type gives
+(none for an empty one, -O3 -DNDEBUG for Release, -Os -DNDEBUG for MinSizeRel), no -std."""
+
+
+def cmake_build(art: Path, folder: Path, cc: str, build_type: str) -> Path:
+    """matrix_main.c as a CMake project's executable linked to the artifact's target; its path."""
+    folder.mkdir()
+    shutil.copy(MAIN, folder / "main.c")
+    (folder / "CMakeLists.txt").write_text(
+        "cmake_minimum_required(VERSION 3.14...3.31)\nproject(matrix C)\n"
+        f"add_subdirectory({art} hc_policy)\nadd_executable(matrix main.c)\n"
+        "target_link_libraries(matrix PRIVATE hcexport::hc_policy)\n")
+    cmake = tool("cmake")
+    for cmd in ([cmake, "-S", str(folder), "-B", str(folder / "b"), f"-DCMAKE_C_COMPILER={tool(cc)}",
+                 f"-DCMAKE_BUILD_TYPE={build_type}"], [cmake, "--build", str(folder / "b")]):
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, (cmd, proc.stdout[-2000:], proc.stderr[-2000:])
+    flags = (folder / "b" / "CMakeFiles" / "matrix.dir" / "flags.make").read_text()
+    assert "-ffp-contract" not in flags and "-std" not in flags, flags
+    return folder / "b" / "matrix"
+
+
+@pytest.mark.parametrize("precision", ["float32", "int8"])
+@pytest.mark.parametrize("build", CMAKE_BUILDS)
+def test_the_cmake_target_with_cmakes_flags_gives_the_certified_bits(setup, int8_setup, precision, build, tmp_path):
+    """matrix_main.c built as a CMake project through the artifact's own CMakeLists.txt (float32:
+    hcexport's build's words; int8: numpy-int8's), passing its self-test."""
+    policy, art, _, obs, obs_file, ref = setup
+    if precision == "int8":
+        art, ref = int8_setup[1], int8_setup[3]
+    exe = cmake_build(art, tmp_path / "p", *CMAKE_BUILDS[build])
+    m, words = run_hosted(exe, obs_file, tmp_path / "out.bin")
+    assert int(m.group(1)) == 0, f"{build}: self-test {m.group(0)}"
+    assert np.array_equal(words, ref), f"{build}: {first_difference(words, ref, policy, obs)}"
+
+
+def test_the_cmake_target_without_the_barrier_is_caught(setup, tmp_path):
+    """Planted: the kernels without their barrier, built by CMake with gcc, Release, and
+    -march=native in CMAKE_C_FLAGS (as a project tuning for its host would): other bits and a
+    failed self-test naming the vector."""
+    policy, art, work, obs, obs_file, ref = setup
+    planted = planted_no_barrier(art, tmp_path / "planted")
+    folder = tmp_path / "p"
+    exe = cmake_build(planted, folder, "gcc", "Release")
+    proc = subprocess.run([tool("cmake"), "-S", str(folder), "-B", str(folder / "b"), "-DCMAKE_C_FLAGS=-march=native"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    proc = subprocess.run([tool("cmake"), "--build", str(folder / "b")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    m, words = run_hosted(exe, obs_file, tmp_path / "out.bin")
+    assert int(m.group(1)) > 0 and m.group(5) != m.group(6), m.group(0)
+    assert not np.array_equal(words, ref)

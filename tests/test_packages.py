@@ -107,7 +107,11 @@ def test_the_packages_are_artifact_files_listed_with_their_hashes(arts):
 
 def test_cmake_add_subdirectory_builds_the_readme_program_with_cmakes_defaults(arts, tmp_path):
     project = cmake_project(tmp_path / "sub", f"add_subdirectory({arts['float']} hc_policy)\n")
-    build_and_run(project)
+    out = build_and_run(project)
+    own = subprocess.run(["gcc", "-std=c99", "-O2", "-I", str(arts["float"]), str(project / "main.c"), "-o",
+                          str(tmp_path / "own")], capture_output=True, text=True, timeout=120)
+    assert own.returncode == 0, own.stderr
+    assert subprocess.run([str(tmp_path / "own")], capture_output=True, text=True, timeout=60).stdout == out
     flags = compile_flags(project)
     # the target adds the artifact's folder to the include path, and nothing else
     assert flags == {"C_DEFINES": "", "C_INCLUDES": f"-I{arts['float']}", "C_FLAGS": ""}, flags
