@@ -246,6 +246,42 @@ def test_control_pruning_at_zero_proves_the_tie_unreachable(cartpole, domain, mo
     assert v.verdict == "unreachable"
 
 
+def test_branch_and_bound_keeps_the_regions_within_delta_below_zero(cartpole, domain):
+    """The same near-tie, with the search entered before any tie is known (as when sampling finds
+    none): every region's bound is -delta/2, inside [-delta, 0), so the search must keep splitting
+    until a region's centre ties, and end boundary-only. A search that discards a child region once
+    its bound is below 0 (not -delta) empties its heap and proves the tie unreachable."""
+    import time
+
+    delta = reach.rounding_delta(cartpole, domain)
+    planted = shadow(cartpole, 3, 4, delta / 2)
+    d = reach.rounding_delta(planted, domain)
+    search = reach._Search(planted, domain, d)
+    verdict, tie, ub, _, regions = search.branch_and_bound(3, time.monotonic() + 60.0, None, -np.inf)
+    assert verdict == "boundary-only" and regions > 1, (verdict, regions)
+    assert -d <= ub <= d and -d <= float(search.margin(tie[None], 3)[0]) < 0
+
+
+def test_control_children_pruned_at_zero_prove_the_tie_unreachable(cartpole, domain, monkeypatch):
+    """Planted: the children's bounds compared with 0 instead of -delta (the root's test kept): the
+    near-tie comes out unreachable."""
+    import time
+
+    delta = reach.rounding_delta(cartpole, domain)
+    planted = shadow(cartpole, 3, 4, delta / 2)
+    search = reach._Search(planted, domain, reach.rounding_delta(planted, domain))
+    real = search.children
+
+    def at_zero(popped, k):
+        clo, chi, ub, score, centre = real(popped, k)
+        ub = np.where(ub < 0, -np.inf, ub)  # what `ub >= 0` in place of `ub >= -delta` keeps
+        return clo, chi, ub, score, centre
+
+    monkeypatch.setattr(search, "children", at_zero)
+    verdict, *_ = search.branch_and_bound(3, time.monotonic() + 60.0, None, -np.inf)
+    assert verdict == "unreachable"
+
+
 # -- radii at the returned value ---------------------------------------------------------------
 
 def holds(policy, x, k, width, r):
