@@ -77,6 +77,23 @@ MODULES: dict[str, Target] = {t.module: t for t in (
             "tests/test_quant.py::test_tanh_table_accuracy_and_c", "-k", "half_step or gemmlowp or tanh or primitives"),
            ("*.x_saturating_rounding_doubling_high_mul__*", "*.x_rounding_divide_by_pot__*", "*.x__trunc_div_pow2__*",
             "*.x_requantize__*", "*.x_tanh_q15__*", "*.x_quantize32__*")),
+    Target("hcexport/analysis/bounds.py",
+           ("tests/test_prove.py::test_crown_bounds_hold_on_random_boxes", "tests/test_prove.py::test_a_wrong_bound_is_caught",
+            "tests/test_prove.py::test_planted_dominated_subpolicy_is_unreachable",
+            "tests/test_prove.py::test_identical_rows_are_boundary_only", NEW, "-k", "margin or unreachable or boundary "
+            "or crown or bound")),
+    Target("hcexport/analysis/exact.py", ("tests/test_exact.py", "-k", "not bundled_cartpole")),
+    Target("hcexport/analysis/domain.py",
+           ("tests/test_prove.py::test_circles_are_found_by_experiment", "tests/test_prove.py::test_the_circle_matters",
+            "tests/test_prove.py::test_arc_polygons_hold_their_arc", "tests/test_prove.py::test_a_box_that_misses_the_circle_is_refused",
+            "tests/test_prove.py::test_arc_polygons_hold_the_band_that_counts_as_physical",
+            "tests/test_prove.py::test_grown_domains_hold_the_box_and_keep_cosines_physical",
+            "tests/test_prove.py::test_crown_bounds_hold_on_random_boxes", NEW, "-k", "margin or circle or arc or box or grown "
+            "or crown or branch")),
+    Target("hcexport/analysis/tree_reach.py",
+           ("tests/test_distill.py::test_tree_reachability_is_exact_over_the_circle",
+            "tests/test_prove.py::test_a_tree_gate_widening_is_exact_and_bracketed",
+            "tests/test_distill.py::test_numpy_onnx_and_c_agree_exactly_at_every_threshold")),
     Target("hcexport/targets/firmware/pil.py", ("tests/test_pil.py", "-k", "damaged_answer or hello or calibration"),
            ("*.x_encode_frame__*", "*.x_decode_frame__*", "*Hello*problem__*")),
 )}
