@@ -2,7 +2,10 @@
 
 __version__ = "0.1.0"
 
-_LAZY = {"imitate": ("hcexport.commands.imitate", "run"),
+_LAZY = {"load": ("hcexport.api", "load"), "compile": ("hcexport.api", "compile"),
+         "verify": ("hcexport.api", "verify"), "prove": ("hcexport.api", "prove"),
+         "explain": ("hcexport.api", "explain"),
+         "imitate": ("hcexport.commands.imitate", "run"),
          "from_torch": ("hcexport.commands.import_", "from_torch"),
          "from_arrays": ("hcexport.commands.import_", "from_arrays")}
 """The Python API's entry points, each loaded on first use (PEP 562), so that `import hcexport`

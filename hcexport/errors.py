@@ -30,6 +30,11 @@ class BadCheckpoint(BadInput):
     """A checkpoint file that is unsafe, corrupt or does not follow the schema."""
 
 
+class FileError(HcexportError):
+    """The operating system refused a read or a write: a disk full, no permission, a path through
+    a file (exit 1). The Python API raises it for an OSError; the command line prints the same line."""
+
+
 class BadArtifact(HcexportError):
     """An artifact folder that fails its hash or format checks (exit 1: the export is wrong)."""
 

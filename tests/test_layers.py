@@ -23,6 +23,7 @@ LAYERS = [
     ("simulation", ["hcexport.sim"]),
     ("learning", ["hcexport.learn"]),
     ("commands", ["hcexport.commands"]),
+    ("api", ["hcexport.api"]),
     ("cli", ["hcexport.cli", "hcexport.__main__"]),
 ]
 

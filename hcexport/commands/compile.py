@@ -72,6 +72,10 @@ class CompileResult:
     quant: QuantizedPolicy | None = None
     quant_lines: tuple[str, ...] = ()
     """--precision int8: the agreement report (calibrate.QuantReport.lines)."""
+    source: Path | None = None
+    """What it was compiled from (``compile_file``'s source), if a file or folder."""
+    source_kind: str | None = None
+    """"checkpoint" or "artifact" (``trusted.Source.kind``), with ``source``."""
 
 
 def check_precision(precision: str) -> None:
@@ -186,7 +190,7 @@ def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: s
                          notices=notices, quant=quant, quant_lines=quant_lines)
 
 
-def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
+def compile_file(source: str | Path | trusted.Source, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False, safe_action: list[float] | None = None,
                  ranges_from_episodes: int | None = None, range_guard: str | None = None,
                  tanh: str = "builtin", precision: str = "float32", packages: bool = True) -> CompileResult:
@@ -197,7 +201,8 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
     observation outside them (default: kept from an artifact source, else "off"). ``tanh``:
     "builtin" (hc_runtime.h's) or "libm". ``precision``: "float32", or "int8" (the fixed-point C,
     calibrated here: needs the training ranges and --target c). ``packages``: the build-system
-    files beside the C (targets.render.PACKAGES; --no-packages leaves them out)."""
+    files beside the C (targets.render.PACKAGES; --no-packages leaves them out). ``source``: a
+    checkpoint file, an artifact folder, or either as ``trusted.open_source`` read it."""
     check_options(target, name, tanh)
     check_precision(precision)
     if precision != "float32" and target != "c":
@@ -208,7 +213,8 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
         raise BadInput(f"--range-guard is {range_guard!r}; expected one of {', '.join(RANGE_GUARDS)}")
     # A tampered artifact is refused as a source too; one of another hcexport version is read from
     # its hash-checked arrays, which is how an old artifact is upgraded.
-    src = trusted.open_source(source, other_versions=True)
+    src = source if isinstance(source, trusted.Source) else trusted.open_source(source, other_versions=True)
+    source = src.path
     policy = src.policy
     if precision != "float32" and policy.tree is not None:
         raise BadInput(f"--precision {precision} quantises the neural gate's arithmetic; {Path(source).name} is tree-gated, "
@@ -243,8 +249,9 @@ def compile_file(source: str | Path, out_dir: str | Path, target: str = "c", nam
         record = {**{k: v for k, v in record.items() if k != "measured_by"}, **returns, "measured_by": record["measured_by"]}
         quant = dataclasses.replace(quant, calibration={**quant.calibration, **record})
         lines = tuple(rep.lines()) + (f"return kept: {returns['return_kept']}", f"  {returns['return_per_seed']}")
-    return compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices),
-                          quant=quant, quant_lines=lines, packages=packages)
+    result = compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices),
+                            quant=quant, quant_lines=lines, packages=packages)
+    return dataclasses.replace(result, source=src.path, source_kind=src.kind)
 
 
 def contract_lines(policy: PiecewiseLinearPolicy) -> list[str]:

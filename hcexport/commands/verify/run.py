@@ -485,6 +485,15 @@ class VerifyResult:
     episodes: dict[str, list[Episode]]
     """Every episode, by backend ("torch": the open-loop reference; the others: their own closed loop)."""
 
+    @property
+    def passed(self) -> bool:
+        """The verdict (``report["passed"]``)."""
+        return bool(self.report["passed"])
+
+    def summary(self) -> str:
+        """What failed, in one line (``failure_summary``); "" when it passed."""
+        return "" if self.passed else failure_summary(self.report)
+
 
 def run(opts: VerifyOptions, progress: Callable[[int, int], None] | None = None) -> VerifyResult:
     """Run the checks and the episodes (numpy's BLAS on one thread meanwhile: parallel.one_blas_thread)."""
