@@ -154,7 +154,8 @@ def _cmd_imitate(args: argparse.Namespace) -> int:
 
     cfg = ImitateConfig(env=args.env, subpolicies=args.subpolicies, iterations=args.iterations, episodes=args.episodes,
                         epochs=args.epochs, seed=args.seed, gate_hidden=tuple(args.gate_hidden),
-                        eval_episodes=args.eval_episodes, max_steps=args.max_steps)
+                        eval_episodes=args.eval_episodes, max_steps=args.max_steps,
+                        finetune_steps=args.finetune_steps)
     return run_cli(args.teacher, cfg, Path(args.output), command=_recorded(args), force=args.force,
                    json_path=args.json, quiet=args.quiet)
 
@@ -415,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     ig.add_argument("--gate-hidden", type=_ints, default=[64, 64], help="the gate MLP's hidden widths")
     ig.add_argument("--eval-episodes", type=int, default=10, help="held-out episodes (task seeds 0 ..) of the report")
     ig.add_argument("--max-steps", type=int, help="truncate every episode (for quick checks)")
+    ig.add_argument("--finetune-steps", type=int, default=0,
+                    help="then this many steps of SAC (hcexport train's) from the imitated actor; 0: none")
     ig.add_argument("-o", "--output", required=True, help="checkpoint to write (MODEL.pt)")
     ig.add_argument("--force", action="store_true", help="replace an existing output file")
     ig.add_argument("--json", type=Path, help="write the machine-readable report here")

@@ -64,7 +64,16 @@ def lines(r: ImitateResult) -> list[str]:
             f"  student return {s:.1f}, teacher {t:.1f} on {seeds} (held out){share}",
             f"  on the student's states: mean |da| {r.action_error:.4f} (scaled actions), "
             f"{100 * r.agreement:.1f} % within {r.config.tolerance}; sub-policies used {rep['distinct_subpolicies']} "
-            f"of {r.config.subpolicies} {r.usage}; {r.seconds:.1f} s"]
+            f"of {r.config.subpolicies} {r.usage}; {r.seconds:.1f} s"] + _finetune_lines(r)
+
+
+def _finetune_lines(r: ImitateResult) -> list[str]:
+    ft = r.extra.get("finetune")
+    if not ft:
+        return []
+    seeds = f"task seeds {ft['seeds'][0]}-{ft['seeds'][-1]}"
+    return [f"  fine-tuned {ft['steps']} SAC steps from the imitated actor: return {np.mean(ft['returns']):.1f} "
+            f"on {seeds} ({ft['seconds']:.1f} s)"]
 
 
 def run_cli(teacher: str, cfg: ImitateConfig, out: Path, command: str, force: bool, json_path: Path | None,

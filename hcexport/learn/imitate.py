@@ -46,6 +46,8 @@ import torch
 from hcexport.errors import BadInput
 from hcexport.formats import checkpoint, lock
 from hcexport.formats.teachers import Teacher
+from hcexport.learn.config import TrainConfig
+from hcexport.learn.train import SIDE_SUFFIXES, finetune
 from hcexport.model import Architecture, HCActor, deployed_action, first_argmax_onehot, gumbel_straight_through
 from hcexport.sensors import FeatureRanges
 from hcexport.sim import envs
@@ -85,6 +87,13 @@ class ImitateConfig:
     max_steps: int | None = None
     """Truncate every episode (tests and quick looks)."""
     threads: int = 1
+    finetune_steps: int = 0
+    """After imitation, this many steps of hcexport's SAC (learn/train) from the imitated actor; 0: none."""
+
+
+FINETUNE_SEED_STEPS = 1000
+"""Fine-tuning's first min(N, this) steps act uniformly at random to fill the replay buffer
+(train's --seed-steps, 5000 there): the critics start from nothing, the actor from the student."""
 
 
 @dataclass
@@ -111,7 +120,8 @@ class ImitateResult:
                 "teacher_mean_return": float(np.mean(self.teacher_returns)),
                 "action_error": self.action_error, "agreement": self.agreement,
                 "tolerance": self.config.tolerance, "usage": self.usage,
-                "distinct_subpolicies": int(sum(1 for c in self.usage if c)), "seconds": round(self.seconds, 1)}
+                "distinct_subpolicies": int(sum(1 for c in self.usage if c)), "seconds": round(self.seconds, 1),
+                **({"finetune": self.extra["finetune"]} if "finetune" in self.extra else {})}
 
 
 def teacher_record(t: Teacher) -> dict[str, Any]:
@@ -122,7 +132,8 @@ def validate(cfg: ImitateConfig) -> envs.TaskSpec:
     envs.resolve(cfg.env)
     ints = {"subpolicies": (1, checkpoint.MAX_SUBPOLICIES), "iterations": (1, 1000), "episodes": (1, 10_000),
             "epochs": (0, 100_000), "seed": (0, 2**63 - 1), "batch_size": (1, 1 << 20), "eval_seed": (0, envs.MAX_SEED),
-            "eval_episodes": (1, 10_000), "threads": (1, 256)}
+            "eval_episodes": (1, 10_000), "threads": (1, 256),
+            "finetune_steps": (0, 100_000_000)}
     for name, (lo, hi) in ints.items():
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
@@ -175,6 +186,13 @@ class Student:
         return s.numpy().astype(np.float64), onehot.argmax(-1).numpy()
 
 
+def labels(teacher: Teacher, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The teacher's deterministic action at each visited state, row for row: the scaled action
+    and its pre-tanh value where the teacher has one (tests/test_imitate_relu.py plants labels
+    taken from the wrong states here and sees the student miss the teacher)."""
+    return teacher.label(obs)
+
+
 def _teacher_act(teacher: Teacher, low: np.ndarray, high: np.ndarray) -> Callable[[np.ndarray], tuple[np.ndarray, int]]:
     def act(x: np.ndarray) -> tuple[np.ndarray, int]:
         s, _ = teacher.label(x[None])
@@ -214,7 +232,7 @@ def compare(student: Student, teacher: Teacher, obs: np.ndarray, tol: float) -> 
     return float(d.mean()), float((d.max(axis=1) < tol).mean())
 
 
-def check_output(out: Path, force: bool) -> None:
+def check_output(out: Path, force: bool, finetune: bool = False) -> None:
     if not out.parent.is_dir():
         raise BadInput(f"output folder {str(out.parent)!r} does not exist")
     if out.is_symlink():
@@ -223,6 +241,10 @@ def check_output(out: Path, force: bool) -> None:
         raise BadInput(f"output {str(out)!r} is a folder; -o names the checkpoint file to write")
     if out.exists() and not force:
         raise BadInput(f"output {str(out)!r} exists; pass --force to replace it")
+    clash = next((x for x in SIDE_SUFFIXES if out.name.endswith(x)), None)
+    if finetune and clash:
+        raise BadInput(f"output {str(out)!r} ends in {clash!r}, the name of a file fine-tuning writes beside "
+                       f"the checkpoint; choose another -o (model.pt)")
 
 
 def imitate(teacher: Teacher, cfg: ImitateConfig, out: str | Path, command: str = "", force: bool = False,
@@ -234,9 +256,19 @@ def imitate(teacher: Teacher, cfg: ImitateConfig, out: str | Path, command: str 
     if (teacher.obs_dim, teacher.act_dim) != (spec.obs_dim, spec.act_dim):
         raise BadInput(f"teacher {teacher.source!r} reads {teacher.obs_dim} features and gives {teacher.act_dim} actions; "
                        f"task {cfg.env} has {spec.obs_dim} and {spec.act_dim}")
-    check_output(out, force)
+    check_output(out, force, bool(cfg.finetune_steps))
     with lock.hold(out):
         return _imitate(teacher, cfg, spec, out, command, progress)
+
+
+def finetune_config(cfg: ImitateConfig) -> TrainConfig:
+    """The SAC run of ``--finetune-steps``: train's defaults, the student's architecture and seed,
+    one evaluation and one snapshot at the end (on cfg.eval_episodes task seeds from 0)."""
+    n = cfg.finetune_steps
+    return TrainConfig(env=cfg.env, subpolicies=cfg.subpolicies, steps=n, seed=cfg.seed,
+                       gate_hidden=list(cfg.gate_hidden), logstd_hidden=list(cfg.logstd_hidden),
+                       temperature=float(cfg.temperature), seed_steps=min(n, FINETUNE_SEED_STEPS), eval_every=n,
+                       final_eval_episodes=cfg.eval_episodes, snapshot_every=n, threads=cfg.threads)
 
 
 def _imitate(teacher: Teacher, cfg: ImitateConfig, spec: envs.TaskSpec, out: Path, command: str,
@@ -263,7 +295,7 @@ def _imitate(teacher: Teacher, cfg: ImitateConfig, spec: envs.TaskSpec, out: Pat
         act = _teacher_act(teacher, low, high) if it == 0 else student.act
         episodes: list[Episode] = [rollout(cfg.env, s, act, keys, cfg.max_steps) for s in seeds]
         obs = np.concatenate([e.obs for e in episodes])
-        s_t, pre_t = teacher.label(obs)
+        s_t, pre_t = labels(teacher, obs)
         err, agree = compare(student, teacher, obs, cfg.tolerance)
         xs.append(obs)
         us.append(targets(s_t, pre_t))
@@ -296,5 +328,19 @@ def _imitate(teacher: Teacher, cfg: ImitateConfig, spec: envs.TaskSpec, out: Pat
                 checkpoint.RANGES_KEY: FeatureRanges.measure(seen, "replay").to_dict()}
     evaluation = {"returns": [float(r) for r in result.student_returns], "seeds": eval_seeds,
                   "teacher_returns": [float(r) for r in result.teacher_returns]}
-    checkpoint.save(out, actor.state_dict(), arch, spec, training, evaluation)
+    if not cfg.finetune_steps:
+        checkpoint.save(out, actor.state_dict(), arch, spec, training, evaluation)
+        return result
+    # SAC from the imitated actor (train's run, its side files beside out); the checkpoint's training
+    # holds the imitation's record beside train's config, its evaluation train's final one
+    t1 = time.perf_counter()
+    tcfg = finetune_config(cfg)
+    record["finetune"] = {"steps": cfg.finetune_steps, "init": "the imitated actor",
+                          "seed_steps": tcfg.seed_steps, "returns_before": evaluation["returns"],
+                          "seeds_before": eval_seeds}
+    init = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+    last = finetune(tcfg, out, init, {"imitation": record}, seen, command)
+    result.extra["finetune"] = {"steps": cfg.finetune_steps, "returns": last["returns"], "seeds": last["seeds"],
+                                "seconds": round(time.perf_counter() - t1, 1)}
+    result.seconds = time.perf_counter() - t0
     return result

@@ -164,9 +164,12 @@ class SAC:
     unbatched SAC of ca3764c^ (two nn.Sequential critics, torch.optim.Adam) to float32 rounding.
     tests/test_train.py holds both trainers as references."""
 
-    def __init__(self, cfg: TrainConfig, arch: Architecture) -> None:
+    def __init__(self, cfg: TrainConfig, arch: Architecture,
+                 init_actor: dict[str, torch.Tensor] | None = None) -> None:
         self.cfg = cfg
         self.actor = HCActor(arch)
+        if init_actor is not None:  # fine-tuning (learn/imitate): SAC from a given actor, before the
+            self.actor.load_state_dict(init_actor)  # optimisers flatten its parameters
         self.critic = Critic(arch.obs_dim, arch.act_dim, cfg.critic_hidden)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), requires_grad=True)
@@ -478,9 +481,25 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
                 board.close()
 
 
+def finetune(cfg: TrainConfig, out: Path, init_actor: dict[str, torch.Tensor], record: dict[str, Any],
+             observed: np.ndarray, command: str = "",
+             progress: Callable[[int, dict[str, Any] | None], None] | None = None) -> dict[str, Any]:
+    """SAC from ``init_actor`` (an HCActor state dict of ``cfg``'s architecture) instead of a fresh
+    actor: imitate's ``--finetune-steps``. Everything else is ``train``'s run (its side files
+    included), but each checkpoint's ``training`` also holds ``record``'s keys, and its training
+    ranges are those of ``observed`` and the replay buffer together. The caller holds ``out``'s
+    lock (formats/lock) and has checked ``out``."""
+    _validate(cfg)
+    return _train(cfg, Path(out), command, progress, False, None, None, init_actor=init_actor, record=record,
+                  observed=observed)
+
+
 def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, dict[str, Any] | None], None] | None,
-           resume: bool, announce: Callable[[str], None] | None, board: TensorBoardLog | None = None) -> dict[str, Any]:
-    """train's run, as the only writer of ``out`` and its side files."""
+           resume: bool, announce: Callable[[str], None] | None, board: TensorBoardLog | None = None,
+           init_actor: dict[str, torch.Tensor] | None = None, record: dict[str, Any] | None = None,
+           observed: np.ndarray | None = None) -> dict[str, Any]:
+    """train's run, as the only writer of ``out`` and its side files (``finetune``'s: from
+    ``init_actor``, with ``record`` in the checkpoint and ``observed`` in its ranges)."""
     snap_path = snapshot.path_for(out)
     resumed = snapshot.read(snap_path) if resume else None
     if resumed is not None:
@@ -496,7 +515,7 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
         temperature=cfg.temperature,
     )
     task = spec
-    agent = SAC(cfg, arch)
+    agent = SAC(cfg, arch, init_actor)
     replay = Replay(cfg.steps, arch.obs_dim, arch.act_dim)
     env = envs.load(cfg.env, seed=cfg.seed)
     keys = spec.observation_keys
@@ -543,9 +562,10 @@ def _train(cfg: TrainConfig, out: Path, command: str, progress: Callable[[int, d
     t0 = time.perf_counter()
 
     def save(returns: list[float], seeds: list[int], step: int) -> None:
-        training = {"config": asdict(cfg), "seed": cfg.seed, "steps": step, "command": command}
+        training = {**(record or {}), "config": asdict(cfg), "seed": cfg.seed, "steps": step, "command": command}
         if replay.size:  # every observation trained on: each transition's, and the one after it
-            seen = np.concatenate([replay.obs[:replay.size], replay.next_obs[:replay.size]])
+            seen = np.concatenate([replay.obs[:replay.size], replay.next_obs[:replay.size]]
+                                  + ([] if observed is None else [observed.astype(np.float32)]))
             training[checkpoint.RANGES_KEY] = FeatureRanges.measure(seen, "replay").to_dict()
         evaluation = {"returns": [float(r) for r in returns], "seeds": seeds}
         checkpoint.save(out, agent.actor.state_dict(), arch, task, training, evaluation)

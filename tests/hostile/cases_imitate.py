@@ -71,6 +71,13 @@ def _flag(*more: str):
     return build
 
 
+def _finetune_side(e: Env) -> list[str]:
+    argv = imitate_argv(e, onnx_teacher(e.tmp / "teacher.onnx"), "--finetune-steps", "5")
+    i = argv.index("-o")
+    argv[i + 1] = str(e.tmp / "student.train.jsonl")
+    return argv
+
+
 def _missing(e: Env) -> list[str]:
     return imitate_argv(e, e.tmp / "nope.zip")
 
@@ -104,4 +111,11 @@ def cases() -> list[Case]:
         Case("flag-imitate-epochs-negative", _flag("--epochs", "-1"), 2, r"--epochs is -1, expected an integer 0"),
         Case("flag-imitate-unknown-env", _flag("--env", "cartpole_swingupp"), 2, r"unknown task 'cartpole_swingupp'"),
         Case("flag-imitate-gate-hidden-0", _flag("--gate-hidden", "0"), 2, r"--gate-hidden is \[0\]"),
+        Case("flag-imitate-finetune-steps-negative", _flag("--finetune-steps", "-1"), 2,
+             r"--finetune-steps is -1, expected an integer 0 \.\. 100000000"),
+        Case("flag-imitate-finetune-steps-huge", _flag("--finetune-steps", "1000000000"), 2,
+             r"--finetune-steps is 1000000000, expected an integer 0"),
+        Case("flag-imitate-finetune-steps-text", _flag("--finetune-steps", "many"), 2, r"invalid int value"),
+        Case("flag-imitate-finetune-output-is-a-side-file", _finetune_side, 2,
+             r"ends in '\.train\.jsonl', the name of a file fine-tuning writes"),
     ]
