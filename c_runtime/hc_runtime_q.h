@@ -3,7 +3,8 @@
  *
  * A generated NAME.h (templates/policy_q.h.j2) holds the integer tables and thin glue; every
  * loop is here. hcexport/quant/scheme.py is the numpy reference of each function, bit for bit,
- * and documents the scheme; tests/test_quant.py compares the two.
+ * and documents the scheme; tests/test_quant.py compares the two, tests/test_int8_dsp.py the
+ * DSP path of a Cortex-M4/M7/M33 and the portable C on emulated boards.
  *
  * Rules:
  *   - C99, no allocation, no I/O, no global state; sizes are parameters, constants after
@@ -15,7 +16,10 @@
  *     shift of a negative number. An arithmetic right shift of a negative x is written
  *     ~(~x >> e) (~x >= 0), which is floor(x / 2^e) for two's complement int32_t/int64_t,
  *     the only representation <stdint.h> allows for them; bit masks are taken on the
- *     unsigned conversion, which C defines modulo 2^32 (2^64).
+ *     unsigned conversion, which C defines modulo 2^32 (2^64). The DSP section (HC_Q_DSP: GCC
+ *     or clang for a core with __ARM_FEATURE_DSP) is the exception: there a negative int is
+ *     shifted right with >>, which both compilers define as arithmetic, and its loops are
+ *     inline assembly that both accept.
  *   - The edges (the float <-> integer conversions of NAME_act, at the end) are the only float
  *     code. They test non-finite input on the bits and keep every product from being fused
  *     with a sum (hc_q_keep), so they give numpy's bits under -ffast-math too.
@@ -116,6 +120,307 @@ HC_Q_INLINE int32_t hc_q_dot(size_t n, const int8_t *w, const int16_t *x, int32_
 }
 
 /*
+ * ---- The gate on a core with the DSP extension (__ARM_FEATURE_DSP: Cortex-M4, M7, M33) --------
+ *
+ * The same integers as hc_q_dot and hc_q_requantize, in fewer instructions (docs/int8.md):
+ *   - two multiply-accumulates per SMLAD: a word of four int8 weights [w0 w1 w2 w3] gives the
+ *     int16 pairs (w0, w2) (SXTB16) and (w1, w3) (SXTB16 of it rotated by 8), which meet the
+ *     input pairs (x0, x2) and (x1, x3): acc += w0 x0 + w2 x2, then += w1 x1 + w3 x3. SMLAD adds
+ *     modulo 2^32 and every partial sum lies inside int32 in any order (scheme.bias_limit), so
+ *     the sum is hc_q_dot's, bit for bit;
+ *   - a hidden layer stores its outputs pair-interleaved, each group of four as x0 x2 x1 x3 (a
+ *     last n % 4 in order), so the next layer loads (x0, x2) and (x1, x3) as two words; the
+ *     observation, in order, is repacked (PKHBT, PKHTB);
+ *   - four rows at a time, their accumulators in registers, each input word loaded once for
+ *     the four;
+ *   - the requantisation in one 64-bit multiply-accumulate (hc_q_requantize_pos) and the ReLU
+ *     and int16 clamp in one USAT.
+ * The interleaving lives inside the gate: the logits, the only output of the gate, are in order.
+ * HC_Q_PORTABLE forces the portable C on such a core (the tests compare the two on the board).
+ */
+#if defined(__ARM_FEATURE_DSP) && defined(__GNUC__) && !defined(HC_Q_PORTABLE)
+#define HC_Q_DSP 1
+#else
+#define HC_Q_DSP 0
+#endif
+
+#if HC_Q_DSP
+/* A 32-bit word at any address (the M4, M7 and M33 load it unaligned in one LDR). */
+typedef int32_t hc_q_word __attribute__((aligned(1), may_alias));
+
+HC_Q_INLINE int32_t hc_q_load_word(const void *p)
+{
+    return *(const hc_q_word *)p;
+}
+
+/* (int16)(w's byte 0), (int16)(byte 2) as the low and high halfword. */
+HC_Q_INLINE int32_t hc_q_sxtb16(int32_t w)
+{
+    int32_t r;
+    __asm__("sxtb16 %0, %1" : "=r"(r) : "r"(w));
+    return r;
+}
+
+/* (int16)(w's byte 1), (int16)(byte 3). */
+HC_Q_INLINE int32_t hc_q_sxtb16_ror8(int32_t w)
+{
+    int32_t r;
+    __asm__("sxtb16 %0, %1, ror #8" : "=r"(r) : "r"(w));
+    return r;
+}
+
+/* acc + lo(a) lo(b) + hi(a) hi(b), halfwords signed, modulo 2^32. */
+HC_Q_INLINE int32_t hc_q_smlad(int32_t a, int32_t b, int32_t acc)
+{
+    int32_t r;
+    __asm__("smlad %0, %1, %2, %3" : "=r"(r) : "r"(a), "r"(b), "r"(acc));
+    return r;
+}
+
+/* (lo(a), lo(b)): the low halfwords of two input words. */
+HC_Q_INLINE int32_t hc_q_pack_lo(int32_t a, int32_t b)
+{
+    int32_t r;
+    __asm__("pkhbt %0, %1, %2, lsl #16" : "=r"(r) : "r"(a), "r"(b));
+    return r;
+}
+
+/* (hi(a), hi(b)): the high halfwords. */
+HC_Q_INLINE int32_t hc_q_pack_hi(int32_t a, int32_t b)
+{
+    int32_t r;
+    __asm__("pkhtb %0, %1, %2, asr #16" : "=r"(r) : "r"(b), "r"(a));
+    return r;
+}
+
+/* clamp(v, 0, 32767): the ReLU and the int16 saturation (USAT #15). */
+HC_Q_INLINE int32_t hc_q_relu16(int32_t v)
+{
+    int32_t r;
+    __asm__("usat %0, #15, %1" : "=r"(r) : "r"(v));
+    return r;
+}
+
+/* The 64-bit hi:lo + a b (SMLAL). */
+HC_Q_INLINE void hc_q_smlal(int32_t a, int32_t b, uint32_t *lo, int32_t *hi)
+{
+    uint32_t l = *lo;
+    int32_t h = *hi;
+    __asm__("smlal %0, %1, %2, %3" : "+r"(l), "+r"(h) : "r"(a), "r"(b));
+    *lo = l;
+    *hi = h;
+}
+
+/*
+ * hc_q_requantize(acc, m, e) for 0 <= m < 2^31 (every gate multiplier: QuantLayer refuses a
+ * negative one, so SRDHM's one saturating case, a = b = INT32_MIN, cannot occur):
+ *   SRDHM(acc, m) = floor((acc m + 2^30) / 2^31)   (gemmlowp's nudge 1 - 2^30 for a negative
+ *                   product and its truncating division are this floor: both are
+ *                   ceil((acc m + 1 - 2^30) / 2^31) there);
+ *   RDBP(x, e)    = floor((x + 2^(e-1) - [x < 0]) / 2^e) for e >= 1, and x < 0 only where acc < 0
+ *                   (where acc < 0 but x = 0 the term changes nothing: 2^(e-1) - 1 < 2^e);
+ * so, the two floors folding into one (floor(floor(y) / 2^e) = floor(y / 2^e)),
+ *   result = floor((acc m + 2^30 + 2^(30+e) - [acc < 0] 2^31) / 2^(31+e)),
+ * |acc m| < 2^62: no overflow in int64. One SMLAL onto that constant: for e >= 2 its low word
+ * is 2^30 plus acc's sign bit (-2^31 = -2^32 + 2^31: the high word takes the -1, acc >> 31),
+ * and the result is the high word shifted right by e - 1; for e = 0, bits 31..62 of acc m + 2^30.
+ * e = 1 takes the portable way. (GCC and clang shift a negative int arithmetically.)
+ */
+HC_Q_INLINE int32_t hc_q_requantize_pos(int32_t acc, int32_t m, int e)
+{
+    if (e >= 2) {
+        uint32_t lo;
+        int32_t hi;
+        __asm__("and %[lo], %[acc], #0x80000000\n\t"
+                "orr %[lo], %[lo], #0x40000000\n\t"
+                "add %[hi], %[k], %[acc], asr #31\n\t"
+                "smlal %[lo], %[hi], %[acc], %[m]"
+                : [lo] "=&r"(lo), [hi] "=&r"(hi)
+                : [acc] "r"(acc), [m] "r"(m), [k] "r"((int32_t)(1u << (e - 2))));
+        (void)lo;
+        return hi >> (e - 1);
+    }
+    if (e == 0) {
+        uint32_t lo = 0x40000000u;
+        int32_t hi = 0;
+        hc_q_smlal(acc, m, &lo, &hi);
+        return (int32_t)(((uint32_t)hi << 1) | (lo >> 31));
+    }
+    return hc_q_requantize(acc, m, e);
+}
+
+/* Four products: acc += w0 x0 + w2 x2 + w1 x1 + w3 x3, V = [w0 w1 w2 w3], X02 = (x0, x2), X13 = (x1, x3). */
+#define HC_Q_MAC4(ACC, V, X02, X13) \
+    (ACC) = hc_q_smlad(hc_q_sxtb16_ror8(V), (X13), hc_q_smlad(hc_q_sxtb16(V), (X02), (ACC)))
+
+/* The pairs (x_i, x_i+2) and (x_i+1, x_i+3) of the group at x: two words of a pair-interleaved
+ * input, or two words of an input in order, repacked. */
+HC_Q_INLINE void hc_q_pairs(const int16_t *x, int interleaved, int32_t *x02, int32_t *x13)
+{
+    const int32_t a = hc_q_load_word(x), b = hc_q_load_word(x + 2);
+    *x02 = interleaved ? a : hc_q_pack_lo(a, b);
+    *x13 = interleaved ? b : hc_q_pack_hi(a, b);
+}
+
+/* acc[r] += sum_i w[r * n + i] x[i] for the four rows r = 0..3, each input pair loaded once for
+ * the four; the last n % 4 products one by one. */
+HC_Q_INLINE void hc_q_dot4_dsp(size_t n, const int8_t *w, const int16_t *x, int interleaved, int32_t *acc)
+{
+    int32_t a0 = acc[0], a1 = acc[1], a2 = acc[2], a3 = acc[3];
+    const size_t groups = n - n % 4u;
+    size_t i = 0;
+#if defined(__OPTIMIZE__)
+    /* The pair-interleaved input's loop as the compiler would not allocate it: 46 instructions
+     * for 32 products (per group of four inputs two loads of x, four of w, eight SXTB16 and eight
+     * SMLAD; the loop's two), no register spilled. An odd last group, and every group at -O0 (a
+     * frame pointer taken: a CMake project's empty build type), go through the C loop below. */
+    if (interleaved && groups >= 8u) {
+        const size_t pairs = groups - groups % 8u;  /* two groups a round */
+        const int8_t *w0 = w, *w2 = w + 2u * n;
+        const int16_t *xp = x;
+        const int16_t *const xe = x + pairs;
+        int32_t x02, x13, v, s;
+        __asm__("1:\n\t"
+                "ldr %[x13], [%[xp], #4]\n\t"
+                "ldr %[x02], [%[xp]], #8\n\t"
+                "ldr %[v], [%[w0], %[n]]\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a1], %[s], %[x02], %[a1]\n\t"
+                "smlad %[a1], %[v], %[x13], %[a1]\n\t"
+                "ldr %[v], [%[w0]], #4\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a0], %[s], %[x02], %[a0]\n\t"
+                "smlad %[a0], %[v], %[x13], %[a0]\n\t"
+                "ldr %[v], [%[w2], %[n]]\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a3], %[s], %[x02], %[a3]\n\t"
+                "smlad %[a3], %[v], %[x13], %[a3]\n\t"
+                "ldr %[v], [%[w2]], #4\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a2], %[s], %[x02], %[a2]\n\t"
+                "smlad %[a2], %[v], %[x13], %[a2]\n\t"
+                "ldr %[x13], [%[xp], #4]\n\t"
+                "ldr %[x02], [%[xp]], #8\n\t"
+                "ldr %[v], [%[w0], %[n]]\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a1], %[s], %[x02], %[a1]\n\t"
+                "smlad %[a1], %[v], %[x13], %[a1]\n\t"
+                "ldr %[v], [%[w0]], #4\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a0], %[s], %[x02], %[a0]\n\t"
+                "smlad %[a0], %[v], %[x13], %[a0]\n\t"
+                "ldr %[v], [%[w2], %[n]]\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a3], %[s], %[x02], %[a3]\n\t"
+                "smlad %[a3], %[v], %[x13], %[a3]\n\t"
+                "ldr %[v], [%[w2]], #4\n\t"
+                "sxtb16 %[s], %[v]\n\t"
+                "sxtb16 %[v], %[v], ror #8\n\t"
+                "smlad %[a2], %[s], %[x02], %[a2]\n\t"
+                "smlad %[a2], %[v], %[x13], %[a2]\n\t"
+                "cmp %[xp], %[xe]\n\t"
+                "bne 1b"
+                : [a0] "+r"(a0), [a1] "+r"(a1), [a2] "+r"(a2), [a3] "+r"(a3), [xp] "+r"(xp), [w0] "+r"(w0),
+                  [w2] "+r"(w2), [x02] "=&r"(x02), [x13] "=&r"(x13), [v] "=&r"(v), [s] "=&r"(s)
+                : [n] "r"(n), [xe] "r"(xe)
+                : "cc", "memory");
+        i = pairs;
+    }
+#endif
+    for (; i < groups; i += 4u) {
+        int32_t x02, x13, v;
+        hc_q_pairs(x + i, interleaved, &x02, &x13);
+        v = hc_q_load_word(w + i);
+        HC_Q_MAC4(a0, v, x02, x13);
+        v = hc_q_load_word(w + n + i);
+        HC_Q_MAC4(a1, v, x02, x13);
+        v = hc_q_load_word(w + 2u * n + i);
+        HC_Q_MAC4(a2, v, x02, x13);
+        v = hc_q_load_word(w + 3u * n + i);
+        HC_Q_MAC4(a3, v, x02, x13);
+    }
+    for (i = groups; i < n; ++i) {
+        const int32_t xi = x[i];
+        a0 += (int32_t)w[i] * xi;
+        a1 += (int32_t)w[n + i] * xi;
+        a2 += (int32_t)w[2u * n + i] * xi;
+        a3 += (int32_t)w[3u * n + i] * xi;
+    }
+    acc[0] = a0;
+    acc[1] = a1;
+    acc[2] = a2;
+    acc[3] = a3;
+}
+
+/* One row: sum_i w[i] x[i] + bias, by the same pairs. */
+HC_Q_INLINE int32_t hc_q_dot_dsp(size_t n, const int8_t *w, const int16_t *x, int interleaved, int32_t bias)
+{
+    int32_t a = bias;
+    const size_t groups = n - n % 4u;
+    size_t i;
+    for (i = 0; i < groups; i += 4u) {
+        int32_t x02, x13;
+        const int32_t v = hc_q_load_word(w + i);
+        hc_q_pairs(x + i, interleaved, &x02, &x13);
+        HC_Q_MAC4(a, v, x02, x13);
+    }
+    for (i = groups; i < n; ++i) {
+        a += (int32_t)w[i] * (int32_t)x[i];
+    }
+    return a;
+}
+
+/* Output j of a layer from its accumulator, into position p: y[p] = clamp(r, 0, 32767) (relu),
+ * or z[p] = r. */
+HC_Q_INLINE void hc_q_out_dsp(size_t j, size_t p, int32_t acc, const int32_t *m, const int8_t *shift,
+                              size_t shift_stride, int relu, int16_t *y, int32_t *z)
+{
+    const int32_t r = hc_q_requantize_pos(acc, m[j], shift[j * shift_stride]);
+    if (relu) {
+        y[p] = (int16_t)hc_q_relu16(r);
+    } else {
+        z[p] = r;
+    }
+}
+
+/* A gate layer on the DSP: x pair-interleaved (interleaved != 0) or in order; relu != 0: the
+ * int16 y, pair-interleaved; else the int32 z in order. */
+HC_Q_INLINE void hc_q_dense_dsp(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
+                                const int32_t *m, const int8_t *shift, size_t shift_stride,
+                                const int16_t *x, int interleaved, int relu, int16_t *y, int32_t *z)
+{
+    const size_t blocks = out_dim - out_dim % 4u;
+    const size_t mid = relu ? 2u : 1u, other = relu ? 1u : 2u;  /* where outputs 1 and 2 go */
+    const int8_t *row = w;
+    size_t j;
+    for (j = 0; j < blocks; j += 4u) {
+        int32_t acc[4];
+        acc[0] = b[j];
+        acc[1] = b[j + 1u];
+        acc[2] = b[j + 2u];
+        acc[3] = b[j + 3u];
+        hc_q_dot4_dsp(in_dim, row, x, interleaved, acc);
+        row += 4u * in_dim;
+        hc_q_out_dsp(j, j, acc[0], m, shift, shift_stride, relu, y, z);
+        hc_q_out_dsp(j + 1u, j + mid, acc[1], m, shift, shift_stride, relu, y, z);
+        hc_q_out_dsp(j + 2u, j + other, acc[2], m, shift, shift_stride, relu, y, z);
+        hc_q_out_dsp(j + 3u, j + 3u, acc[3], m, shift, shift_stride, relu, y, z);
+    }
+    for (j = blocks; j < out_dim; ++j) {
+        hc_q_out_dsp(j, j, hc_q_dot_dsp(in_dim, w + j * in_dim, x, interleaved, b[j]), m, shift, shift_stride,
+                     relu, y, z);
+    }
+}
+#endif /* HC_Q_DSP */
+
+/*
  * A hidden gate layer: y[j] = clamp(requantize(b[j] + sum_i w[j * in + i] x[i], m[j],
  * shift[j * shift_stride]), 0, 32767): ReLU and int16 saturation in one clamp. w is the
  * layer's weight [out][in] row-major; shift_stride 0 means one shift for every channel.
@@ -142,6 +447,35 @@ HC_Q_INLINE void hc_q_dense_logits(size_t in_dim, size_t out_dim, const int8_t *
     for (j = 0; j < out_dim; ++j) {
         logits[j] = hc_q_requantize(hc_q_dot(in_dim, w + j * in_dim, x, b[j]), m[j], shift[j * shift_stride]);
     }
+}
+
+/*
+ * The generated gate's layers: hc_q_dense_relu and hc_q_dense_logits, or their DSP forms. x is
+ * the observation (hidden == 0) or the previous hidden layer's output (hidden != 0), which a DSP
+ * core keeps pair-interleaved; the logits are in order either way.
+ */
+HC_Q_INLINE void hc_q_gate_relu(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
+                                const int32_t *m, const int8_t *shift, size_t shift_stride,
+                                int hidden, const int16_t *x, int16_t *y)
+{
+#if HC_Q_DSP
+    hc_q_dense_dsp(in_dim, out_dim, w, b, m, shift, shift_stride, x, hidden, 1, y, NULL);
+#else
+    (void)hidden;
+    hc_q_dense_relu(in_dim, out_dim, w, b, m, shift, shift_stride, x, y);
+#endif
+}
+
+HC_Q_INLINE void hc_q_gate_logits(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
+                                  const int32_t *m, const int8_t *shift, size_t shift_stride,
+                                  int hidden, const int16_t *x, int32_t *logits)
+{
+#if HC_Q_DSP
+    hc_q_dense_dsp(in_dim, out_dim, w, b, m, shift, shift_stride, x, hidden, 0, NULL, logits);
+#else
+    (void)hidden;
+    hc_q_dense_logits(in_dim, out_dim, w, b, m, shift, shift_stride, x, logits);
+#endif
 }
 
 /* Index of the FIRST maximal logit (strict '>': a later equal logit never wins), n >= 1. */

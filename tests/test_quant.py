@@ -128,11 +128,12 @@ def differences_f(qp: scheme.QuantizedPolicy, obs: np.ndarray, got: np.ndarray) 
 
 def vectors_header(qp: scheme.QuantizedPolicy, obs_q: np.ndarray, obs: np.ndarray) -> str:
     """quant_vectors.h for quant_main.c: HC_QV_N rows of obs_q and of float obs, with numpy's
-    k and action_q (for obs_q) and k and float action bits (for obs)."""
+    k, action_q and int32 logits (for obs_q) and k and float action bits (for obs)."""
     n = len(obs_q)
     assert len(obs) == n
     action_q, k = scheme.act_q(qp, obs_q)
     action, k_f = scheme.act(qp, obs)
+    _, logits = scheme.gate_q(qp, obs_q)
 
     def table(rows, fmt) -> str:
         return ",\n".join("{" + ", ".join(fmt(v) for v in r) + "}" for r in rows)
@@ -145,6 +146,8 @@ def vectors_header(qp: scheme.QuantizedPolicy, obs_q: np.ndarray, obs: np.ndarra
             f"const int16_t hc_qv_obs[HC_QV_N][HC_POLICY_OBS_DIM] = {{\n{table(obs_q, str)}}};\n"
             f"const int32_t hc_qv_k[HC_QV_N] = {{{', '.join(map(str, k.tolist()))}}};\n"
             f"const int16_t hc_qv_action[HC_QV_N][HC_POLICY_ACT_DIM] = {{\n{table(action_q, str)}}};\n"
+            f"const int32_t hc_qv_logits[HC_QV_N][HC_POLICY_NUM_SUBPOLICIES] = {{\n"
+            f"{table(logits, lambda v: str(int(v)) if v > -2**31 else '(-2147483647 - 1)')}}};\n"
             f"const float hc_qv_obs_f[HC_QV_N][HC_POLICY_OBS_DIM] = {{\n{table(obs, floats)}}};\n"
             f"const int32_t hc_qv_k_f[HC_QV_N] = {{{', '.join(map(str, k_f.tolist()))}}};\n"
             f"const uint32_t hc_qv_action_f[HC_QV_N][HC_POLICY_ACT_DIM] = {{\n"

@@ -11,6 +11,8 @@
  *                    (C: CRC-32 of every k as int32 and action_q as int16, little-endian, as
  *                    zlib.crc32 computes it). Exit status 0 only if M == 0. It calls no float
  *                    code, so the linked firmware holds none (the test checks its symbols).
+ *   -DHC_Q_LOGITS    also hc_policy_logits_q on every vector: its int32 logits must be
+ *                    hc_qv_logits (the gate's every output bit, not only the k it chooses).
  *   -DHC_Q_EDGES     also hc_policy_act on hc_qv_obs_f (float observations): k and the float
  *                    action bits must be hc_qv_k_f and hc_qv_action_f. Its firmware does hold
  *                    soft-float routines: the positive control of that check.
@@ -183,6 +185,18 @@ int main(void)
                 break;
             }
         }
+#if defined(HC_Q_LOGITS)
+        {
+            int32_t logits[HC_POLICY_NUM_SUBPOLICIES];
+            (void)hc_policy_logits_q(hc_qv_obs[i], logits);
+            for (a = 0; a < HC_POLICY_NUM_SUBPOLICIES; ++a) {
+                if (logits[a] != hc_qv_logits[i][a]) {
+                    differ = report_difference(differ, i, "logit", logits[a], hc_qv_logits[i][a]);
+                    break;
+                }
+            }
+        }
+#endif
 #if defined(HC_Q_EDGES)
         {
             float action[HC_POLICY_ACT_DIM];
