@@ -81,6 +81,75 @@ def test_the_student_checkpoint_is_a_train_checkpoint(hc_run):
     checkpoint.build_actor(ckpt)  # torch reads the same bits
 
 
+def test_the_checkpoint_records_the_imitations_figures(hc_run):
+    """training.imitation.eval holds the report's figures as measured, the teacher's beside the student's."""
+    r, out = hc_run
+    im, rep = checkpoint.load(out).training["imitation"], r.report()
+    for key in ("eval_seeds", "student_returns", "teacher_returns", "student_mean_return", "teacher_mean_return",
+                "action_error", "agreement", "tolerance", "usage", "distinct_subpolicies"):
+        assert im["eval"][key] == rep[key], key
+    assert im["iterations"] == r.history and im["config"]["subpolicies"] == 8 and im["target"] == "pre-tanh"
+    assert im["eval"]["teacher_returns"] != im["eval"]["student_returns"]  # two measurements, not one copied
+
+
+def _card_rows(card: Path) -> dict[str, str]:
+    import html
+    import re
+
+    text = card.read_text()
+    text = text[:text.index("Sensor contract")]
+    return {html.unescape(k): html.unescape(v)
+            for k, v in re.findall(r"<tr><th>([^<]*)</th><td[^>]*>([^<]*)</td></tr>", text)}
+
+
+def test_the_card_shows_the_teachers_return_beside_the_students(hc_run, tmp_path):
+    """Planted (in explain/run.imitation_rows, seen failing here, restored): the two means swapped,
+    and the rows left out."""
+    from hcexport.commands.explain import run as explain
+
+    r, out = hc_run
+    explain.run(out, tmp_path / "card", episodes=1, max_steps=20)
+    rows = _card_rows(tmp_path / "card" / "card.html")
+    s, t = np.mean(r.student_returns), np.mean(r.teacher_returns)
+    assert rows["Return: student / teacher"].startswith(f"{s:.1f} / {t:.1f} on task seeds 0 to 2 (held out)"), rows
+    assert rows["Teacher sha256"] == r.teacher.sha256
+    assert rows["Imitated from"].startswith(f"hc teacher {r.teacher.source}")
+    assert "Training" not in rows  # no '? steps': imitation has none
+
+
+SHIPPED_TEACHER = examples_dir() / "gym_inverted_pendulum_sac.zip"
+
+
+@pytest.mark.skipif(not SHIPPED_TEACHER.is_file(), reason="the SB3 teacher zip lives in the repository, not the wheel")
+def test_the_shipped_student_keeps_95_percent_of_its_teachers_return():
+    """examples/gym_inverted_pendulum_sac_hc8.pt (README): the teacher it records is the shipped zip
+    (sha256), and both returns over task seeds 0-9, measured again here, are those recorded, the
+    student's at least 95 % of the teacher's."""
+    pytest.importorskip("gymnasium")
+    from hcexport.backends import NumpyPolicy
+    from hcexport.sim import envs
+    from hcexport.sim.rollout import rollout, single
+
+    env = "gym:InvertedPendulum-v5"
+    ckpt = checkpoint.load(examples_dir() / "gym_inverted_pendulum_sac_hc8.pt")
+    im = ckpt.training["imitation"]
+    assert im["teacher"]["sha256"] == hashlib.sha256(SHIPPED_TEACHER.read_bytes()).hexdigest()
+    assert im["eval"]["eval_seeds"] == list(range(10))
+    spec = envs.spec(env)
+    teacher = teachers.read(SHIPPED_TEACHER, spec.obs_dim, spec.act_dim, spec.action_low, spec.action_high)
+    low, high = np.asarray(spec.action_low), np.asarray(spec.action_high)
+
+    def t_act(x):
+        sc, _ = teacher.label(x[None])
+        return low + (sc[0] + 1) / 2 * (high - low), -1
+
+    student = single(NumpyPolicy(checkpoint.to_policy(ckpt)))
+    s = [rollout(env, seed, student, spec.observation_keys).ret for seed in range(10)]
+    t = [rollout(env, seed, t_act, spec.observation_keys).ret for seed in range(10)]
+    assert s == im["eval"]["student_returns"] and t == im["eval"]["teacher_returns"], (s, t)
+    assert np.mean(s) >= 0.95 * np.mean(t), (s, t)
+
+
 def test_the_same_seed_gives_the_same_student(tmp_path):
     teacher = _hc_callable(examples_dir() / "cartpole_swingup_hc8.pt")
     kw = dict(env=ENV, subpolicies=4, iterations=2, episodes=1, epochs=2, eval_episodes=1, max_steps=60)

@@ -347,10 +347,13 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
         rows.insert(8, ("Precision", f"{qp.precision} gate (int16 activations, int32 logits), fixed-point sub-policy "
                         f"stage (Q{qp.pre_frac} coefficients per unit of obs32, int16 Q15 actions); gate constants "
                         f"{sum(qp.gate_bytes().values())} bytes"))
+    imitation = imitation_rows(train.get("imitation")) if train else []
     if train:
-        rows.append(("Training", f"{train.get('steps', '?')} steps, seed {train.get('seed', '?')}"))
+        if "steps" in train or not imitation:
+            rows.append(("Training", f"{train.get('steps', '?')} steps, seed {train.get('seed', '?')}"))
         if train.get("command"):
             rows.append(("Training command", str(train["command"])))
+    rows.extend(imitation)
     if ev.get("returns"):
         r = np.asarray(ev["returns"], float)
         rows.append(("Training evaluation returns", f"{r.mean():.1f} \u00b1 {r.std():.1f} over {len(r)} episodes: "
@@ -360,6 +363,38 @@ def _provenance(src: trusted.Source, env: str, backend: str, use: dict, seed: in
     rows.append(("Episodes explained", f"{e} deterministic episode{'s' * (e > 1)} (first-argmax gate), {seeds}"
                  + (f", at most {max_steps} steps each" if max_steps else "")))
     return [(key, visible(value)) for key, value in rows]
+
+
+def imitation_rows(rec: Any) -> list[tuple[str, str]]:
+    """The card's rows for a policy that ``hcexport imitate`` made (its checkpoint's
+    training.imitation): the teacher, and its return beside the student's on the same held-out
+    seeds, as imitate measured them; fine-tuning when there was any. Plain data from the file:
+    whatever is missing or not a number is left out, never guessed."""
+    if not isinstance(rec, dict):
+        return []
+    teacher, ev = rec.get("teacher"), rec.get("eval")
+    teacher, ev = teacher if isinstance(teacher, dict) else {}, ev if isinstance(ev, dict) else {}
+
+    def mean(key: str) -> float | None:
+        v = ev.get(key)
+        ok = isinstance(v, list) and v and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        return float(np.mean(v)) if ok else None
+
+    its = rec.get("iterations")
+    rows = [("Imitated from", f"{teacher.get('kind', '?')} teacher {teacher.get('source', '?')}, by hcexport imitate "
+             f"(DAgger, {len(its) if isinstance(its, list) else '?'} iterations)")]
+    if isinstance(teacher.get("sha256"), str):
+        rows.append(("Teacher sha256", teacher["sha256"]))
+    s, t, seeds = mean("student_returns"), mean("teacher_returns"), ev.get("eval_seeds")
+    if s is not None and t is not None:
+        where = (f" on task seeds {seeds[0]} to {seeds[-1]} (held out)" if isinstance(seeds, list) and seeds else "")
+        share = f", {100 * s / t:.1f} % of the teacher's" if t > 0 else ""
+        rows.append(("Return: student / teacher", f"{s:.1f} / {t:.1f}{where}{share} (at imitation's end)"))
+    ft = rec.get("finetune")
+    if isinstance(ft, dict):
+        rows.append(("Fine-tuned", f"{ft.get('steps', '?')} SAC steps from the imitated actor (the returns above are "
+                     "before it; the training evaluation's after)"))
+    return rows
 
 
 def feature_units(p: PiecewiseLinearPolicy) -> list[str] | None:
