@@ -59,7 +59,8 @@ class Target:
 
 
 MODULES: dict[str, Target] = {t.module: t for t in (
-    Target("hcexport/trusted.py", ("tests/test_trusted.py", NEW, "-k", "not walker and not radius and not margin")),
+    Target("hcexport/trusted.py", ("tests/test_trusted.py", "tests/test_trusted_paths.py", NEW,
+                                   "-k", "not walker and not radius and not margin")),
     Target("hcexport/formats/artifact.py", ("tests/test_artifact.py", NEW, "-k", "not walker and not radius and not margin"),
            ("*.x_differences__*", "*.x_tree_differences__*", "*.x__same_bits__*", "*.x__first_bit_difference__*",
             "*.x_policies_identical__*", "*.x__read_files__*", "*.x__check_name__*")),
