@@ -47,7 +47,7 @@ def chain_data(qp, n: int, rng) -> str:
     layer in CMSIS-NN's conventions (shift < 0: a right shift), n int8 inputs."""
     layers = qp.layers
     lines = [f"#define HC_CN_LAYERS {len(layers)}", f"#define HC_CN_N {n}",
-             f"#define HC_CN_MAX {max(l.out_dim for l in layers)}", f"#define HC_CN_IN_DIM {layers[0].in_dim}"]
+             f"#define HC_CN_MAX {max(layer.out_dim for layer in layers)}", f"#define HC_CN_IN_DIM {layers[0].in_dim}"]
     for i, layer in enumerate(layers):
         lines.append(f"static const int8_t hc_cn_w{i}[] = {{{', '.join(map(str, layer.weight.ravel().tolist()))}}};")
         bias = rng.integers(-2000, 2001, layer.out_dim)
@@ -55,8 +55,8 @@ def chain_data(qp, n: int, rng) -> str:
     idx = range(len(layers))
     lines += [f"static const int8_t *const hc_cn_weights[] = {{{', '.join(f'hc_cn_w{i}' for i in idx)}}};",
               f"static const int32_t *const hc_cn_biases[] = {{{', '.join(f'hc_cn_b{i}' for i in idx)}}};",
-              f"static const int32_t hc_cn_in[] = {{{', '.join(str(l.in_dim) for l in layers)}}};",
-              f"static const int32_t hc_cn_out[] = {{{', '.join(str(l.out_dim) for l in layers)}}};",
+              f"static const int32_t hc_cn_in[] = {{{', '.join(str(layer.in_dim) for layer in layers)}}};",
+              f"static const int32_t hc_cn_out[] = {{{', '.join(str(layer.out_dim) for layer in layers)}}};",
               # a realistic per-tensor requantisation: about 2^-8, as the int8 layers' scales
               f"static const int32_t hc_cn_multiplier[] = {{{', '.join(['1518500250'] * len(layers))}}};",
               f"static const int32_t hc_cn_shift[] = {{{', '.join(['-8'] * len(layers))}}};"]

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_quant import art, episodes, policy, qp, sets, vectors_header  # noqa: F401 (fixtures)
 
 from hcexport.quant import scheme
 from hcexport.targets.firmware.boards import board
@@ -33,7 +34,6 @@ from hcexport.targets.firmware.build import build_elf, run_qemu
 
 from conftest import REPO
 from faults import replace_once
-from test_quant import art, episodes, policy, qp, sets, vectors_header  # noqa: F401 (fixtures)
 
 QUANT_TESTS = REPO / "c_runtime" / "tests" / "quant"
 DSP_MAIN = QUANT_TESTS / "dsp_main.c"
@@ -111,7 +111,7 @@ def kernel_cases(seed: int = 28, count: int = 360) -> str:
         offsets["x"] = len(x_words)
         x_words += x.tolist()
 
-        def arr(ctype: str, name: str, values) -> str:
+        def arr(ctype: str, name: str, values, c: int = c) -> str:
             tables.append(f"static const {ctype} {name}_{c}[] = {{{', '.join(str(int(v)) for v in values)}}};")
             return f"{name}_{c}"
 
@@ -181,17 +181,11 @@ def test_layer_kernels_match_numpy_on_every_shape(cases, small_cases, tmp_path, 
 # -- planted faults in the DSP path ------------------------------------------------------------
 
 DSP_PLANTS = {
-    "odd bytes zero-extended in the loop": ('"sxtb16 %[s], %[v]\\n\\t"\n                "sxtb16 %[v], %[v], ror #8\\n\\t"\n'
-                                            '                "smlad %[a1], %[s], %[x02], %[a1]\\n\\t"\n                "smlad %[a1], %[v], %[x13], %[a1]\\n\\t"\n'
-                                            '                "ldr %[v], [%[w0]], #4\\n\\t"\n                "sxtb16 %[s], %[v]\\n\\t"\n'
-                                            '                "sxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a0], %[s], %[x02], %[a0]\\n\\t"\n'
-                                            '                "smlad %[a0], %[v], %[x13], %[a0]\\n\\t"\n                "ldr %[v], [%[w2], %[n]]\\n\\t"\n'
-                                            '                "sxtb16 %[s], %[v]\\n\\t"\n                "sxtb16 %[v], %[v], ror #8\\n\\t"\n'
-                                            '                "smlad %[a3], %[s], %[x02], %[a3]\\n\\t"\n                "smlad %[a3], %[v], %[x13], %[a3]\\n\\t"\n'
-                                            '                "ldr %[v], [%[w2]], #4\\n\\t"\n                "sxtb16 %[s], %[v]\\n\\t"\n'
-                                            '                "sxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2], %[s], %[x02], %[a2]\\n\\t"\n'
-                                            '                "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n                "cmp',
-                                            None),
+    "odd bytes zero-extended in the loop": (  # the last row's, in the loop's second group of four
+        '"sxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2], %[s], %[x02], %[a2]\\n\\t"\n'
+        '                "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n                "cmp',
+        '"uxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2], %[s], %[x02], %[a2]\\n\\t"\n'
+        '                "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n                "cmp'),
     "even bytes zero-extended": ('__asm__("sxtb16 %0, %1" : "=r"(r) : "r"(w));',
                                  '__asm__("uxtb16 %0, %1" : "=r"(r) : "r"(w));'),
     "observation pairs swapped": ("*x02 = interleaved ? a : hc_q_pack_lo(a, b);",
@@ -207,9 +201,6 @@ DSP_PLANTS = {
 def planted_runtime(folder: Path, plant: str) -> Path:
     folder.mkdir()
     old, new = DSP_PLANTS[plant]
-    if new is None:  # the last row's odd bytes, in the loop's second group of four
-        new = old.replace('"sxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2]',
-                          '"uxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2]')
     (folder / "hc_runtime_q.h").write_text(replace_once(RUNTIME.read_text(encoding="ascii"), old, new),
                                            encoding="ascii")
     return folder
@@ -256,19 +247,19 @@ def test_the_controller_gives_numpy_int8s_bits_on_10000_observations(art, observ
     assert m and int(m.group(1)) >= 10_000 and int(m.group(2)) == 0 and rc == 0, out[-3000:]
 
 
-def disassembly(art: Path, board_name: str, folder: Path) -> str:
+def disassembly(folder_of_art: Path, board_name: str, folder: Path) -> str:
     b = board(board_name)
     src = folder / "only.c"
     src.write_text('#define HC_POLICY_IMPLEMENTATION\n#include "hc_policy.h"\n', encoding="ascii")
     obj = folder / f"{board_name}.o"
-    subprocess.run(["arm-none-eabi-gcc", *b.cflags, "-std=c99", "-O2", "-I", str(art), "-c", str(src), "-o",
+    subprocess.run(["arm-none-eabi-gcc", *b.cflags, "-std=c99", "-O2", "-I", str(folder_of_art), "-c", str(src), "-o",
                     str(obj)], check=True, capture_output=True, text=True)
     out = subprocess.run(["arm-none-eabi-objdump", "-d", "--no-show-raw-insn", str(obj)], capture_output=True,
                          text=True, check=True).stdout
     return "\n".join(line.split("\t", 1)[1] for line in out.splitlines() if re.match(r"^\s+[0-9a-f]+:\t", line))
 
 
-def test_the_dsp_cores_use_smlad_and_the_others_do_not(art, tmp_path):  # noqa: F811
+def test_the_dsp_cores_use_smlad_and_the_others_do_not(art, tmp_path):  # noqa: F811 (the fixture)
     for name in DSP_BOARDS:
         code = disassembly(art, name, tmp_path)
         assert re.search(r"^smlad\b", code, re.M) and re.search(r"^sxtb16\b", code, re.M), name
