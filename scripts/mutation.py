@@ -61,7 +61,8 @@ class Target:
 MODULES: dict[str, Target] = {t.module: t for t in (
     Target("hcexport/trusted.py", ("tests/test_trusted.py", "tests/test_trusted_paths.py", NEW,
                                    "-k", "not walker and not radius and not margin")),
-    Target("hcexport/formats/artifact.py", ("tests/test_artifact.py", NEW, "-k", "not walker and not radius and not margin"),
+    Target("hcexport/formats/artifact.py", ("tests/test_artifact.py", "tests/test_artifact_differences.py", NEW,
+                                            "-k", "not walker and not radius and not margin"),
            ("*.x_differences__*", "*.x_tree_differences__*", "*.x__same_bits__*", "*.x__first_bit_difference__*",
             "*.x_policies_identical__*", "*.x__read_files__*", "*.x__check_name__*")),
     Target("hcexport/commands/verify/compare.py", (NEW, "-k", "bit_identity or six")),
@@ -86,7 +87,8 @@ MODULES: dict[str, Target] = {t.module: t for t in (
     Target("hcexport/analysis/exact.py", ("tests/test_exact.py", "-k", "not bundled_cartpole")),
     Target("hcexport/analysis/domain.py",
            ("tests/test_prove.py::test_circles_are_found_by_experiment", "tests/test_prove.py::test_the_circle_matters",
-            "tests/test_prove.py::test_arc_polygons_hold_their_arc", "tests/test_prove.py::test_a_box_that_misses_the_circle_is_refused",
+            "tests/test_prove.py::test_arc_polygons_hold_their_arc",
+            "tests/test_prove.py::test_a_box_that_misses_the_circle_is_refused",
             "tests/test_prove.py::test_arc_polygons_hold_the_band_that_counts_as_physical",
             "tests/test_prove.py::test_grown_domains_hold_the_box_and_keep_cosines_physical",
             "tests/test_prove.py::test_crown_bounds_hold_on_random_boxes", NEW, "-k", "margin or circle or arc or box or grown "

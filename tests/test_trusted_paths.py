@@ -172,7 +172,8 @@ def test_the_selftest_runs_and_fails_naming_the_vector(made, tmp_path):
 def test_a_selftest_that_does_not_say_its_result_is_an_error(made, tmp_path, monkeypatch, main, says):
     t = trusted.open_artifact(made[1])
     real = cgen.render_template
-    monkeypatch.setattr(cgen, "render_template", lambda template, **kw: main if template == "selftest_main.c.j2" else real(template, **kw))
+    monkeypatch.setattr(cgen, "render_template",
+                        lambda template, **kw: main if template == "selftest_main.c.j2" else real(template, **kw))
     monkeypatch.setattr(trusted, "SELFTEST_TIMEOUT_S", 1)
     with pytest.raises(CompileError, match=says):
         trusted.run_selftest(t, tmp_path)
