@@ -113,7 +113,7 @@ def test_the_card_shows_the_teachers_return_beside_the_students(hc_run, tmp_path
     s, t = np.mean(r.student_returns), np.mean(r.teacher_returns)
     assert rows["Return: student / teacher"].startswith(f"{s:.1f} / {t:.1f} on task seeds 0 to 2 (held out)"), rows
     assert rows["Teacher sha256"] == r.teacher.sha256
-    assert rows["Imitated from"].startswith(f"hc teacher {r.teacher.source}")
+    assert rows["Imitated from"].startswith(f"hc teacher {r.report()['teacher']['source']}")
     assert "Training" not in rows  # no '? steps': imitation has none
 
 
@@ -248,6 +248,7 @@ def test_an_sb3_teacher_is_imitated_and_its_hash_recorded(sb3_models, tmp_path):
                      eval_episodes=1, max_steps=20)
     rec = checkpoint.load(tmp_path / "s.pt").training["imitation"]["teacher"]
     assert rec["kind"] == "sb3-sac" and rec["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert path.is_absolute() and not path.is_relative_to(Path.cwd()) and rec["source"] == path.name  # no private folder
 
 
 class _Evil:

@@ -34,6 +34,8 @@ command writes the same checkpoint.
 from __future__ import annotations
 
 import math
+import os
+import shlex
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -49,6 +51,7 @@ from hcexport.formats.teachers import Teacher
 from hcexport.learn.config import TrainConfig
 from hcexport.learn.train import SIDE_SUFFIXES, finetune
 from hcexport.model import Architecture, HCActor, deployed_action, first_argmax_onehot, gumbel_straight_through
+from hcexport.provenance import shareable_command
 from hcexport.sensors import FeatureRanges
 from hcexport.sim import envs
 from hcexport.sim.rollout import Episode, rollout
@@ -125,7 +128,12 @@ class ImitateResult:
 
 
 def teacher_record(t: Teacher) -> dict[str, Any]:
-    return {"kind": t.kind, "source": t.source, "sha256": t.sha256, "info": dict(t.info)}
+    """The teacher as the checkpoint and the report record it: its file as provenance shares a
+    path (relative to the working folder, else its name alone; never a private folder)."""
+    source = t.source
+    if os.path.isabs(source):
+        source = shlex.split(shareable_command(shlex.quote(source)))[0]
+    return {"kind": t.kind, "source": source, "sha256": t.sha256, "info": dict(t.info)}
 
 
 def validate(cfg: ImitateConfig) -> envs.TaskSpec:
