@@ -421,20 +421,56 @@ HC_Q_INLINE void hc_q_dense_dsp(size_t in_dim, size_t out_dim, const int8_t *w, 
 #endif /* HC_Q_DSP */
 
 /*
+ * acc[r] = b[r] + sum_i w[r * n + i] x[i] for the four rows r = 0..3 of w: each x[i] loaded once
+ * for the four (the sums are exact and overflow in no order, so they are hc_q_dot's).
+ */
+HC_Q_INLINE void hc_q_dot4(size_t n, const int8_t *w, const int16_t *x, const int32_t *b, int32_t *acc)
+{
+    const int8_t *w1 = w + n, *w2 = w1 + n, *w3 = w2 + n;
+    int32_t a0 = b[0], a1 = b[1], a2 = b[2], a3 = b[3];
+    size_t i;
+    for (i = 0; i < n; ++i) {
+        const int32_t xi = x[i];
+        a0 += (int32_t)w[i] * xi;
+        a1 += (int32_t)w1[i] * xi;
+        a2 += (int32_t)w2[i] * xi;
+        a3 += (int32_t)w3[i] * xi;
+    }
+    acc[0] = a0;
+    acc[1] = a1;
+    acc[2] = a2;
+    acc[3] = a3;
+}
+
+/* clamp(r, 0, 32767): the ReLU and the int16 saturation of a hidden activation. */
+HC_Q_INLINE int16_t hc_q_act(int32_t r)
+{
+    r = r < 0 ? 0 : r;
+    r = r > HC_Q_ACT_MAX ? HC_Q_ACT_MAX : r;
+    return (int16_t)r;
+}
+
+/*
  * A hidden gate layer: y[j] = clamp(requantize(b[j] + sum_i w[j * in + i] x[i], m[j],
  * shift[j * shift_stride]), 0, 32767): ReLU and int16 saturation in one clamp. w is the
- * layer's weight [out][in] row-major; shift_stride 0 means one shift for every channel.
+ * layer's weight [out][in] row-major; shift_stride 0 means one shift for every channel. Four
+ * rows at a time (hc_q_dot4), the last out_dim % 4 one by one.
  */
 HC_Q_INLINE void hc_q_dense_relu(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
                                  const int32_t *m, const int8_t *shift, size_t shift_stride,
                                  const int16_t *x, int16_t *y)
 {
-    size_t j;
-    for (j = 0; j < out_dim; ++j) {
-        int32_t r = hc_q_requantize(hc_q_dot(in_dim, w + j * in_dim, x, b[j]), m[j], shift[j * shift_stride]);
-        r = r < 0 ? 0 : r;
-        r = r > HC_Q_ACT_MAX ? HC_Q_ACT_MAX : r;
-        y[j] = (int16_t)r;
+    const size_t blocks = out_dim - out_dim % 4u;
+    size_t j, r;
+    for (j = 0; j < blocks; j += 4u) {
+        int32_t acc[4];
+        hc_q_dot4(in_dim, w + j * in_dim, x, b + j, acc);
+        for (r = 0; r < 4u; ++r) {
+            y[j + r] = hc_q_act(hc_q_requantize(acc[r], m[j + r], shift[(j + r) * shift_stride]));
+        }
+    }
+    for (j = blocks; j < out_dim; ++j) {
+        y[j] = hc_q_act(hc_q_requantize(hc_q_dot(in_dim, w + j * in_dim, x, b[j]), m[j], shift[j * shift_stride]));
     }
 }
 
@@ -443,8 +479,16 @@ HC_Q_INLINE void hc_q_dense_logits(size_t in_dim, size_t out_dim, const int8_t *
                                    const int32_t *m, const int8_t *shift, size_t shift_stride,
                                    const int16_t *x, int32_t *logits)
 {
-    size_t j;
-    for (j = 0; j < out_dim; ++j) {
+    const size_t blocks = out_dim - out_dim % 4u;
+    size_t j, r;
+    for (j = 0; j < blocks; j += 4u) {
+        int32_t acc[4];
+        hc_q_dot4(in_dim, w + j * in_dim, x, b + j, acc);
+        for (r = 0; r < 4u; ++r) {
+            logits[j + r] = hc_q_requantize(acc[r], m[j + r], shift[(j + r) * shift_stride]);
+        }
+    }
+    for (j = blocks; j < out_dim; ++j) {
         logits[j] = hc_q_requantize(hc_q_dot(in_dim, w + j * in_dim, x, b[j]), m[j], shift[j * shift_stride]);
     }
 }
