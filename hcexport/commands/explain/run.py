@@ -377,8 +377,10 @@ def imitation_rows(rec: Any) -> list[tuple[str, str]]:
 
     def mean(key: str) -> float | None:
         v = ev.get(key)
-        ok = isinstance(v, list) and v and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-        return float(np.mean(v)) if ok else None
+        if not isinstance(v, list) or not v or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                       for x in v):
+            return None
+        return float(np.mean(v))
 
     its = rec.get("iterations")
     rows = [("Imitated from", f"{teacher.get('kind', '?')} teacher {teacher.get('source', '?')}, by hcexport imitate "
