@@ -442,6 +442,15 @@ HC_Q_INLINE void hc_q_dot4(size_t n, const int8_t *w, const int16_t *x, const in
     acc[3] = a3;
 }
 
+/* Whether the portable gate sums four rows at a time (hc_q_dot4): everywhere but AArch64 built for
+ * speed, where the compiler vectorises one row's sum with NEON instead (aarch64-virt, -O2: 7,701
+ * instructions a step one row at a time, 8,474 four at a time; at -Os 24,854 against 20,518). */
+#if defined(__aarch64__) && !defined(__OPTIMIZE_SIZE__)
+#define HC_Q_ROW_BLOCKS 0
+#else
+#define HC_Q_ROW_BLOCKS 1
+#endif
+
 /* clamp(r, 0, 32767): the ReLU and the int16 saturation of a hidden activation. */
 HC_Q_INLINE int16_t hc_q_act(int32_t r)
 {
@@ -454,13 +463,13 @@ HC_Q_INLINE int16_t hc_q_act(int32_t r)
  * A hidden gate layer: y[j] = clamp(requantize(b[j] + sum_i w[j * in + i] x[i], m[j],
  * shift[j * shift_stride]), 0, 32767): ReLU and int16 saturation in one clamp. w is the
  * layer's weight [out][in] row-major; shift_stride 0 means one shift for every channel. Four
- * rows at a time (hc_q_dot4), the last out_dim % 4 one by one.
+ * rows at a time (hc_q_dot4, see HC_Q_ROW_BLOCKS), the last out_dim % 4 one by one.
  */
 HC_Q_INLINE void hc_q_dense_relu(size_t in_dim, size_t out_dim, const int8_t *w, const int32_t *b,
                                  const int32_t *m, const int8_t *shift, size_t shift_stride,
                                  const int16_t *x, int16_t *y)
 {
-    const size_t blocks = out_dim - out_dim % 4u;
+    const size_t blocks = HC_Q_ROW_BLOCKS ? out_dim - out_dim % 4u : 0u;
     size_t j, r;
     for (j = 0; j < blocks; j += 4u) {
         int32_t acc[4];
@@ -479,7 +488,7 @@ HC_Q_INLINE void hc_q_dense_logits(size_t in_dim, size_t out_dim, const int8_t *
                                    const int32_t *m, const int8_t *shift, size_t shift_stride,
                                    const int16_t *x, int32_t *logits)
 {
-    const size_t blocks = out_dim - out_dim % 4u;
+    const size_t blocks = HC_Q_ROW_BLOCKS ? out_dim - out_dim % 4u : 0u;
     size_t j, r;
     for (j = 0; j < blocks; j += 4u) {
         int32_t acc[4];
