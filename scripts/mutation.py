@@ -65,8 +65,7 @@ MODULES: dict[str, Target] = {t.module: t for t in (
                                             "-k", "not walker and not radius and not margin"),
            ("*.x_differences__*", "*.x_tree_differences__*", "*.x__same_bits__*", "*.x__first_bit_difference__*",
             "*.x_policies_identical__*", "*.x__read_files__*", "*.x__check_name__*")),
-    Target("hcexport/commands/verify/compare.py", (NEW, "tests/test_bit_identity.py", "-k", "bit_identity or six or identical "
-                                                   "or difference or zero")),
+    Target("hcexport/commands/verify/compare.py", ("tests/test_compare_fold.py", "tests/test_bit_identity.py", NEW)),
     Target("hcexport/analysis/reach.py",
            (NEW, "tests/test_prove.py::test_planted_dominated_subpolicy_is_unreachable",
             "tests/test_prove.py::test_identical_rows_are_boundary_only", "-k", "margin or unreachable or boundary"),
