@@ -442,10 +442,12 @@ HC_Q_INLINE void hc_q_dot4(size_t n, const int8_t *w, const int16_t *x, const in
     acc[3] = a3;
 }
 
-/* Whether the portable gate sums four rows at a time (hc_q_dot4): everywhere but AArch64 built for
- * speed, where the compiler vectorises one row's sum with NEON instead (aarch64-virt, -O2: 7,701
- * instructions a step one row at a time, 8,474 four at a time; at -Os 24,854 against 20,518). */
-#if defined(__aarch64__) && !defined(__OPTIMIZE_SIZE__)
+/* Whether the portable gate sums four rows at a time (hc_q_dot4): everywhere but where one row at
+ * a time measured faster when built for speed: AArch64, where the compiler vectorises one row's
+ * sum with NEON (aarch64-virt -O2: 7,702 instructions a step one row at a time, 8,474 four at a
+ * time; -Os 24,854 against 20,518), and the Cortex-M0, short of registers for four sums (microbit
+ * -O2: 50,437 against 54,187; -Os 57,437 against 47,500). */
+#if (defined(__aarch64__) || defined(__ARM_ARCH_6M__)) && !defined(__OPTIMIZE_SIZE__)
 #define HC_Q_ROW_BLOCKS 0
 #else
 #define HC_Q_ROW_BLOCKS 1

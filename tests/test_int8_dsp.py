@@ -6,7 +6,8 @@ numpy-int8's integers (hcexport/quant/scheme.py), bit for bit:
 
 * the layer kernels alone (c_runtime/tests/quant/dsp_main.c) on random layers of every shape
   class, inputs at -32768 and 32767, weights at +-127, shifts 0-31, accumulators that saturate the
-  ReLU both ways and ties of the rounding, on each board and path;
+  ReLU both ways and ties of the rounding, on each board and path (the portable C's four-row and
+  one-row forms both: the M0 sums one row at a time at -O2, see HC_Q_ROW_BLOCKS);
 * the bundled cartpole's controller (c_runtime/tests/quant/quant_main.c): k, action_q and every
   int32 logit of 10,000 observations in the training ranges and the quantisation test sets, and
   the float action bits of the same observations, on the M4F at -O2, -Os and -O0 and on the M7;
@@ -164,7 +165,7 @@ def run_kernels(board_name: str, runtime_dir: Path, cases_dir: Path, out: Path, 
 KERNEL_BUILDS = {**{f"{name} {opt}": (name, opt, ()) for name in DSP_BOARDS for opt in ("-O2", "-Os")},
                  "mps2-an386 -O0": ("mps2-an386", "-O0", ()),
                  "mps2-an386 -O2 portable": ("mps2-an386", "-O2", ("-DHC_Q_PORTABLE",)),
-                 **{f"{name} -O2": (name, "-O2", ()) for name in PORTABLE_BOARDS}}
+                 **{f"{name} {opt}": (name, opt, ()) for name in PORTABLE_BOARDS for opt in ("-O2", "-Os")}}
 
 
 @pytest.mark.parametrize("build", KERNEL_BUILDS)
