@@ -72,7 +72,7 @@ def boundary_observations(policy, n: int, seed: int = 0, scale: float = 2.0, ite
     points end up within ~1e-12 of a boundary: near-exact ties, where float32 backends may
     legitimately choose differently. These stress the flip-within-bound accounting.
     """
-    from hcexport.commands.verify.probe import bisect
+    from hcexport.analysis.probes import bisect
     from hcexport.reference import gate_forward
 
     if policy.num_subpolicies < 2:

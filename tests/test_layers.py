@@ -1,5 +1,7 @@
 """The package's layers (ARCHITECTURE.md) hold: every import, including those inside functions,
-goes to the same layer or a lower one, and no chain of imports comes back to where it began."""
+goes to the same layer or a lower one, and no chain of imports comes back to where it began; no
+command imports another command (a recipe two commands share lives in pipeline/ or analysis/), and
+no module takes a private name (``_name``) from another package."""
 
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ LAYERS = [
     ("backends", ["hcexport.backends", "hcexport.trusted"]),
     ("simulation", ["hcexport.sim"]),
     ("learning", ["hcexport.learn"]),
+    ("pipeline", ["hcexport.pipeline"]),
     ("commands", ["hcexport.commands"]),
     ("api", ["hcexport.api"]),
     ("cli", ["hcexport.cli", "hcexport.__main__"]),
@@ -69,6 +72,64 @@ def imports(path: Path, known: set[str]) -> set[str]:
     return found
 
 
+def private_names(path: Path, known: set[str]) -> set[tuple[str, str]]:
+    """(module, name) for every private name ``path`` takes from an hcexport module: ``from M
+    import _x``, or ``m._x`` where ``m`` names a module it imported (dunder names are not private)."""
+    found: set[tuple[str, str]] = set()
+    tree = ast.parse(path.read_text())
+    aliases: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("hcexport"):
+            for a in node.names:
+                full = f"{node.module}.{a.name}"
+                if full in known:
+                    aliases[a.asname or a.name] = full
+                elif a.name.startswith("_") and not a.name.startswith("__"):
+                    found.add((node.module or "", a.name))
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name in known and a.asname:
+                    aliases[a.asname] = a.name
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                and node.attr.startswith("_") and not node.attr.startswith("__")):
+            found.add((aliases[node.value.id], node.attr))
+    return found
+
+
+def package_of(module: str, mods: dict[str, Path]) -> str:
+    """The package a module is in (a package's ``__init__`` is in itself)."""
+    return module if mods[module].name == "__init__.py" else module.rsplit(".", 1)[0]
+
+
+def private_crossings(mods: dict[str, Path]) -> list[str]:
+    """Every private name a module takes from a module of another package."""
+    known = set(mods)
+    return sorted(f"{m} takes {owner}.{name}" for m, p in mods.items() for owner, name in private_names(p, known)
+                  if owner in known and package_of(owner, mods) != package_of(m, mods))
+
+
+def command_of(module: str) -> str | None:
+    """X for hcexport.commands.X[.anything], else None."""
+    parts = module.split(".")
+    return parts[2] if len(parts) > 2 and parts[:2] == ["hcexport", "commands"] else None
+
+
+def command_crossings(g: dict[str, set[str]]) -> list[str]:
+    """Every import of one command's module by another command's."""
+    return sorted(f"{a} imports {b}" for a, deps in g.items() for b in deps
+                  if command_of(a) and command_of(b) and command_of(a) != command_of(b))
+
+
+# Left, each with its reason, until the reason goes (ARCHITECTURE.md, "Rules that keep it this way").
+ALLOWED_CROSSINGS = {
+    # sweep's cells verify through verify's run, which folds with commands/verify/compare.py: that
+    # module is pinned where it is while the trust-path mutation run (scripts/mutation.py) uses its path.
+    "hcexport.commands.sweep.run imports hcexport.commands.verify.run",
+}
+ALLOWED_PRIVATE: set[str] = set()
+
+
 def graph() -> dict[str, set[str]]:
     mods = modules()
     return {m: imports(p, set(mods)) - {m} for m, p in mods.items()}
@@ -103,6 +164,43 @@ def test_no_import_goes_up_a_layer():
 
 def test_no_import_cycle():
     assert cycles(graph()) == []
+
+
+def test_no_command_imports_another_command():
+    assert sorted(set(command_crossings(graph())) - ALLOWED_CROSSINGS) == []
+
+
+def test_no_private_name_crosses_a_package():
+    assert sorted(set(private_crossings(modules())) - ALLOWED_PRIVATE) == []
+
+
+def test_the_allowed_exceptions_are_still_needed():
+    """An exception that no longer happens is removed from its list, so it cannot hide a new one."""
+    assert ALLOWED_CROSSINGS <= set(command_crossings(graph()))
+    assert ALLOWED_PRIVATE <= set(private_crossings(modules()))
+
+
+def test_the_command_and_private_checks_can_fail():
+    """Planted: a command importing another (inside a function), a private name taken with from-import
+    and through a module's name; the same inside one package, and between modules of one command, pass."""
+    src = ("def f():\n    from hcexport.commands.verify.run import VerifyOptions\n"
+           "    from hcexport.learn.train import _validate\n"
+           "    from hcexport.formats import checkpoint as ck\n    return ck._scan, ck.__name__\n")
+    tmp = PACKAGE / "commands" / "_planted_crossing.py"
+    try:
+        tmp.write_text(src)
+        mods = modules()
+        assert "hcexport.commands._planted_crossing imports hcexport.commands.verify.run" in command_crossings(graph())
+        assert {"hcexport.commands._planted_crossing takes hcexport.learn.train._validate",
+                "hcexport.commands._planted_crossing takes hcexport.formats.checkpoint._scan"} <= set(
+                    private_crossings(mods))
+        assert not any("__name__" in c for c in private_crossings(mods))
+    finally:
+        tmp.unlink()
+    assert command_crossings({"hcexport.commands.verify.run": {"hcexport.commands.verify.compare",
+                                                               "hcexport.pipeline.compile"}}) == []
+    assert command_crossings({"hcexport.commands.sweep.run": {"hcexport.commands.compile"}}) == [
+        "hcexport.commands.sweep.run imports hcexport.commands.compile"]
 
 
 def test_every_module_has_a_layer_and_is_in_architecture_md():

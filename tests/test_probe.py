@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hcexport.commands.verify import probe
+from hcexport.analysis import probes as probe
+from hcexport.pipeline.reachability import reachability
 from hcexport.policy import DenseLayer, PiecewiseLinearPolicy, TaskContract
 from hcexport.reference import gate_forward
 
@@ -69,7 +70,7 @@ def test_reachability_witnesses_join_the_probes_and_a_miss_is_named():
     from conftest import REPO
 
     p = checkpoint.to_policy(checkpoint.load(REPO / "examples" / "cartpole_swingup_hc8.pt"))
-    w = probe.reachability(p)
+    w = reachability(p)
     assert w.skipped is None and w.count("reachable") == len(w.k) == 7 and w.count("unreachable") == 1
     assert (gate_forward(p, w.x).reference_k == w.k).all()
     assert (p.out_of_range(w.x) == 0).all()  # inside the training ranges: a range guard never refuses one
@@ -87,8 +88,8 @@ def test_without_ranges_or_a_known_task_there_are_no_witnesses():
     import dataclasses
 
     p = corner_policy()  # no training ranges
-    w = probe.reachability(p)
+    w = reachability(p)
     assert "needs the training ranges" in w.skipped and not len(w.k)
     assert "witness" not in probe.probes(p, np.zeros((3, 5), np.float32), witnesses=w).sets
     other = dataclasses.replace(p, task=dataclasses.replace(p.task, env="pendulum_spin"))
-    assert "not a task hcexport offers" in probe.reachability(other).skipped
+    assert "not a task hcexport offers" in reachability(other).skipped

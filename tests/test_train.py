@@ -57,7 +57,7 @@ def test_training_without_a_working_c_compiler_is_one_line_and_writes_nothing(tm
 
 
 def test_every_config_field_has_a_validation_rule(monkeypatch):
-    """A field added to TrainConfig without a rule in train._validate fails loudly (planted here)."""
+    """A field added to TrainConfig without a rule in train.validate fails loudly (planted here)."""
     import dataclasses
 
     import pytest
@@ -65,11 +65,11 @@ def test_every_config_field_has_a_validation_rule(monkeypatch):
     from hcexport.learn import train as train_module
     from hcexport.learn.config import TrainConfig
 
-    train_module._validate(TrainConfig())  # the defaults pass
+    train_module.validate(TrainConfig())  # the defaults pass
     Planted = dataclasses.make_dataclass("Planted", [("new_knob", float, 1.0)], bases=(TrainConfig,))
     monkeypatch.setattr(train_module, "TrainConfig", Planted)
     with pytest.raises(AssertionError, match="new_knob"):
-        train_module._validate(Planted())
+        train_module.validate(Planted())
 
 
 # -- the optimised update against the trainers before it ------------------------------------

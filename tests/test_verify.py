@@ -371,10 +371,10 @@ def test_every_reachable_subpolicy_is_chosen_by_every_backend_at_its_witness(tmp
 def lowered_at_witness(good):
     """A policy edit for ``planted``: the logit of the first sub-policy proven reachable lowered
     by more than its margin at its witness, so a backend built from it chooses another there."""
-    from hcexport.commands.verify import probe
+    from hcexport.pipeline.reachability import reachability
     from hcexport.policy import DenseLayer
 
-    w = probe.reachability(good)
+    w = reachability(good)
     k = int(w.k[0])
     margin = next(v.witness_margin for v in w.verdicts if v.k == k)
     last = good.gate[-1]
@@ -411,13 +411,13 @@ def test_a_backend_that_chooses_otherwise_at_a_witness_fails(tmp_path, monkeypat
 def test_without_the_witnesses_the_same_fault_passes(tmp_path, monkeypatch):
     """Control for the test above: the same fault and --bound-scale, with reachability switched
     off, passes; the witness check is what caught it."""
-    from hcexport.commands.verify import probe
+    from hcexport.analysis.probes import Witnesses
     from hcexport.commands.verify import run as verify
     from hcexport.formats import checkpoint
     from hcexport.formats.checkpoint import to_policy
 
     _, edit = lowered_at_witness(to_policy(checkpoint.load(BUNDLED_CARTPOLE)))
     planted(monkeypatch, BUNDLED_CARTPOLE, lambda p: edit)
-    monkeypatch.setattr(verify, "reachability", lambda policy: probe.Witnesses(skipped="switched off"))
+    monkeypatch.setattr(verify, "reachability", lambda policy: Witnesses(skipped="switched off"))
     rc, r = run_verify(BUNDLED_CARTPOLE, None, tmp_path, "--backends", "torch,c", "--bound-scale", "1e9")
     assert rc == 0 and r["passed"] and r["reachability"]["skipped"] == "switched off"

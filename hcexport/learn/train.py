@@ -350,7 +350,7 @@ class FusedBuffers:
         self.scalars = torch.zeros(3)  # critic loss, actor loss, assignment entropy
 
 
-def _validate(cfg: TrainConfig) -> None:
+def validate(cfg: TrainConfig) -> None:
     """Every field of TrainConfig has a rule here (a new field without one fails the first
     check), so no flag reaches the trainer unchecked."""
     ints = {"subpolicies": (1, checkpoint.MAX_SUBPOLICIES), "steps": (1, None), "seed": (0, envs.MAX_SEED),
@@ -459,7 +459,7 @@ def train(cfg: TrainConfig, out: Path, command: str = "",
     written or resumed from. The UI is the caller's. ``tensorboard``: a folder to write
     TensorBoard event files into as well (TensorBoardLog); not part of the run's identity.
     """
-    _validate(cfg)
+    validate(cfg)
     board = TensorBoardLog(Path(tensorboard)) if tensorboard is not None else None
     out = Path(out)
     if not out.parent.is_dir():
@@ -489,7 +489,7 @@ def finetune(cfg: TrainConfig, out: Path, init_actor: dict[str, torch.Tensor], r
     included), but each checkpoint's ``training`` also holds ``record``'s keys, and its training
     ranges are those of ``observed`` and the replay buffer together. The caller holds ``out``'s
     lock (formats/lock) and has checked ``out``."""
-    _validate(cfg)
+    validate(cfg)
     return _train(cfg, Path(out), command, progress, False, None, None, init_actor=init_actor, record=record,
                   observed=observed)
 

@@ -38,12 +38,13 @@ from typing import Any
 import numpy as np
 
 from hcexport import __version__
+from hcexport.analysis.fidelity import fidelity_record as fidelity_record  # its home; distill reports it
+from hcexport.analysis.fidelity import labels
 from hcexport.backends import NumpyPolicy
 from hcexport.errors import BadInput
 from hcexport.formats import checkpoint
 from hcexport.formats.fsutil import check_json_path
 from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.reference import gate_forward
 from hcexport.sim import envs
 from hcexport.sim.rollout import Episode, rollout, single
 from hcexport.tree import MAX_DEPTH, TreeGate, from_sklearn_arrays
@@ -164,12 +165,6 @@ def check_output(output: Path, model: Path, force: bool) -> None:
             raise BadInput(f"-o {str(output)!r} is MODEL itself; write the tree beside it")
         if not force:
             raise BadInput(f"-o {str(output)!r} already exists; pass --force to replace it")
-
-
-def labels(neural: PiecewiseLinearPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(k* [N]: the neural gate's choice, the float64 reference's first argmax; top-2 logit margin [N])."""
-    gf = gate_forward(neural, obs)
-    return gf.reference_k, gf.margin()
 
 
 def fit(obs: np.ndarray, k: np.ndarray, weights: np.ndarray | None, max_depth: int, seed: int) -> TreeGate:
@@ -297,24 +292,3 @@ def record(r: DistillResult, env: str) -> dict[str, Any]:
         "leaf_fidelity": {str(j): (None if np.isnan(f) else f) for j, f in r.leaf_fidelity.items()},
         "command": o.command,
     }
-
-
-def fidelity_record(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
-    """How often a tree-gated ``policy`` picks the neural gate's k* (the float64 reference of the
-    gate it was distilled from, kept in the checkpoint and the artifact) on float32 ``obs``, overall
-    and per leaf: {"states", "fidelity", "leaves": [{"leaf", "k", "steps", "share", "fidelity"}]}."""
-    tree = policy.tree
-    assert tree is not None
-    x = np.asarray(obs, np.float32).reshape(-1, policy.obs_dim)
-    finite = np.isfinite(x).all(axis=1)
-    x = x[finite]
-    leaf = tree.leaf_of(x)
-    agree = tree.leaf[leaf] == labels(policy.neural(), x)[0] if len(x) else np.zeros(0, bool)
-    rows = []
-    for j in np.nonzero(tree.is_leaf)[0]:
-        here = leaf == j
-        n = int(here.sum())
-        rows.append({"leaf": int(j), "k": int(tree.leaf[j]), "steps": n, "share": n / len(x) if len(x) else 0.0,
-                     "fidelity": float(agree[here].mean()) if n else None})
-    return {"states": int(len(x)), "fidelity": float(agree.mean()) if len(x) else None, "leaves": rows,
-            "neural_gate": "the gate MLP the tree was distilled from (its float64 reference, first argmax)"}

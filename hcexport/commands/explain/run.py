@@ -39,11 +39,13 @@ from matplotlib.colors import to_hex
 
 from hcexport import __version__, resources, trusted
 from hcexport.analysis import radii, reach, tree_reach
-from hcexport.analysis.domain import ON_CIRCLE, training_domain
+from hcexport.analysis.domain import ON_CIRCLE
+from hcexport.analysis.fidelity import fidelity_record
 from hcexport.backends import NumpyPolicy, Policy
 from hcexport.commands.explain import plots
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats.fsutil import atomic_dir
+from hcexport.pipeline.reachability import decide, task_domain
 from hcexport.policy import PiecewiseLinearPolicy, pre_activation
 from hcexport.quant.scheme import ACTION_FRAC, OBS_FINE_BITS, QuantizedPolicy
 from hcexport.sim import contract, envs
@@ -442,8 +444,7 @@ def phase_axes(p: PiecewiseLinearPolicy) -> list[plots.PhaseAxes]:
 def tree_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
     """usage.json's and the card's "tree": the rules (if/else, thresholds in the features' units),
     each leaf's sub-policy, share of the visited steps and fidelity to the neural gate it was
-    distilled from (commands.distill.run.fidelity_record), and the tree's node arrays."""
-    from hcexport.commands.distill.run import fidelity_record
+    distilled from (analysis.fidelity.fidelity_record), and the tree's node arrays."""
 
     assert p.tree is not None
     fid = fidelity_record(p, obs)
@@ -550,12 +551,8 @@ def prove_summary(p: PiecewiseLinearPolicy, obs: np.ndarray) -> dict[str, Any]:
         widths = radii.training_widths(p)
     except BadInput as e:
         return {"reachability": {"absent": str(e)}, "noise_radii": {"absent": str(e)}}
-    circles = contract.circles(p.env) if p.env in envs.TASKS else ()
-    domain = training_domain(p, circles)
-    if p.tree is not None:  # exact, by leaf boxes (hcexport.analysis.tree_reach)
-        result = tree_reach.decide(p, domain)[0]
-    else:
-        result = reach.decide(p, domain, REACH_TIME_LIMIT)
+    domain = task_domain(p)
+    result = decide(p, domain, REACH_TIME_LIMIT)  # a tree's exactly, by leaf boxes (hcexport.analysis.tree_reach)
     t = time.monotonic()
     wide = reach.widen_all(p, domain, result, WIDEN_TIME_LIMIT, samples=WIDEN_SAMPLES,
                            exact=None if p.tree is None else lambda d: tree_reach.decide(p, d)[0])

@@ -36,8 +36,9 @@ from hcexport.backends import NumpyPolicy
 from hcexport.commands.prove import box as box_spec
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats.fsutil import check_json_path
+from hcexport.pipeline.reachability import circles
 from hcexport.policy import PiecewiseLinearPolicy
-from hcexport.sim import contract, envs
+from hcexport.sim import envs
 from hcexport.sim.rollout import rollout, single
 
 EXACT_TIME_LIMIT = 10.0
@@ -66,10 +67,6 @@ class ProveOptions:
     """Find each verdict's widening margin (``reach.widen``)."""
     widen_resolution: float = reach.WIDEN_RESOLUTION
     widen_max_scale: float = reach.WIDEN_MAX_SCALE
-
-
-def _circles(policy: PiecewiseLinearPolicy) -> tuple[tuple[int, int], ...]:
-    return contract.circles(policy.env) if policy.env in envs.TASKS else ()
 
 
 def check(opts: ProveOptions) -> None:
@@ -158,7 +155,7 @@ def run(opts: ProveOptions, json_path: Path | None = None, progress=None) -> dic
         envs.check_contract(policy.env, policy.obs_dim, policy.act_dim, policy.observation_keys)
         radii.training_widths(policy)
     t_box = time.monotonic()
-    domain, parts = box_spec.domain(spec, policy, _circles(policy))
+    domain, parts = box_spec.domain(spec, policy, circles(policy))
     box_seconds = time.monotonic() - t_box
     t0 = time.monotonic()
     leaves = None

@@ -144,7 +144,7 @@ def config(opts: SweepOptions, cell: Cell) -> TrainConfig:
 
 def check(opts: SweepOptions) -> None:
     """Refuse a bad grid before Ray starts (each cell's TrainConfig is validated as train does)."""
-    from hcexport.learn.train import _validate as validate
+    from hcexport.learn.train import validate
 
     if isinstance(opts.cpus_per_trial, bool) or not isinstance(opts.cpus_per_trial, (int, float)) \
             or not math.isfinite(opts.cpus_per_trial) or opts.cpus_per_trial <= 0:
@@ -396,9 +396,9 @@ def reusable(opts: SweepOptions, cell: Cell) -> tuple[dict[str, Any] | None, str
 def _figures(opts: SweepOptions, cell: Cell, cfg: TrainConfig, d: Path) -> dict[str, Any]:
     """Verify the artifact against the checkpoint, evaluate the checkpoint: the cell's FIGURES.
     Both are deterministic (fixed task seeds), so a reused cell's are recomputed exactly."""
-    from hcexport.commands import evaluate
     from hcexport.commands.verify.run import VerifyOptions
     from hcexport.commands.verify.run import run as verify
+    from hcexport.pipeline.evaluate import checkpoint_returns
 
     model = d / "model.pt"
     try:
@@ -406,7 +406,7 @@ def _figures(opts: SweepOptions, cell: Cell, cfg: TrainConfig, d: Path) -> dict[
         verdict = "PASS" if ver.report["passed"] else "FAIL"
     except HcexportError as e:
         verdict = f"FAIL: {e}"
-    ev = evaluate.run(str(model), env=cell.env, episodes=cfg.final_eval_episodes, seed=0)
+    ev = checkpoint_returns(str(model), env=cell.env, episodes=cfg.final_eval_episodes, seed=0)
     return {"returns": ev["returns"], "mean_return": ev["mean"], "std_return": ev["std"],
             "distinct_subpolicies": int(sum(1 for u in ev["usage"] if u > 0)), "usage": ev["usage"],
             "verify": verdict}
@@ -452,10 +452,10 @@ def run_cell(opts: SweepOptions, cell: Cell) -> tuple[dict[str, Any], str | None
     ``recheck``) is read back; any other is trained (resuming from its snapshot unless a stale
     record was found: then from scratch), compiled, verified and evaluated, and its result.json
     written last. Runs inside a Ray worker."""
-    from hcexport.commands.compile import compile_file
     from hcexport.formats import snapshot
     from hcexport.formats.fsutil import sha256_file
     from hcexport.learn.train import train
+    from hcexport.pipeline.compile import compile_file
 
     d = cell_dir(opts, cell)
     d.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,7 @@ checkpoint's bit for bit (hcexport.formats.artifact.differences). Nothing of the
 compiled or loaded: the C is built from the checked bytes in a private folder, ONNX is loaded
 from memory, and the self-test header runs in a subprocess.
 
-Beyond the episodes, every backend is compared on probe observations (hcexport.commands.verify.probe:
+Beyond the episodes, every backend is compared on probe observations (hcexport.analysis.probes:
 random, on sub-policy boundaries, found by search for sub-policies that none of those
 chose, and the witnesses of hcexport.analysis.reach over the training domain), and every
 sub-policy is forced through act_subpolicy, so a fault in a sub-policy that no episode visits
@@ -54,13 +54,15 @@ from typing import Any
 import numpy as np
 
 from hcexport import trusted
+from hcexport.analysis.probes import Probes, Witnesses, check_witnesses, probes
 from hcexport.backends import NumpyPolicy, Policy, QuantNumpyPolicy, TorchPolicy
-from hcexport.commands.compile import CALIBRATION_SEEDS, calibrate_policy
 from hcexport.commands.verify.compare import BackendStats, BitIdentity, fold, fold_guarded
 from hcexport.commands.verify.parallel import available_cores, forked, one_blas_thread
-from hcexport.commands.verify.probe import Probes, Witnesses, check_witnesses, probes, reachability
 from hcexport.errors import BadInput, VerificationFailed
 from hcexport.formats import artifact, checkpoint
+from hcexport.pipeline.compile import in_memory_artifact
+from hcexport.pipeline.int8 import CALIBRATION_SEEDS, calibrate_policy
+from hcexport.pipeline.reachability import reachability
 from hcexport.policy import ERR_OUT_OF_RANGE, PiecewiseLinearPolicy
 from hcexport.quant import calibrate as qcal
 from hcexport.quant.scheme import QuantizedPolicy
@@ -117,8 +119,7 @@ def open_artifact(path: Path | None, ckpt: checkpoint.Checkpoint, reference: Pie
     ``path``, the reference compiled in memory with the task's contract (``int8``: calibrated
     as compile --precision int8 does)."""
     if path is None:
-        policy = dataclasses.replace(reference, sensors=contract.for_policy(reference))
-        return trusted.from_policy(policy, "c", quant=calibrate_policy(policy) if int8 else None)
+        return in_memory_artifact(reference, int8)
     art = trusted.open_artifact(Path(path))
     if art.policy.env != reference.env:  # the cause, named before the tensors it makes differ
         raise BadInput(f"the artifact is for {art.policy.env}, not {reference.env}: {Path(path)} was compiled from a "
@@ -660,7 +661,7 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         "seconds": seconds,
     }
     if reference.tree is not None:
-        from hcexport.commands.distill.run import fidelity_record
+        from hcexport.analysis.fidelity import fidelity_record
 
         report["gate"] = "tree"
         report["fidelity"] = fidelity_record(reference, visited_obs)
