@@ -1,0 +1,116 @@
+"""The decision rules under analysis.reach, each against its definition computed by brute force
+(issue 26: the mutation run's survivors in reach.py's rounding_delta, margins, certified and the
+witness search). prove's verdicts are only as sound as these:
+
+* rounding_delta is the largest E_k + E_j over two different sub-policies (E_k alone with one);
+* margins: m_k = z_k - max_{j != k} z_j, ties included (both tied leaders get 0), inf with one;
+* certified: every gap z_k - z_j strictly exceeds E_k + E_j (a gap equal to its bound is not);
+* try_witness returns the physical row of largest margin that certifies (never a non-physical
+  one, never one of margin <= 0), and the best margin among physical rows; none physical gives
+  (None, -inf).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hcexport.analysis import domain as dm
+from hcexport.analysis import reach
+from hcexport.formats import checkpoint
+from hcexport.reference import GateForward, gate_error_over_box
+from hcexport.sim import contract
+
+from conftest import REPO
+from factories import boundary_observations, random_checkpoint
+
+CARTPOLE = REPO / "examples" / "cartpole_swingup_hc8.pt"
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return checkpoint.to_policy(checkpoint.load(CARTPOLE))
+
+
+@pytest.fixture(scope="module")
+def domain(cartpole):
+    return dm.training_domain(cartpole, contract.circles(cartpole.env))
+
+
+def test_rounding_delta_is_the_largest_sum_of_two_different_bounds(cartpole, domain):
+    e = gate_error_over_box(cartpole, domain.low, domain.high)
+    brute = max(e[k] + e[j] for k in range(len(e)) for j in range(len(e)) if j != k)
+    assert reach.rounding_delta(cartpole, domain) == brute
+    assert brute > 2 * np.min(e)  # the bounds differ, so the pair matters
+
+
+def test_rounding_delta_of_a_single_sub_policy_is_its_bound(tmp_path):
+    p = checkpoint.to_policy(checkpoint.load(random_checkpoint(tmp_path / "one.pt", obs_dim=5, act_dim=1,
+                                                               num_subpolicies=1, gate_hidden=(8,), seed=2)))
+    d = dm.Domain(low=np.full(5, -1.0), high=np.full(5, 1.0), circles=(), source="test")
+    e = gate_error_over_box(p, d.low, d.high)
+    assert e.shape == (1,) and reach.rounding_delta(p, d) == float(e[0]) > 0
+
+
+def test_margins_are_each_logit_against_the_best_other_ties_included():
+    rng = np.random.default_rng(0)
+    z = rng.standard_normal((200, 5)).round(1)  # rounded: many ties
+    z[0] = [1.0, 1.0, 0.0, -1.0, 0.5]  # two tied leaders
+    z[1] = [2.0, 2.0, 2.0, 2.0, 2.0]
+    brute = np.array([[row[k] - max(row[j] for j in range(5) if j != k) for k in range(5)] for row in z])
+    assert np.array_equal(reach.margins(z), brute)
+    assert list(reach.margins(z)[0]) == [0.0, 0.0, -1.0, -2.0, -0.5] and not reach.margins(z)[1].any()
+    assert np.array_equal(reach.margins(np.array([[3.0], [-1.0]])), np.full((2, 1), np.inf))
+
+
+def test_certified_needs_every_gap_strictly_above_its_bound(cartpole, monkeypatch):
+    logits = np.array([[3.0, 1.0, 0.0],   # gaps 2, 3 against needs 2, 2: not strictly above for j = 1
+                       [3.0, 0.9, 0.0],   # gaps 2.1, 3: certified
+                       [3.0, 3.5, 0.0],   # j = 1 leads
+                       [0.0, 2.5, 1.0]])
+    bound = np.array([[1.0, 1.0, 1.0]] * 4)
+    fake = GateForward(logits=logits, error_bound=bound)
+    monkeypatch.setattr(reach, "gate_forward", lambda policy, x: fake)
+    x = np.zeros((4, cartpole.obs_dim), np.float32)
+    assert list(reach.certified(cartpole, x, 0)) == [False, True, False, False]
+    assert list(reach.certified(cartpole, x, 1)) == [False, False, False, False]  # 0.5 > 2 fails at row 2
+    bound[3] = [0.1, 0.1, 0.1]
+    assert list(reach.certified(cartpole, x, 1)) == [False, False, False, True]
+
+
+def test_certified_agrees_with_its_definition_on_real_observations(cartpole, domain):
+    from hcexport.reference import gate_forward
+
+    x = np.concatenate([domain.sample(2000, np.random.default_rng(1)),
+                        boundary_observations(cartpole, 200, seed=1)]).astype(np.float32)  # ties within rounding
+    g = gate_forward(cartpole, x)
+    for k in range(cartpole.num_subpolicies):
+        brute = np.array([all(g.logits[i, k] - g.logits[i, j] > g.error_bound[i, k] + g.error_bound[i, j]
+                              for j in range(cartpole.num_subpolicies) if j != k) for i in range(len(x))])
+        assert np.array_equal(reach.certified(cartpole, x, k), brute), k
+    assert 0 < sum(reach.certified(cartpole, x, k).sum() for k in range(8)) < len(x)
+
+
+def test_try_witness_takes_the_best_certified_physical_row_only(cartpole, domain):
+    search = reach._Search(cartpole, domain, reach.rounding_delta(cartpole, domain))
+    x = domain.sample(4000, np.random.default_rng(2)).astype(np.float32)
+    k = int(np.bincount(reach.margins(search.gate.forward(x.astype(np.float64))).argmax(1)).argmax())
+    m = search.margin(x, k)
+    ok = reach.certified(cartpole, x, k) & (m > 0)
+    order = np.argsort(-m)
+    best_certified = order[np.flatnonzero(ok[order])[0]]
+    w, best = search.try_witness(x, k)
+    assert np.array_equal(w, x[best_certified]) and best == float(m.max())
+    # a non-physical copy of a better row is never the witness
+    c = next(circle for circle in domain.circles)
+    fake = x[order[:1]].copy()
+    fake[0, c.cos] *= 1.5
+    assert not domain.physical32(fake).any()
+    w2, best2 = search.try_witness(np.concatenate([fake, x]), k)
+    assert np.array_equal(w2, w) and best2 == best
+    # only rows of positive margin count: the rows where k loses give none
+    losing = x[m <= 0]
+    w3, best3 = search.try_witness(losing, k)
+    assert w3 is None and best3 == float(m[m <= 0].max()) <= 0
+    w4, best4 = search.try_witness(fake, k)
+    assert w4 is None and best4 == -np.inf
