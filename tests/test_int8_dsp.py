@@ -7,7 +7,8 @@ numpy-int8's integers (hcexport/quant/scheme.py), bit for bit:
 * the layer kernels alone (c_runtime/tests/quant/dsp_main.c) on random layers of every shape
   class, inputs at -32768 and 32767, weights at +-127, shifts 0-31, accumulators that saturate the
   ReLU both ways and ties of the rounding, on each board and path (the portable C's four-row and
-  one-row forms both: the M0 sums one row at a time at -O2, see HC_Q_ROW_BLOCKS);
+  one-row forms both: the M0 sums one row at a time at -O2, see HC_Q_ROW_BLOCKS), and the DSP path
+  built by clang as well as GCC;
 * the bundled cartpole's controller (c_runtime/tests/quant/quant_main.c): k, action_q and every
   int32 logit of 10,000 observations in the training ranges and the quantisation test sets, and
   the float action bits of the same observations, on the M4F at -O2, -Os and -O0 and on the M7;
@@ -31,9 +32,9 @@ from test_quant import art, episodes, policy, qp, sets, vectors_header  # noqa: 
 
 from hcexport.quant import scheme
 from hcexport.targets.firmware.boards import board
-from hcexport.targets.firmware.build import build_elf, run_qemu
+from hcexport.targets.firmware.build import build_elf, link_script, run_qemu, startup_c
 
-from conftest import REPO
+from conftest import REPO, WARNINGS
 from faults import replace_once
 
 QUANT_TESTS = REPO / "c_runtime" / "tests" / "quant"
@@ -177,6 +178,31 @@ def test_layer_kernels_match_numpy_on_every_shape(cases, small_cases, tmp_path, 
     m = re.search(r"dsp: (\d+) cases, (\d+) differ, path (\w+)", out)
     want_path = "dsp" if name in DSP_BOARDS and not extra else "portable"
     assert m and (int(m.group(1)), int(m.group(2)), m.group(3)) == (count, 0, want_path) and rc == 0, out[-3000:]
+
+
+THUMB = ["--target=thumbv7em-none-eabihf", "-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
+
+
+@pytest.mark.skipif(shutil.which("clang") is None, reason="needs clang")
+@pytest.mark.parametrize("opt", ["-O2", "-Os"])
+def test_clang_builds_the_dsp_path_with_the_same_bits(cases, tmp_path, opt):
+    """The inline assembly as clang's integrated assembler reads it: dsp_main.c and startup.c by
+    clang for thumbv7em (freestanding, no C library), linked with libgcc alone, on the M4F."""
+    b = board("mps2-an386")
+    objs = []
+    for src in (startup_c(), DSP_MAIN):
+        obj = tmp_path / f"{src.stem}.o"
+        proc = subprocess.run(["clang", *THUMB, "-std=c99", opt, "-ffreestanding", "-nostdlib", *WARNINGS,
+                               "-I", str(RUNTIME.parent), "-I", str(cases), "-c", str(src), "-o", str(obj)],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[:2000]
+        objs.append(obj)
+    (tmp_path / "link.ld").write_text(link_script(b), encoding="ascii")
+    elf = tmp_path / "dsp.elf"
+    subprocess.run(["arm-none-eabi-gcc", *b.cflags, "-nostdlib", "-T", str(tmp_path / "link.ld"), *map(str, objs),
+                    "-lgcc", "-o", str(elf)], check=True, capture_output=True, text=True, timeout=120)
+    rc, out = run_qemu(b, elf, 120, icount=False)
+    assert rc == 0 and f"dsp: {CASES} cases, 0 differ, path dsp" in out, out[-3000:]
 
 
 # -- planted faults in the DSP path ------------------------------------------------------------
