@@ -231,7 +231,7 @@ def same_object(ours: Any, theirs: Any) -> bool:
     against torch's storage of the same bytes or its object)."""
     import torch
 
-    from hcexport.formats import checkpoint
+    from hcexport.formats import unpickler
 
     todo = [(ours, theirs)]
     seen = set()  # pairs compared already: a mutation that makes the memo share a list makes a DAG
@@ -240,19 +240,19 @@ def same_object(ours: Any, theirs: Any) -> bool:
         if (id(a), id(b)) in seen:
             continue
         seen.add((id(a), id(b)))
-        if isinstance(a, checkpoint._Storage):  # a storage the pickle names outside a tensor
+        if isinstance(a, unpickler._Storage):  # a storage the pickle names outside a tensor
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TypedStorage is deprecated
                 if not (isinstance(b, torch.storage.TypedStorage) and bytes(b.untyped().tolist()) == a.values.tobytes()):
                     return False
-        elif isinstance(a, checkpoint._Global):  # a global of the list the pickle leaves as a value
+        elif isinstance(a, unpickler._Global):  # a global of the list the pickle leaves as a value
             if isinstance(b, (dict, list, tuple, str, int, float, bool, type(None), torch.Tensor)):
                 return False
         elif isinstance(b, torch.Tensor):
             t = b.detach().contiguous()
             if t.dtype == torch.bfloat16:
                 t = t.view(torch.int16)
-            if not (isinstance(a, checkpoint.Tensor) and a.dtype == str(b.dtype).replace("torch.", "")
+            if not (isinstance(a, unpickler.Tensor) and a.dtype == str(b.dtype).replace("torch.", "")
                     and a.shape == tuple(b.shape) and a.values.tobytes() == t.numpy().tobytes()):
                 return False
         elif isinstance(b, dict):

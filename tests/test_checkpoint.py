@@ -12,7 +12,7 @@ import torch
 
 from hcexport.cli import main
 from hcexport.errors import BadCheckpoint
-from hcexport.formats import checkpoint
+from hcexport.formats import checkpoint, torchzip
 
 from factories import random_checkpoint
 
@@ -81,7 +81,7 @@ def test_weights_only_is_the_second_line_of_defence(tmp_path, good, monkeypatch)
     data = raw(good)
     data["evaluation"] = Evil(marker)
     bad = resave(tmp_path, data)
-    monkeypatch.setattr(checkpoint, "_check_global", lambda *a: None)
+    monkeypatch.setattr(torchzip, "_check_global", lambda *a: None)
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     with pytest.raises(BadCheckpoint, match="weights-only"):
         checkpoint.load(bad)
@@ -432,8 +432,8 @@ def test_a_damaged_zip_is_always_one_line(good, monkeypatch):
     import random
 
     met = set()
-    real = checkpoint._first_line
-    monkeypatch.setattr(checkpoint, "_first_line", lambda e, limit=200: (met.add(type(e).__name__), real(e, limit))[1])
+    real = torchzip._first_line
+    monkeypatch.setattr(torchzip, "_first_line", lambda e, limit=200: (met.add(type(e).__name__), real(e, limit))[1])
     raw = good.read_bytes()
     first_cd = raw.find(b"PK\x01\x02")
     rng = random.Random(0)

@@ -14,7 +14,7 @@ import torch
 
 from hcexport.cli import main
 from hcexport.errors import BadCheckpoint
-from hcexport.formats import checkpoint
+from hcexport.formats import checkpoint, torchzip
 
 from conftest import REPO
 from factories import random_checkpoint
@@ -402,14 +402,14 @@ def test_the_pickle_is_bounded_in_bytes_and_opcodes(tmp_path, monkeypatch):
     """The scan (first, for load and read_plain alike) and the unpickler (the scan disabled) both
     stop at MAX_PICKLE_OPS; the scan refuses a pickle over MAX_PICKLE_BYTES before decoding it."""
     path = archive(tmp_path, [None] * 600)  # 600 NONEs, MARK, APPENDS, EMPTY_LIST, PROTO, STOP (+ BINPUT)
-    monkeypatch.setattr(checkpoint, "MAX_PICKLE_OPS", 500)
+    monkeypatch.setattr(torchzip, "MAX_PICKLE_OPS", 500)
     with pytest.raises(BadCheckpoint, match=r"its pickle runs more than 500 opcodes; refused$"):
         read(path)
     with pytest.raises(BadCheckpoint, match=r"its pickle runs more than 500 opcodes; refused$"):
         checkpoint._unpickle(path, checkpoint._archive(path, path.read_bytes()))
-    monkeypatch.setattr(checkpoint, "MAX_PICKLE_OPS", 700)
+    monkeypatch.setattr(torchzip, "MAX_PICKLE_OPS", 700)
     assert read(path) == [None] * 600
-    monkeypatch.setattr(checkpoint, "MAX_PICKLE_BYTES", 100)
+    monkeypatch.setattr(torchzip, "MAX_PICKLE_BYTES", 100)
     with pytest.raises(BadCheckpoint, match=r"has a pickle of 6\d\d bytes, over the 100-byte limit"):
         read(path)
 
