@@ -6,9 +6,9 @@ numpy-int8's integers (hcexport/quant/scheme.py), bit for bit:
 
 * the layer kernels alone (c_runtime/tests/quant/dsp_main.c) on random layers of every shape
   class, inputs at -32768 and 32767, weights at +-127, shifts 0-31, accumulators that saturate the
-  ReLU both ways and ties of the rounding, on each board and path (the portable C's four-row and
-  one-row forms both: the M0 sums one row at a time at -O2, see HC_Q_ROW_BLOCKS), and the DSP path
-  built by clang as well as GCC;
+  ReLU both ways and ties of the rounding, on each board (M4F, M7, M3, M0, rv32imac, rv32imafc,
+  AArch64) and path (the portable C's four-row and one-row forms both: the M0 sums one row at a
+  time at -O2, see HC_Q_ROW_BLOCKS), and the DSP path built by clang as well as GCC;
 * the bundled cartpole's controller (c_runtime/tests/quant/quant_main.c): k, action_q and every
   int32 logit of 10,000 observations in the training ranges and the quantisation test sets, and
   the float action bits of the same observations, on the M4F at -O2, -Os and -O0 and on the M7;
@@ -43,6 +43,8 @@ QUANT_MAIN = QUANT_TESTS / "quant_main.c"
 RUNTIME = REPO / "c_runtime" / "hc_runtime_q.h"
 DSP_BOARDS = ("mps2-an386", "mps2-an500")
 PORTABLE_BOARDS = ("mps2-an385", "microbit")
+OTHER_BOARDS = ("sifive-e", "riscv32-virt", "aarch64-virt")
+"""Boards of other architectures: the portable C (RISC-V has no packed-SIMD extension in QEMU)."""
 
 pytestmark = pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None or shutil.which("qemu-system-arm") is None,
                                 reason="needs arm-none-eabi-gcc and qemu-system-arm")
@@ -166,12 +168,16 @@ def run_kernels(board_name: str, runtime_dir: Path, cases_dir: Path, out: Path, 
 KERNEL_BUILDS = {**{f"{name} {opt}": (name, opt, ()) for name in DSP_BOARDS for opt in ("-O2", "-Os")},
                  "mps2-an386 -O0": ("mps2-an386", "-O0", ()),
                  "mps2-an386 -O2 portable": ("mps2-an386", "-O2", ("-DHC_Q_PORTABLE",)),
-                 **{f"{name} {opt}": (name, opt, ()) for name in PORTABLE_BOARDS for opt in ("-O2", "-Os")}}
+                 **{f"{name} {opt}": (name, opt, ()) for name in PORTABLE_BOARDS + OTHER_BOARDS
+                    for opt in ("-O2", "-Os")}}
 
 
 @pytest.mark.parametrize("build", KERNEL_BUILDS)
 def test_layer_kernels_match_numpy_on_every_shape(cases, small_cases, tmp_path, build):
     name, opt, extra = KERNEL_BUILDS[build]
+    tools = board(name).toolchain
+    if shutil.which(tools.cc) is None or shutil.which(tools.qemu) is None:
+        pytest.skip(f"needs {tools.cc} and {tools.qemu}")
     count = SMALL_CASES if name == "microbit" else CASES
     rc, out = run_kernels(name, RUNTIME.parent, small_cases if name == "microbit" else cases, tmp_path / "dsp.elf",
                           opt, extra)
@@ -293,3 +299,31 @@ def test_the_dsp_cores_use_smlad_and_the_others_do_not(art, tmp_path):  # noqa: 
     for name in PORTABLE_BOARDS:
         code = disassembly(art, name, tmp_path)
         assert not re.search(r"^(smlad|sxtb16)\b", code, re.M), name
+
+
+# -- what it costs (emulated instructions, deterministic under -icount) ---------------------------
+
+def step_ticks(art_dir: Path, vectors: Path, out: Path, opt: str, extra: tuple[str, ...] = ()) -> int:
+    """SysTick ticks of every hc_policy_act call on the float observations (quant_main.c
+    -DHC_Q_COUNT -DHC_Q_FLOAT), on the M4F under -icount: 40 instructions a tick."""
+    b = board("mps2-an386")
+    elf = build_elf(b, [QUANT_MAIN], [art_dir, vectors], out, opt, ("-DHC_Q_COUNT", "-DHC_Q_FLOAT", *extra))
+    rc, text = run_qemu(b, elf, 300, icount=True)
+    m = re.search(r"count: (\d+) calls, min (\d+), max (\d+), total (\d+) ticks", text)
+    assert rc == 0 and m, text[-2000:]
+    return int(m.group(4))
+
+
+@pytest.mark.parametrize("opt", ["-O2", "-Os"])
+def test_the_m4f_int8_step_costs_at_most_three_quarters_of_the_float32_step(art, observations, tmp_path, opt):  # noqa: F811
+    """Issue 28's target on emulated Cortex-M4F, the same flags: hc_policy_act of the int8 header
+    takes at most 0.75x the instructions of the float32 header's over the same 10,000+
+    observations; and the DSP path is what does it: the portable C on the same core takes more
+    than 1.5 times as many (the control)."""
+    from hcexport.commands.compile import compile_file
+    compile_file(REPO / "examples" / "cartpole_swingup_hc8.pt", tmp_path / "f32")
+    int8 = step_ticks(art, observations, tmp_path / "q8.elf", opt)
+    float32 = step_ticks(tmp_path / "f32", observations, tmp_path / "f32.elf", opt)
+    portable = step_ticks(art, observations, tmp_path / "portable.elf", opt, ("-DHC_Q_PORTABLE",))
+    assert int8 <= 0.75 * float32, (int8, float32)
+    assert portable > 1.5 * int8, (portable, int8)
