@@ -68,9 +68,18 @@ def test_finetuning_updates_move_the_imitated_actor_by_small_steps(imitated, tmp
     assert 0 < moved < 1.5 * 20 * TrainConfig().lr, moved
 
 
-def test_finetune_steps_is_checked(tmp_path):
+def test_finetune_steps_is_checked(tmp_path, monkeypatch):
+    """Bad fine-tuning options are refused before any episode runs (train's rules too: its --seed
+    range is narrower than imitate's); planted: train's rules left to fine-tuning's start (an
+    episode ran)."""
+    def no_episode(*a, **k):
+        raise AssertionError("an episode ran before the options were checked")
+
+    monkeypatch.setattr(learn_imitate, "rollout", no_episode)
     with pytest.raises(BadInput, match="--finetune-steps is -1"):
         hcexport.imitate(teacher, env=ENV, subpolicies=2, out=tmp_path / "s.pt", finetune_steps=-1)
     with pytest.raises(BadInput, match="ends in '.train.jsonl'"):
         hcexport.imitate(teacher, env=ENV, subpolicies=2, out=tmp_path / "s.train.jsonl", finetune_steps=5)
+    with pytest.raises(BadInput, match="--seed is 4294967296, expected an integer 0 .. 4294967295"):
+        hcexport.imitate(teacher, env=ENV, subpolicies=2, out=tmp_path / "s.pt", finetune_steps=5, seed=2**32)
     assert not list(tmp_path.iterdir())

@@ -50,6 +50,7 @@ from hcexport.formats import checkpoint, lock
 from hcexport.formats.teachers import Teacher
 from hcexport.learn.config import TrainConfig
 from hcexport.learn.train import SIDE_SUFFIXES, finetune
+from hcexport.learn.train import validate as validate_train
 from hcexport.model import Architecture, HCActor, deployed_action, first_argmax_onehot, gumbel_straight_through
 from hcexport.provenance import shareable_command
 from hcexport.sensors import FeatureRanges
@@ -159,6 +160,8 @@ def validate(cfg: ImitateConfig) -> envs.TaskSpec:
             raise BadInput(f"--{name.replace('_', '-')} is {list(widths)!r}: every hidden width must be 1 .. "
                            f"{checkpoint.MAX_WIDTH}")
     envs.check_seeds(cfg.eval_seed, cfg.eval_episodes, "--eval-seed")
+    if cfg.finetune_steps:  # train's own rules (its --seed range), before any episode is run
+        validate_train(finetune_config(cfg))
     return envs.spec(cfg.env)
 
 

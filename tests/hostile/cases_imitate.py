@@ -116,6 +116,8 @@ def cases() -> list[Case]:
         Case("flag-imitate-finetune-steps-huge", _flag("--finetune-steps", "1000000000"), 2,
              r"--finetune-steps is 1000000000, expected an integer 0"),
         Case("flag-imitate-finetune-steps-text", _flag("--finetune-steps", "many"), 2, r"invalid int value"),
+        Case("flag-imitate-finetune-seed-beyond-train", _flag("--finetune-steps", "5", "--seed", "4294967296"), 2,
+             r"--seed is 4294967296, expected an integer 0 \.\. 4294967295"),
         Case("flag-imitate-finetune-output-is-a-side-file", _finetune_side, 2,
              r"ends in '\.train\.jsonl', the name of a file fine-tuning writes"),
     ]
