@@ -136,9 +136,14 @@ HC_Q_INLINE int32_t hc_q_dot(size_t n, const int8_t *w, const int16_t *x, int32_
  *   - the requantisation in one 64-bit multiply-accumulate (hc_q_requantize_pos) and the ReLU
  *     and int16 clamp in one USAT.
  * The interleaving lives inside the gate: the logits, the only output of the gate, are in order.
- * HC_Q_PORTABLE forces the portable C on such a core (the tests compare the two on the board).
+ * The words are loaded at any address (a weight row of 5 bytes, an int16 buffer), so the path
+ * also needs the compiler's leave to access memory unaligned (__ARM_FEATURE_UNALIGNED: GCC's
+ * default for these cores; clang's for a bare-metal target only with -munaligned-access; neither
+ * with -mno-unaligned-access), and a firmware that sets the core's CCR.UNALIGN_TRP must build
+ * with HC_Q_PORTABLE. HC_Q_PORTABLE forces the portable C on such a core (the tests compare the
+ * two on the board).
  */
-#if defined(__ARM_FEATURE_DSP) && defined(__GNUC__) && !defined(HC_Q_PORTABLE)
+#if defined(__ARM_FEATURE_DSP) && defined(__ARM_FEATURE_UNALIGNED) && defined(__GNUC__) && !defined(HC_Q_PORTABLE)
 #define HC_Q_DSP 1
 #else
 #define HC_Q_DSP 0

@@ -168,6 +168,7 @@ def run_kernels(board_name: str, runtime_dir: Path, cases_dir: Path, out: Path, 
 KERNEL_BUILDS = {**{f"{name} {opt}": (name, opt, ()) for name in DSP_BOARDS for opt in ("-O2", "-Os")},
                  "mps2-an386 -O0": ("mps2-an386", "-O0", ()),
                  "mps2-an386 -O2 portable": ("mps2-an386", "-O2", ("-DHC_Q_PORTABLE",)),
+                 "mps2-an386 -O2 -mno-unaligned-access": ("mps2-an386", "-O2", ("-mno-unaligned-access",)),
                  **{f"{name} {opt}": (name, opt, ()) for name in PORTABLE_BOARDS + OTHER_BOARDS
                     for opt in ("-O2", "-Os")}}
 
@@ -189,16 +190,24 @@ def test_layer_kernels_match_numpy_on_every_shape(cases, small_cases, tmp_path, 
 THUMB = ["--target=thumbv7em-none-eabihf", "-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
 
 
+CLANG_BUILDS = {"-O2 -munaligned-access": ("-O2", ("-munaligned-access",), "dsp"),
+                "-Os -munaligned-access": ("-Os", ("-munaligned-access",), "dsp"),
+                "-O2 (clang's bare-metal default: no unaligned access)": ("-O2", (), "portable")}
+
+
 @pytest.mark.skipif(shutil.which("clang") is None, reason="needs clang")
-@pytest.mark.parametrize("opt", ["-O2", "-Os"])
-def test_clang_builds_the_dsp_path_with_the_same_bits(cases, tmp_path, opt):
+@pytest.mark.parametrize("build", CLANG_BUILDS)
+def test_clang_builds_the_dsp_path_with_the_same_bits(cases, tmp_path, build):
     """The inline assembly as clang's integrated assembler reads it: dsp_main.c and startup.c by
-    clang for thumbv7em (freestanding, no C library), linked with libgcc alone, on the M4F."""
+    clang for thumbv7em (freestanding, no C library), linked with libgcc alone, on the M4F. clang
+    allows unaligned access on a bare-metal target only when told (-munaligned-access); without
+    it the portable C runs, with the same bits."""
+    opt, extra, path = CLANG_BUILDS[build]
     b = board("mps2-an386")
     objs = []
     for src in (startup_c(), DSP_MAIN):
         obj = tmp_path / f"{src.stem}.o"
-        proc = subprocess.run(["clang", *THUMB, "-std=c99", opt, "-ffreestanding", "-nostdlib", *WARNINGS,
+        proc = subprocess.run(["clang", *THUMB, *extra, "-std=c99", opt, "-ffreestanding", "-nostdlib", *WARNINGS,
                                "-I", str(RUNTIME.parent), "-I", str(cases), "-c", str(src), "-o", str(obj)],
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[:2000]
@@ -208,7 +217,7 @@ def test_clang_builds_the_dsp_path_with_the_same_bits(cases, tmp_path, opt):
     subprocess.run(["arm-none-eabi-gcc", *b.cflags, "-nostdlib", "-T", str(tmp_path / "link.ld"), *map(str, objs),
                     "-lgcc", "-o", str(elf)], check=True, capture_output=True, text=True, timeout=120)
     rc, out = run_qemu(b, elf, 120, icount=False)
-    assert rc == 0 and f"dsp: {CASES} cases, 0 differ, path dsp" in out, out[-3000:]
+    assert rc == 0 and f"dsp: {CASES} cases, 0 differ, path {path}" in out, out[-3000:]
 
 
 # -- planted faults in the DSP path ------------------------------------------------------------
