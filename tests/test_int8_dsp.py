@@ -11,7 +11,8 @@ numpy-int8's integers (hcexport/quant/scheme.py), bit for bit:
   time at -O2, see HC_Q_ROW_BLOCKS), and the DSP path built by clang as well as GCC;
 * the bundled cartpole's controller (c_runtime/tests/quant/quant_main.c): k, action_q and every
   int32 logit of 10,000 observations in the training ranges and the quantisation test sets, and
-  the float action bits of the same observations, on the M4F at -O2, -Os and -O0 and on the M7;
+  the float action bits of the same observations, on the M4F at -O2, -Os and -O0, on the M7, the
+  M3, rv32imac, rv32imafc and AArch64;
 * planted faults in the DSP path only (a zero- instead of sign-extension, the repacking of the
   observation swapped, the interleaving of a hidden layer swapped, the requantisation's rounding
   constant or its sign term changed): each is caught on the M4F, and the portable build of the
@@ -276,13 +277,18 @@ def observations(policy, qp, sets, tmp_path_factory) -> Path:  # noqa: F811 (fix
 
 
 CONTROLLER_BUILDS = {"mps2-an386 -O2": ("mps2-an386", "-O2"), "mps2-an386 -Os": ("mps2-an386", "-Os"),
-                     "mps2-an386 -O0": ("mps2-an386", "-O0"), "mps2-an500 -Os": ("mps2-an500", "-Os")}
+                     "mps2-an386 -O0": ("mps2-an386", "-O0"), "mps2-an500 -Os": ("mps2-an500", "-Os"),
+                     "mps2-an385 -Os": ("mps2-an385", "-Os"), "sifive-e -Os": ("sifive-e", "-Os"),
+                     "riscv32-virt -O2": ("riscv32-virt", "-O2"), "aarch64-virt -O2": ("aarch64-virt", "-O2")}
+"""The micro:bit's 256 KB of flash do not hold these vectors: tests/test_quant.py runs 1,500 there."""
 
 
 @pytest.mark.parametrize("build", CONTROLLER_BUILDS)
 def test_the_controller_gives_numpy_int8s_bits_on_10000_observations(art, observations, tmp_path, build):  # noqa: F811
     name, opt = CONTROLLER_BUILDS[build]
     b = board(name)
+    if shutil.which(b.toolchain.cc) is None or shutil.which(b.toolchain.qemu) is None:
+        pytest.skip(f"needs {b.toolchain.cc} and {b.toolchain.qemu}")
     elf = build_elf(b, [QUANT_MAIN], [art, observations], tmp_path / "quant.elf", opt, ("-DHC_Q_LOGITS", "-DHC_Q_EDGES"))
     rc, out = run_qemu(b, elf, 300, icount=False)
     m = re.search(r"quant: (\d+) vectors, (\d+) differ", out)
