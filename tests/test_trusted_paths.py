@@ -167,7 +167,7 @@ def test_the_selftest_runs_and_fails_naming_the_vector(made, tmp_path):
     ('#include <stdio.h>\nint main(void) { printf("hcexport-selftest 32 0\\n"); return 0; }\n', "printed no result"),
     ('#include <stdio.h>\nint main(void) { printf("something 32 0 0\\n"); return 0; }\n', "printed no result"),
     ('#include <stdio.h>\nint main(void) { printf("hcexport-selftest 32 0 0\\n"); return 2; }\n', r"\(exit 2\)"),
-    ("int main(void) { for (;;) {} }\n", "ran over 1 s"),
+    ("#include <unistd.h>\nint main(void) { sleep(4); return 0; }\n", "ran over 1 s"),  # ends, but late
 ])
 def test_a_selftest_that_does_not_say_its_result_is_an_error(made, tmp_path, monkeypatch, main, says):
     t = trusted.open_artifact(made[1])
