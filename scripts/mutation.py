@@ -111,8 +111,8 @@ C_TESTS: dict[str, tuple[str, ...]] = {
         "tests/test_c_build.py", "-k", f"({NOT_PLANTS}) and (unit_tests or guard or tie or nan or nonfinite)"),
     "c_runtime/hc_runtime_q.h": (
         "tests/test_quant.py::test_primitives_are_gemmlowps_in_numpy_and_c",
-        "tests/test_quant.py::test_tanh_table_accuracy_and_c", NEW,
-        "-k", f"({NOT_PLANTS}) and (primitives or tanh or half_step or gemmlowp or int8)"),
+        "tests/test_quant.py::test_tanh_table_accuracy_and_c", NEW, "tests/test_int8_dsp.py",
+        "-k", f"({NOT_PLANTS}) and (primitives or tanh or half_step or gemmlowp or int8 or layer_kernels or dsp_path)"),
 }
 C_TIMEOUT_S = 300
 PYTEST = ("-p", "no:xdist", "-p", "no:cacheprovider", "-o", "addopts=", "-q")
