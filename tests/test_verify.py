@@ -162,6 +162,21 @@ def test_a_fault_in_a_subpolicy_no_episode_visits_is_caught(tmp_path, model, mon
     assert r["coverage"]["exercised"] == 8 and j in r["coverage"]["chosen_on_probes"]
 
 
+def test_a_backend_that_ignores_the_forced_subpolicy_is_not_counted_as_exercising_it(tmp_path, model, monkeypatch):
+    """coverage.exercised counts the sub-policies that torch and every backend ran when forced:
+    8 of 8 here, and fewer once the C's act_subpolicy plays the gate's choice instead (which also
+    fails the forced comparison)."""
+    from hcexport.targets.c.build import CPolicy
+
+    rc, r = run_verify(model, None, tmp_path, "--backends", "c")
+    assert rc == 0 and r["coverage"]["exercised"] == 8 and r["coverage"]["forced"] == list(range(8))
+    monkeypatch.setattr(CPolicy, "act_subpolicy", lambda self, j, x: self.act(x))
+    (tmp_path / "ignored").mkdir()
+    rc, r = run_verify(model, None, tmp_path / "ignored", "--backends", "c")
+    assert rc == 1 and r["backends"]["c"]["forced"]["first_failure"] is not None
+    assert r["coverage"]["exercised"] < 8 and r["coverage"]["exercised"] == len(r["coverage"]["forced"])
+
+
 def test_a_gate_fault_for_an_unvisited_subpolicy_is_caught_by_the_probes(tmp_path, model, monkeypatch):
     """The logit row of an unvisited sub-policy raised: its region grows, but no episode state
     falls in it; the probe observations see flips far outside the rounding bound."""

@@ -149,7 +149,7 @@ def _checks(report: dict[str, Any]) -> list[str]:
     lines += [_arbitration_line(k, v) for k, v in b.items()]
     d = cov["num_subpolicies"]
     lines.append(f"sub-policies exercised: {cov['exercised']} of {d} (chosen by the gate: "
-                 f"{len(cov['visited_in_episodes'])} in the episodes, {_probe_choices(cov)}; all {d} "
+                 f"{len(cov['visited_in_episodes'])} in the episodes, {_probe_choices(cov)}; {len(cov['forced'])} of {d} "
                  f"forced through act_subpolicy on {cov['probes']['forced_observations']} observations"
                  + (_reachability(reach) if reach else "") + ")")
     lines.append("gate rounding actually met: max |logit - float64 logit| "

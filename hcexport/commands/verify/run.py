@@ -424,10 +424,12 @@ def check_options(opts: VerifyOptions) -> None:
 def _probe(stats: dict[str, BackendStats], forced: dict[str, BackendStats], pr: Probes,
            deployed: PiecewiseLinearPolicy, reference: PiecewiseLinearPolicy, torch_policy: Policy,
            backends: dict[str, Policy], opts: VerifyOptions, identity: dict[str, BitIdentity],
-           quant: dict[str, QuantCheck]) -> None:
+           quant: dict[str, QuantCheck]) -> list[int]:
     """Compare every backend with torch on every probe set, then with each sub-policy forced (and
     a PIL backend with the host C, into ``identity``). Torch's side of each set (its actions, the
-    bound) is computed once and shared; each backend's stats fold the sets in the same order."""
+    bound) is computed once and shared; each backend's stats fold the sets in the same order.
+    Returns the sub-policies exercised: those that torch and every backend ran, forced, on at
+    least one observation (act_subpolicy's code is the sub-policy on every row it ran)."""
     for set_name, x in pr.sets.items():
         if not len(x):
             continue
@@ -441,11 +443,14 @@ def _probe(stats: dict[str, BackendStats], forced: dict[str, BackendStats], pr: 
                 check_identical(identity[name], backend, "probes", where, x, actions, k, logits)
     x = pr.forced
     gf = gate_forward(reference, x)
+    exercised = []
     for j in range(reference.num_subpolicies):
         ref_actions, ref_k = torch_policy.act_subpolicy(j, x)
         ref_bound = action_bound(reference, x, ref_k)
+        ran = bool(np.any(np.asarray(ref_k) == j))
         for name, backend in backends.items():
             actions, k = backend.act_subpolicy(j, x)
+            ran = ran and bool(np.any(np.asarray(k) == j))
             q = quant.get(name)
             bound = ref_bound if q is None else ref_bound + q.action(reference, x, j)
             fold(forced[name], gf, x, ref_k, ref_actions, k, actions, opts.action_tol, {"forced_subpolicy": j},
@@ -453,6 +458,9 @@ def _probe(stats: dict[str, BackendStats], forced: dict[str, BackendStats], pr: 
             if name in identity and isinstance(backend, PilPolicy):
                 host_actions, host_k = backend.host.act_subpolicy(j, x)
                 identity[name].fold("forced", {"forced_subpolicy": j}, x, host_k, host_actions, k, actions)
+        if ran:
+            exercised.append(j)
+    return exercised
 
 
 @dataclass(frozen=True)
@@ -584,7 +592,8 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
         pr = probes(reference, visited_obs, seed=opts.seed, witnesses=witnesses)
         probe_stats = {name: BackendStats() for name in others}
         forced_stats = {name: BackendStats() for name in others}
-        _probe(probe_stats, forced_stats, pr, art.policy, reference, torch_policy, others, opts, identity, quant)
+        exercised = _probe(probe_stats, forced_stats, pr, art.policy, reference, torch_policy, others, opts, identity,
+                           quant)
         if c_int8 is not None and q_ref is not None:
             for set_name, x in pr.sets.items():
                 if len(x):
@@ -651,8 +660,8 @@ def _run(opts: VerifyOptions, progress: Callable[[int, int], None] | None) -> Ve
             "chosen_on_physical_probes": (None if pr.chosen_in_domain is None
                                           else sorted(set().union(*pr.chosen_in_domain.values()))),
             "chosen": chosen,
-            "forced": list(range(reference.num_subpolicies)),
-            "exercised": reference.num_subpolicies,
+            "forced": exercised,
+            "exercised": len(exercised),
             "probes": pr.to_json(),
         },
         "backends": backends,
