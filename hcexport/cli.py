@@ -82,7 +82,7 @@ def _cmd_compile(args: argparse.Namespace) -> int:
     result = compile_file(args.model, args.output, target=args.target, name=args.name, force=args.force,
                           safe_action=args.safe_action, ranges_from_episodes=args.ranges_from_episodes,
                           range_guard=args.range_guard, tanh=args.tanh, precision=args.precision,
-                          packages=not args.no_packages)
+                          packages=not args.no_packages, fma=args.fma)
     stats = result.manifest["stats"]
     p = result.policy
     print(f"compiled {args.model} -> {result.out_dir}/ ({', '.join(result.files)})")
@@ -303,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--precision", default="float32",  # checked by the library: one line, exit 2
                    help="float32, or int8: the fixed-point C (int8 gate, int16 activations, no float in "
                         "NAME_act_q), calibrated on the training ranges and episodes on task seeds 1000-1004")
+    c.add_argument("--fma", action="store_true",
+                   help="every multiply-add one explicit fused multiply-add (fmaf): bits defined as fused, the same "
+                        "on every core with a hardware FMA (x86-64 FMA3, AArch64, Cortex-M4F/M7, RISC-V F)")
     c.add_argument("--no-packages", action="store_true",
                    help="leave out the build-system files (CMakeLists.txt, module.yml, library.json, library.properties)")
     c.set_defaults(func=_cmd_compile)

@@ -69,14 +69,16 @@ class Trusted:
     """The artifact folder it was read from; None when generated in this process."""
     quant: QuantizedPolicy | None = None
     """A --precision int8 artifact's integer controller (its NAME.h is the fixed-point header)."""
+    fma: bool = False
+    """Compiled with --fma: its C fuses every multiply-add (hc_runtime_fma.h), and needs a hardware FMA."""
 
 
 def from_policy(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
-                tanh: str = "builtin", quant: QuantizedPolicy | None = None) -> Trusted:
+                tanh: str = "builtin", quant: QuantizedPolicy | None = None, fma: bool = False) -> Trusted:
     """The artifact of ``policy`` generated in memory (what verify runs without --artifact)."""
     quant = guarded(quant, policy) if quant is not None else None
-    return Trusted(policy, render_files(policy, target, name, tanh=tanh, quant=quant),
-                   name if target == "c" else None, None, quant)
+    return Trusted(policy, render_files(policy, target, name, tanh=tanh, quant=quant, fma=fma),
+                   name if target == "c" else None, None, quant, fma)
 
 
 def _c_name(art: artifact.Artifact) -> str | None:
@@ -125,11 +127,14 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
     packages = art.manifest["c"].get("packages", False) if name else False
     if packages is not True and packages is not False:
         raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.packages' is {str(packages)[:20]!r}; expected true or false")
+    fma = art.manifest["c"].get("fma", False) if name else False
+    if fma is not True and fma is not False:
+        raise BadArtifact(f"{art.path / artifact.MANIFEST}: 'c.fma' is {str(fma)[:20]!r}; expected true or false")
     # the range guard is the float policy's (the manifest's), applied by the integer controller too
     quant = guarded(art.quant, art.policy) if art.quant is not None else None
     try:
         expected = render_files(art.policy, "c" if name else "onnx", name or DEFAULT_NAME,
-                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=quant, packages=packages)
+                                opset=art.manifest["onnx_opset"], tanh=tanh, quant=quant, packages=packages, fma=fma)
     except BadInput as e:
         raise BadArtifact(f"{art.path}: its arrays cannot be compiled again ({e})") from None
     got = art.files
@@ -143,7 +148,7 @@ def open_artifact(path: str | Path, other_versions: bool = False) -> Trusted:
             raise BadArtifact(f"{art.path / file_name}: differs from what hcexport {__version__} generates from "
                               f"the artifact's arrays (first at {_where(expected[file_name], got[file_name])}); "
                               "the artifact was changed after compile; nothing of it was built or loaded")
-    return Trusted(art.policy, dict(got), name, art.path, quant)
+    return Trusted(art.policy, dict(got), name, art.path, quant, fma)
 
 
 def write_c(trusted: Trusted, workdir: Path, float_c: bool = False) -> Path:

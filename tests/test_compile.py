@@ -437,8 +437,8 @@ def test_planted_reversed_tie_rule_is_caught(tmp_path, policy8, monkeypatch):
     reversed_rule = runtime.replace("if (x[i] > best_value)", "if (x[i] >= best_value)")
     real_render = cgen.render
 
-    def render_reversed(policy, name="hc_policy", tanh="builtin"):
-        files = real_render(policy, name, tanh)
+    def render_reversed(policy, name="hc_policy", tanh="builtin", fma=False):
+        files = real_render(policy, name, tanh, fma)
         files["hc_runtime.h"] = reversed_rule
         return files
 

@@ -72,11 +72,11 @@ def check_precision(precision: str) -> None:
 def compile_policy(policy: PiecewiseLinearPolicy, out_dir: str | Path, target: str = "c",
                    name: str = DEFAULT_NAME, force: bool = False, tanh: str = "builtin",
                    notices: tuple[str, ...] = (), quant: QuantizedPolicy | None = None,
-                   quant_lines: tuple[str, ...] = (), packages: bool = True) -> CompileResult:
+                   quant_lines: tuple[str, ...] = (), packages: bool = True, fma: bool = False) -> CompileResult:
     check_options(target, name, tanh)
     out_dir = Path(out_dir)
     # before the staging folder: an error leaves nothing
-    files = render_files(policy, target, name, tanh=tanh, quant=quant, packages=packages)
+    files = render_files(policy, target, name, tanh=tanh, quant=quant, packages=packages, fma=fma)
     with atomic_dir(out_dir, force=force) as stage:
         for file_name in sorted(files, key=lambda f: f == artifact.MANIFEST):  # manifest last
             with open(stage / file_name, "xb") as f:
@@ -102,7 +102,8 @@ def in_memory_artifact(policy: PiecewiseLinearPolicy, int8: bool = False) -> tru
 def compile_file(source: str | Path | trusted.Source, out_dir: str | Path, target: str = "c", name: str = DEFAULT_NAME,
                  force: bool = False, safe_action: list[float] | None = None,
                  ranges_from_episodes: int | None = None, range_guard: str | None = None,
-                 tanh: str = "builtin", precision: str = "float32", packages: bool = True) -> CompileResult:
+                 tanh: str = "builtin", precision: str = "float32", packages: bool = True,
+                 fma: bool = False) -> CompileResult:
     """``safe_action``: the action written on every error, one value per action inside its
     range (default: kept from an artifact source, else the middle of the range).
     ``ranges_from_episodes``: measure the training ranges from that many episodes (task seeds
@@ -116,6 +117,9 @@ def compile_file(source: str | Path | trusted.Source, out_dir: str | Path, targe
     check_precision(precision)
     if precision != "float32" and target != "c":
         raise BadInput(f"--precision {precision} is a C target: use --target c")
+    if fma and (target != "c" or precision != "float32"):
+        raise BadInput(f"--fma fuses the float32 C's multiply-adds; it cannot go with --target {str(target)[:20]} "
+                       f"--precision {str(precision)[:20]}: use --target c --precision float32")
     if safe_action is not None and not isinstance(safe_action, (list, tuple)):
         raise BadInput(f"safe action {safe_action!r} is not a list of numbers")
     if range_guard is not None and range_guard not in RANGE_GUARDS:
@@ -159,5 +163,5 @@ def compile_file(source: str | Path | trusted.Source, out_dir: str | Path, targe
         quant = dataclasses.replace(quant, calibration={**quant.calibration, **record})
         lines = tuple(rep.lines()) + (f"return kept: {returns['return_kept']}", f"  {returns['return_per_seed']}")
     result = compile_policy(policy, out_dir, target=target, name=name, force=force, tanh=tanh, notices=tuple(notices),
-                            quant=quant, quant_lines=lines, packages=packages)
+                            quant=quant, quant_lines=lines, packages=packages, fma=fma)
     return dataclasses.replace(result, source=src.path, source_kind=src.kind)

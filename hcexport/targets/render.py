@@ -70,12 +70,19 @@ def check_options(target: str, name: str, tanh: str = "builtin") -> None:
 
 def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = DEFAULT_NAME,
                  opset: int = ONNX_OPSET, tanh: str = "builtin",
-                 quant: QuantizedPolicy | None = None, packages: bool = True) -> dict[str, bytes]:
-    """Every file of the artifact, {file name: bytes}, manifest.json included. ``tanh``: the C's
+                 quant: QuantizedPolicy | None = None, packages: bool = True, fma: bool = False) -> dict[str, bytes]:
+    """Every file of the artifact, {file name: bytes}, manifest.json included. ``fma`` (compile
+    --fma, float32 C only): every multiply-add one explicit fmaf (hc_runtime_fma.h), the
+    self-test's bits the fused ones, recorded as "fma": true in the manifest's "c" object (left
+    out when false, so a default artifact's bytes are unchanged). ``tanh``: the C's
     tanh (targets.c.generate.TANH), recorded in the manifest's "c" object. ``quant``: the integer
     controller calibrated from ``policy`` (--precision int8; target c only). ``packages``: the
     build-system files (PACKAGES) of a C artifact, recorded as "packages": true in "c"."""
     check_options(target, name, tanh)
+    if fma is not True and fma is not False:
+        raise BadInput(f"fma is {str(fma)[:20]!r}; expected true or false")
+    if fma and (target != "c" or quant is not None):
+        raise BadInput("--fma fuses the float32 C's multiply-adds: use --target c and --precision float32")
     files = artifact.array_files(policy, opset)
     c_info: dict[str, object] | None = None
     if quant is not None and policy.tree is not None:
@@ -92,10 +99,10 @@ def render_files(policy: PiecewiseLinearPolicy, target: str = "c", name: str = D
         c_info = {**names.manifest_entry(), "runtime": qgen.RUNTIME_HEADER}
     elif target == "c":
         names = CNames(name)
-        for file_name, text in cgen.render(policy, name, tanh).items():
+        for file_name, text in cgen.render(policy, name, tanh, fma).items():
             files[file_name] = text.encode("ascii")
-        files[names.selftest_header] = ondevice.render(policy, name).encode("ascii")
-        c_info = {**names.manifest_entry(), "tanh": tanh}
+        files[names.selftest_header] = ondevice.render(policy, name, fused=fma).encode("ascii")
+        c_info = {**names.manifest_entry(), "tanh": tanh, **({"fma": True} if fma else {})}
     if c_info is not None and packages:
         names = CNames(name)
         headers = sorted(f for f in files if f.endswith(".h"))

@@ -32,7 +32,7 @@ from hcexport.errors import BadInput, CompileError
 from hcexport.formats import fsutil
 from hcexport.policy import as_batch
 from hcexport.targets.c import generate as cgen
-from hcexport.targets.c.names import RUNTIME_HEADERS, CNames
+from hcexport.targets.c.names import FMA_RUNTIME_HEADER, RUNTIME_HEADERS, CNames
 
 BASE_FLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fvisibility=hidden")
 # Flags that make the loaded library change the floating-point state of the whole process.
@@ -71,7 +71,7 @@ def run_compiler(args: list[str], cwd: Path | None = None) -> None:
 
 def build_shared_library(c_dir: Path, name: str, build_dir: Path, compiler: str | None = None,
                          extra_flags: tuple[str, ...] = (), shim: str | None = None,
-                         runtime_headers: tuple[str, ...] = RUNTIME_HEADERS) -> Path:
+                         runtime_headers: tuple[str, ...] = (*RUNTIME_HEADERS, FMA_RUNTIME_HEADER)) -> Path:
     """Compile c_dir/NAME.h (with the batch shim) into build_dir; returns the library's path.
 
     ``shim`` is the batch shim's text (default: templates/batch_shim.c.j2 for the float header)

@@ -27,7 +27,7 @@ from hcexport import __version__, resources
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy, TaskContract
 from hcexport.sensors import MAX_TEXT, FeatureRanges, SensorContract
-from hcexport.targets.c.names import RUNTIME_HEADERS, CNames, c_identifiers, c_string, comment_text
+from hcexport.targets.c.names import FMA_RUNTIME_HEADER, RUNTIME_HEADERS, CNames, c_identifiers, c_string, comment_text
 
 # -- exact literals ------------------------------------------------------------------------
 
@@ -263,7 +263,7 @@ def contract_context(names: CNames, task: TaskContract, safe: np.ndarray, sensor
     }
 
 
-def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
+def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str, fma: bool = False) -> dict:
     layers = []
     for index, layer in enumerate(policy.gate if policy.tree is None else ()):
         last = index == len(policy.gate) - 1
@@ -288,7 +288,8 @@ def _context(policy: PiecewiseLinearPolicy, names: CNames, tanh: str) -> dict:
         "tree": None if policy.tree is None else tree_context(policy, [str(f["ident"]) for f in contract["features"]]),
         "table": _coefficient_table(policy),
         "coefficients": policy.coefficients.tolist(), "bias": policy.bias.tolist(),
-        "runtime_headers": RUNTIME_HEADERS, "tables_crc32": f"0x{tables_crc32(policy):08x}u", "tanh": tanh,
+        "runtime_headers": RUNTIME_HEADERS + ((FMA_RUNTIME_HEADER,) if fma else ()),
+        "tables_crc32": f"0x{tables_crc32(policy):08x}u", "tanh": tanh, "fma": fma,
     }
 
 
@@ -312,15 +313,22 @@ def check_tanh(tanh: str) -> str:
     return tanh
 
 
-def render(policy: PiecewiseLinearPolicy, name: str = "hc_policy", tanh: str = "builtin") -> dict[str, str]:
-    """Every file of the C target, name -> text: NAME.h and the runtime header(s)."""
+def render(policy: PiecewiseLinearPolicy, name: str = "hc_policy", tanh: str = "builtin",
+           fma: bool = False) -> dict[str, str]:
+    """Every file of the C target, name -> text: NAME.h and the runtime header(s). ``fma``
+    (compile --fma): every multiply-add one explicit fused multiply-add (hc_runtime_fma.h's
+    kernels, shipped beside hc_runtime.h); a tree gate has no multiply-add in its gate, but its
+    dot product and action map are fused all the same."""
     names = CNames(name)
     check_tanh(tanh)
     if min(policy.obs_dim, policy.act_dim, policy.num_subpolicies) < 1:
         raise BadInput("cannot compile a policy with an empty dimension "
                        f"(obs_dim={policy.obs_dim}, act_dim={policy.act_dim}, d_G={policy.num_subpolicies})")
-    files = {names.header: render_template("policy.h.j2", **_context(policy, names, tanh))}
-    for header in RUNTIME_HEADERS:
+    if fma is not True and fma is not False:
+        raise BadInput(f"fma is {fma!r}; expected True or False")
+    context = _context(policy, names, tanh, fma)
+    files = {names.header: render_template("policy.h.j2", **context)}
+    for header in context["runtime_headers"]:
         files[header] = (c_runtime_dir() / header).read_text(encoding="ascii")
     return files
 
@@ -331,13 +339,14 @@ def render_batch_shim(name: str) -> str:
     return render_template("batch_shim.c.j2", name=names.prefix, NAME=names.macro)
 
 
-def write_c(policy: PiecewiseLinearPolicy, out_dir: Path, name: str = "hc_policy", tanh: str = "builtin") -> list[Path]:
+def write_c(policy: PiecewiseLinearPolicy, out_dir: Path, name: str = "hc_policy", tanh: str = "builtin",
+            fma: bool = False) -> list[Path]:
     """Write the C target into an existing folder (the caller's staging folder)."""
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         raise BadInput(f"output folder {out_dir} does not exist")
     written = []
-    for file_name, text in render(policy, name, tanh).items():
+    for file_name, text in render(policy, name, tanh, fma).items():
         path = out_dir / file_name
         path.write_text(text, encoding="ascii", newline="\n")
         written.append(path)

@@ -44,6 +44,8 @@ _NAME_RE = re.compile(r"[a-z_][a-z0-9_]{0,30}")
 
 RUNTIME_HEADERS = ("hc_runtime.h",)
 """The hand-written headers copied next to every NAME.h."""
+FMA_RUNTIME_HEADER = "hc_runtime_fma.h"
+"""The hand-written fused kernels, copied next to NAME.h (and hc_runtime.h) by compile --fma only."""
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,7 @@ def check_name(name: str) -> str:
     if name.startswith("_"):
         raise BadInput(f"C name {name!r} starts with an underscore; such names (and their "
                        "upper-case macros) are reserved in C; choose another (for example hc_policy)")
-    if f"{name}.h" in RUNTIME_HEADERS:
+    if f"{name}.h" in (*RUNTIME_HEADERS, FMA_RUNTIME_HEADER):
         raise BadInput(f"C name {name!r} is the name of the runtime header; choose another")
     if name in _STD_HEADERS:
         raise BadInput(f"C name {name!r} would shadow the standard header <{name}.h>; choose another")

@@ -197,12 +197,18 @@ def dot_pre(coefficients: np.ndarray, bias: np.ndarray, obs: np.ndarray, fma: bo
         return _add(s, np.asarray(bias, F32)[None])
 
 
-def c_bits(policy: PiecewiseLinearPolicy, obs: np.ndarray, fma_gate: bool = False, fma_dot: bool = False,
-           fma_map: bool = False, reverse_gate: bool = False, reverse_dot: bool = False,
-           tanh: Callable[[np.ndarray], np.ndarray] = hc_tanhf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def c_bits(policy: PiecewiseLinearPolicy, obs: np.ndarray, fma_gate: bool | None = None, fma_dot: bool | None = None,
+           fma_map: bool | None = None, reverse_gate: bool = False, reverse_dot: bool = False,
+           tanh: Callable[[np.ndarray], np.ndarray] = hc_tanhf,
+           fused: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(actions float32 [N, A], k int64 [N], logits float32 [N, d_G]): what NAME_act and
     NAME_logits of hcexport's C return for float32 observations, bit for bit (the keyword
-    arguments replay the variants a build could run instead: ``VARIANTS``)."""
+    arguments replay the variants a build could run instead: ``VARIANTS``). ``fused``: the C of
+    compile --fma (hc_runtime_fma.h), every multiply-add of the gate, the dot product and the
+    action map one fmaf; ``fma_*`` left at None follow it."""
+    fma_gate = fused if fma_gate is None else fma_gate
+    fma_dot = fused if fma_dot is None else fma_dot
+    fma_map = fused if fma_map is None else fma_map
     x = np.ascontiguousarray(np.asarray(obs, F32).reshape(-1, policy.obs_dim))
     n = len(x)
     finite = np.asarray(np.isfinite(x).all(axis=1))
@@ -242,6 +248,23 @@ def _libm_tanh(pre: np.ndarray) -> np.ndarray:
     return np.where(sure, r, hc_tanhf(pre)).astype(F32)
 
 
+VARIANTS_FUSED: dict[str, dict] = {
+    "gate not fused": {"fma_gate": False},
+    "dot product not fused": {"fma_dot": False},
+    "action map not fused": {"fma_map": False},
+    "no multiply-add fused": {"fma_gate": False, "fma_dot": False, "fma_map": False},
+    "gate summed in reverse": {"reverse_gate": True},
+    "dot product in reverse": {"reverse_dot": True},
+    "libm tanhf (correctly rounded)": {"tanh": _libm_tanh},
+}
+"""The variants of an --fma header's arithmetic (``c_bits(..., fused=True)``): the unfused
+operations of the default header among them, so its self-test fails a build that splits an fmaf."""
+
+
+def variants(fused: bool) -> dict[str, dict]:
+    return VARIANTS_FUSED if fused else VARIANTS
+
+
 VARIANTS: dict[str, dict] = {
     "FMA in the gate": {"fma_gate": True},
     "FMA in the dot product": {"fma_dot": True},
@@ -255,12 +278,12 @@ VARIANTS: dict[str, dict] = {
 sensitive vectors are chosen so that each changes the bits of at least two of them."""
 
 
-def _changed(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> np.ndarray:
-    """bool [N, len(VARIANTS)]: whether each variant changes any action or logit bit."""
-    actions, k, logits = c_bits(policy, obs)
-    out = np.zeros((len(obs), len(VARIANTS)), bool)
-    for j, kw in enumerate(VARIANTS.values()):
-        a2, k2, l2 = c_bits(policy, obs, **kw)
+def _changed(policy: PiecewiseLinearPolicy, obs: np.ndarray, fused: bool = False) -> np.ndarray:
+    """bool [N, len(variants(fused))]: whether each variant changes any action or logit bit."""
+    actions, k, logits = c_bits(policy, obs, fused=fused)
+    out = np.zeros((len(obs), len(variants(fused))), bool)
+    for j, kw in enumerate(variants(fused).values()):
+        a2, k2, l2 = c_bits(policy, obs, fused=fused, **kw)
         out[:, j] = ((a2.view(U32) != actions.view(U32)).any(axis=1) | (k2 != k)
                      | (l2.view(U32) != logits.view(U32)).any(axis=1))
     return out
@@ -296,7 +319,8 @@ def _safe_candidates(policy: PiecewiseLinearPolicy, x: np.ndarray) -> tuple[np.n
     return x[keep], gf.reference_k[keep], ratio[keep]
 
 
-def _sensitive(policy: PiecewiseLinearPolicy, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+def _sensitive(policy: PiecewiseLinearPolicy, rng: np.random.Generator, count: int,
+               fused: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(obs [count, n], margin ratios): observations whose bits each variant of VARIANTS changes,
     at least two per variant where the candidates allow, then the most variants at once, spread
     over the sub-policies. Candidates lie in the training ranges where there are ranges (else as
@@ -311,12 +335,12 @@ def _sensitive(policy: PiecewiseLinearPolicy, rng: np.random.Generator, count: i
     many = draw(TANH_CANDIDATES // policy.act_dim)
     hit = _tanh_sensitive(policy, many)
     rows = np.nonzero(hit.any(axis=1))[0]
-    k_hit = c_bits(policy, many[rows])[1]
+    k_hit = c_bits(policy, many[rows], fused=fused)[1]
     rows = rows[(k_hit >= 0) & hit[rows, np.clip(k_hit, 0, None)]]  # sensitive where the gate goes
     cand, k, ratio = _safe_candidates(policy, np.concatenate([many[rows], pool]))
     if len(cand) == 0:
         return np.zeros((0, policy.obs_dim), F32), np.zeros(0)
-    picked = cover(_changed(policy, cand), k, policy.num_subpolicies, count)
+    picked = cover(_changed(policy, cand, fused), k, policy.num_subpolicies, count)
     return cand[picked], ratio[picked]
 
 
@@ -351,7 +375,7 @@ def spread(k: np.ndarray, num_subpolicies: int, count: int) -> list[int]:
     return picked
 
 
-_CACHE: dict[tuple[str, int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
+_CACHE: dict[tuple[str, int, int, bool], tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
 """vectors() of the last few policies: compile renders the header, and trusted renders it again
 to check an artifact, often in the same process."""
 
@@ -372,20 +396,21 @@ def _fingerprint(policy: PiecewiseLinearPolicy) -> str:
     return h.hexdigest()
 
 
-def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0) -> tuple[np.ndarray, np.ndarray,
-                                                                                        np.ndarray, float]:
+def vectors(policy: PiecewiseLinearPolicy, count: int = COUNT, seed: int = 0,
+            fused: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """(obs [count, n] float32, k [count], actions [count, A] float32 (the float64 reference's),
     smallest margin/bound ratio): ``_vectors``, remembered for the last few policies."""
-    key = (_fingerprint(policy), count, seed)
+    key = (_fingerprint(policy), count, seed, fused)
     if key not in _CACHE:
         if len(_CACHE) >= 8:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = _vectors(policy, count, seed)
+        _CACHE[key] = _vectors(policy, count, seed, fused)
     obs, ks, actions, ratio = _CACHE[key]
     return obs.copy(), ks.copy(), actions.copy(), ratio
 
 
-def _vectors(policy: PiecewiseLinearPolicy, count: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def _vectors(policy: PiecewiseLinearPolicy, count: int, seed: int,
+             fused: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """What ``vectors`` returns, computed.
 
     Regular candidates are standard normal with scale 2, so they reach into every region a
@@ -400,7 +425,8 @@ def _vectors(policy: PiecewiseLinearPolicy, count: int, seed: int) -> tuple[np.n
         inside = rng.uniform(r.min.astype(np.float64), r.max.astype(np.float64), (32 * count, policy.obs_dim))
         candidates[::2] = np.clip(inside.astype(np.float32), r.min, r.max)
     candidates, k, ratio = _safe_candidates(policy, candidates)
-    sensitive, sensitive_ratio = _sensitive(policy, np.random.default_rng([seed, 1]), min(SENSITIVE, count - NONFINITE))
+    sensitive, sensitive_ratio = _sensitive(policy, np.random.default_rng([seed, 1]), min(SENSITIVE, count - NONFINITE),
+                                            fused)
     picked = spread(k, policy.num_subpolicies, count - NONFINITE - len(sensitive))
     obs = np.concatenate([candidates[picked], sensitive])
     actions, ks = policy.guard(obs, *act(policy, obs))
@@ -414,10 +440,10 @@ def _vectors(policy: PiecewiseLinearPolicy, count: int, seed: int) -> tuple[np.n
             np.concatenate([actions.astype(np.float32), safe]), float(ratios.min()) if len(ratios) else float("inf"))
 
 
-def catches(policy: PiecewiseLinearPolicy, obs: np.ndarray) -> list[list[str]]:
-    """For each vector, the VARIANTS whose arithmetic changes its bits (for the header's comment)."""
-    mask = _changed(policy, np.asarray(obs, F32))
-    names = list(VARIANTS)
+def catches(policy: PiecewiseLinearPolicy, obs: np.ndarray, fused: bool = False) -> list[list[str]]:
+    """For each vector, the variants (``variants(fused)``) whose arithmetic changes its bits (for the header's comment)."""
+    mask = _changed(policy, np.asarray(obs, F32), fused)
+    names = list(variants(fused))
     return [[names[j] for j in np.nonzero(row)[0]] for row in mask]
 
 
@@ -436,13 +462,13 @@ def obs_literal(x: float, decimal: bool, names: CNames) -> str:
     return cgen.c_value_literal(f, decimal=decimal)
 
 
-def render(policy: PiecewiseLinearPolicy, name: str) -> str:
-    """The text of NAME_selftest.h."""
+def render(policy: PiecewiseLinearPolicy, name: str, fused: bool = False) -> str:
+    """The text of NAME_selftest.h (``fused``: of an --fma header, its bits the fused ones)."""
     names = CNames(name)
-    obs, ks, actions, min_ratio = vectors(policy)
-    bit_actions, _, bit_logits = c_bits(policy, obs)
+    obs, ks, actions, min_ratio = vectors(policy, fused=fused)
+    bit_actions, _, bit_logits = c_bits(policy, obs, fused=fused)
     regular = len(obs) - NONFINITE - min(SENSITIVE, len(obs) - NONFINITE)
-    caught = catches(policy, obs[regular:len(obs) - NONFINITE])
+    caught = catches(policy, obs[regular:len(obs) - NONFINITE], fused)
     return cgen.render_template(
         "selftest.h.j2", name=names.prefix, NAME=names.macro, version=__version__, sha256=policy.source_sha256,
         count=len(obs), margin_factor=f"{MARGIN_FACTOR:g}", min_ratio=f"{min_ratio:.3g}",
@@ -452,7 +478,7 @@ def render(policy: PiecewiseLinearPolicy, name: str) -> str:
         actions={mode: [[cgen.c_value_literal(x, decimal=mode == "dec") for x in row] for row in actions]
                  for mode in ("hex", "dec")},
         action_bits=hex_bits(bit_actions), logit_bits=hex_bits(bit_logits),
-        regular=regular, sensitive=len(caught), nonfinite=NONFINITE,
+        regular=regular, sensitive=len(caught), nonfinite=NONFINITE, fused=fused,
         caught=[{"index": regular + i, "lines": textwrap.wrap("; ".join(c) or "none found", 88)}
                 for i, c in enumerate(caught)],
     )

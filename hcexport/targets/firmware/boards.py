@@ -148,6 +148,13 @@ class Board:
     def pil_timer_name(self) -> str:
         return "SysTick" if self.arch == "cortex-m" else self.timer_name
 
+    @property
+    def fma(self) -> bool:
+        """A hardware single-precision fused multiply-add, which a --fma header needs: every board
+        here with an FPU has one (Cortex-M4F's fpv4-sp VFMA.F32, the M7's fpv5, RISC-V F's
+        fmadd.s, AArch64's fmadd); the M0, M3 and rv32imac boards have none (fmaf in software)."""
+        return self.fpu
+
 
 MIB = 1024 * 1024
 BOARDS: dict[str, Board] = {
@@ -168,6 +175,14 @@ BOARDS: dict[str, Board] = {
                           True, None, "pmccntr", 1_000_000_000, AARCH64, "virt", ("-cpu", "cortex-a53"),
                           0x40000000, 0x40400000),
 }
+
+
+def check_fma(b: Board, what: str) -> None:
+    """Refuse (BadInput, one line) an --fma header (``what``) for a board without a hardware FMA."""
+    if not b.fma:
+        raise BadInput(f"{what} was compiled with --fma, and {b.name} ({b.core}) has no hardware fused multiply-add "
+                       f"(fmaf would run in software); compile it without --fma for this board, or use one of "
+                       f"{', '.join(n for n, x in BOARDS.items() if x.fma)}")
 
 
 def board(name: str) -> Board:

@@ -51,10 +51,10 @@ from hcexport import resources
 from hcexport.errors import BadInput, HcexportError
 from hcexport.policy import as_batch
 from hcexport.targets.c.build import CPolicy
-from hcexport.targets.c.names import CNames
+from hcexport.targets.c.names import FMA_RUNTIME_HEADER, CNames
 from hcexport.targets.c_fixed.build import QuantCPolicy
 from hcexport.targets.firmware import build
-from hcexport.targets.firmware.boards import Board
+from hcexport.targets.firmware.boards import Board, check_fma
 
 PREFIX = "pil:"
 TRANSPORT = "semihosting SYS_READ/SYS_WRITE on \":tt\""
@@ -269,6 +269,8 @@ class PilPolicy:
         """Build the host C from ``c_dir`` (the checked C), the firmware from a private copy of it,
         and start the board. ``logit_scale``: ``c_dir`` holds a --precision int8 header (its one
         logit scale); the host is then c-int8 (QuantCPolicy), the backend the board must equal."""
+        if (Path(c_dir) / FMA_RUNTIME_HEADER).is_file():  # compile --fma: the board needs a hardware FMA
+            check_fma(board, f"{c_name}.h")
         timing = Timing()
         workdir = Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)

@@ -25,8 +25,8 @@ from hcexport import __version__, resources
 from hcexport.errors import BadInput
 from hcexport.policy import PiecewiseLinearPolicy
 from hcexport.targets.c.generate import render_template
-from hcexport.targets.c.names import RUNTIME_HEADERS, CNames, comment_text
-from hcexport.targets.firmware import build
+from hcexport.targets.c.names import FMA_RUNTIME_HEADER, RUNTIME_HEADERS, CNames, comment_text
+from hcexport.targets.firmware import boards, build
 from hcexport.targets.firmware.boards import Board
 
 OPT_LEVELS = ("-O0", "-O1", "-O2", "-O3", "-Os", "-Oz", "-Og")
@@ -95,6 +95,8 @@ class Project:
 
     def __post_init__(self) -> None:
         check_opt(self.opt)
+        if FMA_RUNTIME_HEADER in self.headers:
+            boards.check_fma(self.board, f"{self.name}.h")
         missing = [h for h in self.header_names if h not in self.headers]
         if missing:
             raise BadInput(f"the artifact holds no {', '.join(missing)}; compile it with --target c")
@@ -112,7 +114,8 @@ class Project:
     def header_names(self) -> tuple[str, ...]:
         if self.int8:
             return (self.names.header, INT8_RUNTIME_HEADER, self.names.selftest_header)
-        return (self.names.header, *RUNTIME_HEADERS, self.names.selftest_header)
+        fused = (FMA_RUNTIME_HEADER,) if FMA_RUNTIME_HEADER in self.headers else ()  # compile --fma
+        return (self.names.header, *RUNTIME_HEADERS, *fused, self.names.selftest_header)
 
     @property
     def vectors_header(self) -> str:
