@@ -125,7 +125,7 @@ def command_crossings(g: dict[str, set[str]]) -> list[str]:
 ALLOWED_CROSSINGS = {
     # sweep's cells verify through verify's run, which folds with commands/verify/compare.py: that
     # module is pinned where it is while the trust-path mutation run (scripts/mutation.py) uses its path.
-    "hcexport.commands.sweep.run imports hcexport.commands.verify.run",
+    "hcexport.commands.sweep.cells imports hcexport.commands.verify.run",
 }
 ALLOWED_PRIVATE: set[str] = set()
 
