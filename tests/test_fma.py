@@ -4,9 +4,10 @@
   C's fmaf (glibc, and the FMA3 instruction with -mfma) on 2,000,000 random triples and 1,000,000
   built on float32 halfway points, where rounding the float64 sum again (double rounding) is
   wrong; planted, that double-rounded fmaf differs from C on thousands of them;
-* the --fma header built for the host (gcc and clang; -O2, -mfma, -O3 -march=native, GNU mode
-  with -ffp-contract=fast, -ffast-math) gives the fused replay's bits (``c_bits(fused=True)``)
-  for every action and logit of 10,000 observations in the training ranges, and other bits than
+* the --fma header built for the host (gcc and clang; -O2, -mfma (AVX, 16-byte vectors, the
+  scalar kernel), -O3 -march=native (AVX-512), GNU mode with -ffp-contract=fast) gives the
+  fused replay's bits (``c_bits(fused=True)``) for every action and logit of 10,000
+  observations in the training ranges, and other bits than
   the default header on many of them; its logits stay within verify's certified bound;
 * its self-test passes on those builds and fails, naming a vector, when planted: fmaf replaced by
   a rounded multiply and add, or the default header's (unfused) expected bits;
@@ -186,6 +187,8 @@ HOST_BUILDS = {
     "gcc -O2": ("gcc", ()),
     "gcc -O2 -mfma": ("gcc", ("-mfma",)),
     "gcc gnu11 -O3 -march=native -ffp-contract=fast": ("gcc", ("-std=gnu11", "-O3", "-march=native", "-ffp-contract=fast")),
+    "gcc -O2 -mfma, 16-byte vectors": ("gcc", ("-mfma", "-DHC_VECTOR_BYTES=16")),
+    "gcc -O2 -mfma, scalar fused kernel": ("gcc", ("-mfma", "-DHC_FMA_VECTORS=0")),
     "clang -O2": ("clang", ()),
     "clang -O3 -march=native": ("clang", ("-O3", "-march=native")),
 }
@@ -298,6 +301,8 @@ def test_firmware_runs_the_fused_selftest_on_every_fma_core(arts, tmp_path, boar
     instruction = {"mps2-an386": "vfma.f32", "mps2-an500": "vfma.f32", "riscv32-virt": "fmadd.s",
                    "aarch64-virt": "fmadd"}[board]
     assert instruction in text and "<fmaf>:" not in text
+    if board == "aarch64-virt":  # the gate's lanes: NEON's FMLA
+        assert re.search(r"\bfmla\s+v\d+\.4s", text)
 
 
 @pytest.mark.parametrize("board", ["microbit", "mps2-an385", "sifive-e"])
