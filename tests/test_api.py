@@ -44,17 +44,23 @@ def test_the_snippet_is_the_docs_one():
 
 
 def test_the_snippet_runs_as_written_in_a_fresh_venv(tmp_path):
-    """A wheel of the checkout installed (no network, no dependencies) in a new virtual environment
+    """A wheel of the checkout (built from a copy of it) installed (no network, no dependencies) in a new virtual environment
     whose only other packages are this one's dependencies (a .pth line naming their folder); the
     snippet runs from a folder holding examples/, and its artifact is the command line's, byte for byte."""
+    src = tmp_path / "src"  # a copy: setuptools builds in the source folder, and test_packaging builds from REPO
+    for name in ("hcexport", "templates", "c_runtime", "examples"):
+        shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(REPO / name, src / name)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(tmp_path / "dist"), str(REPO)], check=True, timeout=300)
+                    "-w", str(tmp_path / "dist"), str(src)], check=True, timeout=300)
     wheel = next((tmp_path / "dist").glob("hcexport-*.whl"))
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(with_pip=False).create(env_dir)
     py = env_dir / "bin" / "python"
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}  # nothing but the venv
     subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps", "--no-index",
-                    str(wheel)], check=True, timeout=300)
+                    str(wheel)], check=True, timeout=300, env=env)
     here = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
                                capture_output=True, text=True, check=True).stdout.strip())
     # The dependencies' folder as a plain path: its .pth files (this checkout's editable hook) are not run.
@@ -63,7 +69,6 @@ def test_the_snippet_runs_as_written_in_a_fresh_venv(tmp_path):
     (work / "examples").mkdir(parents=True)
     shutil.copy(CKPT, work / "examples")
     (work / "snippet.py").write_text(SNIPPET + "print(hcexport.__file__, sorted(v['verdict'] for v in verdicts))\n")
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     r = subprocess.run([str(py), "snippet.py"], cwd=work, capture_output=True, text=True, timeout=900, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     where, verdicts = r.stdout.strip().splitlines()[-1].split(" ", 1)
