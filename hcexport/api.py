@@ -81,10 +81,11 @@ def load(source: str | os.PathLike[str]) -> Source:
 def compile(policy: Source | str | os.PathLike[str], out_dir: str | os.PathLike[str], target: str = "c", *,
             name: str = "hc_policy", force: bool = False, safe_action: Sequence[float] | None = None,
             ranges_from_episodes: int | None = None, range_guard: str | None = None, tanh: str = "builtin",
-            precision: str = "float32", packages: bool = True) -> CompileResult:
+            precision: str = "float32", packages: bool = True, fma: bool = False) -> CompileResult:
     """``hcexport compile``: the artifact of ``policy`` in the new folder ``out_dir`` (written
     atomically; ``force`` replaces one), with its C where ``target`` is "c". The keywords are the
-    command's flags (``compile --help``; ``precision="int8"`` calibrates the fixed-point C).
+    command's flags (``compile --help``; ``precision="int8"`` calibrates the fixed-point C;
+    ``fma=True`` fuses every multiply-add, docs/porting.md#the-fused-header).
     Returns the artifact: ``out_dir``, ``policy`` (what is deployed), ``manifest``, ``files``,
     ``source`` (what it was compiled from), ``quant`` for int8."""
     from hcexport.commands.compile import compile_file
@@ -93,7 +94,7 @@ def compile(policy: Source | str | os.PathLike[str], out_dir: str | os.PathLike[
     return compile_file(src, _path(out_dir, "the output folder"), target=target, name=name, force=force,
                         safe_action=safe_action,  # type: ignore[arg-type]  # compile_file checks it
                         ranges_from_episodes=ranges_from_episodes, range_guard=range_guard, tanh=tanh,
-                        precision=precision, packages=packages)
+                        precision=precision, packages=packages, fma=fma)
 
 
 @_os_errors
