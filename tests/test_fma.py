@@ -10,7 +10,8 @@
   observations in the training ranges, and other bits than
   the default header on many of them; its logits stay within verify's certified bound;
 * its self-test passes on those builds and fails, naming a vector, when planted: fmaf replaced by
-  a rounded multiply and add, or the default header's (unfused) expected bits;
+  a rounded multiply and add (scalar, and the AVX vector kernel's), or the default header's
+  (unfused) expected bits;
 * the manifest records "fma": true and trusted.open_artifact regenerates it byte for byte; the
   default artifact's bytes do not change (no "fma" key, no hc_runtime_fma.h);
 * on the emulated FMA cores (Cortex-M4F, M7, rv32imafc, AArch64) `firmware --run` passes the
@@ -250,6 +251,24 @@ def test_fmaf_split_into_multiply_and_add_fails_the_selftest_naming_the_vector(a
     rc, failed, first, said = selftest(planted, tmp_path, "gcc", ["-std=c99", "-O2", "-ffp-contract=off"])
     assert rc == 1 and failed >= 10 and first >= 0
     assert re.fullmatch(rf"vector {first} (action|logit)\[\d+\]", said), said
+
+
+def test_the_vector_kernel_unfused_fails_the_selftest_naming_the_vector(arts, tmp_path):
+    """Planted: the AVX gate's lanes (gcc -O2 -mfma: 32-byte vectors) a rounded product and a
+    rounded sum, kept apart by the barrier: other logit bits, and the self-test says where."""
+    if not has_fma3():
+        pytest.skip("this CPU has no FMA3")
+    planted = tmp_path / "planted"
+    shutil.copytree(arts[0], planted)
+    runtime = planted / "hc_runtime_fma.h"
+    text = runtime.read_text()
+    new, n = re.subn(r"\(acc\) = \(T\)__builtin_ia32_vfmaddps256\(.*?\(hc_fma_v8sf\)\(acc\)\); \}",
+                     "T p_ = (w) * x_; HC_KEEP_XMM(p_) (acc) = (acc) + p_; }", text, flags=re.DOTALL)
+    assert n == 1
+    runtime.write_text(new)
+    assert selftest(arts[0], tmp_path, "gcc", ["-std=c99", "-O2", "-mfma"])[:3] == (0, 0, -1)
+    rc, failed, first, said = selftest(planted, tmp_path, "gcc", ["-std=c99", "-O2", "-mfma"])
+    assert rc == 1 and failed >= 10 and re.fullmatch(rf"vector {first} (action|logit)\[\d+\]", said), said
 
 
 def test_the_unfused_expected_bits_fail_the_fused_header(arts, tmp_path):
