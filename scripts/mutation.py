@@ -68,8 +68,11 @@ MODULES: dict[str, Target] = {t.module: t for t in (
     Target("hcexport/commands/verify/compare.py", ("tests/test_compare_fold.py", "tests/test_bit_identity.py", NEW)),
     Target("hcexport/analysis/reach.py",
            (NEW, "tests/test_reach_units.py", "tests/test_prove.py::test_planted_dominated_subpolicy_is_unreachable",
-            "tests/test_prove.py::test_identical_rows_are_boundary_only", "-k",
-            "margin or unreachable or boundary or rounding or certified or witness"),
+            "tests/test_prove.py::test_identical_rows_are_boundary_only",
+            "tests/test_prove.py::test_planted_corner_subpolicy_is_found_by_branch_and_bound",
+            "tests/test_prove.py::test_time_limit_gives_unknown_never_unreachable", "-k",
+            "margin or unreachable or boundary or rounding or certified or witness or decide or shared or corner "
+            "or time_limit"),
            ("*.x_decide__*", "*.x_rounding_delta__*", "*.x_margins__*", "*.x_certified__*",
             "*Search*try_witness__*", "*Search*branch_and_bound__*")),
     Target("hcexport/analysis/radii.py", (NEW, "tests/test_prove.py::test_certified_radii_are_sound_and_below_the_attack",

@@ -114,3 +114,86 @@ def test_try_witness_takes_the_best_certified_physical_row_only(cartpole, domain
     assert w3 is None and best3 == float(m[m <= 0].max()) <= 0
     w4, best4 = search.try_witness(fake, k)
     assert w4 is None and best4 == -np.inf
+
+
+# -- decide: what it reports, and how it spends its time ------------------------------------------
+
+@pytest.fixture(scope="module")
+def proof(cartpole, domain):
+    calls = []
+    return reach.decide(cartpole, domain, time_limit=120.0, samples=20_000, progress=calls.append), calls
+
+
+def test_decide_reports_each_verdict_with_its_method_witness_margins_and_time(cartpole, domain, proof):
+    r, calls = proof
+    assert [v.k for v in r.verdicts] == list(range(8)) and sorted(calls, key=lambda v: v.k) == list(r.verdicts)
+    x = domain.sample(20_000, np.random.default_rng(0))
+    assert r.samples == len(x) and r.delta == reach.rounding_delta(cartpole, domain)
+    m_all = reach.margins(reach._Search(cartpole, domain, r.delta).gate.forward(x.astype(np.float64)))
+    search = reach._Search(cartpole, domain, r.delta)
+    assert 0 <= sum(v.seconds for v in r.verdicts) <= r.seconds
+    for v in r.verdicts:
+        assert v.seconds >= 0 and v.best_margin >= float(m_all[:, v.k].max()), v
+        if v.verdict == "reachable":
+            assert v.method in ("sampling", "ascent") and reach.certified(cartpole, v.witness[None], v.k)[0]
+            assert domain.physical32(v.witness[None])[0]
+            assert v.witness_margin == float(search.margin(v.witness[None], v.k)[0])
+            assert v.witness_margin <= v.best_margin * (1 + 1e-12)  # one row against a batch's matmul
+            if v.method == "sampling":
+                assert v.best_margin == float(m_all[:, v.k].max())
+        else:
+            assert v.verdict == "unreachable" and v.method == "branch-and-bound" and v.witness is None, v
+            assert v.witness_margin is None and v.upper_bound < -r.delta and v.regions >= 1
+    assert r.count("unreachable") == 1 and r.count("reachable") == 7
+    assert np.array_equal(r.witnesses(), np.array([v.witness for v in r.verdicts if v.verdict == "reachable"]))
+    other = reach.decide(cartpole, domain, time_limit=120.0, samples=20_000, seed=1, subpolicies=(6, 2))
+    assert [v.k for v in other.verdicts] == [2, 6] and other.samples == len(domain.sample(20_000,
+                                                                                         np.random.default_rng(1)))
+    for bad in ((8,), (-1,)):
+        with pytest.raises(ValueError, match=rf"sub-policies \[{bad[0]}\] outside 0 \.\. 7"):
+            reach.decide(cartpole, domain, time_limit=1.0, subpolicies=bad)
+
+
+def test_the_time_is_shared_and_a_search_out_of_time_goes_to_the_milp(cartpole, domain, monkeypatch):
+    """With branch and bound stubbed out of time: each undecided sub-policy gets an equal share of
+    what is left (all of it to the search up to LOW_DIMENSIONS parameters, half above, the MILP up
+    to the whole share), the MILP's verdict is the verdict, and without the fallback it is unknown."""
+    import time
+
+    seen = []
+    real_milp = reach._Search.by_milp
+
+    def out_of_time(self, k, deadline, tie, best):
+        seen.append(("bnb", k, time.monotonic(), deadline))
+        return "unknown", None, None, best, 0
+
+    def milp(self, k, deadline, best):
+        seen.append(("milp", k, time.monotonic(), deadline))
+        return real_milp(self, k, time.monotonic() + 60.0, best)
+
+    monkeypatch.setattr(reach._Search, "branch_and_bound", out_of_time)
+    monkeypatch.setattr(reach._Search, "by_milp", milp)
+    last = cartpole.gate[-1]
+    w, b = last.weight.copy(), last.bias.copy()
+    w[3], b[3] = w[4], b[4] - 0.25  # dominated by 4 everywhere: the MILP proves it unreachable
+    import dataclasses
+
+    from hcexport.policy import DenseLayer
+
+    planted = dataclasses.replace(cartpole, gate=(*cartpole.gate[:-1], DenseLayer(w, b)))
+    t0 = time.monotonic()
+    r = reach.decide(planted, domain, time_limit=90.0, samples=5_000, subpolicies=(3, 6))
+    assert [(v.k, v.verdict, v.method) for v in r.verdicts] == [(3, "unreachable", "milp"), (6, "unknown", "time limit")]
+    (b3, k3, t3, d3), (m3, _, tm3, dm3), (b6, _, t6, d6), (m6, _, tm6, dm6) = seen
+    assert (b3, k3, m3, b6, m6) == ("bnb", 3, "milp", "bnb", "milp")
+    left = 90.0 - (t3 - t0)
+    assert d3 - t3 == pytest.approx(left / 2, rel=0.02) and dm3 - t3 == pytest.approx(left / 2, rel=0.02)
+    assert d6 == pytest.approx(t0 + 90.0, abs=0.5) and dm6 == pytest.approx(t0 + 90.0, abs=0.5)
+    seen.clear()
+    monkeypatch.setattr(reach, "LOW_DIMENSIONS", domain.n_params - 1)  # above it: half to the search
+    t0 = time.monotonic()
+    reach.decide(planted, domain, time_limit=90.0, samples=5_000, subpolicies=(6,))
+    (_, _, t, d), (_, _, _, dm) = seen
+    assert d - t == pytest.approx((90.0 - (t - t0)) / 2, rel=0.02) and dm - t == pytest.approx(90.0 - (t - t0), rel=0.02)
+    r = reach.decide(planted, domain, time_limit=90.0, samples=5_000, subpolicies=(3,), milp_fallback=False)
+    assert (r.verdicts[0].verdict, r.verdicts[0].method) == ("unknown", "time limit")
