@@ -197,3 +197,83 @@ def test_the_time_is_shared_and_a_search_out_of_time_goes_to_the_milp(cartpole, 
     assert d - t == pytest.approx((90.0 - (t - t0)) / 2, rel=0.02) and dm - t == pytest.approx(90.0 - (t - t0), rel=0.02)
     r = reach.decide(planted, domain, time_limit=90.0, samples=5_000, subpolicies=(3,), milp_fallback=False)
     assert (r.verdicts[0].verdict, r.verdicts[0].method) == ("unknown", "time limit")
+
+
+# -- the edges the first mutation run found unread ------------------------------------------------
+
+def test_two_sub_policies_have_a_pair_and_margins(tmp_path):
+    p = checkpoint.to_policy(checkpoint.load(random_checkpoint(tmp_path / "two.pt", obs_dim=5, act_dim=1,
+                                                               num_subpolicies=2, gate_hidden=(8,), seed=3)))
+    d = dm.Domain(low=np.full(5, -1.0), high=np.full(5, 1.0), circles=(), source="test")
+    e = gate_error_over_box(p, d.low, d.high)
+    assert reach.rounding_delta(p, d) == float(e[0] + e[1])
+    z = np.array([[1.0, 0.25], [-2.0, 3.0]])
+    assert np.array_equal(reach.margins(z), np.array([[0.75, -0.75], [-5.0, 5.0]]))
+
+
+def test_try_witness_casts_to_float32_and_takes_the_first_row_that_certifies(cartpole, domain, monkeypatch):
+    search = reach._Search(cartpole, domain, reach.rounding_delta(cartpole, domain))
+    x = domain.sample(2000, np.random.default_rng(4))
+    k = int(np.bincount(reach.margins(search.gate.forward(x.astype(np.float32).astype(np.float64))).argmax(1)).argmax())
+    w, _ = search.try_witness(x, k)  # float64 rows: the witness is the float32 row that certified
+    assert w.dtype == np.float32 and reach.certified(cartpole, w[None], k)[0]
+    assert any(np.array_equal(w, row) for row in x.astype(np.float32))
+    m = search.margin(x.astype(np.float32), k)
+    order = np.argsort(-m)
+    calls = []
+
+    def second_only(policy, rows, kk):  # only the second best row certifies
+        calls.append(len(rows))
+        ok = np.zeros(len(rows), bool)
+        ok[1] = True
+        return ok
+
+    monkeypatch.setattr(reach, "certified", second_only)
+    w2, _ = search.try_witness(x, k)
+    assert np.array_equal(w2, x.astype(np.float32)[order[1]]) and calls == [min(64, int((m > 0).sum()))]
+
+
+def test_a_witness_of_small_margin_is_still_found(cartpole, domain):
+    """All logits scaled down 1000 times: margins well below 1, still certified."""
+    import dataclasses
+
+    from hcexport.policy import DenseLayer
+
+    last = cartpole.gate[-1]
+    small = dataclasses.replace(cartpole, gate=(*cartpole.gate[:-1], DenseLayer((last.weight * np.float32(1e-3)),
+                                                                                 (last.bias * np.float32(1e-3)))))
+    search = reach._Search(small, domain, reach.rounding_delta(small, domain))
+    x = domain.sample(2000, np.random.default_rng(5)).astype(np.float32)
+    m = reach.margins(search.gate.forward(x.astype(np.float64)))
+    k = int(np.bincount(m.argmax(1)).argmax())
+    assert 0 < m[:, k].max() < 1
+    w, best = search.try_witness(x, k)
+    assert w is not None and reach.certified(small, w[None], k)[0] and best == float(m[:, k].max())
+
+
+def test_branch_and_bound_with_a_tie_in_hand_still_finds_the_corner_witness(cartpole, domain):
+    """The corner sub-policy of test_prove, searched with a tie point already known: the search must
+    not stop at boundary-only while a region's bound is above delta (its heap is a max-heap of
+    bounds), and it returns the certified witness in the corner."""
+    import time
+
+    from test_prove import corner_policy
+
+    planted, (row, bias) = corner_policy(cartpole)
+    search = reach._Search(planted, domain, reach.rounding_delta(planted, domain))
+    verdict, w, ub, best, regions = search.branch_and_bound(6, time.monotonic() + 120.0,
+                                                            np.zeros(cartpole.obs_dim, np.float32), -np.inf)
+    assert verdict == "reachable" and reach.certified(planted, w[None], 6)[0] and regions > 1
+    assert float(row @ w.astype(np.float64) + bias) > 0 and ub is None
+    assert best >= float(search.margin(w[None], 6)[0]) * (1 - 1e-12)  # one row against a batch's matmul
+
+
+def test_an_unreachable_verdict_reports_a_sound_bound(cartpole, domain, proof):
+    """Sub-policy 6 of the bundled cartpole, decided by branch and bound: its reported upper bound
+    is below -delta and above every margin seen in a million physical points."""
+    r, _ = proof
+    v = r.verdicts[6]
+    assert v.verdict == "unreachable" and v.regions > 1
+    x = domain.sample(1_000_000, np.random.default_rng(6))
+    seen = float(reach.margins(reach._Search(cartpole, domain, r.delta).gate.forward(x))[:, 6].max())
+    assert seen <= v.upper_bound < -r.delta and np.isfinite(v.upper_bound)
