@@ -72,7 +72,7 @@ MODULES: dict[str, Target] = {t.module: t for t in (
             "tests/test_prove.py::test_planted_corner_subpolicy_is_found_by_branch_and_bound",
             "tests/test_prove.py::test_time_limit_gives_unknown_never_unreachable", "-k",
             "margin or unreachable or boundary or rounding or certified or witness or decide or shared or corner "
-            "or time_limit or branch_and_bound or children or two_sub or sound_bound"),
+            "or time_limit or branch_and_bound or children or two_sub or sound_bound or root"),
            ("*.x_decide__*", "*.x_rounding_delta__*", "*.x_margins__*", "*.x_certified__*",
             "*Search*try_witness__*", "*Search*branch_and_bound__*")),
     Target("hcexport/analysis/radii.py", (NEW, "tests/test_prove.py::test_certified_radii_are_sound_and_below_the_attack",

@@ -277,3 +277,19 @@ def test_an_unreachable_verdict_reports_a_sound_bound(cartpole, domain, proof):
     x = domain.sample(1_000_000, np.random.default_rng(6))
     seen = float(reach.margins(reach._Search(cartpole, domain, r.delta).gate.forward(x))[:, 6].max())
     assert seen <= v.upper_bound < -r.delta and np.isfinite(v.upper_bound)
+
+
+def test_a_bound_proven_at_the_root_is_reported_and_sound(cartpole, domain):
+    """Sub-policy 3 made 4's minus 1.5 delta: unreachable at the root already (the margin against 4
+    is exact there); the bound reported is that root bound, -1.5 delta, not -inf or a child's."""
+    import time
+
+    from test_trust_mutants import shadow
+
+    delta = reach.rounding_delta(cartpole, domain)
+    planted = shadow(cartpole, 3, 4, 1.5 * delta)
+    search = reach._Search(planted, domain, reach.rounding_delta(planted, domain))
+    verdict, _, ub, _, regions = search.branch_and_bound(3, time.monotonic() + 60.0, None, -np.inf)
+    b = planted.gate[-1].bias
+    assert (verdict, regions) == ("unreachable", 1)
+    assert float(b[3]) - float(b[4]) <= ub < -search.delta  # at least the exact margin where 4 leads
