@@ -29,11 +29,13 @@ import numpy as np
 import pytest
 
 from hcexport import __version__, trusted
+from hcexport.backends import QuantNumpyPolicy
 from hcexport.commands.compile import calibrate_policy, compile_policy
 from hcexport.errors import BadArtifact, BadInput, CompileError
 from hcexport.formats import artifact, checkpoint
 from hcexport.sensors import FeatureRanges
 from hcexport.targets.c import generate as cgen
+from hcexport.targets.c_fixed.build import QuantCPolicy
 
 import faults
 from conftest import REPO
@@ -91,16 +93,23 @@ def test_every_backend_of_an_int8_artifact_is_the_controller_it_names(made, obs,
     _, art_f, art_q = made[:3]
     t = trusted.open_artifact(art_q)
     assert t.quant is not None and t.source == art_q and t.c_name == "hc_policy"
-    q_a, q_k = act(trusted.make_backend("numpy-int8", t, tmp_path), obs)
-    c_a, c_k = act(trusted.make_backend("c-int8", t, tmp_path / "cq"), obs)
+    numpy_int8, c_int8 = trusted.make_backend("numpy-int8", t, tmp_path), trusted.make_backend("c-int8", t, tmp_path / "cq")
+    # each is what it says: their bit identity is verify's claim, which two copies of one would make vacuous
+    assert isinstance(numpy_int8, QuantNumpyPolicy) and isinstance(c_int8, QuantCPolicy)
+    c_logits = np.asarray(c_int8.logits(obs), np.float32)
+    q_a, q_k = act(numpy_int8, obs)
+    c_a, c_k = act(c_int8, obs)
     assert np.array_equal(c_k, q_k) and np.array_equal(c_a.view(np.uint32), q_a.view(np.uint32))
     # its "c" is the float C of its float arrays: the float artifact's C, bit for bit
     f_a, f_k = act(trusted.make_backend("c", trusted.open_artifact(art_f), tmp_path / "cf"), obs)
     a, k = act(trusted.make_backend("c", t, tmp_path / "c"), obs)
     assert np.array_equal(k, f_k) and np.array_equal(a.view(np.uint32), f_a.view(np.uint32))
     assert not np.array_equal(a.view(np.uint32), c_a.view(np.uint32))  # and not the int8 one
-    pil_a, pil_k = act(trusted.make_backend(BOARD, t, tmp_path / "pil"), obs)
+    board = trusted.make_backend(BOARD, t, tmp_path / "pil")
+    pil_logits = np.asarray(board.logits(obs), np.float32)  # in the int8 controller's logit units
+    pil_a, pil_k = act(board, obs)
     assert np.array_equal(pil_k, c_k) and np.array_equal(pil_a.view(np.uint32), c_a.view(np.uint32))
+    assert np.allclose(pil_logits, c_logits, rtol=1e-6, atol=0)  # int32 logits times the scale, on either side
 
 
 def test_make_backend_refuses_naming_the_backend_and_the_artifact(made, tmp_path):
@@ -152,7 +161,18 @@ def test_the_selftest_runs_and_fails_naming_the_vector(made, tmp_path):
     assert r["header"] == "hc_policy_selftest.h" and r["vectors"] > 0 and r["failed"] == 0
     assert r["first_failure"] is None and r["compiler"].split()[0].endswith(("cc", "gcc", "clang"))
     assert trusted.run_selftest(t, tmp_path / "clang", compiler="clang")["compiler"].startswith("clang")
-    assert trusted.run_selftest(trusted.open_artifact(art_q), tmp_path / "q")["failed"] == 0
+    built = []
+    real = trusted.run_compiler
+
+    def spy(cmd):
+        built.append(sorted(p.name for p in Path(cmd[cmd.index("-I") + 1]).iterdir()))
+        return real(cmd)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trusted, "run_compiler", spy)
+        assert trusted.run_selftest(trusted.open_artifact(art_q), tmp_path / "q")["failed"] == 0
+    # the int8 artifact's self-test is the float C's, generated from its checked float arrays
+    assert "hc_runtime_q.h" not in built[0] and "hc_runtime.h" in built[0], built
     # the shared bias changed in NAME.h: the self-test fails (exit 1), naming a vector
     text = t.files["hc_policy.h"].decode()
     at = text.rindex("const float hc_policy_bias[")  # the hexadecimal definition C reads
