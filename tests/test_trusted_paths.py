@@ -258,6 +258,7 @@ def _set(path: str, value):
 
 @pytest.mark.parametrize("edit, says", [
     (_set("name", "bad name!"), r"manifest.json: 'c.name' is 'bad name!', which hcexport never writes"),
+    (_set("name", "x" * 39 + "!" + "y" * 20), r"'c.name' is '" + "x" * 39 + "!', which"),
     (_set("tanh", "fast"), r"manifest.json: 'c.tanh' is 'fast'; expected one of \['builtin', 'libm'\]"),
     (_set("tanh", "x" * 30), r"'c.tanh' is '" + "x" * 20 + "';"),
     (_set("packages", "yes"), r"manifest.json: 'c.packages' is 'yes'; expected true or false"),
