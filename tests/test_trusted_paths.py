@@ -309,3 +309,11 @@ def test_from_policy_is_the_artifact_in_memory(made, tmp_path):
     mq = trusted.from_policy(q.policy, quant=q.quant)
     assert mq.quant is not None and np.array_equal(mq.quant.range_min, q.policy.ranges.min)
     assert mq.files["hc_policy.h"] == q.files["hc_policy.h"]
+
+
+def test_an_int8_artifact_without_its_c_is_refused(made, tmp_path):
+    def drop_c(out, m):
+        del m["c"]
+    art = tampered(made[2], tmp_path, drop_c)
+    with pytest.raises(BadArtifact, match=re.escape(f"{art / artifact.MANIFEST}: an int8 artifact must name its C ('c')")):
+        trusted.open_artifact(art)
