@@ -16,11 +16,13 @@ mutation run selected):
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from hcexport.analysis.exact import ARBITRATION_KEYS
-from hcexport.commands.verify.compare import BackendStats, _first_diff, fold, fold_guarded
+from hcexport.commands.verify.compare import BackendStats, BitIdentity, _first_diff, fold, fold_guarded
 from hcexport.reference import GateForward
 
 from factories import random_checkpoint
@@ -246,3 +248,98 @@ def test_the_first_differing_action_is_the_largest_nan_first():
                                                                                   "backend": 1.5}
     d = _first_diff(np.array([0.0, 1.0, 2.0]), np.array([5.0, np.nan, 2.0]))
     assert d["index"] == 1 and np.isnan(d["backend"])
+
+
+# -- what the second run found: counts that must add up, inputs of other dtypes, no warnings ---------
+
+def test_every_count_adds_up_over_batches(gf):
+    k, a = ref()
+    near, far = k.copy(), k.copy()
+    near[1], far[3] = 1, 1
+    nan = a.copy()
+    nan[0, 0] = np.nan
+    over = a.copy()
+    over[2, 1] += 1.0
+    own = LOGITS.astype(np.float32).copy()
+    own[2] = [1.0, 1.0, 0.0]
+    s = BackendStats()
+    for _ in range(2):
+        fold(s, gf, OBS, k, a, near, a, tol=1e-6)
+        fold(s, gf, OBS, k, a, far, a, tol=1e-6)
+        fold(s, gf, OBS, k, a, k, nan, tol=1e-6)
+        fold(s, gf, OBS, k, a, k, over, tol=1e-6, own_logits=own)
+    assert (s.flips_within_bound, s.flips_unexplained, s.nonfinite_actions, s.action_mismatches,
+            s.argmax_mismatches, s.steps) == (2, 2, 2, 2, 2, 32)
+    g = BackendStats()
+    refused = np.array([False, True, True, False])
+    safe = np.array([0.0, -0.5], np.float32)
+    acts = np.array([[0.1, 0.1], [0.0, -0.5], [0.0, 0.5], [0.3, 0.3]], np.float32)
+    for _ in range(2):
+        fold_guarded(g, refused, OBS, np.array([2, -2, -2, 1]), acts, safe, -2)
+    assert (g.steps, g.guard_refusals, g.guard_mismatches) == (4, 4, 2)
+
+
+def test_arbitration_time_adds_up(tmp_path):
+    from hcexport.formats import checkpoint
+    from hcexport.reference import gate_forward
+
+    policy = checkpoint.to_policy(checkpoint.load(random_checkpoint(tmp_path / "m.pt", obs_dim=5, act_dim=1,
+                                                                    num_subpolicies=4, gate_hidden=(8,), seed=1)))
+    x = np.random.default_rng(0).standard_normal((6, 5)).astype(np.float32)
+    g = gate_forward(policy, x)
+    k = g.reference_k
+    s = BackendStats()
+    fold(s, g, x, k, np.zeros((6, 1)), (k + 1) % 4, np.zeros((6, 1)), tol=1e-6, policy=policy)
+    first = s.arbitration_seconds
+    fold(s, g, x, k, np.zeros((6, 1)), (k + 1) % 4, np.zeros((6, 1)), tol=1e-6, policy=policy)
+    assert 0 < first < s.arbitration_seconds < 60
+
+
+def test_a_flip_of_torch_against_the_float64_choice_is_judged_at_the_same_scale(gf):
+    k, a = ref()
+    torch_k = k.copy()
+    torch_k[3] = 1  # torch itself took 1, 3E below the float64 maximum
+    backend_k = k.copy()  # the backend took the float64 maximum
+    s = BackendStats()
+    fold(s, gf, OBS, torch_k, a, backend_k, a, tol=1e-6, bound_scale=2.0)
+    assert (s.flips_within_bound, s.flips_unexplained) == (1, 0)  # both admissible at scale 2
+
+
+def test_other_dtypes_give_the_same_verdicts_and_no_warning(gf):
+    import warnings
+
+    k, a = ref()
+    a = a.astype(np.float32).astype(np.float64)  # float32 values, so both dtypes hold them exactly
+    nan = a.copy()
+    nan[1, 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s32, s64 = BackendStats(), BackendStats()
+        fold(s64, gf, OBS, k, a, k, nan, tol=1e-6)
+        fold(s32, gf, OBS, k.astype(np.int32), a.astype(np.float32), k.astype(np.int32), nan.astype(np.float32), tol=1e-6)
+        assert json.dumps(s32.to_json()) == json.dumps(s64.to_json())  # NaN is not equal to itself
+        assert _first_diff(np.array([0.0, 1.0]), np.array([np.nan, 1.0]))["index"] == 0
+    refused = np.array([0, 1, 1, 0])  # as integers
+    safe = np.array([0.0, -0.5])  # float64
+    acts = np.array([[0.1, 0.1], [0.0, -0.5], [0.0, -0.5], [0.3, 0.3]])  # float64
+    g = BackendStats()
+    fold_guarded(g, refused, OBS, np.array([2, -2, -2, 1], np.int32), acts, safe, -2)
+    assert (g.guard_refusals, g.guard_mismatches, g.first_failure) == (2, 0, None)
+    b64, b32 = BitIdentity(), BitIdentity()
+    logits = LOGITS.astype(np.float32)
+    off = a.copy()
+    off[2, 1] = np.float32(off[2, 1]) + np.float32(2.0 ** -20)
+    b64.fold("probes", {}, OBS, k, a.astype(np.float32).astype(np.float64), k, off.astype(np.float32).astype(np.float64),
+             logits.astype(np.float64), logits.astype(np.float64))
+    b32.fold("probes", {}, OBS, k, a.astype(np.float32), k, off.astype(np.float32), logits, logits)
+    assert b64.to_json() == b32.to_json() and b32.identical == 3
+
+
+def test_counts_of_one_phase_add_up_over_folds():
+    rng = np.random.default_rng(1)
+    obs, k = rng.standard_normal((4, 2)).astype(np.float32), np.array([0, 1, 2, 3])
+    a = rng.uniform(-1, 1, (4, 2)).astype(np.float32)
+    b = BitIdentity()
+    b.fold("forced", {}, obs, k, a, k, a)
+    b.fold("forced", {}, obs, k, a, (k + 1) % 4, a)
+    assert b.to_json()["by_phase"] == {"forced": {"identical": 4, "steps": 8}}
