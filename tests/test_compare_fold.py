@@ -343,3 +343,33 @@ def test_counts_of_one_phase_add_up_over_folds():
     b.fold("forced", {}, obs, k, a, k, a)
     b.fold("forced", {}, obs, k, a, (k + 1) % 4, a)
     assert b.to_json()["by_phase"] == {"forced": {"identical": 4, "steps": 8}}
+
+
+def test_differences_are_taken_in_float64_and_inf_minus_inf_warns_nothing(gf):
+    import warnings
+
+    k = np.array([0, 0, 1, 0])
+    ref_a = np.array([[1e-8], [0.0], [0.0], [0.0]], np.float32)
+    got = np.array([[1.0], [0.0], [0.0], [0.0]], np.float32)
+    s = BackendStats()
+    fold(s, gf, OBS, k, ref_a, k, got, tol=0.999999995)  # 1 - 1e-8 in float64; float32 rounds it to 1
+    assert s.passed() and s.max_abs_action_diff == 1.0 - float(np.float32(1e-8))
+    inf = np.array([[np.inf], [0.0], [0.0], [0.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = BackendStats()
+        fold(t, gf, OBS, k, inf, k, inf, tol=1e-6)
+        assert t.nonfinite_actions == 1 and t.first_failure["reason"] == "non-finite action"
+        assert _first_diff(np.array([np.inf, 0.0]), np.array([np.inf, 1.0]))["index"] in (0, 1)
+
+
+def test_bit_identity_reports_the_float32_values_it_compared():
+    obs, k = np.zeros((2, 2), np.float32), np.array([0, 1])
+    host = np.array([[0.1, 0.2], [0.3, 0.4]])  # float64, not float32 values
+    backend = host.copy()
+    backend[1, 1] = 0.5
+    b = BitIdentity()
+    b.fold("probes", {}, obs, k, host, k, backend)
+    f = b.first_difference
+    assert (f["step"], f["action_index"]) == (1, 1)
+    assert f["host_c_action"] == float(np.float32(0.4)) and f["backend_action"] == float(np.float32(0.5))
