@@ -367,9 +367,9 @@ def test_bit_identity_reports_the_float32_values_it_compared():
     obs, k = np.zeros((2, 2), np.float32), np.array([0, 1])
     host = np.array([[0.1, 0.2], [0.3, 0.4]])  # float64, not float32 values
     backend = host.copy()
-    backend[1, 1] = 0.5
+    backend[1, 1] = 0.7
     b = BitIdentity()
     b.fold("probes", {}, obs, k, host, k, backend)
     f = b.first_difference
     assert (f["step"], f["action_index"]) == (1, 1)
-    assert f["host_c_action"] == float(np.float32(0.4)) and f["backend_action"] == float(np.float32(0.5))
+    assert f["host_c_action"] == float(np.float32(0.4)) and f["backend_action"] == float(np.float32(0.7))

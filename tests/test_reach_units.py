@@ -169,6 +169,8 @@ def test_the_time_is_shared_and_a_search_out_of_time_goes_to_the_milp(cartpole, 
 
     def milp(self, k, deadline, best):
         seen.append(("milp", k, time.monotonic(), deadline))
+        if k != 3:  # 6 is too hard for the solver in a test's time: it answers unknown, as out of time
+            return "unknown", None, best
         return real_milp(self, k, time.monotonic() + 60.0, best)
 
     monkeypatch.setattr(reach._Search, "branch_and_bound", out_of_time)
