@@ -93,6 +93,7 @@ def test_names_differ_at_an_index_or_in_number_and_the_task_and_hash(made):
         f"feature_names differ at [2]: {stem + 'B'!r}, expected {stem + 'A'!r}",
         f"env is {'walker_walk' + 'y' * 49!r}, expected 'cartpole_swingup'",
         f"source_sha256 is {'f' * 16}..., expected {a.source_sha256[:16]}..."]
+    assert artifact.differences(cand, a)[-2] == f"env is 'cartpole_swingup', expected {'walker_walk' + 'y' * 49!r}"
     more = with_task(a, action_names=("a" * 41,))
     assert artifact.differences(more, a) == [f"action_names differ at [0]: {t.action_names[0]!r}, expected {'a' * 40!r}"]
 
@@ -180,6 +181,8 @@ def _drop_gate(m, out):
     (_digest("abc"), r"manifest.json: sha256 of 'hc_policy.h' is 'abc'; expected 64 hex digits$"),
     (_digest(7), r"manifest.json: sha256 of 'hc_policy.h' is 7; expected 64 hex digits$"),
     (_drop_gate, rf"manifest.json: 'files' does not list {re.escape(artifact.GATE)}$"),
+    (_files({"../hc_policy.h": "0" * 64}), r"manifest.json: file name '../hc_policy.h' is not a plain file name inside "
+                                           r"the artifact$"),
     (_digest("0" * 64), r"hc_policy.h: sha256 is [0-9a-f]{16}\.\.\. but manifest.json lists 0{16}\.\.\.; the file "
                         r"was changed$"),
 ])
