@@ -267,6 +267,32 @@ HC_Q_INLINE void hc_q_pairs(const int16_t *x, int interleaved, int32_t *x02, int
     *x13 = interleaved ? b : hc_q_pack_hi(a, b);
 }
 
+/* The DSP gate's asm loop body for one group of four rows (two loads of x, then four words of
+ * weights, each two SMLADs): the loop in hc_q_dot4_dsp runs it twice a round. */
+#define HC_Q_SMLAD_GROUP \
+    "ldr %[x13], [%[xp], #4]\n\t" \
+    "ldr %[x02], [%[xp]], #8\n\t" \
+    "ldr %[v], [%[w0], %[n]]\n\t" \
+    "sxtb16 %[s], %[v]\n\t" \
+    "sxtb16 %[v], %[v], ror #8\n\t" \
+    "smlad %[a1], %[s], %[x02], %[a1]\n\t" \
+    "smlad %[a1], %[v], %[x13], %[a1]\n\t" \
+    "ldr %[v], [%[w0]], #4\n\t" \
+    "sxtb16 %[s], %[v]\n\t" \
+    "sxtb16 %[v], %[v], ror #8\n\t" \
+    "smlad %[a0], %[s], %[x02], %[a0]\n\t" \
+    "smlad %[a0], %[v], %[x13], %[a0]\n\t" \
+    "ldr %[v], [%[w2], %[n]]\n\t" \
+    "sxtb16 %[s], %[v]\n\t" \
+    "sxtb16 %[v], %[v], ror #8\n\t" \
+    "smlad %[a3], %[s], %[x02], %[a3]\n\t" \
+    "smlad %[a3], %[v], %[x13], %[a3]\n\t" \
+    "ldr %[v], [%[w2]], #4\n\t" \
+    "sxtb16 %[s], %[v]\n\t" \
+    "sxtb16 %[v], %[v], ror #8\n\t" \
+    "smlad %[a2], %[s], %[x02], %[a2]\n\t" \
+    "smlad %[a2], %[v], %[x13], %[a2]\n\t"
+
 /* acc[r] += sum_i w[r * n + i] x[i] for the four rows r = 0..3, each input pair loaded once for
  * the four; the last n % 4 products one by one. */
 HC_Q_INLINE void hc_q_dot4_dsp(size_t n, const int8_t *w, const int16_t *x, int interleaved, int32_t *acc)
@@ -286,50 +312,8 @@ HC_Q_INLINE void hc_q_dot4_dsp(size_t n, const int8_t *w, const int16_t *x, int 
         const int16_t *const xe = x + pairs;
         int32_t x02, x13, v, s;
         __asm__("1:\n\t"
-                "ldr %[x13], [%[xp], #4]\n\t"
-                "ldr %[x02], [%[xp]], #8\n\t"
-                "ldr %[v], [%[w0], %[n]]\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a1], %[s], %[x02], %[a1]\n\t"
-                "smlad %[a1], %[v], %[x13], %[a1]\n\t"
-                "ldr %[v], [%[w0]], #4\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a0], %[s], %[x02], %[a0]\n\t"
-                "smlad %[a0], %[v], %[x13], %[a0]\n\t"
-                "ldr %[v], [%[w2], %[n]]\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a3], %[s], %[x02], %[a3]\n\t"
-                "smlad %[a3], %[v], %[x13], %[a3]\n\t"
-                "ldr %[v], [%[w2]], #4\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a2], %[s], %[x02], %[a2]\n\t"
-                "smlad %[a2], %[v], %[x13], %[a2]\n\t"
-                "ldr %[x13], [%[xp], #4]\n\t"
-                "ldr %[x02], [%[xp]], #8\n\t"
-                "ldr %[v], [%[w0], %[n]]\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a1], %[s], %[x02], %[a1]\n\t"
-                "smlad %[a1], %[v], %[x13], %[a1]\n\t"
-                "ldr %[v], [%[w0]], #4\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a0], %[s], %[x02], %[a0]\n\t"
-                "smlad %[a0], %[v], %[x13], %[a0]\n\t"
-                "ldr %[v], [%[w2], %[n]]\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a3], %[s], %[x02], %[a3]\n\t"
-                "smlad %[a3], %[v], %[x13], %[a3]\n\t"
-                "ldr %[v], [%[w2]], #4\n\t"
-                "sxtb16 %[s], %[v]\n\t"
-                "sxtb16 %[v], %[v], ror #8\n\t"
-                "smlad %[a2], %[s], %[x02], %[a2]\n\t"
-                "smlad %[a2], %[v], %[x13], %[a2]\n\t"
+                HC_Q_SMLAD_GROUP
+                HC_Q_SMLAD_GROUP
                 "cmp %[xp], %[xe]\n\t"
                 "bne 1b"
                 : [a0] "+r"(a0), [a1] "+r"(a1), [a2] "+r"(a2), [a3] "+r"(a3), [xp] "+r"(xp), [w0] "+r"(w0),

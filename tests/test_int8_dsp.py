@@ -224,11 +224,11 @@ def test_clang_builds_the_dsp_path_with_the_same_bits(cases, tmp_path, build):
 # -- planted faults in the DSP path ------------------------------------------------------------
 
 DSP_PLANTS = {
-    "odd bytes zero-extended in the loop": (  # the last row's, in the loop's second group of four
-        '"sxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2], %[s], %[x02], %[a2]\\n\\t"\n'
-        '                "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n                "cmp',
-        '"uxtb16 %[v], %[v], ror #8\\n\\t"\n                "smlad %[a2], %[s], %[x02], %[a2]\\n\\t"\n'
-        '                "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n                "cmp'),
+    "odd bytes zero-extended in the loop": (  # the last row's, in each group of four of the asm loop
+        '"sxtb16 %[v], %[v], ror #8\\n\\t" \\\n    "smlad %[a2], %[s], %[x02], %[a2]\\n\\t" \\\n'
+        '    "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n',
+        '"uxtb16 %[v], %[v], ror #8\\n\\t" \\\n    "smlad %[a2], %[s], %[x02], %[a2]\\n\\t" \\\n'
+        '    "smlad %[a2], %[v], %[x13], %[a2]\\n\\t"\n'),
     "even bytes zero-extended": ('__asm__("sxtb16 %0, %1" : "=r"(r) : "r"(w));',
                                  '__asm__("uxtb16 %0, %1" : "=r"(r) : "r"(w));'),
     "observation pairs swapped": ("*x02 = interleaved ? a : hc_q_pack_lo(a, b);",
